@@ -1,0 +1,1 @@
+//! Checkpoint readers and the converter to the engine's weight file.

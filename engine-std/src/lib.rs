@@ -1,0 +1,1 @@
+//! std layer over `engine-core`: frame decoding, files, threads, the CLI.

@@ -1,0 +1,1 @@
+//! Golden fixtures for the Gaze-DETR engine.
