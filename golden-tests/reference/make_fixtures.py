@@ -262,11 +262,12 @@ def expected_and_tolerances(cfg: Config, o32, o64, omit) -> Tuple[Dict[str, np.n
         if k in omit:
             continue
         a32 = t32.numpy()
+        # np.array(..., order="C") keeps 0-d scalars 0-d (ascontiguousarray does not).
         if a32.dtype == np.int64:
-            tensors[k] = np.ascontiguousarray(a32)
+            tensors[k] = np.array(a32, order="C", copy=True)
             continue
         a32 = a32.astype(np.float32)
-        tensors[k] = np.ascontiguousarray(a32)
+        tensors[k] = np.array(a32, order="C", copy=True)
         a64 = o64[k].numpy()
         if k in PER_QUERY:
             ax = PER_QUERY[k]
@@ -330,12 +331,13 @@ def write_case(name: str, out_dir: str, frames_dir: str, stats: bool):
         tensors, stages = expected_and_tolerances(cfg, o32, o64, omit)
         save_file(tensors, os.path.join(cdir, f"expected.{fname}.safetensors"),
                   metadata={"case": name, "frame": fpath, "omitted": ",".join(sorted(omit))})
-        marg = margins(cfg, o64)
+        # Infinite margins (nothing beyond a boundary) are left out: JSON has no inf.
+        marg = {k: v for k, v in margins(cfg, o64).items() if math.isfinite(v)}
         tol = dict(frame=fpath, stages=stages, margins=marg, omitted=sorted(omit))
         if stats:
             tol["activation_std"] = activation_stats(o64)
         with open(os.path.join(cdir, f"tolerances.{fname}.json"), "w") as f:
-            json.dump(tol, f, indent=1)
+            json.dump(tol, f, indent=1, allow_nan=False)
         acc = int(o32["paqi.accepted"]) if "paqi.accepted" in o32 else None
         summary[fname] = dict(accepted=acc, **{k: marg[k] for k in marg})
         print(f"{name}/{fname}: accepted={acc} margins={json.dumps(marg)}", flush=True)
