@@ -1,1 +1,3 @@
 //! Checkpoint readers and the converter to the engine's weight file.
+
+pub mod pth;
