@@ -13,6 +13,7 @@
 //!   of a fixture's stage set and shapes.
 
 pub mod compare;
+pub mod engine_check;
 pub mod error;
 pub mod fixtures;
 pub mod stages;

@@ -403,7 +403,7 @@ pub fn to_safetensors_bytes(
         }
     }
     let views = tensors.iter().map(|t| (t.name.as_str(), F32View(t)));
-    safetensors::tensor::serialize(views, &metadata).map_err(|source| Error::SafeTensors {
+    safetensors::tensor::serialize(views, metadata).map_err(|source| Error::SafeTensors {
         what: "serialising the generated state dict".into(),
         source,
     })

@@ -302,7 +302,7 @@ fn sample_safetensors() -> Vec<u8> {
         ),
     ];
     let meta: HashMap<String, String> = [("frame".to_string(), "f0".to_string())].into();
-    safetensors::tensor::serialize(views, &Some(meta)).unwrap()
+    safetensors::tensor::serialize(views, Some(meta)).unwrap()
 }
 
 #[test]
@@ -344,7 +344,7 @@ fn expected_loader_rejects_truncated_files() {
 fn expected_loader_rejects_unknown_dtypes() {
     let h = [0u8; 4];
     let views = vec![("x", TensorView::new(Dtype::F16, vec![2], &h).unwrap())];
-    let bytes = safetensors::tensor::serialize(views, &None).unwrap();
+    let bytes = safetensors::tensor::serialize(views, None).unwrap();
     let err = Expected::from_bytes(&bytes, "f16 file")
         .unwrap_err()
         .to_string();

@@ -1,0 +1,601 @@
+//! The engine's weight file: one place for tensor names, metadata and checks.
+//!
+//! A converted file is a safetensors file. Its `__metadata__` holds
+//! `gaze_detr.format` = [`FORMAT_NAME`] and `gaze_detr.config` = the JSON of
+//! [`ModelConfig`]. Tensor names are the official DINO state-dict names
+//! (spec section 1) with three changes made by the converter:
+//!
+//! * Frozen BatchNorm is folded into the convolution before it: the conv keeps
+//!   its name, gains a `.bias`, and the `bn*` / `downsample.1` tensors vanish.
+//! * The decoder's box and class heads, registered by DINO under several alias
+//!   names, are stored once: `bbox_embed.{i}` / `class_embed.{i}` (see
+//!   [`ModelConfig::shared_heads`]).
+//! * Training-only tensors (`label_enc.*`) are dropped.
+//!
+//! Layouts are PyTorch's: convolutions OIHW, linears `[out, in]`, row-major.
+//! [`tensor_specs`] lists, for a configuration, every tensor a file must hold
+//! (name, shape) and where it comes from in a PyTorch checkpoint ([`Source`]);
+//! the loader checks a file against it (nothing missing, nothing extra, every
+//! shape and dtype right) and the converter builds files from it, so no name
+//! is spelled twice.
+
+use alloc::format;
+use alloc::string::String;
+use alloc::vec;
+use alloc::vec::Vec;
+use serde::{Deserialize, Serialize};
+
+use crate::error::LoadError;
+
+/// Value of the `gaze_detr.format` metadata key.
+pub const FORMAT_NAME: &str = "gaze-detr-weights";
+/// Version of the file layout described here.
+pub const FORMAT_VERSION: u32 = 1;
+/// Metadata key holding [`FORMAT_NAME`].
+pub const META_FORMAT: &str = "gaze_detr.format";
+/// Metadata key holding the configuration JSON.
+pub const META_CONFIG: &str = "gaze_detr.config";
+
+/// Documented resource caps (issue 8). A file or configuration beyond any of
+/// them is rejected with [`LoadError::Limit`] before anything is allocated.
+pub mod limits {
+    /// Largest safetensors JSON header accepted.
+    pub const MAX_HEADER_BYTES: usize = 16 << 20;
+    /// Most tensors in one file.
+    pub const MAX_TENSORS: usize = 4096;
+    /// Largest single tensor, in elements.
+    pub const MAX_TENSOR_ELEMS: usize = 1 << 28;
+    /// Model width, FFN width.
+    pub const MAX_DIM: usize = 8192;
+    /// Encoder or decoder layers.
+    pub const MAX_LAYERS: usize = 32;
+    /// Two-stage queries.
+    pub const MAX_QUERIES: usize = 10_000;
+    /// Classes.
+    pub const MAX_CLASSES: usize = 4096;
+    /// Model input side (pixels).
+    pub const MAX_INPUT_SIDE: usize = 4096;
+    /// Smallest model input side: the stride-64 level must exist.
+    pub const MIN_INPUT_SIDE: usize = 64;
+    /// Feature levels (3 from the backbone + extra stride-2 convs).
+    pub const MAX_LEVELS: usize = 6;
+    /// Sampling points per head and level.
+    pub const MAX_POINTS: usize = 32;
+    /// Priority grid side.
+    pub const MAX_GRID_SIDE: usize = 1024;
+    /// PAQI peaks K and size priors R.
+    pub const MAX_PAQI: usize = 64;
+    /// Frame side accepted by inference (pixels).
+    pub const MAX_FRAME_SIDE: usize = 16384;
+}
+
+/// Storage dtype of the weights in a file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum WeightDtype {
+    /// IEEE single.
+    F32,
+    /// IEEE half (weights only; activations stay f32).
+    F16,
+}
+
+/// Which extensions the model has (spec sections 2-4).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub struct Modules {
+    /// Priority head (M1+).
+    pub priority_head: bool,
+    /// Residual priority-guided feature modulation.
+    pub rpfm: bool,
+    /// Priority-guided anchor query injection.
+    pub paqi: bool,
+}
+
+impl Modules {
+    /// Name of the paper's ablation row.
+    pub fn module_set(&self) -> &'static str {
+        match (self.priority_head, self.rpfm, self.paqi) {
+            (false, false, false) => "M0",
+            (true, false, false) => "M1",
+            (true, true, false) => "M2",
+            (true, false, true) => "M3",
+            (true, true, true) => "M4",
+            _ => "invalid",
+        }
+    }
+}
+
+/// PAQI settings (spec section 4).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PaqiConfig {
+    /// Peaks per frame.
+    pub k: usize,
+    /// Size priors per peak.
+    pub r: usize,
+    /// Suppression half-width (square window).
+    pub radius: usize,
+    /// Whether the gate is applied.
+    pub gate: bool,
+    /// Gate: minimum max(P).
+    pub gate_max: f32,
+    /// Gate: maximum normalized entropy.
+    pub gate_entropy: f32,
+    /// Gate: minimum top1/top2 of the selected peaks (K >= 2).
+    pub gate_ratio: f32,
+}
+
+impl Default for PaqiConfig {
+    fn default() -> Self {
+        Self { k: 2, r: 3, radius: 2, gate: true, gate_max: 0.005, gate_entropy: 0.85, gate_ratio: 1.05 }
+    }
+}
+
+/// Every size and setting of a model. Stored as JSON in the file metadata;
+/// the converter derives the sizes from tensor shapes, never assumes them.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    /// [`FORMAT_VERSION`] of the writer.
+    pub format_version: u32,
+    /// Transformer width C.
+    pub d_model: usize,
+    /// Attention heads (encoder, decoder self- and cross-attention).
+    pub nheads: usize,
+    /// Encoder layers.
+    pub enc_layers: usize,
+    /// Decoder layers.
+    pub dec_layers: usize,
+    /// FFN hidden width.
+    pub dim_feedforward: usize,
+    /// Feature levels L.
+    pub num_levels: usize,
+    /// Encoder sampling points per head and level.
+    pub enc_points: usize,
+    /// Decoder sampling points per head and level.
+    pub dec_points: usize,
+    /// Two-stage queries N_d.
+    pub num_queries: usize,
+    /// Classes.
+    pub num_classes: usize,
+    /// ResNet stem width (64 for ResNet-50).
+    pub backbone_width: usize,
+    /// Bottleneck blocks per stage (3, 4, 6, 3 for ResNet-50).
+    pub backbone_blocks: [usize; 4],
+    /// Model input (H, W).
+    pub input_size: [usize; 2],
+    /// Sine position embedding temperature (DINO: 20).
+    pub pe_temperature: f32,
+    /// Detections kept by post-processing (capped at N_q * classes).
+    pub num_select: usize,
+    /// Normalization mean per channel.
+    pub mean: [f32; 3],
+    /// Normalization std per channel.
+    pub std: [f32; 3],
+    /// 16-bit frames: `(lo, hi)` mapped to 0..1; `None`: value / 65535.
+    pub u16_window: Option<[f32; 2]>,
+    /// Enabled extensions.
+    pub modules: Modules,
+    /// Priority grid (Hp, Wp).
+    pub priority_grid: [usize; 2],
+    /// PAQI settings.
+    pub paqi: PaqiConfig,
+    /// GroupNorm groups in the projections and the priority head.
+    pub gn_groups: usize,
+    /// The decoder layers share one box head and one class head (DINO's
+    /// default): the file holds `bbox_embed.0` / `class_embed.0` only.
+    /// Otherwise it holds `bbox_embed.{i}` for every layer and
+    /// `class_embed.{dec_layers-1}` (the others feed training losses only).
+    pub shared_heads: bool,
+    /// Weight storage dtype.
+    pub dtype: WeightDtype,
+    /// SHA-256 (hex) of the checkpoint this file was converted from.
+    #[serde(default)]
+    pub source_sha256: Option<String>,
+}
+
+impl ModelConfig {
+    /// The paper's configuration with the given modules.
+    pub fn paper(modules: Modules) -> Self {
+        Self {
+            format_version: FORMAT_VERSION,
+            d_model: 256,
+            nheads: 8,
+            enc_layers: 6,
+            dec_layers: 6,
+            dim_feedforward: 2048,
+            num_levels: 4,
+            enc_points: 4,
+            dec_points: 4,
+            num_queries: 900,
+            num_classes: 2,
+            backbone_width: 64,
+            backbone_blocks: [3, 4, 6, 3],
+            input_size: [512, 512],
+            pe_temperature: 20.0,
+            num_select: 300,
+            mean: [0.485, 0.456, 0.406],
+            std: [0.229, 0.224, 0.225],
+            u16_window: None,
+            modules,
+            priority_grid: [64, 64],
+            paqi: PaqiConfig::default(),
+            gn_groups: 32,
+            shared_heads: true,
+            dtype: WeightDtype::F32,
+            source_sha256: None,
+        }
+    }
+
+    /// Output channels of ResNet layer2, layer3, layer4.
+    pub fn backbone_channels(&self) -> [usize; 3] {
+        let w = self.backbone_width;
+        [w * 8, w * 16, w * 32]
+    }
+
+    /// Spatial size (H, W) of every feature level (strides 8, 16, 32, 64, ...),
+    /// following the ResNet's own rounding: conv 7x7 s2 p3, max-pool 3x3 s2
+    /// p1, then a stride-2 3x3 (p1) per stage and per extra level.
+    pub fn level_shapes(&self) -> Vec<(usize, usize)> {
+        // Every stride-2 op here (7x7 p3, 3x3 p1, 1x1 p0) maps n to ceil(n/2).
+        let half = |n: usize| n.div_ceil(2);
+        let [h, w] = self.input_size;
+        // stem conv + max-pool (stride 4), layer1 (stride 4), layer2 (stride 8)
+        let (mut h, mut w) = (half(half(half(h))), half(half(half(w))));
+        let mut out = Vec::with_capacity(self.num_levels);
+        out.push((h, w));
+        for _ in 1..self.num_levels {
+            h = half(h);
+            w = half(w);
+            out.push((h, w));
+        }
+        out
+    }
+
+    /// Number of encoder tokens S.
+    pub fn num_tokens(&self) -> usize {
+        self.level_shapes().iter().map(|(h, w)| h * w).sum()
+    }
+
+    /// Injected PAQI queries K*R (0 without PAQI).
+    pub fn paqi_queries(&self) -> usize {
+        if self.modules.paqi {
+            self.paqi.k * self.paqi.r
+        } else {
+            0
+        }
+    }
+
+    /// Largest decoder query count N_d + K*R.
+    pub fn max_queries(&self) -> usize {
+        self.num_queries + self.paqi_queries()
+    }
+
+    /// Check every size against the caps and the structural rules.
+    pub fn validate(&self) -> Result<(), LoadError> {
+        use limits::*;
+        let bad = |what: &'static str| Err(LoadError::Config { what });
+        if self.format_version != FORMAT_VERSION {
+            return Err(LoadError::Version { found: self.format_version, supported: FORMAT_VERSION });
+        }
+        let caps: [(&'static str, usize, usize, usize); 14] = [
+            ("d_model", self.d_model, 4, MAX_DIM),
+            ("nheads", self.nheads, 1, MAX_DIM),
+            ("enc_layers", self.enc_layers, 0, MAX_LAYERS),
+            ("dec_layers", self.dec_layers, 1, MAX_LAYERS),
+            ("dim_feedforward", self.dim_feedforward, 1, MAX_DIM),
+            ("num_levels", self.num_levels, 3, MAX_LEVELS),
+            ("enc_points", self.enc_points, 1, MAX_POINTS),
+            ("dec_points", self.dec_points, 1, MAX_POINTS),
+            ("num_queries", self.num_queries, 1, MAX_QUERIES),
+            ("num_classes", self.num_classes, 1, MAX_CLASSES),
+            ("backbone_width", self.backbone_width, 1, 256),
+            ("input height", self.input_size[0], MIN_INPUT_SIDE, MAX_INPUT_SIDE),
+            ("input width", self.input_size[1], MIN_INPUT_SIDE, MAX_INPUT_SIDE),
+            ("gn_groups", self.gn_groups, 1, MAX_DIM),
+        ];
+        for (what, v, lo, hi) in caps {
+            if v < lo || v > hi {
+                return Err(LoadError::Limit { what, value: v, limit: if v < lo { lo } else { hi } });
+            }
+        }
+        for b in self.backbone_blocks {
+            if b == 0 || b > 64 {
+                return bad("backbone_blocks must be 1..=64 each");
+            }
+        }
+        if self.d_model % self.nheads != 0 {
+            return bad("d_model must be a multiple of nheads");
+        }
+        if self.d_model % 4 != 0 {
+            return bad("d_model must be a multiple of 4 (sine embeddings interleave sin/cos)");
+        }
+        if self.d_model % self.gn_groups != 0 {
+            return bad("d_model must be a multiple of gn_groups");
+        }
+        if self.num_select == 0 {
+            return bad("num_select must be at least 1");
+        }
+        let tokens = self.num_tokens();
+        if self.num_queries > tokens {
+            return bad("num_queries exceeds the number of encoder tokens");
+        }
+        if self.modules.rpfm && !self.modules.priority_head || self.modules.paqi && !self.modules.priority_head {
+            return bad("RPFM and PAQI need the priority head");
+        }
+        let [hp, wp] = self.priority_grid;
+        if hp == 0 || wp == 0 || hp > MAX_GRID_SIDE || wp > MAX_GRID_SIDE {
+            return Err(LoadError::Limit { what: "priority grid side", value: hp.max(wp), limit: MAX_GRID_SIDE });
+        }
+        if self.modules.paqi {
+            let p = &self.paqi;
+            if p.k == 0 || p.r == 0 || p.k > MAX_PAQI || p.r > MAX_PAQI {
+                return Err(LoadError::Limit { what: "PAQI K or R", value: p.k.max(p.r), limit: MAX_PAQI });
+            }
+            if p.k > hp * wp {
+                return bad("PAQI K exceeds the priority grid");
+            }
+            if !(p.gate_max.is_finite() && p.gate_entropy.is_finite() && p.gate_ratio.is_finite()) {
+                return bad("PAQI gate thresholds must be finite");
+            }
+        }
+        for s in self.std {
+            if !(s.is_finite() && s != 0.0) {
+                return bad("std must be finite and non-zero");
+            }
+        }
+        if self.mean.iter().any(|m| !m.is_finite()) || !self.pe_temperature.is_finite() || self.pe_temperature <= 0.0 {
+            return bad("mean and pe_temperature must be finite (temperature > 0)");
+        }
+        if let Some([lo, hi]) = self.u16_window {
+            if !(lo.is_finite() && hi.is_finite() && hi > lo) {
+                return bad("u16_window must be finite with hi > lo");
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Where a converted tensor comes from in a PyTorch (DINO) state dict.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Source {
+    /// The tensor under this name, unchanged (aliases listed after it must be
+    /// identical copies).
+    Copy { name: String, aliases: Vec<String> },
+    /// `conv.weight * bn.weight / sqrt(bn.running_var + 1e-5)` per output channel.
+    FoldedConvWeight { conv: String, bn: String },
+    /// `bn.bias - bn.running_mean * bn.weight / sqrt(bn.running_var + 1e-5)`.
+    FoldedConvBias { bn: String },
+}
+
+/// FrozenBatchNorm2d epsilon (DINO), used when folding.
+pub const BN_EPS: f64 = 1e-5;
+
+/// One tensor of a converted file.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TensorSpec {
+    /// Name in the converted file.
+    pub name: String,
+    /// Shape, row-major.
+    pub shape: Vec<usize>,
+    /// Origin in a PyTorch checkpoint.
+    pub source: Source,
+}
+
+impl TensorSpec {
+    /// Elements in the tensor.
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+}
+
+struct Specs(Vec<TensorSpec>);
+
+impl Specs {
+    fn copy(&mut self, name: String, shape: &[usize]) {
+        self.0.push(TensorSpec { source: Source::Copy { name: name.clone(), aliases: vec![] }, name, shape: shape.to_vec() });
+    }
+    fn copy_aliased(&mut self, name: String, shape: &[usize], aliases: Vec<String>) {
+        self.0.push(TensorSpec { source: Source::Copy { name: name.clone(), aliases }, name, shape: shape.to_vec() });
+    }
+    fn linear(&mut self, prefix: &str, out: usize, inp: usize) {
+        self.copy(format!("{prefix}.weight"), &[out, inp]);
+        self.copy(format!("{prefix}.bias"), &[out]);
+    }
+    fn norm(&mut self, prefix: &str, d: usize) {
+        self.copy(format!("{prefix}.weight"), &[d]);
+        self.copy(format!("{prefix}.bias"), &[d]);
+    }
+    fn conv_bias(&mut self, prefix: &str, out: usize, inp: usize, k: usize) {
+        self.copy(format!("{prefix}.weight"), &[out, inp, k, k]);
+        self.copy(format!("{prefix}.bias"), &[out]);
+    }
+    /// Convolution (no bias in PyTorch) with its frozen BN folded in.
+    fn conv_bn(&mut self, conv: &str, bn: &str, out: usize, inp: usize, k: usize) {
+        self.0.push(TensorSpec {
+            name: format!("{conv}.weight"),
+            shape: vec![out, inp, k, k],
+            source: Source::FoldedConvWeight { conv: String::from(conv), bn: String::from(bn) },
+        });
+        self.0.push(TensorSpec {
+            name: format!("{conv}.bias"),
+            shape: vec![out],
+            source: Source::FoldedConvBias { bn: String::from(bn) },
+        });
+    }
+    fn mlp(&mut self, prefix: &str, dims: &[usize], aliases: &dyn Fn(usize, &str) -> Vec<String>) {
+        for (j, w) in dims.windows(2).enumerate() {
+            if let [i, o] = *w {
+                let wn = format!("{prefix}.layers.{j}.weight");
+                let bn = format!("{prefix}.layers.{j}.bias");
+                self.copy_aliased(wn, &[o, i], aliases(j, "weight"));
+                self.copy_aliased(bn, &[o], aliases(j, "bias"));
+            }
+        }
+    }
+    fn msda(&mut self, prefix: &str, d: usize, heads: usize, levels: usize, points: usize) {
+        self.linear(&format!("{prefix}.sampling_offsets"), heads * levels * points * 2, d);
+        self.linear(&format!("{prefix}.attention_weights"), heads * levels * points, d);
+        self.linear(&format!("{prefix}.value_proj"), d, d);
+        self.linear(&format!("{prefix}.output_proj"), d, d);
+    }
+}
+
+/// Name helpers shared by the loader and the converter.
+pub mod names {
+    use alloc::format;
+    use alloc::string::String;
+
+    /// ResNet body prefix.
+    pub const BODY: &str = "backbone.0.body";
+
+    /// `backbone.0.body.layer{stage}.{block}` (stage 1..=4).
+    pub fn block(stage: usize, block: usize) -> String {
+        format!("{BODY}.layer{stage}.{block}")
+    }
+    /// Encoder layer prefix.
+    pub fn enc_layer(i: usize) -> String {
+        format!("transformer.encoder.layers.{i}")
+    }
+    /// Decoder layer prefix.
+    pub fn dec_layer(i: usize) -> String {
+        format!("transformer.decoder.layers.{i}")
+    }
+    /// Box head used by decoder layer `i` in the converted file.
+    pub fn bbox_head(i: usize, shared: bool) -> String {
+        format!("bbox_embed.{}", if shared { 0 } else { i })
+    }
+    /// Class head applied to the last decoder layer in the converted file.
+    pub fn class_head(dec_layers: usize, shared: bool) -> String {
+        format!("class_embed.{}", if shared { 0 } else { dec_layers.saturating_sub(1) })
+    }
+    /// Input projection `l`: `.0` conv, `.1` GroupNorm.
+    pub fn input_proj(l: usize) -> String {
+        format!("input_proj.{l}")
+    }
+
+    /// Checkpoint keys that feed training only; converters drop them.
+    pub const TRAINING_ONLY_PREFIXES: &[&str] = &["label_enc."];
+}
+
+/// Every tensor a converted file with this configuration holds, in file
+/// order. Config must be validated first.
+pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
+    let mut s = Specs(Vec::new());
+    let d = cfg.d_model;
+    let w = cfg.backbone_width;
+    // ResNet-50 body with folded BN.
+    s.conv_bn(&format!("{}.conv1", names::BODY), &format!("{}.bn1", names::BODY), w, 3, 7);
+    let mut inplanes = w;
+    for (si, &nb) in cfg.backbone_blocks.iter().enumerate() {
+        let planes = w << si;
+        for b in 0..nb {
+            let p = names::block(si + 1, b);
+            s.conv_bn(&format!("{p}.conv1"), &format!("{p}.bn1"), planes, inplanes, 1);
+            s.conv_bn(&format!("{p}.conv2"), &format!("{p}.bn2"), planes, planes, 3);
+            s.conv_bn(&format!("{p}.conv3"), &format!("{p}.bn3"), planes * 4, planes, 1);
+            if b == 0 {
+                s.conv_bn(&format!("{p}.downsample.0"), &format!("{p}.downsample.1"), planes * 4, inplanes, 1);
+            }
+            inplanes = planes * 4;
+        }
+    }
+    // Input projections: 1x1 for the backbone levels, 3x3 s2 for extra ones.
+    let chans = cfg.backbone_channels();
+    let mut inc = chans[2];
+    for l in 0..cfg.num_levels {
+        let p = names::input_proj(l);
+        if let Some(&c) = chans.get(l) {
+            s.conv_bias(&format!("{p}.0"), d, c, 1);
+        } else {
+            s.conv_bias(&format!("{p}.0"), d, inc, 3);
+            inc = d;
+        }
+        s.norm(&format!("{p}.1"), d);
+    }
+    if cfg.modules.priority_head {
+        s.conv_bias("priority_head.0", d, d, 3);
+        s.norm("priority_head.1", d);
+        s.conv_bias("priority_head.3", 1, d, 1);
+    }
+    if cfg.modules.rpfm {
+        s.copy(String::from("rpfm.gamma"), &[cfg.num_levels]);
+    }
+    s.copy(String::from("transformer.level_embed"), &[cfg.num_levels, d]);
+    for i in 0..cfg.enc_layers {
+        let p = names::enc_layer(i);
+        s.msda(&format!("{p}.self_attn"), d, cfg.nheads, cfg.num_levels, cfg.enc_points);
+        s.norm(&format!("{p}.norm1"), d);
+        s.linear(&format!("{p}.linear1"), cfg.dim_feedforward, d);
+        s.linear(&format!("{p}.linear2"), d, cfg.dim_feedforward);
+        s.norm(&format!("{p}.norm2"), d);
+    }
+    s.linear("transformer.enc_output", d, d);
+    s.norm("transformer.enc_output_norm", d);
+    s.linear("transformer.enc_out_class_embed", cfg.num_classes, d);
+    s.mlp("transformer.enc_out_bbox_embed", &[d, d, d, 4], &|_, _| vec![]);
+    s.copy(String::from("transformer.tgt_embed.weight"), &[cfg.num_queries, d]);
+    if cfg.modules.paqi {
+        s.copy(String::from("paqi.anchor_embed.weight"), &[cfg.paqi.k * cfg.paqi.r, d]);
+        s.copy(String::from("paqi.type_embed.weight"), &[1, d]);
+        s.copy(String::from("paqi.size_priors"), &[cfg.paqi.r, 2]);
+    }
+    for i in 0..cfg.dec_layers {
+        let p = names::dec_layer(i);
+        s.msda(&format!("{p}.cross_attn"), d, cfg.nheads, cfg.num_levels, cfg.dec_points);
+        s.norm(&format!("{p}.norm1"), d);
+        s.copy(format!("{p}.self_attn.in_proj_weight"), &[3 * d, d]);
+        s.copy(format!("{p}.self_attn.in_proj_bias"), &[3 * d]);
+        s.linear(&format!("{p}.self_attn.out_proj"), d, d);
+        s.norm(&format!("{p}.norm2"), d);
+        s.linear(&format!("{p}.linear1"), cfg.dim_feedforward, d);
+        s.linear(&format!("{p}.linear2"), d, cfg.dim_feedforward);
+        s.norm(&format!("{p}.norm3"), d);
+    }
+    s.norm("transformer.decoder.norm", d);
+    s.mlp("transformer.decoder.ref_point_head", &[2 * d, d, d], &|_, _| vec![]);
+    // Decoder heads. DINO registers layer i's heads as `bbox_embed.{i}` and
+    // `transformer.decoder.bbox_embed.{i}` (and shares one module across all
+    // i by default): the first name is the source, the others must match.
+    let n = cfg.dec_layers;
+    let head_layers: Vec<usize> = if cfg.shared_heads { vec![0] } else { (0..n).collect() };
+    for &i in &head_layers {
+        let all: Vec<usize> = if cfg.shared_heads { (0..n).collect() } else { vec![i] };
+        let aliases = move |j: usize, wb: &str| -> Vec<String> {
+            let mut v = Vec::new();
+            for &k in &all {
+                if k != i {
+                    v.push(format!("bbox_embed.{k}.layers.{j}.{wb}"));
+                }
+                v.push(format!("transformer.decoder.bbox_embed.{k}.layers.{j}.{wb}"));
+            }
+            v
+        };
+        s.mlp(&names::bbox_head(i, cfg.shared_heads), &[d, d, d, 4], &aliases);
+    }
+    let ci = if cfg.shared_heads { 0 } else { n.saturating_sub(1) };
+    let all: Vec<usize> = if cfg.shared_heads { (0..n).collect() } else { vec![ci] };
+    for wb in ["weight", "bias"] {
+        let mut aliases = Vec::new();
+        for &k in &all {
+            if k != ci {
+                aliases.push(format!("class_embed.{k}.{wb}"));
+            }
+            aliases.push(format!("transformer.decoder.class_embed.{k}.{wb}"));
+        }
+        let shape = if wb == "weight" { vec![cfg.num_classes, d] } else { vec![cfg.num_classes] };
+        s.copy_aliased(format!("{}.{wb}", names::class_head(n, cfg.shared_heads)), &shape, aliases);
+    }
+    s.0
+}
+
+/// Parse the config JSON stored in a file's metadata.
+pub fn parse_config(json: &str) -> Result<ModelConfig, LoadError> {
+    let cfg: ModelConfig = serde_json::from_str(json).map_err(|_| LoadError::Metadata { what: "config JSON does not parse" })?;
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// Serialize a config for a file's metadata.
+pub fn config_json(cfg: &ModelConfig) -> String {
+    // Serializing plain data with finite floats cannot fail; fall back to an
+    // empty object (rejected at load) rather than panic.
+    serde_json::to_string(cfg).unwrap_or_default()
+}

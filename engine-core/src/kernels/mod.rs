@@ -1,0 +1,122 @@
+//! Scalar f32 compute kernels: row-major, caller-provided outputs, no
+//! allocation inside a kernel call (only the `*Plan` constructors allocate,
+//! at load/plan time).
+//!
+//! Every kernel validates its slice lengths against the given dimensions up
+//! front, with checked arithmetic, and returns [`KernelError`] instead of
+//! panicking. Inputs and outputs must have *exactly* the length the
+//! dimensions imply; scratch buffers must be *at least* as long as required.
+//!
+//! Each kernel family has a plain loop version for clarity (`*_reference`
+//! for gemm and conv, which the tests compare the fast paths against); the
+//! fast paths are written so that LLVM auto-vectorises them (fixed-size
+//! register tiles, `chunks_exact`/`zip` inner loops without bounds checks).
+
+pub mod activation;
+pub mod conv;
+pub mod gemm;
+pub mod norm;
+pub mod pool;
+pub mod resize;
+pub mod softmax;
+
+pub use activation::{add_inplace, add_relu_inplace, relu_inplace};
+pub use conv::{
+    conv2d, conv2d_out_dims, conv2d_reference, conv2d_scratch_len, conv2d_scratch_len_for_tile,
+    CONV_TILE_PIXELS,
+};
+pub use gemm::{gemm_nn, gemm_nn_reference, gemm_nt, gemm_nt_reference, linear};
+pub use norm::{group_norm, layer_norm_rows, layer_norm_rows_into};
+pub use pool::{max_pool2d_3x3_s2_p1, max_pool2d_out_dim};
+pub use resize::{resize_bilinear, resize_bilinear_planned, ResizeAxis, ResizePlan};
+pub use softmax::{sigmoid, sigmoid_inplace, softmax_inplace, softmax_rows};
+
+use core::fmt;
+
+/// Why a kernel refused to run. Kernels never panic on bad input; they
+/// return one of these before touching the output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum KernelError {
+    /// A slice length (or a dimension) does not match what the other
+    /// dimensions require. For buffers, `expected` is the required length
+    /// (exact for inputs/outputs, a minimum for scratch); for a parameter
+    /// constraint (`what` says which), `expected` is the bound it violates.
+    Shape {
+        kernel: &'static str,
+        what: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    /// A size computed from the dimensions does not fit in `usize`.
+    Overflow { kernel: &'static str },
+}
+
+impl fmt::Display for KernelError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match *self {
+            KernelError::Shape {
+                kernel,
+                what,
+                expected,
+                got,
+            } => write!(f, "{kernel}: {what}: expected {expected}, got {got}"),
+            KernelError::Overflow { kernel } => {
+                write!(f, "{kernel}: size computation overflows usize")
+            }
+        }
+    }
+}
+
+impl core::error::Error for KernelError {}
+
+/// `a * b`, or `Overflow` for `kernel`.
+#[inline]
+pub(crate) fn mul(kernel: &'static str, a: usize, b: usize) -> Result<usize, KernelError> {
+    a.checked_mul(b).ok_or(KernelError::Overflow { kernel })
+}
+
+/// `a + b`, or `Overflow` for `kernel`.
+#[inline]
+pub(crate) fn add(kernel: &'static str, a: usize, b: usize) -> Result<usize, KernelError> {
+    a.checked_add(b).ok_or(KernelError::Overflow { kernel })
+}
+
+/// A buffer that must have exactly `expected` elements.
+#[inline]
+pub(crate) fn exact(
+    kernel: &'static str,
+    what: &'static str,
+    expected: usize,
+    got: usize,
+) -> Result<(), KernelError> {
+    if expected == got {
+        Ok(())
+    } else {
+        Err(KernelError::Shape {
+            kernel,
+            what,
+            expected,
+            got,
+        })
+    }
+}
+
+/// A buffer that must have at least `expected` elements.
+#[inline]
+pub(crate) fn at_least(
+    kernel: &'static str,
+    what: &'static str,
+    expected: usize,
+    got: usize,
+) -> Result<(), KernelError> {
+    if got >= expected {
+        Ok(())
+    } else {
+        Err(KernelError::Shape {
+            kernel,
+            what,
+            expected,
+            got,
+        })
+    }
+}

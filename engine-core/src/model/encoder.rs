@@ -1,0 +1,65 @@
+//! Deformable transformer encoder layer (DINO, post-norm):
+//! src = LN1(src + MSDeformAttn(src + pos, ref, src)); src = LN2(src + FFN(src)).
+
+use alloc::format;
+
+use super::deformable_attention::{AttnBufs, DeformableAttention, Refs};
+use super::layers::{Linear, Norm};
+use super::position::PositionPlan;
+use super::weights::TensorStore;
+use crate::error::{InferError, LoadError};
+use crate::format::{names, ModelConfig};
+use crate::kernels::activation;
+
+#[derive(Debug)]
+pub(crate) struct EncoderLayer {
+    pub attn: DeformableAttention,
+    norm1: Norm,
+    linear1: Linear,
+    linear2: Linear,
+    norm2: Norm,
+}
+
+/// Scratch of one encoder layer (S tokens).
+pub(crate) struct EncoderBufs<'a> {
+    /// [S, d]
+    pub query: &'a mut [f32],
+    /// [S, d]
+    pub tmp: &'a mut [f32],
+    /// [S, ffn]
+    pub hidden: &'a mut [f32],
+    pub attn: AttnBufs<'a>,
+}
+
+impl EncoderLayer {
+    pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig, i: usize) -> Result<Self, LoadError> {
+        let p = names::enc_layer(i);
+        let d = cfg.d_model;
+        Ok(Self {
+            attn: DeformableAttention::load(st, &format!("{p}.self_attn"), d, cfg.nheads, cfg.num_levels, cfg.enc_points)?,
+            norm1: Norm::load(st, &format!("{p}.norm1"), d)?,
+            linear1: Linear::load(st, &format!("{p}.linear1"), cfg.dim_feedforward, d)?,
+            linear2: Linear::load(st, &format!("{p}.linear2"), d, cfg.dim_feedforward)?,
+            norm2: Norm::load(st, &format!("{p}.norm2"), d)?,
+        })
+    }
+
+    /// One layer over src [S, d], in place.
+    pub(crate) fn forward(&self, src: &mut [f32], plan: &PositionPlan, bufs: EncoderBufs<'_>) -> Result<(), InferError> {
+        let s = plan.valid.len();
+        let EncoderBufs { query, tmp, hidden, attn } = bufs;
+        let n = src.len();
+        let query = query.get_mut(..n).ok_or(InferError::WorkspaceMismatch)?;
+        for ((q, x), p) in query.iter_mut().zip(src.iter()).zip(&plan.pos) {
+            *q = x + p;
+        }
+        self.attn.forward(query, s, Refs::Points(&plan.enc_ref), src, &plan.shapes, &plan.starts, attn, tmp)?;
+        activation::add_inplace(src, tmp.get(..n).ok_or(InferError::WorkspaceMismatch)?)?;
+        self.norm1.layer_norm(src, s)?;
+        self.linear1.forward(src, s, hidden)?;
+        activation::relu_inplace(hidden.get_mut(..s * self.linear1.out).ok_or(InferError::WorkspaceMismatch)?);
+        self.linear2.forward(hidden, s, tmp)?;
+        activation::add_inplace(src, tmp.get(..n).ok_or(InferError::WorkspaceMismatch)?)?;
+        self.norm2.layer_norm(src, s)
+    }
+}

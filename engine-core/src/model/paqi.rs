@@ -1,0 +1,134 @@
+//! PAQI: priority-guided anchor query injection (spec section 4).
+//!
+//! Peaks are always computed: K times the argmax of the not-yet-suppressed
+//! cells (ties: smallest row-major index), then a square window of
+//! half-width `radius` is suppressed. The gate accepts P when max(P) >=
+//! gate_max, the normalized entropy <= gate_entropy and (K >= 2) top1/top2
+//! of the *selected* peaks >= gate_ratio. Accepted peaks become K*R anchor
+//! queries: box (x, y, w_r, h_r), reference inverse_sigmoid(box), content
+//! anchor_embed[m*R + r] + type_embed[0].
+
+use alloc::vec::Vec;
+
+use super::decoder::inverse_sigmoid;
+use super::weights::TensorStore;
+use crate::error::{InferError, LoadError};
+use crate::format::{ModelConfig, PaqiConfig};
+
+/// One selected peak.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Peak {
+    /// Grid row u and column v.
+    pub row: usize,
+    pub col: usize,
+    /// Normalized centre x = (v + 0.5) / Wp, y = (u + 0.5) / Hp.
+    pub x: f32,
+    pub y: f32,
+    /// P at the peak.
+    pub value: f32,
+}
+
+/// The gate's statistics and decision.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct GateStats {
+    pub max: f32,
+    pub entropy: f32,
+    /// top1/top2 of the selected peaks (infinity when K < 2).
+    pub ratio: f32,
+    pub accepted: bool,
+}
+
+#[derive(Debug)]
+pub(crate) struct Paqi {
+    anchor_embed: Vec<f32>, // [K*R, d]
+    type_embed: Vec<f32>,   // [d]
+    size_priors: Vec<f32>,  // [R, 2]
+    cfg: PaqiConfig,
+    grid: [usize; 2],
+    d: usize,
+}
+
+impl Paqi {
+    pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig) -> Result<Self, LoadError> {
+        let (k, r, d) = (cfg.paqi.k, cfg.paqi.r, cfg.d_model);
+        Ok(Self {
+            anchor_embed: st.take("paqi.anchor_embed.weight", &[k * r, d])?,
+            type_embed: st.take("paqi.type_embed.weight", &[1, d])?,
+            size_priors: st.take("paqi.size_priors", &[r, 2])?,
+            cfg: cfg.paqi,
+            grid: cfg.priority_grid,
+            d,
+        })
+    }
+
+    /// Greedy peaks and the gate. `suppressed` is [Hp*Wp] scratch.
+    pub(crate) fn peaks(&self, p: &[f32], suppressed: &mut [bool], peaks: &mut [Peak]) -> Result<GateStats, InferError> {
+        let [hp, wp] = self.grid;
+        let n = hp * wp;
+        let p = p.get(..n).ok_or(InferError::WorkspaceMismatch)?;
+        let suppressed = suppressed.get_mut(..n).ok_or(InferError::WorkspaceMismatch)?;
+        if peaks.len() != self.cfg.k {
+            return Err(InferError::WorkspaceMismatch);
+        }
+        suppressed.fill(false);
+        let r = self.cfg.radius;
+        for pk in peaks.iter_mut() {
+            let mut best: Option<(usize, f32)> = None;
+            for (i, (&v, &s)) in p.iter().zip(suppressed.iter()).enumerate() {
+                // Strictly greater keeps the smallest index on ties.
+                if !s && best.map_or(true, |(_, bv)| v > bv) {
+                    best = Some((i, v));
+                }
+            }
+            // K <= Hp*Wp is validated, but a window may cover the grid: then
+            // repeat the last cell (never reached with the paper's sizes).
+            let (i, v) = best.unwrap_or((0, p.first().copied().unwrap_or(0.0)));
+            let (u, c) = (i / wp, i % wp);
+            *pk = Peak { row: u, col: c, x: (c as f32 + 0.5) / wp as f32, y: (u as f32 + 0.5) / hp as f32, value: v };
+            for uu in u.saturating_sub(r)..=(u + r).min(hp - 1) {
+                for vv in c.saturating_sub(r)..=(c + r).min(wp - 1) {
+                    suppressed[uu * wp + vv] = true;
+                }
+            }
+        }
+        let max = p.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        // Entropy in f64: terms with p = 0 skipped.
+        let h: f64 = p.iter().filter(|&&v| v > 0.0).map(|&v| -f64::from(v) * libm::log(f64::from(v))).sum();
+        let entropy = (h / libm::log(n as f64)) as f32;
+        let ratio = match peaks {
+            [a, b, ..] => a.value / b.value,
+            _ => f32::INFINITY,
+        };
+        let mut accepted = true;
+        if self.cfg.gate {
+            accepted = max >= self.cfg.gate_max && entropy <= self.cfg.gate_entropy;
+            if self.cfg.k >= 2 {
+                accepted = accepted && ratio >= self.cfg.gate_ratio;
+            }
+        }
+        Ok(GateStats { max, entropy, ratio, accepted })
+    }
+
+    /// Write the K*R injected references (unsigmoided) and contents.
+    pub(crate) fn anchors(&self, peaks: &[Peak], refs_unsig: &mut [f32], contents: &mut [f32]) -> Result<(), InferError> {
+        let (rr, d) = (self.cfg.r, self.d);
+        let n = peaks.len() * rr;
+        let refs_unsig = refs_unsig.get_mut(..n * 4).ok_or(InferError::WorkspaceMismatch)?;
+        let contents = contents.get_mut(..n * d).ok_or(InferError::WorkspaceMismatch)?;
+        for (m, pk) in peaks.iter().enumerate() {
+            for r in 0..rr {
+                let a = m * rr + r;
+                let (w, h) = (self.size_priors[2 * r], self.size_priors[2 * r + 1]);
+                let b = [pk.x, pk.y, w, h];
+                for (o, v) in refs_unsig[a * 4..a * 4 + 4].iter_mut().zip(b) {
+                    *o = inverse_sigmoid(v);
+                }
+                let dst = &mut contents[a * d..(a + 1) * d];
+                for ((o, e), t) in dst.iter_mut().zip(&self.anchor_embed[a * d..(a + 1) * d]).zip(&self.type_embed) {
+                    *o = e + t;
+                }
+            }
+        }
+        Ok(())
+    }
+}

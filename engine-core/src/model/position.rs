@@ -1,0 +1,111 @@
+//! Everything that depends only on shapes, computed once at load (spec
+//! section 6): sine position + level embeddings, encoder reference points,
+//! the two-stage proposal grid with its validity mask, and the frequency
+//! table of the decoder's 4-d sine embedding.
+//!
+//! Values are computed in f64 and rounded once, which is at least as close
+//! to the exact value as the reference's own f32 arithmetic.
+
+use alloc::vec::Vec;
+use core::f64::consts::PI;
+
+/// Shape-only tables for one model.
+#[derive(Debug)]
+pub(crate) struct PositionPlan {
+    /// [S, d]: sine embedding (pos_y then pos_x) + level_embed[l], row-major
+    /// over tokens (level by level, row-major inside a level).
+    pub pos: Vec<f32>,
+    /// [S, 2]: encoder reference points ((j + 0.5) / W_l, (i + 0.5) / H_l).
+    pub enc_ref: Vec<f32>,
+    /// [S, 4]: proposals log(p / (1 - p)), +inf where invalid.
+    pub proposals: Vec<f32>,
+    /// [S]: proposal validity (all four in (0.01, 0.99)).
+    pub valid: Vec<bool>,
+    /// [d / 2]: temperature-10000 frequencies of the decoder sine embedding.
+    pub dec_dim_t: Vec<f32>,
+    /// Level (H, W) and first token of each level.
+    pub shapes: Vec<(usize, usize)>,
+    pub starts: Vec<usize>,
+}
+
+/// DINO's PositionEmbeddingSineHW for an unpadded level: channel block
+/// [pos_y | pos_x], each `npf` channels with sin at even and cos at odd
+/// index, argument (i + 1) / (H + 1e-6) * 2pi / T^(2 floor(k/2) / npf).
+fn sine_embed_level(h: usize, w: usize, npf: usize, temperature: f64, level_embed: &[f32], out: &mut Vec<f32>) {
+    let dim_t: Vec<f64> = (0..npf).map(|k| libm::pow(temperature, (2 * (k / 2)) as f64 / npf as f64)).collect();
+    let eps = 1e-6;
+    for i in 0..h {
+        let y = (i + 1) as f64 / (h as f64 + eps) * 2.0 * PI;
+        for j in 0..w {
+            let x = (j + 1) as f64 / (w as f64 + eps) * 2.0 * PI;
+            for (part, v) in [(0usize, y), (1, x)] {
+                for (k, dt) in dim_t.iter().enumerate() {
+                    let a = v / dt;
+                    let e = if k % 2 == 0 { libm::sin(a) } else { libm::cos(a) };
+                    let c = part * npf + k;
+                    let le = level_embed.get(c).copied().unwrap_or(0.0);
+                    // The reference adds level_embed to the f32 embedding.
+                    out.push(e as f32 + le);
+                }
+            }
+        }
+    }
+}
+
+impl PositionPlan {
+    /// `level_embed` is [L, d].
+    pub(crate) fn new(shapes: &[(usize, usize)], d: usize, temperature: f32, level_embed: &[f32]) -> Self {
+        let npf = d / 2;
+        let s: usize = shapes.iter().map(|(h, w)| h * w).sum();
+        let mut pos = Vec::with_capacity(s * d);
+        let mut enc_ref = Vec::with_capacity(s * 2);
+        let mut proposals = Vec::with_capacity(s * 4);
+        let mut valid = Vec::with_capacity(s);
+        let mut starts = Vec::with_capacity(shapes.len());
+        let mut start = 0;
+        for (l, &(h, w)) in shapes.iter().enumerate() {
+            starts.push(start);
+            start += h * w;
+            let le = level_embed.get(l * d..(l + 1) * d).unwrap_or(&[]);
+            sine_embed_level(h, w, npf, f64::from(temperature), le, &mut pos);
+            let wh = 0.05 * libm::pow(2.0, l as f64);
+            for i in 0..h {
+                for j in 0..w {
+                    // f32 exactly as the reference: (index + 0.5) / size.
+                    let rx = (j as f32 + 0.5) / w as f32;
+                    let ry = (i as f32 + 0.5) / h as f32;
+                    enc_ref.push(rx);
+                    enc_ref.push(ry);
+                    let p = [f64::from(rx), f64::from(ry), wh, wh];
+                    let ok = p.iter().all(|&v| v > 0.01 && v < 0.99);
+                    valid.push(ok);
+                    for v in p {
+                        // The reference computes these in f32; `p` rounded to f32 first.
+                        let v32 = f64::from(v as f32);
+                        proposals.push(if ok { libm::log(v32 / (1.0 - v32)) as f32 } else { f32::INFINITY });
+                    }
+                }
+            }
+        }
+        let dec_dim_t = (0..npf).map(|k| libm::pow(10000.0, (2 * (k / 2)) as f64 / npf as f64) as f32).collect();
+        Self { pos, enc_ref, proposals, valid, dec_dim_t, shapes: shapes.to_vec(), starts }
+    }
+}
+
+/// DINO's gen_sineembed_for_position for 4-d boxes: row [2d] = emb(y) |
+/// emb(x) | emb(w) | emb(h), each d/2 channels, sin at even / cos at odd k of
+/// (v * 2pi) / dim_t[k].
+pub(crate) fn sine_embed_boxes(boxes: &[f32], dim_t: &[f32], out: &mut [f32]) {
+    let npf = dim_t.len();
+    let two_pi = 2.0 * core::f32::consts::PI;
+    for (b, row) in boxes.chunks_exact(4).zip(out.chunks_exact_mut(4 * npf)) {
+        for (part, &coord) in [b[1], b[0], b[2], b[3]].iter().enumerate() {
+            let v = coord * two_pi;
+            let dst = &mut row[part * npf..(part + 1) * npf];
+            for (k, (o, dt)) in dst.iter_mut().zip(dim_t).enumerate() {
+                let a = v / dt;
+                *o = if k % 2 == 0 { libm::sinf(a) } else { libm::cosf(a) };
+            }
+        }
+    }
+}

@@ -1,0 +1,78 @@
+//! Priority head (spec section 2, paper eq. for Psi): 3x3 conv C->C, GroupNorm,
+//! ReLU, 1x1 conv C->1 on the unmodulated level-0 feature; the logits are
+//! resized to the priority grid (bilinear, align_corners=False; identity when
+//! level 0 already has that size) and a softmax over all cells gives P.
+
+use super::layers::{Conv, Norm};
+use super::weights::TensorStore;
+use crate::error::{InferError, LoadError};
+use crate::format::ModelConfig;
+use crate::kernels::{resize, softmax};
+
+#[derive(Debug)]
+pub(crate) struct PriorityHead {
+    conv0: Conv,
+    gn: Norm,
+    conv3: Conv,
+    groups: usize,
+    /// Level-0 (H, W) -> grid resize, planned at load (None: same size).
+    resize: Option<resize::ResizePlan>,
+}
+
+/// Scratch for the head at level 0 (H0 x W0).
+pub(crate) struct PriorityBufs<'a> {
+    pub hidden: &'a mut [f32],  // [C, H0*W0]
+    pub logits0: &'a mut [f32], // [H0*W0]
+    pub scratch: &'a mut [f32], // conv scratch
+}
+
+impl PriorityHead {
+    pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig, level0: (usize, usize)) -> Result<Self, LoadError> {
+        let d = cfg.d_model;
+        let [hp, wp] = cfg.priority_grid;
+        let resize = if level0 == (hp, wp) { None } else { Some(resize::ResizePlan::new(level0.0, level0.1, hp, wp)?) };
+        Ok(Self {
+            conv0: Conv::load(st, "priority_head.0", d, d, 3, 1, 1)?,
+            gn: Norm::load(st, "priority_head.1", d)?,
+            conv3: Conv::load(st, "priority_head.3", 1, d, 1, 1, 0)?,
+            groups: cfg.gn_groups,
+            resize,
+        })
+    }
+
+    pub(crate) fn scratch_len(&self, h: usize, w: usize) -> usize {
+        self.conv0.scratch_len(h, w).max(self.conv3.scratch_len(h, w))
+    }
+
+    /// f1 [C, h, w] -> logits [Hp*Wp] and P [Hp*Wp].
+    pub(crate) fn forward(
+        &self,
+        f1: &[f32],
+        h: usize,
+        w: usize,
+        bufs: PriorityBufs<'_>,
+        logits: &mut [f32],
+        p: &mut [f32],
+    ) -> Result<(), InferError> {
+        let PriorityBufs { hidden, logits0, scratch } = bufs;
+        self.conv0.forward(f1, h, w, scratch, hidden, false)?;
+        self.gn.group_norm(hidden, h * w, self.groups)?;
+        crate::kernels::activation::relu_inplace(hidden.get_mut(..self.conv0.c_out * h * w).ok_or(InferError::WorkspaceMismatch)?);
+        match &self.resize {
+            Some(plan) => {
+                let l0 = logits0.get_mut(..h * w).ok_or(InferError::WorkspaceMismatch)?;
+                self.conv3.forward(hidden, h, w, scratch, l0, false)?;
+                resize::resize_bilinear_planned(plan, l0, 1, logits)?;
+            }
+            None => {
+                self.conv3.forward(hidden, h, w, scratch, logits, false)?;
+            }
+        }
+        if p.len() != logits.len() {
+            return Err(InferError::WorkspaceMismatch);
+        }
+        p.copy_from_slice(logits);
+        softmax::softmax_inplace(p);
+        Ok(())
+    }
+}

@@ -1,0 +1,165 @@
+//! ResNet-50 body (torchvision v1.5: the stride sits on the 3x3 conv) with
+//! FrozenBatchNorm folded into every convolution by the converter. Returns
+//! the layer2/3/4 outputs (strides 8, 16, 32), DINO's
+//! `return_interm_indices = [1, 2, 3]`.
+
+use alloc::format;
+use alloc::vec::Vec;
+
+use super::layers::Conv;
+use super::weights::TensorStore;
+use crate::error::{InferError, LoadError};
+use crate::format::{names, ModelConfig};
+use crate::kernels::{activation, pool};
+
+#[derive(Debug)]
+struct Bottleneck {
+    conv1: Conv,
+    conv2: Conv,
+    conv3: Conv,
+    downsample: Option<Conv>,
+}
+
+/// The backbone's weights.
+#[derive(Debug)]
+pub(crate) struct ResNet {
+    stem: Conv,
+    stages: Vec<Vec<Bottleneck>>,
+}
+
+/// Buffer sizes (floats) the backbone needs for one input size.
+#[derive(Debug, Default, Clone, Copy)]
+pub(crate) struct ResNetPlan {
+    /// Two ping-pong activation buffers.
+    pub act: usize,
+    /// Bottleneck temporaries (after conv1, after conv2).
+    pub t1: usize,
+    pub t2: usize,
+    /// Downsample branch.
+    pub ds: usize,
+    /// Convolution scratch.
+    pub scratch: usize,
+    /// layer2/3/4 outputs: (channels, h, w).
+    pub outs: [(usize, usize, usize); 3],
+}
+
+/// Backbone buffers, borrowed from the workspace.
+pub(crate) struct ResNetBufs<'a> {
+    pub a: &'a mut [f32],
+    pub b: &'a mut [f32],
+    pub t1: &'a mut [f32],
+    pub t2: &'a mut [f32],
+    pub ds: &'a mut [f32],
+    pub scratch: &'a mut [f32],
+    pub outs: [&'a mut [f32]; 3],
+}
+
+impl ResNet {
+    pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig) -> Result<Self, LoadError> {
+        let w = cfg.backbone_width;
+        let stem = Conv::load(st, &format!("{}.conv1", names::BODY), w, 3, 7, 2, 3)?;
+        let mut stages = Vec::new();
+        let mut inplanes = w;
+        for (si, &nb) in cfg.backbone_blocks.iter().enumerate() {
+            let planes = w << si;
+            let stride = if si == 0 { 1 } else { 2 };
+            let mut blocks = Vec::new();
+            for b in 0..nb {
+                let p = names::block(si + 1, b);
+                let s = if b == 0 { stride } else { 1 };
+                blocks.push(Bottleneck {
+                    conv1: Conv::load(st, &format!("{p}.conv1"), planes, inplanes, 1, 1, 0)?,
+                    conv2: Conv::load(st, &format!("{p}.conv2"), planes, planes, 3, s, 1)?,
+                    conv3: Conv::load(st, &format!("{p}.conv3"), planes * 4, planes, 1, 1, 0)?,
+                    downsample: if b == 0 {
+                        Some(Conv::load(st, &format!("{p}.downsample.0"), planes * 4, inplanes, 1, s, 0)?)
+                    } else {
+                        None
+                    },
+                });
+                inplanes = planes * 4;
+            }
+            stages.push(blocks);
+        }
+        Ok(Self { stem, stages })
+    }
+
+    /// Walk the shapes once and size every buffer.
+    pub(crate) fn plan(&self, h: usize, w: usize) -> ResNetPlan {
+        let mut p = ResNetPlan { scratch: self.stem.scratch_len(h, w), ..ResNetPlan::default() };
+        let (mut h, mut w) = (self.stem.out_side(h), self.stem.out_side(w));
+        p.act = self.stem.c_out * h * w;
+        // max-pool 3x3 s2 p1
+        h = pool_side(h);
+        w = pool_side(w);
+        let mut c = self.stem.c_out;
+        p.act = p.act.max(c * h * w);
+        for (si, blocks) in self.stages.iter().enumerate() {
+            for blk in blocks {
+                p.t1 = p.t1.max(blk.conv1.c_out * h * w);
+                p.scratch = p.scratch.max(blk.conv1.scratch_len(h, w)).max(blk.conv2.scratch_len(h, w));
+                let (oh, ow) = (blk.conv2.out_side(h), blk.conv2.out_side(w));
+                p.t2 = p.t2.max(blk.conv2.c_out * oh * ow);
+                p.scratch = p.scratch.max(blk.conv3.scratch_len(oh, ow));
+                if let Some(ds) = &blk.downsample {
+                    p.ds = p.ds.max(ds.c_out * oh * ow);
+                    p.scratch = p.scratch.max(ds.scratch_len(h, w));
+                }
+                c = blk.conv3.c_out;
+                h = oh;
+                w = ow;
+                p.act = p.act.max(c * h * w);
+            }
+            if si >= 1 {
+                if let Some(o) = p.outs.get_mut(si - 1) {
+                    *o = (c, h, w);
+                }
+            }
+        }
+        p
+    }
+
+    /// Run the body on input [3, h, w]; writes layer2/3/4 into `bufs.outs`.
+    pub(crate) fn forward(&self, input: &[f32], h: usize, w: usize, bufs: ResNetBufs<'_>) -> Result<(), InferError> {
+        let ResNetBufs { a, b, t1, t2, ds, scratch, outs } = bufs;
+        let (h1, w1) = self.stem.forward(input, h, w, scratch, a, true)?;
+        let c = self.stem.c_out;
+        let (mut h, mut w) = (pool_side(h1), pool_side(w1));
+        let n = c * h * w;
+        pool::max_pool2d_3x3_s2_p1(a.get(..c * h1 * w1).ok_or(InferError::WorkspaceMismatch)?, c, h1, w1, b.get_mut(..n).ok_or(InferError::WorkspaceMismatch)?)?;
+        let (mut x, mut y) = (b, a);
+        let mut outs = outs.into_iter();
+        for (si, blocks) in self.stages.iter().enumerate() {
+            for blk in blocks {
+                let (h_, w_) = blk.conv1.forward(x, h, w, scratch, t1, true)?;
+                let (oh, ow) = blk.conv2.forward(t1, h_, w_, scratch, t2, true)?;
+                blk.conv3.forward(t2, oh, ow, scratch, y, false)?;
+                let m = blk.conv3.c_out * oh * ow;
+                let out = y.get_mut(..m).ok_or(InferError::WorkspaceMismatch)?;
+                match &blk.downsample {
+                    Some(dsc) => {
+                        dsc.forward(x, h, w, scratch, ds, false)?;
+                        activation::add_relu_inplace(out, ds.get(..m).ok_or(InferError::WorkspaceMismatch)?)?;
+                    }
+                    None => activation::add_relu_inplace(out, x.get(..m).ok_or(InferError::WorkspaceMismatch)?)?,
+                }
+                core::mem::swap(&mut x, &mut y);
+                h = oh;
+                w = ow;
+            }
+            if si >= 1 {
+                let c = blocks.last().map_or(0, |b| b.conv3.c_out);
+                let m = c * h * w;
+                let dst = outs.next().ok_or(InferError::WorkspaceMismatch)?;
+                dst.get_mut(..m)
+                    .ok_or(InferError::WorkspaceMismatch)?
+                    .copy_from_slice(x.get(..m).ok_or(InferError::WorkspaceMismatch)?);
+            }
+        }
+        Ok(())
+    }
+}
+
+fn pool_side(n: usize) -> usize {
+    (n + 2 - 3) / 2 + 1
+}

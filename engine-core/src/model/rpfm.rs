@@ -1,0 +1,45 @@
+//! RPFM (spec section 3, paper eq. for F~): F~_l = F_l + gamma_l * (P_l * F_l)
+//! with P_l = bilinear resize of P to level l (align_corners=False, no
+//! renormalization), broadcast over channels. It never depends on the gate.
+
+use alloc::vec::Vec;
+
+use super::weights::TensorStore;
+use crate::error::{InferError, LoadError};
+use crate::format::ModelConfig;
+use crate::kernels::resize;
+
+#[derive(Debug)]
+pub(crate) struct Rpfm {
+    gamma: Vec<f32>,
+    /// Grid -> level l resize plans (None where the sizes agree).
+    plans: Vec<Option<resize::ResizePlan>>,
+}
+
+impl Rpfm {
+    pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig, shapes: &[(usize, usize)]) -> Result<Self, LoadError> {
+        let gamma = st.take("rpfm.gamma", &[cfg.num_levels])?;
+        let [hp, wp] = cfg.priority_grid;
+        let mut plans = Vec::new();
+        for &(h, w) in shapes {
+            plans.push(if (h, w) == (hp, wp) { None } else { Some(resize::ResizePlan::new(hp, wp, h, w)?) });
+        }
+        Ok(Self { gamma, plans })
+    }
+
+    /// Modulate level l (src [C, h*w]) in place; `pl` is [h*w] scratch.
+    pub(crate) fn apply(&self, l: usize, p: &[f32], src: &mut [f32], hw: usize, pl: &mut [f32]) -> Result<(), InferError> {
+        let g = *self.gamma.get(l).ok_or(InferError::WorkspaceMismatch)?;
+        let pl = pl.get_mut(..hw).ok_or(InferError::WorkspaceMismatch)?;
+        match self.plans.get(l).ok_or(InferError::WorkspaceMismatch)? {
+            Some(plan) => resize::resize_bilinear_planned(plan, p, 1, pl)?,
+            None => pl.copy_from_slice(p.get(..hw).ok_or(InferError::WorkspaceMismatch)?),
+        }
+        for ch in src.chunks_exact_mut(hw) {
+            for (f, &pv) in ch.iter_mut().zip(pl.iter()) {
+                *f += g * (pv * *f);
+            }
+        }
+        Ok(())
+    }
+}

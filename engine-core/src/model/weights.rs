@@ -1,0 +1,173 @@
+//! Reading a converted weight file: checked header, metadata, and every
+//! tensor validated against `format::tensor_specs` (names, dtype, shape,
+//! finiteness), with a check that every tensor in the file is used.
+
+use alloc::collections::BTreeMap;
+use alloc::string::{String, ToString};
+use alloc::vec::Vec;
+
+use safetensors::tensor::{Dtype, SafeTensors};
+
+use crate::error::LoadError;
+use crate::format::{self, limits, ModelConfig, WeightDtype};
+
+/// Tensors of a validated file, widened to f32, taken out one by one while
+/// the model is assembled. Whatever is left at the end is a bug in the model
+/// assembly (the spec table and the model disagree), reported as an error.
+#[derive(Debug)]
+pub(crate) struct TensorStore {
+    tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+}
+
+impl TensorStore {
+    /// Take a tensor, checking its shape once more.
+    pub(crate) fn take(&mut self, name: &str, shape: &[usize]) -> Result<Vec<f32>, LoadError> {
+        let (s, data) = self.tensors.remove(name).ok_or_else(|| LoadError::MissingTensor { name: name.to_string() })?;
+        if s.as_slice() != shape {
+            return Err(LoadError::Shape { name: name.to_string(), expected: shape.to_vec(), found: s });
+        }
+        Ok(data)
+    }
+
+    /// Error if anything was not taken.
+    pub(crate) fn finish(self) -> Result<(), LoadError> {
+        match self.tensors.into_keys().next() {
+            Some(name) => Err(LoadError::UnexpectedTensor { name }),
+            None => Ok(()),
+        }
+    }
+}
+
+fn dtype_name(d: Dtype) -> String {
+    alloc::format!("{d:?}")
+}
+
+/// Parse and validate a converted file. Returns the configuration and the
+/// tensors; nothing is trusted from the file before it is checked.
+pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore), LoadError> {
+    // Cap the JSON header before the parser sees it (the crate's own cap is
+    // 100 MB).
+    let len_bytes: [u8; 8] = bytes
+        .get(..8)
+        .and_then(|b| b.try_into().ok())
+        .ok_or(LoadError::Safetensors { reason: "file shorter than the 8-byte header length" })?;
+    let header_len = u64::from_le_bytes(len_bytes);
+    if header_len > limits::MAX_HEADER_BYTES as u64 {
+        return Err(LoadError::Limit {
+            what: "safetensors header bytes",
+            value: usize::try_from(header_len).unwrap_or(usize::MAX),
+            limit: limits::MAX_HEADER_BYTES,
+        });
+    }
+    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|_| LoadError::Safetensors {
+        reason: "malformed header (JSON, offsets or sizes do not match the bytes)",
+    })?;
+    let st = SafeTensors::deserialize(bytes)
+        .map_err(|_| LoadError::Safetensors { reason: "malformed header (JSON, offsets or sizes do not match the bytes)" })?;
+    let md = meta.metadata().as_ref().ok_or(LoadError::Metadata { what: "no __metadata__ (not a converted gaze-detr file)" })?;
+    match md.get(format::META_FORMAT) {
+        Some(v) if v == format::FORMAT_NAME => {}
+        Some(_) => return Err(LoadError::Metadata { what: "gaze_detr.format names another format" }),
+        None => return Err(LoadError::Metadata { what: "gaze_detr.format missing (not a converted gaze-detr file)" }),
+    }
+    let cfg_json = md.get(format::META_CONFIG).ok_or(LoadError::Metadata { what: "gaze_detr.config missing" })?;
+    let cfg = format::parse_config(cfg_json)?;
+
+    if st.len() > limits::MAX_TENSORS {
+        return Err(LoadError::Limit { what: "tensor count", value: st.len(), limit: limits::MAX_TENSORS });
+    }
+    let specs = format::tensor_specs(&cfg);
+    // Anything in the file that the configuration does not use is an error
+    // (never silently ignored).
+    for name in st.names() {
+        if !specs.iter().any(|s| s.name == name) {
+            return Err(LoadError::UnexpectedTensor { name: name.to_string() });
+        }
+    }
+    let (want, want_name) = match cfg.dtype {
+        WeightDtype::F32 => (Dtype::F32, "F32"),
+        WeightDtype::F16 => (Dtype::F16, "F16"),
+    };
+    let mut tensors = BTreeMap::new();
+    for spec in &specs {
+        let view = st.tensor(&spec.name).map_err(|_| LoadError::MissingTensor { name: spec.name.clone() })?;
+        if view.shape() != spec.shape.as_slice() {
+            return Err(LoadError::Shape { name: spec.name.clone(), expected: spec.shape.clone(), found: view.shape().to_vec() });
+        }
+        if view.dtype() != want {
+            return Err(LoadError::DType { name: spec.name.clone(), expected: want_name, found: dtype_name(view.dtype()) });
+        }
+        let n = spec.numel();
+        if n > limits::MAX_TENSOR_ELEMS {
+            return Err(LoadError::Limit { what: "tensor elements", value: n, limit: limits::MAX_TENSOR_ELEMS });
+        }
+        let data = decode(view.data(), cfg.dtype, n).ok_or_else(|| LoadError::Shape {
+            name: spec.name.clone(),
+            expected: spec.shape.clone(),
+            found: view.shape().to_vec(),
+        })?;
+        if data.iter().any(|v| !v.is_finite()) {
+            return Err(LoadError::NonFinite { name: spec.name.clone() });
+        }
+        tensors.insert(spec.name.clone(), (spec.shape.clone(), data));
+    }
+    Ok((cfg, TensorStore { tensors }))
+}
+
+/// Little-endian bytes to f32 (f16 widened exactly). `None` if the byte
+/// length does not match `n` elements.
+fn decode(bytes: &[u8], dtype: WeightDtype, n: usize) -> Option<Vec<f32>> {
+    match dtype {
+        WeightDtype::F32 => {
+            if bytes.len() != n.checked_mul(4)? {
+                return None;
+            }
+            Some(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+        }
+        WeightDtype::F16 => {
+            if bytes.len() != n.checked_mul(2)? {
+                return None;
+            }
+            Some(bytes.chunks_exact(2).map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]]))).collect())
+        }
+    }
+}
+
+/// IEEE half to single, exact (subnormals, inf and NaN included).
+pub(crate) fn f16_to_f32(h: u16) -> f32 {
+    let sign = u32::from(h >> 15) << 31;
+    let exp = u32::from((h >> 10) & 0x1f);
+    let man = u32::from(h & 0x3ff);
+    let bits = match (exp, man) {
+        (0, 0) => sign,
+        (0, m) => {
+            // Subnormal: normalize.
+            let lz = m.leading_zeros() - 21; // m has 10 significant bits in a u32
+            let m = (m << (lz + 1)) & 0x3ff;
+            let e = 127 - 15 - lz;
+            sign | (e << 23) | (m << 13)
+        }
+        (0x1f, m) => sign | 0x7f80_0000 | (m << 13),
+        (e, m) => sign | ((e + 127 - 15) << 23) | (m << 13),
+    };
+    f32::from_bits(bits)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::f16_to_f32;
+
+    #[test]
+    fn f16_widening_matches_known_values() {
+        // Bit patterns of IEEE half from the standard's tables.
+        assert_eq!(f16_to_f32(0x3c00), 1.0);
+        assert_eq!(f16_to_f32(0xc000), -2.0);
+        assert_eq!(f16_to_f32(0x7bff), 65504.0);
+        assert_eq!(f16_to_f32(0x0001), 5.960_464_5e-8); // smallest subnormal 2^-24
+        assert_eq!(f16_to_f32(0x03ff), 6.097_555e-5); // largest subnormal
+        assert_eq!(f16_to_f32(0x0400), 6.103_515_6e-5); // smallest normal 2^-14
+        assert!(f16_to_f32(0x7c00).is_infinite());
+        assert!(f16_to_f32(0x7e00).is_nan());
+        assert_eq!(f16_to_f32(0x8000).to_bits(), 0x8000_0000);
+    }
+}
