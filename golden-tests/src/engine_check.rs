@@ -211,3 +211,36 @@ pub fn check_case(model: &Model, ws: &mut Workspace, case: &Case, frame_name: &s
     out.push(r.passed, r.to_string());
     Ok(out)
 }
+
+/// Convert a fixture checkpoint with the project's converter, taking the
+/// non-derivable settings (input size, heads, num_select, grid) from the
+/// case's config.json.
+pub fn convert_case(case: &Case, source: &Path) -> Result<Vec<u8>> {
+    let cfg: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(case.config_path()).map_err(|e| Error::invalid(format!("config: {e}")))?,
+    )
+    .map_err(|e| Error::invalid(format!("config: {e}")))?;
+    let num = |k: &str| cfg.get(k).and_then(serde_json::Value::as_u64).map(|v| v as usize);
+    let pair = |k: &str| -> Option<[usize; 2]> {
+        let a = cfg.get(k)?.as_array()?;
+        Some([a.first()?.as_u64()? as usize, a.get(1)?.as_u64()? as usize])
+    };
+    let mut opts = converters::ConvertOptions::default();
+    if let Some(v) = pair("input_size") {
+        opts.input_size = v;
+    }
+    if let Some(v) = pair("priority_grid") {
+        opts.priority_grid = v;
+    }
+    opts.num_select = num("num_select").unwrap_or(opts.num_select);
+    opts.nheads = num("nheads");
+    opts.paqi_radius = num("paqi_radius").unwrap_or(opts.paqi_radius);
+    let bytes = std::fs::read(source).map_err(|e| Error::invalid(format!("{}: {e}", source.display())))?;
+    let kind = if source.extension().is_some_and(|e| e == "pth") {
+        converters::InputKind::Pth
+    } else {
+        converters::InputKind::Safetensors
+    };
+    let out = converters::convert(&bytes, kind, &opts).map_err(|e| Error::invalid(format!("convert {}: {e}", source.display())))?;
+    Ok(out.bytes)
+}
