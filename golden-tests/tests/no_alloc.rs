@@ -1,0 +1,85 @@
+//! Inference allocates nothing (issue 4 / 8): a counting global allocator
+//! wraps the system one; after loading and planning, `infer` must perform
+//! zero allocations, for M0 (no extensions), M4 with the PAQI gate
+//! accepting, and M4 with it rejecting.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a failure should stop with its message
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+use engine_core::{infer, Model, Workspace};
+use golden_tests::engine_check::{convert_case, FramePixels};
+use golden_tests::fixtures::{list_cases, Case, Suite};
+
+struct Counting;
+
+static COUNTING: AtomicBool = AtomicBool::new(false);
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+// SAFETY: forwards every call unchanged to the system allocator; only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if COUNTING.load(Ordering::SeqCst) {
+            ALLOCS.fetch_add(1, Ordering::SeqCst);
+        }
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if COUNTING.load(Ordering::SeqCst) {
+            ALLOCS.fetch_add(1, Ordering::SeqCst);
+        }
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn case(name: &str) -> Case {
+    list_cases(Suite::Tiny).unwrap().into_iter().find(|c| c.name == name).unwrap()
+}
+
+/// Allocations during one `infer` (the test binary runs this test alone
+/// in its process, so no other thread allocates meanwhile).
+fn allocations_of_infer(name: &str, frame: &str) -> (usize, Option<bool>) {
+    let c = case(name);
+    let model = Model::from_bytes(&convert_case(&c, &c.model_safetensors_path()).unwrap()).unwrap();
+    let mut ws = Workspace::new(&model);
+    let png = Case::frame_png_path(frame, None).unwrap();
+    let pixels = FramePixels::load(&png).unwrap();
+    let f = pixels.frame();
+    // Warm-up run outside the counted window (nothing is lazily allocated,
+    // but this keeps the measurement about steady state too).
+    infer(&model, &mut ws, &f).unwrap();
+    ALLOCS.store(0, Ordering::SeqCst);
+    COUNTING.store(true, Ordering::SeqCst);
+    let gate = {
+        let out = infer(&model, &mut ws, &f).unwrap();
+        out.gate.map(|g| g.accepted)
+    };
+    COUNTING.store(false, Ordering::SeqCst);
+    (ALLOCS.load(Ordering::SeqCst), gate)
+}
+
+#[test]
+fn inference_performs_no_heap_allocation() {
+    // Sanity check that the counter works at all.
+    COUNTING.store(true, Ordering::SeqCst);
+    let v: Vec<u8> = Vec::with_capacity(16);
+    COUNTING.store(false, Ordering::SeqCst);
+    drop(v);
+    assert!(ALLOCS.load(Ordering::SeqCst) >= 1, "the counting allocator does not count");
+
+    let (n, gate) = allocations_of_infer("tiny_m0", "thermal8");
+    assert_eq!((n, gate), (0, None), "M0: allocations during infer");
+    let (n, gate) = allocations_of_infer("tiny_m4", "thermal8");
+    assert_eq!((n, gate), (0, Some(true)), "M4, gate accepting: allocations during infer");
+    let (n, gate) = allocations_of_infer("tiny_m4_reject", "thermal8");
+    assert_eq!((n, gate), (0, Some(false)), "M4, gate rejecting: allocations during infer");
+}
