@@ -19,6 +19,11 @@
 //! shape and dtype right) and the converter builds files from it, so no name
 //! is spelled twice.
 
+// Validation of untrusted metadata: no unchecked indexing. Size arithmetic
+// in the helpers saturates; `tensor_specs` runs on validated configurations
+// only (every factor capped by `limits`, so no product reaches 2^50).
+#![deny(clippy::indexing_slicing)]
+
 use alloc::format;
 use alloc::string::String;
 use alloc::vec;
@@ -227,7 +232,7 @@ impl ModelConfig {
     /// Output channels of ResNet layer2, layer3, layer4.
     pub fn backbone_channels(&self) -> [usize; 3] {
         let w = self.backbone_width;
-        [w * 8, w * 16, w * 32]
+        [w.saturating_mul(8), w.saturating_mul(16), w.saturating_mul(32)]
     }
 
     /// Spatial size (H, W) of every feature level (strides 8, 16, 32, 64, ...),
@@ -251,13 +256,13 @@ impl ModelConfig {
 
     /// Number of encoder tokens S.
     pub fn num_tokens(&self) -> usize {
-        self.level_shapes().iter().map(|(h, w)| h * w).sum()
+        self.level_shapes().iter().fold(0usize, |acc, (h, w)| acc.saturating_add(h.saturating_mul(*w)))
     }
 
     /// Injected PAQI queries K*R (0 without PAQI).
     pub fn paqi_queries(&self) -> usize {
         if self.modules.paqi {
-            self.paqi.k * self.paqi.r
+            self.paqi.k.saturating_mul(self.paqi.r)
         } else {
             0
         }
@@ -265,7 +270,7 @@ impl ModelConfig {
 
     /// Largest decoder query count N_d + K*R.
     pub fn max_queries(&self) -> usize {
-        self.num_queries + self.paqi_queries()
+        self.num_queries.saturating_add(self.paqi_queries())
     }
 
     /// Check every size against the caps and the structural rules.
@@ -317,7 +322,7 @@ impl ModelConfig {
         if self.num_queries > tokens {
             return bad("num_queries exceeds the number of encoder tokens");
         }
-        if self.modules.rpfm && !self.modules.priority_head || self.modules.paqi && !self.modules.priority_head {
+        if (self.modules.rpfm || self.modules.paqi) && !self.modules.priority_head {
             return bad("RPFM and PAQI need the priority head");
         }
         let [hp, wp] = self.priority_grid;
@@ -329,7 +334,7 @@ impl ModelConfig {
             if p.k == 0 || p.r == 0 || p.k > MAX_PAQI || p.r > MAX_PAQI {
                 return Err(LoadError::Limit { what: "PAQI K or R", value: p.k.max(p.r), limit: MAX_PAQI });
             }
-            if p.k > hp * wp {
+            if p.k > hp.saturating_mul(wp) {
                 return bad("PAQI K exceeds the priority grid");
             }
             if !(p.gate_max.is_finite() && p.gate_entropy.is_finite() && p.gate_ratio.is_finite()) {

@@ -635,7 +635,7 @@ pub fn infer_with<'w>(
         &mut ws.post_order,
         dets,
     )?;
-    if let Some(sk) = sink.as_deref_mut() {
+    if let Some(sk) = sink {
         let (sc, bx) = ws.post_f32.split_at_mut(keep);
         let (lb, qi) = ws.post_i64.split_at_mut(keep);
         for (i, det) in dets.iter().enumerate() {

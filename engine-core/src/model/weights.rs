@@ -2,6 +2,9 @@
 //! tensor validated against `format::tensor_specs` (names, dtype, shape,
 //! finiteness), with a check that every tensor in the file is used.
 
+// Parsing code: every index and every size read from a file is checked.
+#![deny(clippy::indexing_slicing, clippy::arithmetic_side_effects)]
+
 use alloc::collections::BTreeMap;
 use alloc::string::{String, ToString};
 use alloc::vec::Vec;
@@ -122,35 +125,20 @@ fn decode(bytes: &[u8], dtype: WeightDtype, n: usize) -> Option<Vec<f32>> {
             if bytes.len() != n.checked_mul(4)? {
                 return None;
             }
-            Some(bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+            bytes.chunks_exact(4).map(|c| <[u8; 4]>::try_from(c).ok().map(f32::from_le_bytes)).collect()
         }
         WeightDtype::F16 => {
             if bytes.len() != n.checked_mul(2)? {
                 return None;
             }
-            Some(bytes.chunks_exact(2).map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]]))).collect())
+            bytes.chunks_exact(2).map(|c| <[u8; 2]>::try_from(c).ok().map(|b| f16_to_f32(u16::from_le_bytes(b)))).collect()
         }
     }
 }
 
 /// IEEE half to single, exact (subnormals, inf and NaN included).
 pub(crate) fn f16_to_f32(h: u16) -> f32 {
-    let sign = u32::from(h >> 15) << 31;
-    let exp = u32::from((h >> 10) & 0x1f);
-    let man = u32::from(h & 0x3ff);
-    let bits = match (exp, man) {
-        (0, 0) => sign,
-        (0, m) => {
-            // Subnormal: normalize.
-            let lz = m.leading_zeros() - 21; // m has 10 significant bits in a u32
-            let m = (m << (lz + 1)) & 0x3ff;
-            let e = 127 - 15 - lz;
-            sign | (e << 23) | (m << 13)
-        }
-        (0x1f, m) => sign | 0x7f80_0000 | (m << 13),
-        (e, m) => sign | ((e + 127 - 15) << 23) | (m << 13),
-    };
-    f32::from_bits(bits)
+    half::f16::from_bits(h).to_f32()
 }
 
 #[cfg(test)]
