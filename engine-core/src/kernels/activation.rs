@@ -14,7 +14,12 @@ pub fn relu_inplace(x: &mut [f32]) {
 
 /// `x = x + residual` in place (lengths must match).
 pub fn add_inplace(x: &mut [f32], residual: &[f32]) -> Result<(), KernelError> {
-    exact("add_inplace", "residual (len of x)", x.len(), residual.len())?;
+    exact(
+        "add_inplace",
+        "residual (len of x)",
+        x.len(),
+        residual.len(),
+    )?;
     for (v, &r) in x.iter_mut().zip(residual) {
         *v += r;
     }
@@ -24,7 +29,12 @@ pub fn add_inplace(x: &mut [f32], residual: &[f32]) -> Result<(), KernelError> {
 /// `x = relu(x + residual)` in place — the ResNet bottleneck output
 /// (lengths must match).
 pub fn add_relu_inplace(x: &mut [f32], residual: &[f32]) -> Result<(), KernelError> {
-    exact("add_relu_inplace", "residual (len of x)", x.len(), residual.len())?;
+    exact(
+        "add_relu_inplace",
+        "residual (len of x)",
+        x.len(),
+        residual.len(),
+    )?;
     for (v, &r) in x.iter_mut().zip(residual) {
         let s = *v + r;
         *v = if s < 0.0 { 0.0 } else { s };

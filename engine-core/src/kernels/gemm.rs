@@ -29,7 +29,7 @@ const KC: usize = 256;
 /// Width of a packed `B` block (a multiple of `NR`). The block, `KC * NC`
 /// floats = 32 KiB of stack, stays in L1/L2 while each `MR x KC` sliver of
 /// `A` is reused across all its `NC / NR` panels.
-const NC: usize = 64;
+const NC: usize = 32;
 
 /// Where the bias goes.
 #[derive(Clone, Copy)]
@@ -357,7 +357,15 @@ fn pack_b(p: &Problem<'_>, pc: usize, kc: usize, jc: usize, nr: usize, dst: &mut
 /// Initialise one accumulator row: the bias on the first `KC` slab, the
 /// partial sums already in `c` afterwards.
 #[inline(always)]
-fn load_c(p: &Problem<'_>, c: &[f32], i: usize, jc: usize, nr: usize, first: bool, acc: &mut [f32; NR]) {
+fn load_c(
+    p: &Problem<'_>,
+    c: &[f32],
+    i: usize,
+    jc: usize,
+    nr: usize,
+    first: bool,
+    acc: &mut [f32; NR],
+) {
     if first {
         match p.bias {
             Bias::None => {}
@@ -379,7 +387,14 @@ fn store_c(c: &mut [f32], ldc: usize, i: usize, jc: usize, nr: usize, acc: &[f32
 /// the fixed-size loops become vector multiplies and adds on a register
 /// copy of the tile (kept out of line so LLVM keeps the tile in registers).
 #[inline(never)]
-fn micro_4(a0: &[f32], a1: &[f32], a2: &[f32], a3: &[f32], panel: &[f32], acc: &mut [[f32; NR]; MR]) {
+fn micro_4(
+    a0: &[f32],
+    a1: &[f32],
+    a2: &[f32],
+    a3: &[f32],
+    panel: &[f32],
+    acc: &mut [[f32; NR]; MR],
+) {
     let mut t = *acc;
     let rows = a0.iter().zip(a1).zip(a2.iter().zip(a3));
     for (bv, ((&x0, &x1), (&x2, &x3))) in panel.chunks_exact(NR).zip(rows) {

@@ -4,7 +4,9 @@
 //! Statistics are two-pass in f64 (mean, then mean squared deviation), with
 //! eight independent partial sums so the loops vectorise; the result is
 //! accurate to f32 rounding even for large groups or a large mean. The
-//! normalisation itself is `(x - mean) * (rstd * gamma) + beta` in f32.
+//! normalisation itself is `((x - mean_hi) - mean_lo) * (rstd * gamma) + beta`
+//! in f32, where `mean_hi + mean_lo` is the f64 mean split into two f32s, so
+//! a mean that is large against the spread costs no accuracy.
 
 use super::{at_least, exact, mul, KernelError};
 
@@ -46,19 +48,26 @@ fn sum_sq_dev_f64(x: &[f32], mean: f64) -> f64 {
     s
 }
 
-/// `(mean, 1 / sqrt(var + eps))` of a non-empty slice.
-fn moments(x: &[f32], eps: f32) -> (f64, f64) {
+/// Statistics of one group / row.
+#[derive(Clone, Copy)]
+struct Moments {
+    /// The f64 mean as `hi + lo`.
+    hi: f32,
+    lo: f32,
+    /// `1 / sqrt(var + eps)`.
+    rstd: f64,
+}
+
+/// Moments of a non-empty slice.
+fn moments(x: &[f32], eps: f32) -> Moments {
     let n = x.len() as f64;
     let mean = sum_f64(x) / n;
     let var = sum_sq_dev_f64(x, mean) / n;
-    (mean, 1.0 / libm::sqrt(var + f64::from(eps)))
-}
-
-/// `y = (x - mean) * scale + shift` for one channel / row.
-#[inline]
-fn apply(x: &mut [f32], mean: f32, scale: f32, shift: f32) {
-    for v in x.iter_mut() {
-        *v = (*v - mean) * scale + shift;
+    let hi = mean as f32;
+    Moments {
+        hi,
+        lo: (mean - f64::from(hi)) as f32,
+        rstd: 1.0 / libm::sqrt(var + f64::from(eps)),
     }
 }
 
@@ -88,9 +97,12 @@ pub fn group_norm(
     }
     let params = gamma.chunks_exact(cpg).zip(beta.chunks_exact(cpg));
     for (grp, (g, b)) in x.chunks_exact_mut(glen).zip(params) {
-        let (mean, rstd) = moments(grp, eps);
+        let mo = moments(grp, eps);
         for ((chan, &gv), &bv) in grp.chunks_exact_mut(hw).zip(g).zip(b) {
-            apply(chan, mean as f32, (rstd * f64::from(gv)) as f32, bv);
+            let scale = (mo.rstd * f64::from(gv)) as f32;
+            for v in chan.iter_mut() {
+                *v = ((*v - mo.hi) - mo.lo) * scale + bv;
+            }
         }
     }
     Ok(())
@@ -114,10 +126,10 @@ pub fn layer_norm_rows(
         return Ok(());
     }
     for row in x.chunks_exact_mut(d) {
-        let (mean, rstd) = moments(row, eps);
-        let (mean, rstd) = (mean as f32, rstd as f32);
+        let mo = moments(row, eps);
+        let rstd = mo.rstd as f32;
         for ((v, &g), &b) in row.iter_mut().zip(gamma).zip(beta) {
-            *v = (*v - mean) * (rstd * g) + b;
+            *v = ((*v - mo.hi) - mo.lo) * (rstd * g) + b;
         }
     }
     Ok(())
@@ -143,10 +155,10 @@ pub fn layer_norm_rows_into(
         return Ok(());
     }
     for (xr, yr) in x.chunks_exact(d).zip(y.chunks_exact_mut(d)) {
-        let (mean, rstd) = moments(xr, eps);
-        let (mean, rstd) = (mean as f32, rstd as f32);
+        let mo = moments(xr, eps);
+        let rstd = mo.rstd as f32;
         for (((o, &v), &g), &b) in yr.iter_mut().zip(xr).zip(gamma).zip(beta) {
-            *o = (v - mean) * (rstd * g) + b;
+            *o = ((v - mo.hi) - mo.lo) * (rstd * g) + b;
         }
     }
     Ok(())
