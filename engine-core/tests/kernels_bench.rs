@@ -135,3 +135,48 @@ fn conv_256_3x3_64x64_gflops() {
         t * 1e3
     );
 }
+
+#[test]
+#[ignore = "timing; run explicitly in release"]
+fn conv_resnet_shapes_gflops() {
+    // (c_in, c_out, h, w, k, stride, pad): ResNet-50 at 512x512 input.
+    let shapes = [
+        (3, 64, 512, 512, 7, 2, 3),
+        (64, 64, 128, 128, 3, 1, 1),
+        (256, 64, 128, 128, 1, 1, 0),
+        (256, 512, 128, 128, 1, 2, 0),
+        (512, 512, 16, 16, 3, 1, 1),
+    ];
+    for (c_in, c_out, h, w, k, s, p) in shapes {
+        let (oh, ow) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
+        let x = data(c_in * h * w, 7);
+        let wt = data(c_out * c_in * k * k, 8);
+        let bias = data(c_out, 9);
+        let mut out = vec![0.0; c_out * oh * ow];
+        let mut scratch = vec![0.0; conv2d_scratch_len(c_in, k, k, oh, ow)];
+        let flop = 2.0 * (c_out * c_in * k * k * oh * ow) as f64;
+        let t = best(2, || {
+            conv2d(
+                &x,
+                c_in,
+                h,
+                w,
+                &wt,
+                Some(&bias),
+                c_out,
+                k,
+                k,
+                s,
+                p,
+                &mut scratch,
+                &mut out,
+            )
+            .unwrap_or(())
+        });
+        println!(
+            "conv2d {c_in}->{c_out} {k}x{k} s{s} p{p} {h}x{w}: {:.2} GFLOP/s ({:.1} ms)",
+            flop / t / 1e9,
+            t * 1e3
+        );
+    }
+}

@@ -5,21 +5,23 @@
 //! * [`gemm_nn`]: `C[m,n] = A[m,k] * B[k,n] (+ bias per row)` — the im2col
 //!   convolution form (`A` = OIHW weight, bias per output channel).
 //!
-//! The fast path packs a `KC x NR` panel of `B` (zero padded to `NR`
-//! columns) into a stack buffer, then sweeps every row block of `A` over it
-//! with an `MR x NR` register tile; the packed panel stays in L1 while the
-//! rows of `A` stream through. Within each output element the products are
-//! added in increasing `p`, starting from the bias, exactly like the
-//! `*_reference` loops, so today the two agree bit for bit (a later SIMD/FMA
-//! version will not, which is why the tests use a tolerance).
+//! The fast path packs a `KC x NC` block of `B` (as `NR`-wide panels, zero
+//! padded at the right edge) into a 32 KiB stack buffer, then runs every
+//! `MR`-row sliver of `A` over all panels of the block with an `MR x NR`
+//! register tile (`micro_4`): the packed block stays in L1/L2 and each
+//! `A` sliver is read once per `NC` columns. Within each output element the
+//! products are added in increasing `p`, starting from the bias, exactly
+//! like the `*_reference` loops, so today the two agree bit for bit (a later
+//! SIMD/FMA version will not, which is why the tests use a tolerance).
 
 use super::{exact, mul, KernelError};
 
 /// Rows of the register tile.
 const MR: usize = 4;
-/// Columns of the register tile (and of a packed `B` panel): two vectors
-/// per row, i.e. 8 accumulator registers for 4 rows — 8 with 128-bit SSE,
-/// 16 where 256-bit AVX (or AArch64's 32 NEON registers) is available.
+/// Columns of the register tile (and of a packed `B` panel). 8 with
+/// baseline x86-64 SSE (2 vectors per row: 8 of the 16 XMM registers hold
+/// the tile); 16 with AVX (2 YMM per row) or on AArch64 (4 NEON vectors per
+/// row, 16 of its 32 registers). Measured: 4x16 spills on SSE.
 #[cfg(any(target_feature = "avx", target_arch = "aarch64"))]
 const NR: usize = 16;
 #[cfg(not(any(target_feature = "avx", target_arch = "aarch64")))]
@@ -30,6 +32,7 @@ const KC: usize = 256;
 /// floats = 32 KiB of stack, stays in L1/L2 while each `MR x KC` sliver of
 /// `A` is reused across all its `NC / NR` panels.
 const NC: usize = 32;
+const _: () = assert!(NC % NR == 0 && NC >= NR);
 
 /// Where the bias goes.
 #[derive(Clone, Copy)]
