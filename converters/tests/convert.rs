@@ -538,6 +538,13 @@ fn converted_file_and_garbage_are_not_inputs() {
     assert_eq!(InputKind::detect(&read(&case.model_pth_path())), Some(InputKind::Pth));
     assert_eq!(InputKind::detect(&out.bytes), Some(InputKind::Safetensors));
     assert_eq!(InputKind::detect(b"hello world, not a model"), None);
+    // Truncated inputs of both kinds: typed errors, no panic.
+    for (bytes, kind) in [(read(&case.model_safetensors_path()), InputKind::Safetensors), (read(&case.model_pth_path()), InputKind::Pth)] {
+        for cut in [9, 100, bytes.len() / 2, bytes.len() - 1] {
+            let err = convert(&bytes[..cut], kind, &opts).unwrap_err();
+            assert!(matches!(err, ConvertError::Source { .. } | ConvertError::Pth(_)), "{kind:?} cut at {cut}: {err}");
+        }
+    }
 }
 
 // ---------------------------------------------------------------- dtypes
