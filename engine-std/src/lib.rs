@@ -1,1 +1,28 @@
-//! std layer over `engine-core`: frame decoding, files, threads, the CLI.
+//! std layer over `engine-core` and the `gaze-detr` command-line tool:
+//! frame decoding, files, threads, pictures and the evaluation protocol.
+//!
+//! * [`detect`]: frames in, COCO results JSON, pictures ([`visual`]) out;
+//!   [`runner`] runs frames on N threads, one workspace each.
+//! * [`eval`]: the paper's protocol (mAP50 with COCO 101-point
+//!   interpolation, P/R/F1, area and attribute breakdowns); [`plot`] draws
+//!   its PR curve.
+//! * [`dump`]: every stage of a frame into a safetensors file.
+//! * [`info`]: what a weight file holds.
+//! * [`cli`]: the argument parsing behind `src/bin/gaze-detr.rs`.
+
+pub mod cli;
+pub mod detect;
+pub mod draw;
+pub mod dump;
+pub mod error;
+pub mod eval;
+pub mod frames;
+pub mod info;
+pub mod json;
+pub mod model_file;
+pub mod plot;
+pub mod progress;
+pub mod runner;
+pub mod visual;
+
+pub use error::{Error, Result};
