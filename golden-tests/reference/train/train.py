@@ -1,0 +1,552 @@
+#!/usr/bin/env python3
+"""Train a small Gaze-DETR (M4: priority head + RPFM + PAQI) or plain DINO (M0) on the
+synthetic sequences of gen_sequences.py, on CPU (issue 9).
+
+The model is gaze_detr_ref.GazeDETR (unmodified); this file adds a *batched training
+forward* that reuses its modules (the reference forward is batch-1 inference only) and
+the DINO / Gaze-DETR losses:
+
+  * Hungarian matching per output set, cost = 2 * focal class cost + 5 * L1 + 2 * (-GIoU);
+  * sigmoid focal loss (alpha 0.25, gamma 2) / num_boxes, L1 (x5) and GIoU (x2) losses,
+    on every decoder layer (auxiliary) and on the two-stage encoder proposals (interm);
+  * no denoising queries (not implemented: `label_enc` is absent from the checkpoint);
+  * priority loss (paper eq.): KL(G || P) + lambda_sim * (1 - SIM(G, P)), lambda_sim = 1,
+    weighted per sample (weight 0 on target-absent frames), total += lambda_p * it,
+    lambda_p = 0.5; G is the paper's box-derived anisotropic Gaussian on the Hp x Wp grid,
+    sigma = max(1.5, 0.5 * Hp * h / H) per axis; for several boxes the mean of the
+    per-box normalized Gaussians (normalized again);
+  * RPFM gammas start at 0 (the reference's init); PAQI queries (peaks of the *detached*
+    P, the spec's gate, the training-box size priors) are injected after a warm-up
+    (--paqi-warmup fraction of the steps); gate-rejected frames get no extra queries
+    (their slots are masked out of self-attention and matching, so the valid queries see
+    exactly what the inference forward computes).
+
+Backbone: ResNet-50 topology at a reduced stem width, trained from scratch with ordinary
+BatchNorm2d (a from-scratch ResNet with identity FrozenBN does not train); at export the
+BN statistics become the FrozenBatchNorm2d buffers (weight, bias, running_mean,
+running_var; no num_batches_tracked), so the checkpoint loads strictly into the reference.
+
+Input pipeline = the engine's: u8 / 255 or u16 through the window (20000, 34000), bilinear
+resize (align_corners=False, no antialias) of the full frame to the model input,
+ImageNet mean/std on the gray value replicated to 3 channels. Augmentation: horizontal flip.
+
+Usage (see README.md here):
+  nice -n 19 python train.py --data DIR --modules m4 --out m4.pth --steps 1400
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from PIL import Image
+from scipy.optimize import linear_sum_assignment
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import gaze_detr_ref as ref  # noqa: E402
+from gaze_detr_ref import Config, GazeDETR, inverse_sigmoid, sine_embed_4d, sine_position_embedding  # noqa: E402
+
+U16_WINDOW = (20000.0, 34000.0)
+
+
+def make_config(modules: str, input_size=(256, 320), width=16) -> Config:
+    m4 = modules == "m4"
+    return Config(
+        num_classes=2, d_model=64, nheads=8, enc_layers=2, dec_layers=2, dim_feedforward=256, num_levels=4,
+        enc_points=4, dec_points=4, num_queries=50, backbone_width=width, input_size=tuple(input_size),
+        num_select=50, u16_window=U16_WINDOW, priority_head=m4, rpfm=m4, paqi=m4, priority_grid=(64, 64),
+        paqi_k=2, paqi_r=3, paqi_radius=2, gn_groups=32,
+    )
+
+
+# --------------------------------------------------------------------------
+# Data
+# --------------------------------------------------------------------------
+
+
+def load_split(data_dir: str, split: str, cfg: Config):
+    """Frames as [N, 1, H, W] float32 in [0, 1] at the model input size (the engine's resize),
+    boxes normalized cxcywh per frame. Cached next to the data."""
+    coco = json.load(open(os.path.join(data_dir, f"{split}.json")))
+    h, w = cfg.input_size
+    cache = os.path.join(data_dir, f"{split}_cache_{h}x{w}.npy")
+    if os.path.exists(cache):
+        x = np.load(cache)
+    else:
+        xs = []
+        for im in coco["images"]:
+            pix = np.array(Image.open(os.path.join(data_dir, split, im["file_name"])))
+            t = ref.frame_to_unit(pix, cfg, torch.float32)[:, :1]
+            t = F.interpolate(t, size=(h, w), mode="bilinear", align_corners=False, antialias=False)
+            xs.append(t[0].numpy())
+        x = np.stack(xs).astype(np.float32)
+        np.save(cache, x)
+    boxes = {im["id"]: [] for im in coco["images"]}
+    for a in coco["annotations"]:
+        boxes[a["image_id"]].append(a["bbox"])
+    targets = []
+    for im in coco["images"]:
+        b = np.array(boxes[im["id"]], dtype=np.float32).reshape(-1, 4)
+        W0, H0 = im["width"], im["height"]
+        cxcywh = np.stack([(b[:, 0] + b[:, 2] / 2) / W0, (b[:, 1] + b[:, 3] / 2) / H0, b[:, 2] / W0, b[:, 3] / H0], 1)
+        targets.append(torch.from_numpy(cxcywh))
+    return torch.from_numpy(x), targets, coco
+
+
+def normalize(x1: torch.Tensor, cfg: Config) -> torch.Tensor:
+    mean = torch.tensor(cfg.mean)[None, :, None, None]
+    std = torch.tensor(cfg.std)[None, :, None, None]
+    return (x1.expand(-1, 3, -1, -1) - mean) / std
+
+
+def size_priors(targets, r: int) -> torch.Tensor:
+    """R normalized (w, h) priors: mean w, h of the R area-quantile groups of the training boxes."""
+    allb = torch.cat([t for t in targets if len(t)], 0)
+    order = torch.argsort(allb[:, 2] * allb[:, 3])
+    groups = torch.tensor_split(allb[order], r)
+    return torch.stack([g[:, 2:].mean(0) for g in groups]).float()
+
+
+def gaussian_target(boxes: torch.Tensor, hp: int, wp: int) -> torch.Tensor:
+    """The paper's G_box on the Hp x Wp grid (cell (u, v) centred at ((v+.5)/Wp, (u+.5)/Hp))."""
+    if len(boxes) == 0:
+        return torch.full((hp, wp), 1.0 / (hp * wp))
+    u = torch.arange(hp, dtype=torch.float32)[:, None]
+    v = torch.arange(wp, dtype=torch.float32)[None, :]
+    g = torch.zeros(hp, wp)
+    for cx, cy, bw, bh in boxes.tolist():
+        sx = max(1.5, 0.5 * wp * bw)
+        sy = max(1.5, 0.5 * hp * bh)
+        e = torch.exp(-((v - (cx * wp - 0.5)) ** 2) / (2 * sx * sx) - ((u - (cy * hp - 0.5)) ** 2) / (2 * sy * sy))
+        g = g + e / e.sum()
+    return g / g.sum()
+
+
+# --------------------------------------------------------------------------
+# Model: train-time BN in the backbone, batched forward reusing the reference modules
+# --------------------------------------------------------------------------
+
+
+def build_model(cfg: Config, priors=None, seed=42) -> GazeDETR:
+    torch.manual_seed(seed)
+    model = GazeDETR(cfg)
+    body = model.backbone[0].body
+
+    def swap(mod):
+        for name, ch in mod.named_children():
+            if isinstance(ch, ref.FrozenBatchNorm2d):
+                setattr(mod, name, nn.BatchNorm2d(ch.weight.numel(), eps=1e-5))
+            else:
+                swap(ch)
+
+    swap(body)
+    for m in body.modules():
+        if isinstance(m, nn.Conv2d):
+            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        if isinstance(m, ref.Bottleneck):
+            nn.init.zeros_(m.bn3.weight)  # zero-init residual
+    # DETR-style inits
+    prior = -math.log((1 - 0.01) / 0.01)
+    nn.init.constant_(model.class_embed[0].bias, prior)
+    nn.init.constant_(model.transformer.enc_out_class_embed.bias, prior)
+    for mlp in (model.bbox_embed[0], model.transformer.enc_out_bbox_embed):
+        nn.init.zeros_(mlp.layers[-1].weight)
+        nn.init.zeros_(mlp.layers[-1].bias)
+    for m in model.modules():
+        if isinstance(m, ref.MSDeformAttn):
+            nn.init.zeros_(m.sampling_offsets.weight)
+            th = torch.arange(m.n_heads, dtype=torch.float32) * (2.0 * math.pi / m.n_heads)
+            grid = torch.stack([th.cos(), th.sin()], -1)
+            grid = (grid / grid.abs().max(-1, keepdim=True)[0]).view(m.n_heads, 1, 1, 2).repeat(1, m.n_levels, m.n_points, 1)
+            for i in range(m.n_points):
+                grid[:, :, i, :] *= i + 1
+            with torch.no_grad():
+                m.sampling_offsets.bias.copy_(grid.view(-1))
+            nn.init.zeros_(m.attention_weights.weight)
+            nn.init.zeros_(m.attention_weights.bias)
+            nn.init.xavier_uniform_(m.value_proj.weight)
+            nn.init.zeros_(m.value_proj.bias)
+            nn.init.xavier_uniform_(m.output_proj.weight)
+            nn.init.zeros_(m.output_proj.bias)
+    nn.init.normal_(model.transformer.level_embed)
+    for p in model.input_proj:
+        nn.init.xavier_uniform_(p[0].weight, gain=1)
+        nn.init.zeros_(p[0].bias)
+    if cfg.paqi and priors is not None:
+        model.paqi.size_priors.copy_(priors)
+    return model
+
+
+def export_state_dict(model: GazeDETR):
+    """State dict in the reference's (DINO) key layout: BN -> FrozenBN buffers."""
+    return {k: v.detach().clone() for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}
+
+
+class Static:
+    """Shape-only tensors (spec 6), computed once."""
+
+    def __init__(self, model: GazeDETR, shapes):
+        cfg = model.cfg
+        d = cfg.d_model
+        self.shapes = shapes
+        self.pos = [sine_position_embedding(h, w, d // 2, cfg.pe_temperature, torch.float32).flatten(1).t() for h, w in shapes]
+        refs, props = [], []
+        for l, (h, w) in enumerate(shapes):
+            yy, xx = torch.meshgrid((torch.arange(h) + 0.5) / h, (torch.arange(w) + 0.5) / w, indexing="ij")
+            c = torch.stack((xx.reshape(-1), yy.reshape(-1)), -1)
+            refs.append(c)
+            props.append(torch.cat((c, torch.full_like(c, 0.05 * 2.0**l)), -1))
+        self.enc_ref = torch.cat(refs, 0)
+        props = torch.cat(props, 0)
+        self.valid = ((props > 0.01) & (props < 0.99)).all(-1, keepdim=True)
+        self.props_unsig = torch.log(props / (1 - props)).masked_fill(~self.valid, math.inf)
+
+
+def msda(mod: ref.MSDeformAttn, query, refp, value_in, shapes):
+    """Batched MSDeformAttn with the reference module's weights and semantics."""
+    B, Q, C = query.shape
+    nh, nl, npt = mod.n_heads, mod.n_levels, mod.n_points
+    hd = C // nh
+    value = mod.value_proj(value_in)
+    off = mod.sampling_offsets(query).view(B, Q, nh, nl, npt, 2)
+    attn = F.softmax(mod.attention_weights(query).view(B, Q, nh, nl * npt), -1).view(B, Q, nh, nl, npt)
+    if refp.shape[-1] == 2:
+        norm = torch.tensor([[w, h] for (h, w) in shapes], dtype=query.dtype)
+        loc = refp[:, :, None, None, None, :] + off / norm[None, None, None, :, None, :]
+    else:
+        loc = refp[:, :, None, None, None, :2] + off / npt * refp[:, :, None, None, None, 2:] * 0.5
+    out = 0
+    start = 0
+    for l, (h, w) in enumerate(shapes):
+        v = value[:, start:start + h * w].reshape(B, h, w, nh, hd).permute(0, 3, 4, 1, 2).reshape(B * nh, hd, h, w)
+        start += h * w
+        grid = (2 * loc[:, :, :, l] - 1).permute(0, 2, 1, 3, 4).reshape(B * nh, Q, npt, 2)
+        s = F.grid_sample(v, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+        a = attn[:, :, :, l].permute(0, 2, 1, 3).reshape(B * nh, 1, Q, npt)
+        out = out + (s * a).sum(-1)
+    out = out.view(B, nh, hd, Q).permute(0, 3, 1, 2).reshape(B, Q, C)
+    return mod.output_proj(out)
+
+
+def forward_train(model: GazeDETR, st: Static, x, paqi_on: bool):
+    cfg = model.cfg
+    d = cfg.d_model
+    B = x.shape[0]
+    out = {}
+    feats, srcs = model._feature_levels(x)
+    if cfg.priority_head:
+        hp, wp = cfg.priority_grid
+        z = model.priority_head(srcs[0])
+        if z.shape[-2:] != (hp, wp):
+            z = F.interpolate(z, size=(hp, wp), mode="bilinear", align_corners=False, antialias=False)
+        logp = F.log_softmax(z.reshape(B, -1), -1)
+        p = logp.exp().view(B, 1, hp, wp)
+        out["priority_logp"] = logp
+        out["priority_p"] = p[:, 0]
+    if cfg.rpfm:
+        srcs = [s + model.rpfm.gamma[l] * (F.interpolate(p, size=s.shape[-2:], mode="bilinear", align_corners=False,
+                                                          antialias=False) * s) for l, s in enumerate(srcs)]
+    shapes = st.shapes
+    src_flat = torch.cat([s.flatten(2).transpose(1, 2) for s in srcs], 1)  # B, S, C
+    pos = torch.cat([st.pos[l] + model.transformer.level_embed[l] for l in range(len(shapes))], 0)[None]
+    enc_ref = st.enc_ref[None].expand(B, -1, -1)
+    memory = src_flat
+    for layer in model.transformer.encoder.layers:
+        memory = layer.norm1(memory + msda(layer.self_attn, memory + pos, enc_ref, memory, shapes))
+        memory = layer.norm2(memory + layer.linear2(F.relu(layer.linear1(memory))))
+    tr = model.transformer
+    out_mem = tr.enc_output_norm(tr.enc_output(memory.masked_fill(~st.valid[None], 0.0)))
+    enc_cls = tr.enc_out_class_embed(out_mem)
+    enc_coord = tr.enc_out_bbox_embed(out_mem) + st.props_unsig[None]
+    nd = cfg.num_queries
+    topk = torch.topk(enc_cls.max(-1)[0], nd, dim=1)[1]
+    ref_unsig = torch.gather(enc_coord, 1, topk[..., None].expand(-1, -1, 4))
+    out["enc"] = (torch.gather(enc_cls, 1, topk[..., None].expand(-1, -1, cfg.num_classes)), ref_unsig.sigmoid())
+    ref_unsig = ref_unsig.detach()
+    tgt = tr.tgt_embed.weight[None].expand(B, -1, -1)
+    valid = torch.ones(B, nd, dtype=torch.bool)
+    if cfg.paqi and paqi_on:
+        kr = cfg.paqi_k * cfg.paqi_r
+        anchors = torch.zeros(B, kr, 4)
+        acc = torch.zeros(B, kr, dtype=torch.bool)
+        pd = out["priority_p"].detach()
+        hp, wp = cfg.priority_grid
+        for b in range(B):
+            peaks, _, _, accepted = model._paqi_peaks(pd[b])
+            if accepted:
+                acc[b] = True
+                rows = []
+                for (u, v, _s) in peaks:
+                    for r in range(cfg.paqi_r):
+                        rows.append(torch.tensor([(v + 0.5) / wp, (u + 0.5) / hp, float(model.paqi.size_priors[r, 0]),
+                                                  float(model.paqi.size_priors[r, 1])]))
+                anchors[b] = inverse_sigmoid(torch.stack(rows))
+        ref_unsig = torch.cat((ref_unsig, anchors), 1)
+        a_tgt = (model.paqi.anchor_embed.weight + model.paqi.type_embed.weight[0])[None].expand(B, -1, -1)
+        tgt = torch.cat((tgt, a_tgt), 1)
+        valid = torch.cat((valid, acc), 1)
+        out["paqi_accept_rate"] = float(acc[:, 0].float().mean())
+    kpm = ~valid
+    dec = tr.decoder
+    refb = ref_unsig.sigmoid()
+    references = [refb]
+    hs = []
+    output = tgt
+    nq = output.shape[1]
+    for lid, layer in enumerate(dec.layers):
+        query_pos = dec.ref_point_head(sine_embed_4d(refb.reshape(-1, 4), d).view(B, nq, 2 * d))
+        q = (output + query_pos).transpose(0, 1)
+        sa = layer.self_attn(q, q, output.transpose(0, 1), key_padding_mask=kpm, need_weights=False)[0].transpose(0, 1)
+        output = layer.norm2(output + sa)
+        output = layer.norm1(output + msda(layer.cross_attn, output + query_pos, refb, memory, shapes))
+        output = layer.norm3(output + layer.linear2(F.relu(layer.linear1(output))))
+        new_ref = (dec.bbox_embed[lid](output) + inverse_sigmoid(refb)).sigmoid()
+        hs.append(dec.norm(output))
+        references.append(new_ref)
+        refb = new_ref.detach()
+    out["layers"] = [
+        (model.class_embed[l](hs[l]), (model.bbox_embed[l](hs[l]) + inverse_sigmoid(references[l])).sigmoid())
+        for l in range(cfg.dec_layers)
+    ]
+    out["valid"] = valid
+    return out
+
+
+# --------------------------------------------------------------------------
+# Losses
+# --------------------------------------------------------------------------
+
+
+def cxcywh_to_xyxy(b):
+    cx, cy, w, h = b.unbind(-1)
+    return torch.stack((cx - 0.5 * w, cy - 0.5 * h, cx + 0.5 * w, cy + 0.5 * h), -1)
+
+
+def giou(a, b):
+    """Pairwise GIoU of xyxy boxes a [N,4], b [M,4] -> [N,M]."""
+    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
+    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    lt = torch.max(a[:, None, :2], b[None, :, :2])
+    rb = torch.min(a[:, None, 2:], b[None, :, 2:])
+    wh = (rb - lt).clamp(min=0)
+    inter = wh[..., 0] * wh[..., 1]
+    union = area_a[:, None] + area_b[None] - inter
+    iou = inter / union.clamp(min=1e-12)
+    lt2 = torch.min(a[:, None, :2], b[None, :, :2])
+    rb2 = torch.max(a[:, None, 2:], b[None, :, 2:])
+    wh2 = (rb2 - lt2).clamp(min=0)
+    area = wh2[..., 0] * wh2[..., 1]
+    return iou - (area - union) / area.clamp(min=1e-12)
+
+
+ALPHA, GAMMA = 0.25, 2.0
+W_CLS, W_L1, W_GIOU = 1.0, 5.0, 2.0
+C_CLS, C_L1, C_GIOU = 2.0, 5.0, 2.0
+UAV_LABEL = 1
+
+
+@torch.no_grad()
+def hungarian(logits, boxes, tgt_boxes, valid):
+    """Per sample (row indices into the valid queries' positions, gt indices)."""
+    res = []
+    for b in range(logits.shape[0]):
+        t = tgt_boxes[b]
+        if len(t) == 0:
+            res.append((torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long)))
+            continue
+        vi = torch.nonzero(valid[b])[:, 0]
+        prob = logits[b, vi, UAV_LABEL].sigmoid()
+        neg = (1 - ALPHA) * prob**GAMMA * (-(1 - prob + 1e-8).log())
+        pos = ALPHA * (1 - prob) ** GAMMA * (-(prob + 1e-8).log())
+        c_cls = (pos - neg)[:, None].expand(-1, len(t))
+        c_l1 = torch.cdist(boxes[b, vi], t, p=1)
+        c_g = -giou(cxcywh_to_xyxy(boxes[b, vi]), cxcywh_to_xyxy(t))
+        c = C_L1 * c_l1 + C_CLS * c_cls + C_GIOU * c_g
+        r, g = linear_sum_assignment(c.numpy())
+        res.append((vi[torch.as_tensor(r, dtype=torch.long)], torch.as_tensor(g, dtype=torch.long)))
+    return res
+
+
+def set_loss(logits, boxes, tgt_boxes, valid, num_boxes):
+    match = hungarian(logits.detach(), boxes.detach(), tgt_boxes, valid)
+    onehot = torch.zeros_like(logits)
+    for b, (qi, _) in enumerate(match):
+        onehot[b, qi, UAV_LABEL] = 1.0
+    p = logits.sigmoid()
+    ce = F.binary_cross_entropy_with_logits(logits, onehot, reduction="none")
+    p_t = p * onehot + (1 - p) * (1 - onehot)
+    fl = ce * (1 - p_t) ** GAMMA * (ALPHA * onehot + (1 - ALPHA) * (1 - onehot))
+    l_cls = (fl * valid[..., None]).sum() / num_boxes
+    src = torch.cat([boxes[b, qi] for b, (qi, _) in enumerate(match)], 0)
+    tgt = torch.cat([tgt_boxes[b][gi] for b, (_, gi) in enumerate(match)], 0)
+    if len(src):
+        l_l1 = (src - tgt).abs().sum() / num_boxes
+        l_g = (1 - torch.diag(giou(cxcywh_to_xyxy(src), cxcywh_to_xyxy(tgt)))).sum() / num_boxes
+    else:
+        l_l1 = l_g = logits.sum() * 0
+    return l_cls, l_l1, l_g
+
+
+def priority_loss(logp, gts, weights, lam_sim=1.0, eps=1e-8):
+    p = logp.exp()
+    g = gts.reshape(gts.shape[0], -1)
+    kl = (g * (torch.log(g + eps) - torch.log(p + eps))).sum(-1)
+    sim = torch.min(g, p).sum(-1)
+    per = kl + lam_sim * (1 - sim)
+    return (weights * per).sum() / (weights.sum() + 1e-8), float((weights * kl).sum() / (weights.sum() + 1e-8)), \
+        float((weights * sim).sum() / (weights.sum() + 1e-8))
+
+
+# --------------------------------------------------------------------------
+# Training loop
+# --------------------------------------------------------------------------
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--modules", choices=["m4", "m0"], default="m4")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--steps", type=int, default=100000)
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--lr", type=float, default=2e-4)
+    ap.add_argument("--lr-backbone", type=float, default=1e-4)
+    ap.add_argument("--width", type=int, default=8)
+    ap.add_argument("--input-size", default="256x320", help="HxW")
+    ap.add_argument("--paqi-warmup", type=float, default=0.3)
+    ap.add_argument("--lr-drop", type=float, default=0.85)
+    ap.add_argument("--lambda-p", type=float, default=0.5)
+    ap.add_argument("--lambda-sim", type=float, default=1.0)
+    ap.add_argument("--seed", type=int, default=42)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--max-minutes", type=float, default=1e9, help="safety stop: save and exit after this wall time")
+    ap.add_argument("--log-every", type=int, default=25)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(a.seed)
+    rng = np.random.default_rng(a.seed)
+    hin, win = (int(v) for v in a.input_size.split("x"))
+    cfg = make_config(a.modules, (hin, win), a.width)
+    t0 = time.time()
+    X, T, _ = load_split(a.data, "train", cfg)
+    priors = size_priors(T, cfg.paqi_r)
+    print(f"data: {len(X)} frames {tuple(X.shape[-2:])}, {sum(len(t) for t in T)} boxes, priors {priors.tolist()}, "
+          f"load {time.time() - t0:.1f}s", flush=True)
+    model = build_model(cfg, priors, a.seed)
+    model.train()
+    with torch.no_grad():
+        _, srcs = model._feature_levels(normalize(X[:1], cfg))
+    st = Static(model, [tuple(s.shape[-2:]) for s in srcs])
+    bb = [p for n, p in model.named_parameters() if n.startswith("backbone.")]
+    rest = [p for n, p in model.named_parameters() if not n.startswith("backbone.")]
+    opt = torch.optim.AdamW([{"params": rest, "lr": a.lr}, {"params": bb, "lr": a.lr_backbone}], weight_decay=1e-4)
+    nparam = sum(p.numel() for p in model.parameters())
+    print(f"config {a.modules}: {json.dumps(cfg.to_json())}\nparams {nparam}", flush=True)
+    hp, wp = cfg.priority_grid
+    G = torch.stack([gaussian_target(t, hp, wp) for t in T]) if cfg.priority_head else None
+    Wt = torch.tensor([1.0 if len(t) else 0.0 for t in T])
+    warm = drop = None
+    dropped = paqi_started = False
+    order = []
+    hist = []
+    t_start = time.time()
+    step = 0
+    for step in range(a.steps):
+        # Phases by step count, or by elapsed fraction of --max-minutes when that is the budget.
+        frac = (time.time() - t_start) / 60 / a.max_minutes if a.max_minutes < 1e8 else step / a.steps
+        if not dropped and frac >= a.lr_drop:
+            dropped, drop = True, step
+        if not paqi_started and frac >= a.paqi_warmup and cfg.paqi:
+            paqi_started, warm = True, step
+            print(f"PAQI on from step {step}", flush=True)
+        lin = min(1.0, (step + 1) / 50)  # short linear LR warm-up
+        for g, base in zip(opt.param_groups, (a.lr, a.lr_backbone)):
+            g["lr"] = base * lin * (0.1 if dropped else 1.0)
+        if len(order) < a.batch:
+            order = list(rng.permutation(len(X)))
+        idx = [order.pop() for _ in range(a.batch)]
+        xb = X[idx].clone()
+        tb = [T[i].clone() for i in idx]
+        gb = G[idx].clone() if G is not None else None
+        flip = rng.random(a.batch) < 0.5
+        for k in range(a.batch):
+            if flip[k]:
+                xb[k] = xb[k].flip(-1)
+                if len(tb[k]):
+                    tb[k][:, 0] = 1 - tb[k][:, 0]
+                if gb is not None:
+                    gb[k] = gaussian_target(tb[k], hp, wp)
+        x = normalize(xb, cfg)
+        paqi_on = paqi_started
+        out = forward_train(model, st, x, paqi_on)
+        num_boxes = max(float(sum(len(t) for t in tb)), 1.0)
+        losses = {}
+        total = 0
+        nq_valid = out["valid"]
+        for l, (lg, bx) in enumerate(out["layers"]):
+            c, l1, g = set_loss(lg, bx, tb, nq_valid, num_boxes)
+            losses[f"d{l}"] = (c.item(), l1.item(), g.item())
+            total = total + W_CLS * c + W_L1 * l1 + W_GIOU * g
+        ev = torch.ones(a.batch, cfg.num_queries, dtype=torch.bool)
+        c, l1, g = set_loss(out["enc"][0], out["enc"][1], tb, ev, num_boxes)
+        losses["enc"] = (c.item(), l1.item(), g.item())
+        total = total + W_CLS * c + W_L1 * l1 + W_GIOU * g
+        if cfg.priority_head:
+            lp, kl, sim = priority_loss(out["priority_logp"], gb, Wt[idx], a.lambda_sim)
+            losses["pri"] = (lp.item(), kl, sim)
+            total = total + a.lambda_p * lp
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        gn = float(torch.nn.utils.clip_grad_norm_(model.parameters(), 0.1))
+        opt.step()
+        rec = dict(step=step, total=float(total), gnorm=gn, **{k: v for k, v in losses.items()})
+        if "paqi_accept_rate" in out:
+            rec["paqi_accept"] = out["paqi_accept_rate"]
+        hist.append(rec)
+        if step % a.log_every == 0 or step == a.steps - 1:
+            el = time.time() - t_start
+            last = hist[-a.log_every:]
+            avg = lambda key, i: np.mean([h[key][i] for h in last])  # noqa: E731
+            msg = (f"step {step} {el / 60:.1f}min total {np.mean([h['total'] for h in last]):.3f} "
+                   f"dec(cls/l1/giou) {avg(f'd{cfg.dec_layers - 1}', 0):.3f}/{avg(f'd{cfg.dec_layers - 1}', 1):.4f}/"
+                   f"{avg(f'd{cfg.dec_layers - 1}', 2):.3f} enc {avg('enc', 0):.3f}/{avg('enc', 1):.4f}/{avg('enc', 2):.3f}")
+            if cfg.priority_head:
+                msg += f" pri {avg('pri', 0):.3f} kl {avg('pri', 1):.3f} sim {avg('pri', 2):.3f}"
+            if cfg.rpfm:
+                msg += f" gamma {[round(float(v), 3) for v in model.rpfm.gamma]}"
+            if "paqi_accept" in rec:
+                msg += f" paqi_acc {np.mean([h.get('paqi_accept', 0) for h in last]):.2f}"
+            print(msg, flush=True)
+        if (time.time() - t_start) / 60 > a.max_minutes:
+            print(f"max-minutes reached at step {step}: stopping", flush=True)
+            break
+    train_s = time.time() - t_start
+    model.eval()
+    sd = export_state_dict(model)
+    args = dict(vars(a), steps_done=step + 1, train_seconds=round(train_s, 1), paqi_from_step=warm, lr_drop_step=drop,
+                config=cfg.to_json())
+    torch.save({"model": sd, "epoch": step + 1, "args": args}, a.out)
+    with open(os.path.splitext(a.out)[0] + ".log.json", "w") as f:
+        json.dump(dict(args=args, history=hist), f)
+    # strict reload into the unmodified reference + agreement with the training forward
+    m2 = ref.load_checkpoint(a.out, input_size=(hin, win), num_select=cfg.num_select, u16_window=U16_WINDOW)
+    with torch.no_grad():
+        x = normalize(X[:1], cfg)
+        o_ref = m2(x, (512, 640))
+        o_tr = forward_train(model, st, x, cfg.paqi)
+    n_ok = o_tr["valid"][0].sum()
+    diff = float((o_ref["pred_logits"] - o_tr["layers"][-1][0][0, :n_ok]).abs().max())
+    print(f"saved {a.out}: {step + 1} steps in {train_s / 60:.1f} min; reference reload strict OK, "
+          f"max |logit diff| train-forward vs reference = {diff:.2e}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
