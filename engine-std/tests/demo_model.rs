@@ -1,0 +1,72 @@
+//! The shipped (trained) demo model: the engine's detections on the shipped
+//! example frames equal the PyTorch model's (`expected.torch.json`, written
+//! by golden-tests/reference/train/make_demo.py from the checkpoint the file
+//! was converted from): same PAQI gate decision and peak cells, every
+//! detection paired by label with IoU >= 0.999 and |score diff| <= 1e-4.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests: failures should stop with their message
+
+use std::path::Path;
+
+use engine_core::{infer, Model, Workspace};
+use engine_std::frames::FramePixels;
+
+fn iou(a: [f32; 4], b: [f32; 4]) -> f64 {
+    let [ax0, ay0, ax1, ay1] = a.map(f64::from);
+    let [bx0, by0, bx1, by1] = b.map(f64::from);
+    let iw = (ax1.min(bx1) - ax0.max(bx0)).max(0.0);
+    let ih = (ay1.min(by1) - ay0.max(by0)).max(0.0);
+    let inter = iw * ih;
+    let union = (ax1 - ax0) * (ay1 - ay0) + (bx1 - bx0) * (by1 - by0) - inter;
+    if union > 0.0 {
+        inter / union
+    } else {
+        0.0
+    }
+}
+
+#[test]
+fn demo_model_matches_pytorch_on_the_example_frames() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
+    let model = Model::from_bytes(&std::fs::read(dir.join("gaze-detr-demo-m4.safetensors")).unwrap()).unwrap();
+    let mut ws = Workspace::new(&model);
+    let expected: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("expected.torch.json")).unwrap()).unwrap();
+    let frames = expected["frames"].as_object().unwrap();
+    assert!(frames.len() >= 6, "expected at least 6 example frames");
+    let (mut worst_iou, mut worst_score) = (1.0f64, 0.0f64);
+    for (name, e) in frames {
+        let pixels = FramePixels::load(&dir.join("frames").join(name)).unwrap();
+        let out = infer(&model, &mut ws, &pixels.frame()).unwrap();
+        let gate = out.gate.expect("the demo model has PAQI");
+        assert_eq!(i64::from(gate.accepted), e["paqi_accepted"].as_i64().unwrap(), "{name}: gate decision");
+        for (p, ep) in out.peaks.iter().zip(e["paqi_peaks"].as_array().unwrap()) {
+            let ep: Vec<f64> = ep.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+            assert_eq!((f64::from(p.x), f64::from(p.y)), (ep[0], ep[1]), "{name}: PAQI peak cell");
+            assert!((f64::from(p.value) - ep[2]).abs() <= 1e-6 + 1e-4 * ep[2], "{name}: peak value");
+        }
+        let scores = e["scores"].as_array().unwrap();
+        let labels = e["labels"].as_array().unwrap();
+        let boxes = e["boxes_xyxy"].as_array().unwrap();
+        assert_eq!(out.detections.len(), scores.len(), "{name}: detection count");
+        let mut used = vec![false; out.detections.len()];
+        for ((s, l), b) in scores.iter().zip(labels).zip(boxes) {
+            let s = s.as_f64().unwrap();
+            let l = l.as_u64().unwrap() as u32;
+            let b: Vec<f32> = b.as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
+            let b = [b[0], b[1], b[2], b[3]];
+            let best = out
+                .detections
+                .iter()
+                .enumerate()
+                .filter(|(i, d)| !used[*i] && d.label == l)
+                .map(|(i, d)| (i, iou(d.bbox, b), (f64::from(d.score) - s).abs()))
+                .max_by(|a, b| (a.1 - a.2).total_cmp(&(b.1 - b.2)))
+                .unwrap_or_else(|| panic!("{name}: no engine detection left for label {l}"));
+            used[best.0] = true;
+            worst_iou = worst_iou.min(best.1);
+            worst_score = worst_score.max(best.2);
+        }
+    }
+    println!("demo model vs PyTorch: min IoU {worst_iou}, max |score diff| {worst_score:e}");
+    assert!(worst_iou >= 0.999, "min IoU {worst_iou}");
+    assert!(worst_score <= 1e-4, "max score diff {worst_score}");
+}
