@@ -1,0 +1,11 @@
+//! Fuzz target `safetensors_convert`: see `fuzz/src/harness.rs` (`harness::safetensors`) for what
+//! is checked. Crashes found here are kept under
+//! `golden-tests/tests/data/fuzz/safetensors_convert/` and replayed on stable by
+//! `golden-tests/tests/fuzz_regressions.rs`.
+#![no_main]
+
+use libfuzzer_sys::fuzz_target;
+
+fuzz_target!(|data: &[u8]| {
+    gaze_detr_fuzz::harness::safetensors(data);
+});
