@@ -50,3 +50,31 @@ fn demo_model_runs_the_readme_command() {
     }
     assert!(run.stdout.contains("pictures: 4 in"), "{}", run.stdout);
 }
+
+#[test]
+fn trained_demo_model_runs_the_readme_command() {
+    // README: gaze-detr detect --weights engine-std/assets/demo/gaze-detr-demo-m4.safetensors
+    //         engine-std/assets/demo/frames/*.png --draw --priority-map --out-dir gaze-detr-out
+    let frames_dir = root().join("engine-std/assets/demo/frames");
+    let mut frames: Vec<String> = std::fs::read_dir(&frames_dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.ends_with(".png"))
+        .collect();
+    frames.sort();
+    assert!(frames.len() >= 6, "example frames missing");
+    let out = tmp("trained_demo_out");
+    let mut args: Vec<String> =
+        vec!["detect".into(), "--weights".into(), "engine-std/assets/demo/gaze-detr-demo-m4.safetensors".into()];
+    args.extend(frames.iter().map(|f| format!("engine-std/assets/demo/frames/{f}")));
+    args.extend(["--draw".into(), "--priority-map".into(), "--out-dir".into(), s(&out)]);
+    let run = gaze_detr_in(&root(), &args).ok();
+    assert!(out.join("detections.json").is_file(), "stdout:\n{}", run.stdout);
+    for f in &frames {
+        let stem = f.trim_end_matches(".png");
+        for kind in ["det", "prio"] {
+            let p = out.join(format!("{stem}.{kind}.png"));
+            assert!(p.is_file(), "{} missing; stdout:\n{}", p.display(), run.stdout);
+        }
+    }
+}
