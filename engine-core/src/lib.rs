@@ -16,7 +16,10 @@ pub mod kernels;
 pub mod model;
 
 pub use error::{InferError, LoadError};
-pub use model::{infer, infer_with, Detection, Frame, GateStats, InferOptions, Model, Output, Peak, Pixels, StageSink, Workspace};
+pub use kernels::{CpuFeatures, KernelMode, Parallel, Sequential};
+pub use model::{
+    infer, infer_with, Detection, Frame, GateStats, InferOptions, Model, Output, Peak, Pixels, Stage, StageSink, StageTimer, Workspace,
+};
 
 /// Spec version of the inference contract this crate implements.
 pub const SPEC_VERSION: &str = "gaze-detr-inference/1";

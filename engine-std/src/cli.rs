@@ -21,6 +21,7 @@ usage:
                    [--threshold T] [--report FILE.json] [--pr-csv FILE] [--pr-png FILE]
   gaze-detr dump   --weights W IMAGE --out stages.safetensors
   gaze-detr info   W
+  gaze-detr bench  --weights W [--threads N] [--iters N] [--json]
 
 `gaze-detr COMMAND --help` describes a command. Weight files are written by
 `gaze-detr-convert convert CHECKPOINT OUT`.";
@@ -150,6 +151,7 @@ fn dispatch(args: &[String]) -> Result<u8> {
         "eval" => crate::eval::USAGE,
         "dump" => crate::dump::USAGE,
         "info" => crate::info::USAGE,
+        "bench" => crate::bench::USAGE,
         "help" | "--help" | "-h" => {
             println!("{USAGE}");
             return Ok(0);
@@ -188,6 +190,23 @@ fn dispatch(args: &[String]) -> Result<u8> {
                 return Err(Error::usage("`detect` needs at least one IMAGE or DIR (see `gaze-detr detect --help`)"));
             }
             Ok(crate::detect::detect(&args)?.exit_code())
+        }
+        "bench" => {
+            let p = parse(rest, &["--weights", "--threads", "--iters", "--kernels", "--image"], &["--json"], "bench")?;
+            let iters = match p.value("--iters") {
+                None => 5,
+                Some(v) => v.trim().parse().map_err(|_| Error::usage(format!("--iters: `{v}` is not a whole number")))?,
+            };
+            let args = crate::bench::BenchArgs {
+                weights: require(&p, "--weights", "bench")?,
+                threads: threads(&p)?,
+                iters,
+                kernels: crate::bench::parse_kernels(p.value("--kernels"))?,
+                image: p.path("--image"),
+                json: p.has("--json"),
+            };
+            crate::bench::bench(&args)?;
+            Ok(0)
         }
         "dump" => {
             let p = parse(rest, &["--weights", "--out", "--window"], &[], "dump")?;

@@ -8,8 +8,11 @@
 //!   its PR curve.
 //! * [`dump`]: every stage of a frame into a safetensors file.
 //! * [`info`]: what a weight file holds.
+//! * [`bench`]: latency per frame and per stage; [`threads`]: CPU feature
+//!   detection and the thread pool behind `--threads` within a frame.
 //! * [`cli`]: the argument parsing behind `src/bin/gaze-detr.rs`.
 
+pub mod bench;
 pub mod cli;
 pub mod detect;
 pub mod draw;
@@ -23,6 +26,7 @@ pub mod model_file;
 pub mod plot;
 pub mod progress;
 pub mod runner;
+pub mod threads;
 pub mod visual;
 
 pub use error::{Error, Result};

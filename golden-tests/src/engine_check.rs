@@ -11,7 +11,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use engine_core::{infer_with, Frame, InferOptions, Model, Pixels, StageSink, Workspace};
+use engine_core::{infer_with, CpuFeatures, Frame, InferOptions, KernelMode, Model, Pixels, StageSink, Workspace};
 
 use crate::compare::{compare_exact_i64, compare_ranked, compare_stage, compare_topk_sets, match_rows_by_key};
 use crate::fixtures::{Case, Expected, Tolerances};
@@ -105,9 +105,27 @@ impl CheckOutcome {
     }
 }
 
+/// The kernels the checks run: the fastest this CPU has (AVX2 + FMA when
+/// detected), or `GAZE_KERNELS=portable|reference|auto` to pick one.
+pub fn host_kernels() -> (KernelMode, CpuFeatures) {
+    let mode = match std::env::var("GAZE_KERNELS").as_deref() {
+        Ok("portable") => KernelMode::Portable,
+        Ok("reference") => KernelMode::Reference,
+        _ => KernelMode::Auto,
+    };
+    let mut cpu = CpuFeatures::compiled();
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        // SAFETY: both features were just detected on this CPU.
+        cpu = unsafe { cpu.with_avx2_fma() };
+    }
+    (mode, cpu)
+}
+
 fn run(model: &Model, ws: &mut Workspace, frame: &Frame<'_>, forced: Option<&[u32]>) -> Result<Collect> {
     let mut sink = Collect::default();
-    let opts = InferOptions { forced_topk: forced, ..InferOptions::default() };
+    let (kernels, cpu) = host_kernels();
+    let opts = InferOptions { forced_topk: forced, kernels, cpu, ..InferOptions::default() };
     infer_with(model, ws, frame, &opts, Some(&mut sink)).map_err(|e| Error::invalid(format!("inference failed: {e}")))?;
     Ok(sink)
 }

@@ -1,23 +1,43 @@
-//! Scalar f32 compute kernels: row-major, caller-provided outputs, no
-//! allocation inside a kernel call (only the `*Plan` constructors allocate,
-//! at load/plan time).
+//! f32 compute kernels: row-major, caller-provided outputs, no allocation
+//! inside a kernel call (only constructors such as [`PackedB::from_nk`],
+//! [`Scratch::new`] and the `*Plan`s allocate, at load/plan time).
 //!
 //! Every kernel validates its slice lengths against the given dimensions up
 //! front, with checked arithmetic, and returns [`KernelError`] instead of
 //! panicking. Inputs and outputs must have *exactly* the length the
-//! dimensions imply; scratch buffers must be *at least* as long as required.
+//! dimensions imply (strided operands: at least what they span); scratch
+//! buffers must be *at least* as long as required.
 //!
-//! Each kernel family has a plain loop version for clarity (`*_reference`
-//! for gemm and conv, which the tests compare the fast paths against); the
-//! fast paths are written so that LLVM auto-vectorises them (fixed-size
-//! register tiles, `chunks_exact`/`zip` inner loops without bounds checks).
+//! * [`exec`]: how kernels run: [`KernelMode`] (`Auto`, `Portable`,
+//!   `Reference`), the host-stated [`CpuFeatures`], the [`Parallel`] hook
+//!   and per-thread [`Scratch`], bundled as an [`Exec`].
+//! * [`packed`]: the packed, blocked, threaded GEMM ([`gemm`]) with weights
+//!   prepacked at load ([`PackedA`], [`PackedB`]), convolutions as GEMM
+//!   over an implicit patch matrix ([`Patches`]), bias / residual / ReLU
+//!   fused into the store; `micro` holds its 6 x 16 microkernels (AVX2 +
+//!   FMA, and portable Rust).
+//! * [`sample`]: multi-scale bilinear sampling with a weighted sum (the core
+//!   of deformable attention); [`softmax`]: libm-exact and fast-`exp` paths.
+//! * [`gemm`](mod@gemm), [`conv`]: the earlier stand-alone scalar/blocked
+//!   GEMM and im2col convolution with their naive `*_reference` versions
+//!   (public, tested against PyTorch values; the oracles).
+//! * norms, pooling, resize, activations.
+//!
+//! `unsafe` lives only in `exec` (scratch slots and disjoint output parts
+//! shared across threads), `micro`, `packed` (tile stores from parallel
+//! tasks), `sample` and `softmax` (SIMD), each block with its `SAFETY`
+//! argument.
 
 pub mod activation;
 pub mod conv;
+pub mod exec;
 pub mod gemm;
+mod micro;
 pub mod norm;
+pub mod packed;
 pub mod pool;
 pub mod resize;
+pub mod sample;
 pub mod softmax;
 
 pub use activation::{add_inplace, add_relu_inplace, relu_inplace};
@@ -25,11 +45,14 @@ pub use conv::{
     conv2d, conv2d_out_dims, conv2d_reference, conv2d_scratch_len, conv2d_scratch_len_for_tile,
     CONV_TILE_PIXELS,
 };
+pub use exec::{CpuFeatures, Exec, KernelMode, Parallel, Path, Scratch, Sequential, SLOT_FLOATS};
 pub use gemm::{gemm_nn, gemm_nn_reference, gemm_nt, gemm_nt_reference, linear};
+pub use packed::{gemm, AOp, BOp, Bias, Epilogue, PackedA, PackedB, Patches};
 pub use norm::{group_norm, layer_norm_rows, layer_norm_rows_into};
 pub use pool::{max_pool2d_3x3_s2_p1, max_pool2d_out_dim};
 pub use resize::{resize_bilinear, resize_bilinear_planned, ResizeAxis, ResizePlan};
-pub use softmax::{sigmoid, sigmoid_inplace, softmax_inplace, softmax_rows};
+pub use sample::{sample_sum, Level};
+pub use softmax::{exp_fast, sigmoid, sigmoid_inplace, softmax_inplace, softmax_rows, softmax_rows_with, softmax_with};
 
 use core::fmt;
 

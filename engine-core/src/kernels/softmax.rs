@@ -1,5 +1,6 @@
 //! Softmax and sigmoid.
 
+use super::exec::Path;
 use super::{exact, mul, KernelError};
 
 const LANES: usize = 8;
@@ -66,5 +67,229 @@ pub fn sigmoid(x: f32) -> f32 {
 pub fn sigmoid_inplace(x: &mut [f32]) {
     for v in x.iter_mut() {
         *v = sigmoid(*v);
+    }
+}
+
+// ------------------------------------------------------------ fast path --
+
+/// Below this `exp` is a subnormal; the fast path returns 0 there (an
+/// absolute error under 1.2e-38).
+const EXP_LO: f32 = -87.336_54;
+/// Above this the fast path returns +inf (libm is finite up to 88.72; the
+/// reduction below needs n <= 127). Softmax arguments are never positive.
+const EXP_HI: f32 = 88.0;
+const LOG2E: f32 = core::f32::consts::LOG2_E;
+/// ln 2 split so that `n * LN2_HI` is exact for |n| < 2^9.
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+/// Cephes `expf` minimax coefficients on [-ln2/2, ln2/2] (about 1 ulp).
+const P: [f32; 6] = [
+    1.987_569_1e-4,
+    1.398_199_9e-3,
+    8.333_452e-3,
+    4.166_579_6e-2,
+    0.166_666_65,
+    0.5,
+];
+
+/// `exp(x)` by range reduction and a degree-5 polynomial: max relative
+/// error about 2e-7 for -87.3 <= x <= 88; 0 below (where libm is subnormal)
+/// and +inf above 88; NaN stays NaN. The portable and AVX2 softmax paths use
+/// this formula; the reference path uses libm.
+#[inline]
+pub fn exp_fast(x: f32) -> f32 {
+    if x.is_nan() {
+        return x;
+    }
+    if x < EXP_LO {
+        return 0.0;
+    }
+    if x > EXP_HI {
+        return f32::INFINITY;
+    }
+    let n = libm::floorf(x * LOG2E + 0.5);
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let mut p = P[0];
+    for &c in &P[1..] {
+        p = p * r + c;
+    }
+    let y = p * r * r + r + 1.0;
+    // 2^n for n in [-126, 127] (guaranteed by the clamps).
+    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+/// [`softmax_inplace`] on the given path: [`Path::Reference`] is exactly
+/// [`softmax_inplace`] (libm `expf`, sequential sum); the other paths use
+/// [`exp_fast`] and lane-parallel sums (AVX2 with FMA). Within 1e-6
+/// relative of the reference for ordinary rows; the same special cases
+/// (empty, NaN, all `-inf`, `+inf`).
+pub fn softmax_with(path: Path, x: &mut [f32]) {
+    match path {
+        Path::Reference => softmax_inplace(x),
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: Path::Avx2Fma is only selected when the host stated
+        // AVX2 + FMA.
+        Path::Avx2Fma => unsafe { avx2::softmax(x) },
+        _ => softmax_portable(x),
+    }
+}
+
+/// [`softmax_rows`] on the given path (see [`softmax_with`]).
+pub fn softmax_rows_with(
+    path: Path,
+    x: &mut [f32],
+    rows: usize,
+    cols: usize,
+) -> Result<(), KernelError> {
+    const K: &str = "softmax_rows_with";
+    exact(K, "x (rows*cols)", mul(K, rows, cols)?, x.len())?;
+    if cols == 0 {
+        return Ok(());
+    }
+    for row in x.chunks_exact_mut(cols) {
+        softmax_with(path, row);
+    }
+    Ok(())
+}
+
+fn softmax_portable(x: &mut [f32]) {
+    if x.is_empty() {
+        return;
+    }
+    let m = max_of(x);
+    let mut acc = [0.0f32; LANES];
+    let mut chunks = x.chunks_exact_mut(LANES);
+    for ch in &mut chunks {
+        for (a, v) in acc.iter_mut().zip(ch.iter_mut()) {
+            let e = exp_fast(*v - m);
+            *v = e;
+            *a += e;
+        }
+    }
+    let mut sum: f32 = acc.iter().sum();
+    for v in chunks.into_remainder() {
+        let e = exp_fast(*v - m);
+        *v = e;
+        sum += e;
+    }
+    let inv = 1.0 / sum;
+    for v in x.iter_mut() {
+        *v *= inv;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{EXP_HI, EXP_LO, LN2_HI, LN2_LO, LOG2E, P};
+    use core::arch::x86_64::*;
+
+    /// Eight [`super::exp_fast`]s (with FMA in the polynomial).
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn exp8(x: __m256) -> __m256 {
+        let lo = _mm256_set1_ps(EXP_LO);
+        let hi = _mm256_set1_ps(EXP_HI);
+        // Clamp (NaN passes: max/min return the second operand on NaN).
+        let xc = _mm256_min_ps(_mm256_set1_ps(EXP_HI), _mm256_max_ps(lo, x));
+        let n = _mm256_floor_ps(_mm256_fmadd_ps(
+            xc,
+            _mm256_set1_ps(LOG2E),
+            _mm256_set1_ps(0.5),
+        ));
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_HI), xc);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_LO), r);
+        let mut p = _mm256_set1_ps(P[0]);
+        for &c in &P[1..] {
+            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(c));
+        }
+        let r2 = _mm256_mul_ps(r, r);
+        let y = _mm256_add_ps(_mm256_fmadd_ps(p, r2, r), _mm256_set1_ps(1.0));
+        let e = _mm256_slli_epi32::<23>(_mm256_add_epi32(
+            _mm256_cvtps_epi32(n),
+            _mm256_set1_epi32(127),
+        ));
+        let y = _mm256_mul_ps(y, _mm256_castsi256_ps(e));
+        // x < lo -> 0, x > hi -> inf (the clamp made them finite).
+        let y = _mm256_andnot_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(x, lo), y);
+        let inf = _mm256_set1_ps(f32::INFINITY);
+        let y = _mm256_blendv_ps(y, inf, _mm256_cmp_ps::<_CMP_GT_OQ>(x, hi));
+        // NaN in, NaN out.
+        _mm256_blendv_ps(y, x, _mm256_cmp_ps::<_CMP_UNORD_Q>(x, x))
+    }
+
+    fn hmax(v: __m256) -> [f32; 8] {
+        let mut o = [0.0f32; 8];
+        // SAFETY: `o` holds 8 floats; storeu has no alignment need.
+        unsafe { _mm256_storeu_ps(o.as_mut_ptr(), v) };
+        o
+    }
+
+    /// Softmax in place with [`exp8`]; the tail (len % 8) goes through a
+    /// masked-off vector so every element uses the same formula.
+    ///
+    /// # Safety
+    /// AVX2 + FMA available.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn softmax(x: &mut [f32]) {
+        if x.is_empty() {
+            return;
+        }
+        let n = x.len();
+        let full = n / 8 * 8;
+        // Max ignoring NaN (a NaN still poisons the sum below).
+        let mut mv = _mm256_set1_ps(f32::NEG_INFINITY);
+        let mut c = 0;
+        while c < full {
+            // SAFETY: c + 8 <= n.
+            let v = unsafe { _mm256_loadu_ps(x.as_ptr().add(c)) };
+            mv = _mm256_max_ps(v, mv);
+            c += 8;
+        }
+        let mut m = f32::NEG_INFINITY;
+        for v in hmax(mv).into_iter().chain(x[full..].iter().copied()) {
+            m = m.max(v);
+        }
+        let mb = _mm256_set1_ps(m);
+        let mut sv = _mm256_setzero_ps();
+        let mut c = 0;
+        while c < full {
+            // SAFETY: c + 8 <= n.
+            unsafe {
+                let p = x.as_mut_ptr().add(c);
+                let e = exp8(_mm256_sub_ps(_mm256_loadu_ps(p), mb));
+                _mm256_storeu_ps(p, e);
+                sv = _mm256_add_ps(sv, e);
+            }
+            c += 8;
+        }
+        let mut sum = 0.0f32;
+        if full < n {
+            let mut t = [f32::NEG_INFINITY; 8];
+            t[..n - full].copy_from_slice(&x[full..]);
+            // SAFETY: `t` holds 8 floats.
+            let e = unsafe { exp8(_mm256_sub_ps(_mm256_loadu_ps(t.as_ptr()), mb)) };
+            let e = hmax(e);
+            for (o, &v) in x[full..].iter_mut().zip(&e) {
+                *o = v;
+                sum += v;
+            }
+        }
+        for v in hmax(sv) {
+            sum += v;
+        }
+        let inv = _mm256_set1_ps(1.0 / sum);
+        let mut c = 0;
+        while c < full {
+            // SAFETY: c + 8 <= n.
+            unsafe {
+                let p = x.as_mut_ptr().add(c);
+                _mm256_storeu_ps(p, _mm256_mul_ps(_mm256_loadu_ps(p), inv));
+            }
+            c += 8;
+        }
+        let inv = 1.0 / sum;
+        for v in &mut x[full..] {
+            *v *= inv;
+        }
     }
 }

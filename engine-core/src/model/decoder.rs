@@ -18,7 +18,7 @@ use super::layers::{Linear, Mlp, Norm};
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::format::{names, ModelConfig};
-use crate::kernels::{activation, gemm, softmax};
+use crate::kernels::{gemm, softmax, softmax_with, AOp, BOp, Epilogue, Exec};
 
 /// DINO's inverse_sigmoid: log(max(x, eps) / max(1 - x, eps)), x in [0, 1].
 pub(crate) fn inverse_sigmoid(x: f32) -> f32 {
@@ -31,9 +31,11 @@ pub(crate) fn inverse_sigmoid(x: f32) -> f32 {
 pub(crate) struct DecoderLayer {
     cross_attn: DeformableAttention,
     norm1: Norm,
-    /// in_proj [3d, d]: rows 0..d = W_q, d..2d = W_k, 2d..3d = W_v.
-    in_proj_w: Vec<f32>,
-    in_proj_b: Vec<f32>,
+    /// W_q and W_k of in_proj as one linear (both read tgt + query_pos):
+    /// output columns 0..d = q, d..2d = k.
+    qk_proj: Linear,
+    /// W_v of in_proj (reads tgt).
+    v_proj: Linear,
     out_proj: Linear,
     norm2: Norm,
     linear1: Linear,
@@ -59,13 +61,8 @@ pub(crate) struct DecoderBufs<'a> {
     pub sine: &'a mut [f32],     // [N, 2d]
     pub qpos: &'a mut [f32],     // [N, d]
     pub qk_in: &'a mut [f32],    // [N, d]
-    pub q: &'a mut [f32],        // [N, d]
-    pub k: &'a mut [f32],        // [N, d]
+    pub qk: &'a mut [f32],       // [N, 2d]: q | k
     pub v: &'a mut [f32],        // [N, d]
-    pub head_q: &'a mut [f32],   // [N, hd]
-    pub head_k: &'a mut [f32],   // [N, hd]
-    pub head_v: &'a mut [f32],   // [N, hd]
-    pub head_o: &'a mut [f32],   // [N, hd]
     pub scores: &'a mut [f32],   // [N, N]
     pub attn_out: &'a mut [f32], // [N, d]
     pub tmp: &'a mut [f32],      // [N, d]
@@ -81,11 +78,14 @@ impl Decoder {
         let mut layers = Vec::new();
         for i in 0..cfg.dec_layers {
             let p = names::dec_layer(i);
+            let in_w = st.take(&format!("{p}.self_attn.in_proj_weight"), &[3 * d, d])?;
+            let in_b = st.take(&format!("{p}.self_attn.in_proj_bias"), &[3 * d])?;
+            let dd = d * d;
             layers.push(DecoderLayer {
                 cross_attn: DeformableAttention::load(st, &format!("{p}.cross_attn"), d, cfg.nheads, cfg.num_levels, cfg.dec_points)?,
                 norm1: Norm::load(st, &format!("{p}.norm1"), d)?,
-                in_proj_w: st.take(&format!("{p}.self_attn.in_proj_weight"), &[3 * d, d])?,
-                in_proj_b: st.take(&format!("{p}.self_attn.in_proj_bias"), &[3 * d])?,
+                qk_proj: Linear::stacked(&[(&in_w[..dd], &in_b[..d], d), (&in_w[dd..2 * dd], &in_b[d..2 * d], d)], d)?,
+                v_proj: Linear::stacked(&[(&in_w[2 * dd..], &in_b[2 * d..], d)], d)?,
                 out_proj: Linear::load(st, &format!("{p}.self_attn.out_proj"), d, d)?,
                 norm2: Norm::load(st, &format!("{p}.norm2"), d)?,
                 linear1: Linear::load(st, &format!("{p}.linear1"), cfg.dim_feedforward, d)?,
@@ -119,6 +119,7 @@ impl Decoder {
     #[allow(clippy::too_many_arguments)] // the decoder's state is exactly these arrays
     pub(crate) fn layer(
         &self,
+        ex: &Exec<'_>,
         i: usize,
         tgt: &mut [f32],
         n: usize,
@@ -134,32 +135,20 @@ impl Decoder {
         let layer = self.layers.get(i).ok_or(InferError::WorkspaceMismatch)?;
         let d = self.d;
         let nd = n * d;
-        let DecoderBufs {
-            sine,
-            qpos,
-            qk_in,
-            q,
-            k,
-            v,
-            head_q,
-            head_k,
-            head_v,
-            head_o,
-            scores,
-            attn_out,
-            tmp,
-            hidden,
-            hidden2,
-            delta,
-            attn,
-        } = bufs;
+        let DecoderBufs { sine, qpos, qk_in, qk, v, scores, attn_out, tmp, hidden, hidden2, delta, attn } = bufs;
         let tgt = tgt.get_mut(..nd).ok_or(InferError::WorkspaceMismatch)?;
         let refs = refs.get(..n * 4).ok_or(InferError::WorkspaceMismatch)?;
 
         // Conditional query position from the 4-d sine embedding.
         let sine = sine.get_mut(..n * 2 * d).ok_or(InferError::WorkspaceMismatch)?;
-        super::position::sine_embed_boxes(refs, dim_t, sine);
-        self.ref_point_head.forward(sine, n, hidden, hidden2, qpos)?;
+        // Per-row sines and cosines, rows split over threads.
+        const ROWS: usize = 32;
+        ex.for_chunks(sine, ROWS * 2 * d, &|i, part| {
+            let r0 = i * ROWS;
+            let rows = part.len() / (2 * d).max(1);
+            super::position::sine_embed_boxes(refs.get(r0 * 4..(r0 + rows) * 4).unwrap_or(&[]), dim_t, part);
+        });
+        self.ref_point_head.forward(ex, sine, n, hidden, hidden2, qpos)?;
         let qpos = qpos.get(..nd).ok_or(InferError::WorkspaceMismatch)?;
 
         // Self-attention: q = k = tgt + query_pos, v = tgt.
@@ -167,48 +156,38 @@ impl Decoder {
         for ((o, t), p) in qk_in.iter_mut().zip(tgt.iter()).zip(qpos) {
             *o = t + p;
         }
-        let w = &layer.in_proj_w;
-        let b = &layer.in_proj_b;
-        let dd = d * d;
-        let (q, k, v) = (
-            q.get_mut(..nd).ok_or(InferError::WorkspaceMismatch)?,
-            k.get_mut(..nd).ok_or(InferError::WorkspaceMismatch)?,
-            v.get_mut(..nd).ok_or(InferError::WorkspaceMismatch)?,
-        );
-        gemm::gemm_nt(n, d, d, qk_in, &w[..dd], Some(&b[..d]), q)?;
-        gemm::gemm_nt(n, d, d, qk_in, &w[dd..2 * dd], Some(&b[d..2 * d]), k)?;
-        gemm::gemm_nt(n, d, d, tgt, &w[2 * dd..], Some(&b[2 * d..]), v)?;
+        let qk = qk.get_mut(..2 * nd).ok_or(InferError::WorkspaceMismatch)?;
+        let v = v.get_mut(..nd).ok_or(InferError::WorkspaceMismatch)?;
+        layer.qk_proj.forward(ex, qk_in, n, qk)?;
+        layer.v_proj.forward(ex, tgt, n, v)?;
         let hd = d / self.heads;
         let scale = 1.0 / libm::sqrtf(hd as f32);
-        let nh = n * hd;
-        let (head_q, head_k, head_v, head_o) = (
-            head_q.get_mut(..nh).ok_or(InferError::WorkspaceMismatch)?,
-            head_k.get_mut(..nh).ok_or(InferError::WorkspaceMismatch)?,
-            head_v.get_mut(..nh).ok_or(InferError::WorkspaceMismatch)?,
-            head_o.get_mut(..nh).ok_or(InferError::WorkspaceMismatch)?,
-        );
-        let scores = scores.get_mut(..n * n).ok_or(InferError::WorkspaceMismatch)?;
-        let attn_out = attn_out.get_mut(..nd).ok_or(InferError::WorkspaceMismatch)?;
-        for h in 0..self.heads {
-            for r in 0..n {
-                let src = r * d + h * hd..r * d + (h + 1) * hd;
-                let dst = r * hd..(r + 1) * hd;
-                for (o, x) in head_q[dst.clone()].iter_mut().zip(&q[src.clone()]) {
-                    *o = x * scale; // torch scales q before q k^T
-                }
-                head_k[dst.clone()].copy_from_slice(&k[src.clone()]);
-                head_v[dst].copy_from_slice(&v[src]);
-            }
-            gemm::gemm_nt(n, n, hd, head_q, head_k, None, scores)?;
-            softmax::softmax_rows(scores, n, n)?;
-            gemm::gemm_nn(n, hd, n, scores, head_v, None, head_o)?;
-            for r in 0..n {
-                attn_out[r * d + h * hd..r * d + (h + 1) * hd].copy_from_slice(&head_o[r * hd..(r + 1) * hd]);
+        for row in qk.chunks_exact_mut(2 * d) {
+            for x in &mut row[..d] {
+                *x *= scale; // torch scales q before q k^T
             }
         }
-        layer.out_proj.forward(attn_out, n, tmp)?;
-        activation::add_inplace(tgt, tmp.get(..nd).ok_or(InferError::WorkspaceMismatch)?)?;
-        layer.norm2.layer_norm(tgt, n)?;
+        let scores = scores.get_mut(..n * n).ok_or(InferError::WorkspaceMismatch)?;
+        let attn_out = attn_out.get_mut(..nd).ok_or(InferError::WorkspaceMismatch)?;
+        let path = ex.path();
+        for h in 0..self.heads {
+            let c0 = h * hd;
+            // scores = q_h k_h^T, read in place from the q | k rows.
+            let a = AOp::Rows { a: qk.get(c0..).unwrap_or(&[]), lda: 2 * d };
+            let b = BOp::Nk { b: qk.get(d + c0..).unwrap_or(&[]), ldb: 2 * d };
+            gemm(ex, n, n, hd, a, b, scores, n, Epilogue::NONE)?;
+            ex.for_chunks(scores, 16 * n.max(1), &|_, rows| {
+                for row in rows.chunks_exact_mut(n.max(1)) {
+                    softmax_with(path, row);
+                }
+            });
+            // attn_out[:, head h] = softmax(scores) v_h.
+            let a = AOp::Rows { a: scores, lda: n };
+            let b = BOp::Kn { b: v.get(c0..).unwrap_or(&[]), ldb: d };
+            gemm(ex, n, hd, n, a, b, attn_out.get_mut(c0..).unwrap_or(&mut []), d, Epilogue::NONE)?;
+        }
+        layer.out_proj.forward_with(ex, attn_out, n, tmp, false, Some(tgt))?;
+        layer.norm2.layer_norm_into(ex, tmp, tgt, n)?;
 
         // Deformable cross-attention over the memory, reference boxes.
         for ((o, t), p) in qk_in.iter_mut().zip(tgt.iter()).zip(qpos) {
@@ -216,26 +195,23 @@ impl Decoder {
         }
         let s: usize = shapes.iter().map(|(h, w)| h * w).sum();
         let memory = memory.get(..s * d).ok_or(InferError::WorkspaceMismatch)?;
-        layer.cross_attn.forward(qk_in, n, Refs::Boxes(refs), memory, shapes, starts, attn, tmp)?;
-        activation::add_inplace(tgt, tmp.get(..nd).ok_or(InferError::WorkspaceMismatch)?)?;
-        layer.norm1.layer_norm(tgt, n)?;
+        layer.cross_attn.forward(ex, qk_in, n, Refs::Boxes(refs), memory, shapes, starts, attn, Some(tgt), tmp)?;
+        layer.norm1.layer_norm_into(ex, tmp, tgt, n)?;
 
         // FFN.
-        layer.linear1.forward(tgt, n, hidden)?;
-        activation::relu_inplace(hidden.get_mut(..n * layer.linear1.out).ok_or(InferError::WorkspaceMismatch)?);
-        layer.linear2.forward(hidden, n, tmp)?;
-        activation::add_inplace(tgt, tmp.get(..nd).ok_or(InferError::WorkspaceMismatch)?)?;
-        layer.norm3.layer_norm(tgt, n)?;
+        layer.linear1.forward_with(ex, tgt, n, hidden, true, None)?;
+        layer.linear2.forward_with(ex, hidden, n, tmp, false, Some(tgt))?;
+        layer.norm3.layer_norm_into(ex, tmp, tgt, n)?;
 
         // Iterative refinement from the un-normed output.
         let head = self.bbox_head(i).ok_or(InferError::WorkspaceMismatch)?;
-        head.forward(tgt, n, hidden, hidden2, delta)?;
+        head.forward(ex, tgt, n, hidden, hidden2, delta)?;
         let new_refs = new_refs.get_mut(..n * 4).ok_or(InferError::WorkspaceMismatch)?;
         for ((o, &dl), &r) in new_refs.iter_mut().zip(delta.iter()).zip(refs) {
             *o = softmax::sigmoid(dl + inverse_sigmoid(r));
         }
         let hs = hs.get_mut(..nd).ok_or(InferError::WorkspaceMismatch)?;
         hs.copy_from_slice(tgt);
-        self.norm.layer_norm(hs, n)
+        self.norm.layer_norm(ex, hs, n)
     }
 }

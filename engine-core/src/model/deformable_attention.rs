@@ -12,8 +12,10 @@ use alloc::format;
 
 use super::layers::Linear;
 use super::weights::TensorStore;
+use super::{Stage, StageTimer};
 use crate::error::{InferError, LoadError};
-use crate::kernels::softmax;
+use crate::format::limits::{MAX_LEVELS, MAX_POINTS};
+use crate::kernels::{sample_sum, softmax_with, Exec, Level};
 
 /// Reference points of the queries.
 #[derive(Clone, Copy)]
@@ -27,8 +29,10 @@ pub(crate) enum Refs<'a> {
 /// Weights of one `MSDeformAttn`.
 #[derive(Debug)]
 pub(crate) struct DeformableAttention {
-    sampling_offsets: Linear,
-    attention_weights: Linear,
+    /// `sampling_offsets` and `attention_weights` fused into one linear
+    /// layer (one GEMM over the queries): columns `0 .. 2*hlp` are the
+    /// offsets, `2*hlp .. 3*hlp` the attention logits.
+    query_proj: Linear,
     value_proj: Linear,
     output_proj: Linear,
     pub heads: usize,
@@ -41,13 +45,16 @@ pub(crate) struct DeformableAttention {
 pub(crate) struct AttnBufs<'a> {
     /// [S, d] projected values.
     pub value: &'a mut [f32],
-    /// [Q, heads * levels * points * 2].
-    pub offsets: &'a mut [f32],
-    /// [Q, heads * levels * points].
-    pub weights: &'a mut [f32],
+    /// [Q, heads * levels * points * 3]: offsets (x, y) then logits.
+    pub proj: &'a mut [f32],
     /// [Q, d] sampled values before the output projection.
     pub sampled: &'a mut [f32],
+    /// Told about the sampling loop ([`Stage::Sampling`]).
+    pub timer: Option<&'a dyn StageTimer>,
 }
+
+/// Queries per parallel task of the sampling loop.
+const QUERY_CHUNK: usize = 32;
 
 impl DeformableAttention {
     pub(crate) fn load(
@@ -59,9 +66,12 @@ impl DeformableAttention {
         points: usize,
     ) -> Result<Self, LoadError> {
         let hlp = heads * levels * points;
+        let off_w = st.take(&format!("{prefix}.sampling_offsets.weight"), &[hlp * 2, d])?;
+        let off_b = st.take(&format!("{prefix}.sampling_offsets.bias"), &[hlp * 2])?;
+        let att_w = st.take(&format!("{prefix}.attention_weights.weight"), &[hlp, d])?;
+        let att_b = st.take(&format!("{prefix}.attention_weights.bias"), &[hlp])?;
         Ok(Self {
-            sampling_offsets: Linear::load(st, &format!("{prefix}.sampling_offsets"), hlp * 2, d)?,
-            attention_weights: Linear::load(st, &format!("{prefix}.attention_weights"), hlp, d)?,
+            query_proj: Linear::stacked(&[(&off_w, &off_b, hlp * 2), (&att_w, &att_b, hlp)], d)?,
             value_proj: Linear::load(st, &format!("{prefix}.value_proj"), d, d)?,
             output_proj: Linear::load(st, &format!("{prefix}.output_proj"), d, d)?,
             heads,
@@ -71,15 +81,17 @@ impl DeformableAttention {
         })
     }
 
-    /// Offsets per query (heads * levels * points * 2).
-    pub(crate) fn offsets_per_query(&self) -> usize {
-        self.sampling_offsets.out
+    /// Projection outputs per query (heads * levels * points * 3).
+    pub(crate) fn proj_per_query(&self) -> usize {
+        self.query_proj.out
     }
 
-    /// out[Q, d] = MSDeformAttn(query [Q, d], refs, value_in [S, d]).
+    /// out[Q, d] = MSDeformAttn(query [Q, d], refs, value_in [S, d])
+    /// (+ residual [Q, d], fused into the output projection).
     #[allow(clippy::too_many_arguments)] // one call site per layer kind; a struct would only rename these
     pub(crate) fn forward(
         &self,
+        ex: &Exec<'_>,
         query: &[f32],
         nq: usize,
         refs: Refs<'_>,
@@ -87,105 +99,86 @@ impl DeformableAttention {
         shapes: &[(usize, usize)],
         starts: &[usize],
         bufs: AttnBufs<'_>,
+        residual: Option<&[f32]>,
         out: &mut [f32],
     ) -> Result<(), InferError> {
         let d = self.d;
         let s: usize = shapes.iter().map(|(h, w)| h * w).sum();
-        if shapes.len() != self.levels || starts.len() != self.levels {
+        let (nl, np) = (self.levels, self.points);
+        if shapes.len() != nl || starts.len() != nl || nl > MAX_LEVELS || np > MAX_POINTS || self.heads == 0 {
             return Err(InferError::WorkspaceMismatch);
         }
-        let AttnBufs { value, offsets, weights, sampled } = bufs;
-        self.value_proj.forward(value_in, s, value)?;
-        self.sampling_offsets.forward(query, nq, offsets)?;
-        self.attention_weights.forward(query, nq, weights)?;
-        let lp = self.levels * self.points;
-        let weights = weights.get_mut(..nq * self.heads * lp).ok_or(InferError::WorkspaceMismatch)?;
-        softmax::softmax_rows(weights, nq * self.heads, lp)?;
+        let AttnBufs { value, proj, sampled, timer } = bufs;
+        self.value_proj.forward(ex, value_in, s, value)?;
+        self.query_proj.forward(ex, query, nq, proj)?;
+        let pq = self.proj_per_query();
+        let hlp = self.heads * nl * np;
+        let proj = proj.get(..nq * pq).ok_or(InferError::WorkspaceMismatch)?;
         let sampled = sampled.get_mut(..nq * d).ok_or(InferError::WorkspaceMismatch)?;
-        sampled.fill(0.0);
         let value = value.get(..s * d).ok_or(InferError::WorkspaceMismatch)?;
+        let refs_ok = match refs {
+            Refs::Points(r) => r.len() >= nq * 2,
+            Refs::Boxes(r) => r.len() >= nq * 4,
+        };
+        if !refs_ok {
+            return Err(InferError::WorkspaceMismatch);
+        }
+        let mut levels = [Level::default(); MAX_LEVELS];
+        for (lv, (&(h, w), &start)) in levels.iter_mut().zip(shapes.iter().zip(starts)) {
+            *lv = Level { start, h, w };
+        }
+        let levels = &levels[..nl];
         let hd = d / self.heads;
-        let npts = self.points as f32;
-        for q in 0..nq {
-            let (rx, ry, rw, rh, boxes) = match refs {
-                Refs::Points(r) => {
-                    let p = r.get(q * 2..q * 2 + 2).ok_or(InferError::WorkspaceMismatch)?;
-                    (p[0], p[1], 0.0, 0.0, false)
-                }
-                Refs::Boxes(r) => {
-                    let b = r.get(q * 4..q * 4 + 4).ok_or(InferError::WorkspaceMismatch)?;
-                    (b[0], b[1], b[2], b[3], true)
-                }
-            };
-            let off_q = offsets.get(q * self.offsets_per_query()..(q + 1) * self.offsets_per_query()).ok_or(InferError::WorkspaceMismatch)?;
-            let w_q = &weights[q * self.heads * lp..(q + 1) * self.heads * lp];
-            let out_q = &mut sampled[q * d..(q + 1) * d];
-            for h in 0..self.heads {
-                let acc = &mut out_q[h * hd..(h + 1) * hd];
-                for (l, (&(lh, lw), &start)) in shapes.iter().zip(starts).enumerate() {
-                    for p in 0..self.points {
-                        let i = (h * self.levels + l) * self.points + p;
-                        let (ox, oy) = (off_q[2 * i], off_q[2 * i + 1]);
-                        let (lx, ly) = if boxes {
-                            (rx + ox / npts * rw * 0.5, ry + oy / npts * rh * 0.5)
-                        } else {
-                            (rx + ox / lw as f32, ry + oy / lh as f32)
-                        };
-                        let a = w_q[i];
-                        sample_bilinear(value, d, h * hd, hd, start, lh, lw, lx, ly, a, acc);
+        let lp = nl * np;
+        let npts = np as f32;
+        let path = ex.path();
+        let failed = core::sync::atomic::AtomicBool::new(false);
+        if let Some(t) = timer {
+            t.begin(Stage::Sampling);
+        }
+        ex.for_chunks(sampled, QUERY_CHUNK * d, &|chunk, out_rows| {
+            let mut locs = [0.0f32; 2 * MAX_LEVELS * MAX_POINTS];
+            let mut wts = [0.0f32; MAX_LEVELS * MAX_POINTS];
+            for (qi, out_q) in out_rows.chunks_exact_mut(d).enumerate() {
+                let q = chunk * QUERY_CHUNK + qi;
+                let (rx, ry, rw, rh, boxes) = match refs {
+                    Refs::Points(r) => (r[q * 2], r[q * 2 + 1], 0.0, 0.0, false),
+                    Refs::Boxes(r) => (r[q * 4], r[q * 4 + 1], r[q * 4 + 2], r[q * 4 + 3], true),
+                };
+                let row = &proj[q * pq..(q + 1) * pq];
+                let (off_q, logit_q) = row.split_at(2 * hlp);
+                for h in 0..self.heads {
+                    let w = &mut wts[..lp];
+                    w.copy_from_slice(&logit_q[h * lp..(h + 1) * lp]);
+                    softmax_with(path, w);
+                    let loc = &mut locs[..2 * lp];
+                    for (l, &(lh, lw)) in shapes.iter().enumerate() {
+                        for p in 0..np {
+                            let j = l * np + p;
+                            let i = h * lp + j;
+                            let (ox, oy) = (off_q[2 * i], off_q[2 * i + 1]);
+                            let (lx, ly) = if boxes {
+                                (rx + ox / npts * rw * 0.5, ry + oy / npts * rh * 0.5)
+                            } else {
+                                (rx + ox / lw as f32, ry + oy / lh as f32)
+                            };
+                            loc[2 * j] = lx;
+                            loc[2 * j + 1] = ly;
+                        }
+                    }
+                    let acc = &mut out_q[h * hd..(h + 1) * hd];
+                    if sample_sum(path, value, d, h * hd, levels, np, loc, w, acc).is_err() {
+                        failed.store(true, core::sync::atomic::Ordering::Relaxed);
                     }
                 }
             }
+        });
+        if let Some(t) = timer {
+            t.end(Stage::Sampling);
         }
-        self.output_proj.forward(sampled, nq, out)
-    }
-}
-
-/// acc += a * bilinear(value map of one head at one level, (lx, ly)), zero
-/// outside the map. The pixel coordinate follows torch's grid_sample
-/// unnormalization with align_corners=False: ((2 lx - 1 + 1) W - 1) / 2.
-#[allow(clippy::too_many_arguments)] // hot inner routine; plain scalars keep it inlinable
-#[inline]
-fn sample_bilinear(
-    value: &[f32],
-    d: usize,
-    ch0: usize,
-    hd: usize,
-    start: usize,
-    h: usize,
-    w: usize,
-    lx: f32,
-    ly: f32,
-    a: f32,
-    acc: &mut [f32],
-) {
-    let gx = 2.0 * lx - 1.0;
-    let gy = 2.0 * ly - 1.0;
-    let x = ((gx + 1.0) * w as f32 - 1.0) / 2.0;
-    let y = ((gy + 1.0) * h as f32 - 1.0) / 2.0;
-    if !(x.is_finite() && y.is_finite()) {
-        return;
-    }
-    let x0 = libm::floorf(x);
-    let y0 = libm::floorf(y);
-    let (x1, y1) = (x0 + 1.0, y0 + 1.0);
-    let corners = [
-        (x0, y0, (x1 - x) * (y1 - y)),
-        (x1, y0, (x - x0) * (y1 - y)),
-        (x0, y1, (x1 - x) * (y - y0)),
-        (x1, y1, (x - x0) * (y - y0)),
-    ];
-    for (cx, cy, wgt) in corners {
-        if cx < 0.0 || cy < 0.0 || cx >= w as f32 || cy >= h as f32 {
-            continue;
+        if failed.load(core::sync::atomic::Ordering::Relaxed) {
+            return Err(InferError::WorkspaceMismatch);
         }
-        let tok = start + cy as usize * w + cx as usize;
-        let base = tok * d + ch0;
-        if let Some(row) = value.get(base..base + hd) {
-            let f = a * wgt;
-            for (o, v) in acc.iter_mut().zip(row) {
-                *o += f * v;
-            }
-        }
+        self.output_proj.forward_with(ex, sampled, nq, out, false, residual)
     }
 }

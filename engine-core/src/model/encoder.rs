@@ -9,7 +9,7 @@ use super::position::PositionPlan;
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::format::{names, ModelConfig};
-use crate::kernels::activation;
+use crate::kernels::Exec;
 
 #[derive(Debug)]
 pub(crate) struct EncoderLayer {
@@ -44,8 +44,9 @@ impl EncoderLayer {
         })
     }
 
-    /// One layer over src [S, d], in place.
-    pub(crate) fn forward(&self, src: &mut [f32], plan: &PositionPlan, bufs: EncoderBufs<'_>) -> Result<(), InferError> {
+    /// One layer over src [S, d], in place. The residual adds are fused
+    /// into the output projection and linear2, ReLU into linear1.
+    pub(crate) fn forward(&self, ex: &Exec<'_>, src: &mut [f32], plan: &PositionPlan, bufs: EncoderBufs<'_>) -> Result<(), InferError> {
         let s = plan.valid.len();
         let EncoderBufs { query, tmp, hidden, attn } = bufs;
         let n = src.len();
@@ -53,13 +54,12 @@ impl EncoderLayer {
         for ((q, x), p) in query.iter_mut().zip(src.iter()).zip(&plan.pos) {
             *q = x + p;
         }
-        self.attn.forward(query, s, Refs::Points(&plan.enc_ref), src, &plan.shapes, &plan.starts, attn, tmp)?;
-        activation::add_inplace(src, tmp.get(..n).ok_or(InferError::WorkspaceMismatch)?)?;
-        self.norm1.layer_norm(src, s)?;
-        self.linear1.forward(src, s, hidden)?;
-        activation::relu_inplace(hidden.get_mut(..s * self.linear1.out).ok_or(InferError::WorkspaceMismatch)?);
-        self.linear2.forward(hidden, s, tmp)?;
-        activation::add_inplace(src, tmp.get(..n).ok_or(InferError::WorkspaceMismatch)?)?;
-        self.norm2.layer_norm(src, s)
+        // tmp = src + attn(src + pos); src = LN1(tmp).
+        self.attn.forward(ex, query, s, Refs::Points(&plan.enc_ref), src, &plan.shapes, &plan.starts, attn, Some(src), tmp)?;
+        self.norm1.layer_norm_into(ex, tmp, src, s)?;
+        // tmp = src + FFN(src); src = LN2(tmp).
+        self.linear1.forward_with(ex, src, s, hidden, true, None)?;
+        self.linear2.forward_with(ex, hidden, s, tmp, false, Some(src))?;
+        self.norm2.layer_norm_into(ex, tmp, src, s)
     }
 }

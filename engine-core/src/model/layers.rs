@@ -3,16 +3,19 @@
 
 use alloc::format;
 use alloc::vec::Vec;
+use core::sync::atomic::{AtomicBool, Ordering};
 
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
-use crate::kernels::{activation, conv, gemm, norm};
+use crate::kernels::{gemm, norm, AOp, BOp, Epilogue, Exec, PackedA, PackedB, Patches};
 
 /// A 2-D convolution with bias (BN already folded in by the converter).
+/// The weight is packed at load as the GEMM's `A` operand; the patch
+/// matrix is packed straight from the input into the GEMM's panels.
 #[derive(Debug)]
 pub(crate) struct Conv {
-    /// [c_out, c_in, k, k] (OIHW).
-    pub w: Vec<f32>,
+    /// [c_out, c_in * k * k] (OIHW), packed.
+    pub w: PackedA,
     /// [c_out].
     pub b: Vec<f32>,
     pub c_in: usize,
@@ -34,6 +37,7 @@ impl Conv {
     ) -> Result<Self, LoadError> {
         let w = st.take(&format!("{prefix}.weight"), &[c_out, c_in, k, k])?;
         let b = st.take(&format!("{prefix}.bias"), &[c_out])?;
+        let w = PackedA::from_rows(&w, c_out, c_in * k * k)?;
         Ok(Self { w, b, c_in, c_out, k, stride, pad })
     }
 
@@ -42,50 +46,55 @@ impl Conv {
         (n + 2 * self.pad).saturating_sub(self.k) / self.stride + 1
     }
 
-    /// Scratch floats this convolution needs for an (h, w) input.
-    pub(crate) fn scratch_len(&self, h: usize, w: usize) -> usize {
-        conv::conv2d_scratch_len(self.c_in, self.k, self.k, self.out_side(h), self.out_side(w))
-    }
-
-    /// `out` = conv(input) (+ ReLU). input [c_in, h, w], out [c_out, h', w'].
+    /// `out` = relu?(conv(input) + residual). input [c_in, h, w], out and
+    /// residual [c_out, h', w'].
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn forward(
         &self,
+        ex: &Exec<'_>,
         input: &[f32],
         h: usize,
         w: usize,
-        scratch: &mut [f32],
         out: &mut [f32],
         relu: bool,
+        residual: Option<&[f32]>,
     ) -> Result<(usize, usize), InferError> {
         let (oh, ow) = (self.out_side(h), self.out_side(w));
+        let npix = oh * ow;
         let input = input.get(..self.c_in * h * w).ok_or(InferError::WorkspaceMismatch)?;
-        let out = out.get_mut(..self.c_out * oh * ow).ok_or(InferError::WorkspaceMismatch)?;
-        conv::conv2d(
-            input,
-            self.c_in,
-            h,
-            w,
-            &self.w,
-            Some(&self.b),
-            self.c_out,
-            self.k,
-            self.k,
-            self.stride,
-            self.pad,
-            scratch,
-            out,
-        )?;
-        if relu {
-            activation::relu_inplace(out);
+        let out = out.get_mut(..self.c_out * npix).ok_or(InferError::WorkspaceMismatch)?;
+        let kdim = self.c_in * self.k * self.k;
+        let b = if self.k == 1 && self.stride == 1 && self.pad == 0 {
+            // The input already is the [c_in, h*w] patch matrix.
+            BOp::Kn { b: input, ldb: npix }
+        } else {
+            BOp::Patches(Patches {
+                input,
+                c_in: self.c_in,
+                h,
+                w,
+                kh: self.k,
+                kw: self.k,
+                stride: self.stride,
+                pad: self.pad,
+                h_out: oh,
+                w_out: ow,
+            })
+        };
+        let mut epi = Epilogue::rows(&self.b).relu(relu);
+        if let Some(r) = residual {
+            epi = epi.residual(r.get(..self.c_out * npix).ok_or(InferError::WorkspaceMismatch)?, npix);
         }
+        gemm(ex, self.c_out, npix, kdim, AOp::Packed(&self.w), b, out, npix, epi)?;
         Ok((oh, ow))
     }
 }
 
-/// A linear layer y = x W^T + b, W [out, in] (PyTorch layout).
+/// A linear layer y = x W^T + b, W [out, in] (PyTorch layout), packed at
+/// load as the GEMM's `B` operand.
 #[derive(Debug)]
 pub(crate) struct Linear {
-    pub w: Vec<f32>,
+    pub w: PackedB,
     pub b: Vec<f32>,
     pub inp: usize,
     pub out: usize,
@@ -95,14 +104,41 @@ impl Linear {
     pub(crate) fn load(st: &mut TensorStore, prefix: &str, out: usize, inp: usize) -> Result<Self, LoadError> {
         let w = st.take(&format!("{prefix}.weight"), &[out, inp])?;
         let b = st.take(&format!("{prefix}.bias"), &[out])?;
+        Ok(Self { w: PackedB::from_nk(&w, out, inp)?, b, inp, out })
+    }
+
+    /// Several linear layers over the same input as one (outputs side by
+    /// side: the first layer's columns, then the second's, ...).
+    pub(crate) fn stacked(parts: &[(&[f32], &[f32], usize)], inp: usize) -> Result<Self, LoadError> {
+        let ws: Vec<(&[f32], usize)> = parts.iter().map(|&(w, _, n)| (w, n)).collect();
+        let w = PackedB::from_nk_stacked(&ws, inp)?;
+        let b: Vec<f32> = parts.iter().flat_map(|&(_, b, _)| b.iter().copied()).collect();
+        let out = b.len();
         Ok(Self { w, b, inp, out })
     }
 
     /// y[rows, out] = x[rows, in] W^T + b.
-    pub(crate) fn forward(&self, x: &[f32], rows: usize, y: &mut [f32]) -> Result<(), InferError> {
+    pub(crate) fn forward(&self, ex: &Exec<'_>, x: &[f32], rows: usize, y: &mut [f32]) -> Result<(), InferError> {
+        self.forward_with(ex, x, rows, y, false, None)
+    }
+
+    /// y = relu?(x W^T + b + residual), residual [rows, out].
+    pub(crate) fn forward_with(
+        &self,
+        ex: &Exec<'_>,
+        x: &[f32],
+        rows: usize,
+        y: &mut [f32],
+        relu: bool,
+        residual: Option<&[f32]>,
+    ) -> Result<(), InferError> {
         let x = x.get(..rows * self.inp).ok_or(InferError::WorkspaceMismatch)?;
         let y = y.get_mut(..rows * self.out).ok_or(InferError::WorkspaceMismatch)?;
-        gemm::linear(x, rows, self.inp, &self.w, Some(&self.b), self.out, y)?;
+        let mut epi = Epilogue::cols(&self.b).relu(relu);
+        if let Some(r) = residual {
+            epi = epi.residual(r.get(..rows * self.out).ok_or(InferError::WorkspaceMismatch)?, self.out);
+        }
+        gemm(ex, rows, self.out, self.inp, AOp::Rows { a: x, lda: self.inp }, BOp::Packed(&self.w), y, self.out, epi)?;
         Ok(())
     }
 }
@@ -117,6 +153,9 @@ pub(crate) struct Norm {
 /// PyTorch LayerNorm / GroupNorm default epsilon.
 pub(crate) const NORM_EPS: f32 = 1e-5;
 
+/// Rows per parallel task of a LayerNorm.
+const LN_ROWS: usize = 64;
+
 impl Norm {
     pub(crate) fn load(st: &mut TensorStore, prefix: &str, d: usize) -> Result<Self, LoadError> {
         let g = st.take(&format!("{prefix}.weight"), &[d])?;
@@ -124,11 +163,45 @@ impl Norm {
         Ok(Self { g, b })
     }
 
-    /// LayerNorm over the last dimension of x [rows, d], in place.
-    pub(crate) fn layer_norm(&self, x: &mut [f32], rows: usize) -> Result<(), InferError> {
+    /// LayerNorm over the last dimension of x [rows, d], in place (rows
+    /// split over threads; each row's arithmetic is the same either way).
+    pub(crate) fn layer_norm(&self, ex: &Exec<'_>, x: &mut [f32], rows: usize) -> Result<(), InferError> {
         let d = self.g.len();
         let x = x.get_mut(..rows * d).ok_or(InferError::WorkspaceMismatch)?;
-        norm::layer_norm_rows(x, rows, d, &self.g, &self.b, NORM_EPS)?;
+        if d == 0 {
+            return Ok(());
+        }
+        let failed = AtomicBool::new(false);
+        ex.for_chunks(x, LN_ROWS * d, &|_, part| {
+            if norm::layer_norm_rows(part, part.len() / d, d, &self.g, &self.b, NORM_EPS).is_err() {
+                failed.store(true, Ordering::Relaxed);
+            }
+        });
+        if failed.load(Ordering::Relaxed) {
+            return Err(InferError::WorkspaceMismatch);
+        }
+        Ok(())
+    }
+
+    /// y = LayerNorm(x), both [rows, d] (rows split over threads).
+    pub(crate) fn layer_norm_into(&self, ex: &Exec<'_>, x: &[f32], y: &mut [f32], rows: usize) -> Result<(), InferError> {
+        let d = self.g.len();
+        let x = x.get(..rows * d).ok_or(InferError::WorkspaceMismatch)?;
+        let y = y.get_mut(..rows * d).ok_or(InferError::WorkspaceMismatch)?;
+        if d == 0 {
+            return Ok(());
+        }
+        let failed = AtomicBool::new(false);
+        ex.for_chunks(y, LN_ROWS * d, &|i, part| {
+            let r0 = i * LN_ROWS * d;
+            let src = x.get(r0..r0 + part.len()).unwrap_or(&[]);
+            if norm::layer_norm_rows_into(src, part, part.len() / d, d, &self.g, &self.b, NORM_EPS).is_err() {
+                failed.store(true, Ordering::Relaxed);
+            }
+        });
+        if failed.load(Ordering::Relaxed) {
+            return Err(InferError::WorkspaceMismatch);
+        }
         Ok(())
     }
 
@@ -160,9 +233,10 @@ impl Mlp {
     }
 
     /// y[rows, out] = MLP(x[rows, in]), with two ping-pong scratch buffers of
-    /// rows * hidden_width floats each.
+    /// rows * hidden_width floats each (ReLU fused into the hidden layers).
     pub(crate) fn forward(
         &self,
+        ex: &Exec<'_>,
         x: &[f32],
         rows: usize,
         s1: &mut [f32],
@@ -174,24 +248,20 @@ impl Mlp {
         for (i, layer) in self.layers.iter().enumerate() {
             let last = i + 1 == n;
             match (i == 0, last) {
-                (true, true) => layer.forward(x, rows, y)?,
+                (true, true) => layer.forward(ex, x, rows, y)?,
                 (true, false) => {
-                    layer.forward(x, rows, s1)?;
+                    layer.forward_with(ex, x, rows, s1, true, None)?;
                     cur_in_s1 = true;
                 }
                 (false, _) => {
                     let (src, dst): (&[f32], &mut [f32]) = if cur_in_s1 { (&*s1, &mut *s2) } else { (&*s2, &mut *s1) };
                     if last {
-                        layer.forward(src, rows, y)?;
+                        layer.forward(ex, src, rows, y)?;
                     } else {
-                        layer.forward(src, rows, dst)?;
+                        layer.forward_with(ex, src, rows, dst, true, None)?;
                         cur_in_s1 = !cur_in_s1;
                     }
                 }
-            }
-            if !last {
-                let buf: &mut [f32] = if cur_in_s1 { s1 } else { s2 };
-                activation::relu_inplace(buf.get_mut(..rows * layer.out).ok_or(InferError::WorkspaceMismatch)?);
             }
         }
         Ok(())

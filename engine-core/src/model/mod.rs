@@ -32,6 +32,7 @@ pub use postprocess::Detection;
 
 use crate::error::{InferError, LoadError};
 use crate::format::{names, ModelConfig};
+use crate::kernels::{CpuFeatures, Exec, KernelMode, Parallel, Scratch, Sequential};
 use deformable_attention::AttnBufs;
 use layers::{Conv, Norm};
 use preprocess::Tap;
@@ -63,8 +64,68 @@ pub trait StageSink {
     fn i64(&mut self, name: &str, shape: &[usize], data: &[i64]);
 }
 
+/// The stages [`StageTimer`] reports, in pipeline order.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Stage {
+    /// Frame to normalized input.
+    Preprocess,
+    /// ResNet-50 body.
+    Backbone,
+    /// Input projections, priority head, RPFM, flattening to tokens.
+    Neck,
+    /// The deformable encoder.
+    Encoder,
+    /// Two-stage query selection and PAQI.
+    TwoStage,
+    /// The decoder and the final heads.
+    Decoder,
+    /// Post-processing (top-k, boxes).
+    Post,
+    /// Nested inside Encoder / Decoder: the deformable-attention sampling
+    /// loops (softmax of the attention weights, bilinear sampling and the
+    /// weighted sum), all layers.
+    Sampling,
+}
+
+impl Stage {
+    /// The top-level stages (everything but [`Stage::Sampling`]).
+    pub const TOP: [Stage; 7] = [
+        Stage::Preprocess,
+        Stage::Backbone,
+        Stage::Neck,
+        Stage::Encoder,
+        Stage::TwoStage,
+        Stage::Decoder,
+        Stage::Post,
+    ];
+
+    /// A short lowercase name (`"backbone"`, ...).
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Preprocess => "preprocess",
+            Stage::Backbone => "backbone",
+            Stage::Neck => "neck",
+            Stage::Encoder => "encoder",
+            Stage::TwoStage => "two_stage",
+            Stage::Decoder => "decoder",
+            Stage::Post => "post",
+            Stage::Sampling => "sampling",
+        }
+    }
+}
+
+/// A per-stage timing hook (the core has no clock): `begin` and `end` are
+/// called on the inferring thread around each [`Stage`] (and around each
+/// sampling loop, nested in its stage). Absent, it costs nothing.
+pub trait StageTimer {
+    /// `stage` starts now.
+    fn begin(&self, stage: Stage);
+    /// `stage` ends now.
+    fn end(&self, stage: Stage);
+}
+
 /// Per-call options.
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Copy, Default)]
 pub struct InferOptions<'a> {
     /// Keep only detections with score >= this (0: keep `num_select`).
     pub score_threshold: f32,
@@ -73,6 +134,30 @@ pub struct InferOptions<'a> {
     /// closer than f32 noise must rank as the reference ranked them for the
     /// decoder outputs to be comparable (spec section 7).
     pub forced_topk: Option<&'a [u32]>,
+    /// Which kernels run (default [`KernelMode::Auto`]; see
+    /// [`crate::kernels::exec`]).
+    pub kernels: KernelMode,
+    /// What the CPU can do, as the host detected it (default: what the
+    /// crate was compiled for, [`CpuFeatures::compiled`]).
+    pub cpu: CpuFeatures,
+    /// The host's parallel-for (default: the calling thread only). At most
+    /// [`Workspace::threads`] threads work at once.
+    pub parallel: Option<&'a dyn Parallel>,
+    /// Per-stage timing hook.
+    pub timer: Option<&'a dyn StageTimer>,
+}
+
+impl core::fmt::Debug for InferOptions<'_> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("InferOptions")
+            .field("score_threshold", &self.score_threshold)
+            .field("forced_topk", &self.forced_topk.map(<[u32]>::len))
+            .field("kernels", &self.kernels)
+            .field("cpu", &self.cpu)
+            .field("threads", &self.parallel.map_or(1, |p| p.threads()))
+            .field("timer", &self.timer.is_some())
+            .finish()
+    }
 }
 
 /// The result of one frame, borrowed from the workspace.
@@ -190,18 +275,6 @@ impl Model {
             None => self.plan.shapes.get(l.saturating_sub(1)).copied().unwrap_or((0, 0)),
         }
     }
-
-    fn scratch_len(&self) -> usize {
-        let mut n = self.backbone_plan.scratch;
-        for (l, ip) in self.input_proj.iter().enumerate() {
-            let (h, w) = self.proj_input_side(l);
-            n = n.max(ip.conv.scratch_len(h, w));
-        }
-        if let (Some(ph), Some(&(h, w))) = (&self.priority, self.plan.shapes.first()) {
-            n = n.max(ph.scratch_len(h, w));
-        }
-        n
-    }
 }
 
 /// Every activation buffer of one model, allocated once.
@@ -212,7 +285,7 @@ pub struct Workspace {
     taps_x: Vec<Tap>,
     input: Vec<f32>,
     bb: [Vec<f32>; 5],
-    scratch: Vec<f32>,
+    slots: Scratch,
     feats: [Vec<f32>; 3],
     srcs: Vec<Vec<f32>>,
     prio_hidden: Vec<f32>,
@@ -225,8 +298,7 @@ pub struct Workspace {
     enc_tmp: Vec<f32>,
     enc_hidden: Vec<f32>,
     attn_value: Vec<f32>,
-    attn_offsets: Vec<f32>,
-    attn_weights: Vec<f32>,
+    attn_proj: Vec<f32>,
     attn_sampled: Vec<f32>,
     ts_out_mem: Vec<f32>,
     ts_class: Vec<f32>,
@@ -245,7 +317,7 @@ pub struct Workspace {
     ref_unsig: Vec<f32>,
     refs: Vec<f32>,
     hs: Vec<f32>,
-    dec: [Vec<f32>; 16],
+    dec: [Vec<f32>; 11],
     pred_logits: Vec<f32>,
     pred_boxes: Vec<f32>,
     post_prob: Vec<f32>,
@@ -256,15 +328,22 @@ pub struct Workspace {
 }
 
 impl Workspace {
-    /// Plan and allocate every buffer for `model`.
+    /// Plan and allocate every buffer for `model`, for one thread.
     pub fn new(model: &Model) -> Self {
+        Self::with_threads(model, 1)
+    }
+
+    /// Plan and allocate every buffer for `model`, with kernel scratch for
+    /// up to `threads` threads working on one frame at once (see
+    /// [`InferOptions::parallel`]); bytes grow by
+    /// [`crate::kernels::SLOT_FLOATS`] * 4 per thread.
+    pub fn with_threads(model: &Model, threads: usize) -> Self {
         let cfg = &model.cfg;
         let d = cfg.d_model;
         let [ih, iw] = cfg.input_size;
         let bp = model.backbone_plan;
         let s = model.plan.valid.len();
         let nq = cfg.max_queries();
-        let hd = d / cfg.nheads;
         let [hp, wp] = cfg.priority_grid;
         let hlp = cfg.nheads * cfg.num_levels * cfg.enc_points.max(cfg.dec_points);
         let rows = s.max(nq);
@@ -280,7 +359,7 @@ impl Workspace {
             taps_x: vec![Tap::default(); iw],
             input: z(3 * ih * iw),
             bb: [z(bp.act), z(bp.act), z(bp.t1), z(bp.t2), z(bp.ds)],
-            scratch: z(model.scratch_len()),
+            slots: Scratch::new(threads),
             feats: bp.outs.map(|(c, h, w)| z(c * h * w)),
             srcs: model.plan.shapes.iter().map(|(h, w)| z(d * h * w)).collect(),
             prio_hidden: z(if has_prio { d * h0 * w0 } else { 0 }),
@@ -293,8 +372,7 @@ impl Workspace {
             enc_tmp: z(s * d),
             enc_hidden: z(s * cfg.dim_feedforward),
             attn_value: z(s * d),
-            attn_offsets: z(rows * hlp * 2),
-            attn_weights: z(rows * hlp),
+            attn_proj: z(rows * hlp * 3),
             attn_sampled: z(rows * d),
             ts_out_mem: z(s * d),
             ts_class: z(s * classes),
@@ -317,13 +395,8 @@ impl Workspace {
                 z(nq * 2 * d),                          // sine
                 z(nq * d),                              // qpos
                 z(nq * d),                              // qk_in
-                z(nq * d),                              // q
-                z(nq * d),                              // k
+                z(nq * 2 * d),                          // qk
                 z(nq * d),                              // v
-                z(nq * hd),                             // head_q
-                z(nq * hd),                             // head_k
-                z(nq * hd),                             // head_v
-                z(nq * hd),                             // head_o
                 z(nq * nq),                             // scores
                 z(nq * d),                              // attn_out
                 z(nq * d),                              // tmp
@@ -341,11 +414,16 @@ impl Workspace {
         }
     }
 
+    /// Threads that can work on one frame at once.
+    pub fn threads(&self) -> usize {
+        self.slots.slots()
+    }
+
     /// Bytes held by the workspace (all buffers).
     pub fn bytes(&self) -> usize {
         use core::mem::size_of;
         let f = |v: &Vec<f32>| v.len() * 4;
-        let mut n = f(&self.input) + f(&self.scratch) + f(&self.prio_hidden) + f(&self.prio_logits0);
+        let mut n = f(&self.input) + self.slots.bytes() + f(&self.prio_hidden) + f(&self.prio_logits0);
         n += self.bb.iter().chain(self.feats.iter()).chain(self.srcs.iter()).chain(self.dec.iter()).map(f).sum::<usize>();
         for v in [
             &self.prio_logits,
@@ -356,8 +434,7 @@ impl Workspace {
             &self.enc_tmp,
             &self.enc_hidden,
             &self.attn_value,
-            &self.attn_offsets,
-            &self.attn_weights,
+            &self.attn_proj,
             &self.attn_sampled,
             &self.ts_out_mem,
             &self.ts_class,
@@ -407,6 +484,21 @@ pub fn infer_with<'w>(
     if ws.cfg != model.cfg {
         return Err(InferError::WorkspaceMismatch);
     }
+    let seq = Sequential;
+    let par: &dyn Parallel = opts.parallel.unwrap_or(&seq);
+    let ex = Exec::new(opts.kernels, opts.cpu, par, &mut ws.slots);
+    let ex = &ex;
+    let timer = opts.timer;
+    let begin = |st: Stage| {
+        if let Some(t) = timer {
+            t.begin(st);
+        }
+    };
+    let end = |st: Stage| {
+        if let Some(t) = timer {
+            t.end(st);
+        }
+    };
     let cfg = &model.cfg;
     let d = cfg.d_model;
     let [ih, iw] = cfg.input_size;
@@ -414,21 +506,26 @@ pub fn infer_with<'w>(
     let s = plan.valid.len();
 
     // 1. Preprocess.
+    begin(Stage::Preprocess);
     preprocess::preprocess(cfg, frame, &mut ws.taps_y, &mut ws.taps_x, &mut ws.input)?;
+    end(Stage::Preprocess);
     put(&mut sink, "input", &[3, ih, iw], &ws.input);
 
     // 2. Backbone.
+    begin(Stage::Backbone);
     {
         let [a, b, t1, t2, ds] = &mut ws.bb;
         let [f2, f3, f4] = &mut ws.feats;
-        let bufs = resnet::ResNetBufs { a, b, t1, t2, ds, scratch: &mut ws.scratch, outs: [f2, f3, f4] };
-        model.backbone.forward(&ws.input, ih, iw, bufs)?;
+        let bufs = resnet::ResNetBufs { a, b, t1, t2, ds, outs: [f2, f3, f4] };
+        model.backbone.forward(ex, &ws.input, ih, iw, bufs)?;
     }
+    end(Stage::Backbone);
     for (i, &(c, h, w)) in model.backbone_plan.outs.iter().enumerate() {
         put(&mut sink, LAYERS[i], &[c, h, w], &ws.feats[i]);
     }
 
     // 3. Input projections (+ GroupNorm), levels 0..L.
+    begin(Stage::Neck);
     let outs = model.backbone_plan.outs;
     for (l, ip) in model.input_proj.iter().enumerate() {
         let (done, rest) = ws.srcs.split_at_mut(l);
@@ -439,7 +536,7 @@ pub fn infer_with<'w>(
             None if l == outs.len() => &ws.feats[2],
             None => done.last().ok_or(InferError::WorkspaceMismatch)?,
         };
-        let (oh, ow) = ip.conv.forward(input, h, w, &mut ws.scratch, dst, false)?;
+        let (oh, ow) = ip.conv.forward(ex, input, h, w, dst, false, None)?;
         ip.gn.group_norm(dst, oh * ow, cfg.gn_groups)?;
     }
     for (l, &(h, w)) in plan.shapes.iter().enumerate() {
@@ -450,12 +547,8 @@ pub fn infer_with<'w>(
     let [hp, wp] = cfg.priority_grid;
     if let Some(ph) = &model.priority {
         let (h0, w0) = plan.shapes[0];
-        let bufs = priority_head::PriorityBufs {
-            hidden: &mut ws.prio_hidden,
-            logits0: &mut ws.prio_logits0,
-            scratch: &mut ws.scratch,
-        };
-        ph.forward(&ws.srcs[0], h0, w0, bufs, &mut ws.prio_logits, &mut ws.prio_map)?;
+        let bufs = priority_head::PriorityBufs { hidden: &mut ws.prio_hidden, logits0: &mut ws.prio_logits0 };
+        ph.forward(ex, &ws.srcs[0], h0, w0, bufs, &mut ws.prio_logits, &mut ws.prio_map)?;
         put(&mut sink, "priority.logits", &[hp, wp], &ws.prio_logits);
         put(&mut sink, "priority.map", &[hp, wp], &ws.prio_map);
     }
@@ -478,23 +571,22 @@ pub fn infer_with<'w>(
             }
         }
     }
+    end(Stage::Neck);
+    begin(Stage::Encoder);
     for layer in &model.encoder {
         let bufs = encoder::EncoderBufs {
             query: &mut ws.enc_query,
             tmp: &mut ws.enc_tmp,
             hidden: &mut ws.enc_hidden,
-            attn: AttnBufs {
-                value: &mut ws.attn_value,
-                offsets: &mut ws.attn_offsets,
-                weights: &mut ws.attn_weights,
-                sampled: &mut ws.attn_sampled,
-            },
+            attn: AttnBufs { value: &mut ws.attn_value, proj: &mut ws.attn_proj, sampled: &mut ws.attn_sampled, timer },
         };
-        layer.forward(&mut ws.memory, plan, bufs)?;
+        layer.forward(ex, &mut ws.memory, plan, bufs)?;
     }
+    end(Stage::Encoder);
     put(&mut sink, "memory", &[s, d], &ws.memory);
 
     // 6. Two-stage selection.
+    begin(Stage::TwoStage);
     let nd = cfg.num_queries;
     let classes = cfg.num_classes;
     {
@@ -507,7 +599,7 @@ pub fn infer_with<'w>(
             order: &mut ws.ts_order,
             scores: &mut ws.ts_scores,
         };
-        model.two_stage.forward(&ws.memory, plan, bufs, &mut ws.topk, opts.forced_topk)?;
+        model.two_stage.forward(ex, &ws.memory, plan, bufs, &mut ws.topk, opts.forced_topk)?;
     }
     for (i, &t) in ws.topk.iter().enumerate() {
         let t = t as usize;
@@ -551,7 +643,10 @@ pub fn infer_with<'w>(
         }
     }
 
+    end(Stage::TwoStage);
+
     // 8. Decoder with iterative refinement.
+    begin(Stage::Decoder);
     let layers = cfg.dec_layers;
     let (nq4, nqd) = (nq * 4, nq * d);
     for (o, &u) in ws.refs[..nq4].iter_mut().zip(&ws.ref_unsig[..nq4]) {
@@ -561,34 +656,24 @@ pub fn infer_with<'w>(
         let (before, after) = ws.refs.split_at_mut((i + 1) * nq4);
         let refs = &before[i * nq4..];
         let new_refs = &mut after[..nq4];
-        let [sine, qpos, qk_in, q, k, v, head_q, head_k, head_v, head_o, scores, attn_out, tmp, hidden, hidden2, delta] =
-            &mut ws.dec;
+        let [sine, qpos, qk_in, qk, v, scores, attn_out, tmp, hidden, hidden2, delta] = &mut ws.dec;
         let bufs = decoder::DecoderBufs {
             sine,
             qpos,
             qk_in,
-            q,
-            k,
+            qk,
             v,
-            head_q,
-            head_k,
-            head_v,
-            head_o,
             scores,
             attn_out,
             tmp,
             hidden,
             hidden2,
             delta,
-            attn: AttnBufs {
-                value: &mut ws.attn_value,
-                offsets: &mut ws.attn_offsets,
-                weights: &mut ws.attn_weights,
-                sampled: &mut ws.attn_sampled,
-            },
+            attn: AttnBufs { value: &mut ws.attn_value, proj: &mut ws.attn_proj, sampled: &mut ws.attn_sampled, timer },
         };
         let hs = &mut ws.hs[i * nqd..(i + 1) * nqd];
         model.decoder.layer(
+            ex,
             i,
             &mut ws.tgt,
             nq,
@@ -608,11 +693,11 @@ pub fn infer_with<'w>(
     // 9. Heads on the last normed hs, with the reference before the last layer.
     let last = layers - 1;
     let hs_last = &ws.hs[last * nqd..(last + 1) * nqd];
-    model.decoder.class_head.forward(hs_last, nq, &mut ws.pred_logits)?;
+    model.decoder.class_head.forward(ex, hs_last, nq, &mut ws.pred_logits)?;
     {
         let head = model.decoder.bbox_head(last).ok_or(InferError::WorkspaceMismatch)?;
-        let [_, _, _, _, _, _, _, _, _, _, _, _, _, hidden, hidden2, delta] = &mut ws.dec;
-        head.forward(hs_last, nq, hidden, hidden2, delta)?;
+        let [_, _, _, _, _, _, _, _, hidden, hidden2, delta] = &mut ws.dec;
+        head.forward(ex, hs_last, nq, hidden, hidden2, delta)?;
         let ref_last = &ws.refs[last * nq4..(last + 1) * nq4];
         for ((o, &dl), &r) in ws.pred_boxes[..nq4].iter_mut().zip(delta.iter()).zip(ref_last) {
             *o = crate::kernels::softmax::sigmoid(dl + decoder::inverse_sigmoid(r));
@@ -621,7 +706,10 @@ pub fn infer_with<'w>(
     put(&mut sink, "pred_logits", &[nq, classes], &ws.pred_logits[..nq * classes]);
     put(&mut sink, "pred_boxes", &[nq, 4], &ws.pred_boxes[..nq4]);
 
+    end(Stage::Decoder);
+
     // 10. Post-processing.
+    begin(Stage::Post);
     let keep = cfg.num_select.min(nq * classes);
     let dets = &mut ws.dets[..keep];
     postprocess::postprocess(
@@ -649,6 +737,7 @@ pub fn infer_with<'w>(
         sk.f32("post.boxes", &[keep, 4], &bx[..keep * 4]);
         sk.i64("post.query_index", &[keep], &qi[..keep]);
     }
+    end(Stage::Post);
     let shown = if opts.score_threshold > 0.0 {
         dets.iter().take_while(|d| d.score >= opts.score_threshold).count()
     } else {

@@ -7,7 +7,7 @@ use super::layers::{Conv, Norm};
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::format::ModelConfig;
-use crate::kernels::{resize, softmax};
+use crate::kernels::{resize, softmax, Exec};
 
 #[derive(Debug)]
 pub(crate) struct PriorityHead {
@@ -23,7 +23,6 @@ pub(crate) struct PriorityHead {
 pub(crate) struct PriorityBufs<'a> {
     pub hidden: &'a mut [f32],  // [C, H0*W0]
     pub logits0: &'a mut [f32], // [H0*W0]
-    pub scratch: &'a mut [f32], // conv scratch
 }
 
 impl PriorityHead {
@@ -40,13 +39,11 @@ impl PriorityHead {
         })
     }
 
-    pub(crate) fn scratch_len(&self, h: usize, w: usize) -> usize {
-        self.conv0.scratch_len(h, w).max(self.conv3.scratch_len(h, w))
-    }
-
     /// f1 [C, h, w] -> logits [Hp*Wp] and P [Hp*Wp].
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn forward(
         &self,
+        ex: &Exec<'_>,
         f1: &[f32],
         h: usize,
         w: usize,
@@ -54,18 +51,18 @@ impl PriorityHead {
         logits: &mut [f32],
         p: &mut [f32],
     ) -> Result<(), InferError> {
-        let PriorityBufs { hidden, logits0, scratch } = bufs;
-        self.conv0.forward(f1, h, w, scratch, hidden, false)?;
+        let PriorityBufs { hidden, logits0 } = bufs;
+        self.conv0.forward(ex, f1, h, w, hidden, false, None)?;
         self.gn.group_norm(hidden, h * w, self.groups)?;
         crate::kernels::activation::relu_inplace(hidden.get_mut(..self.conv0.c_out * h * w).ok_or(InferError::WorkspaceMismatch)?);
         match &self.resize {
             Some(plan) => {
                 let l0 = logits0.get_mut(..h * w).ok_or(InferError::WorkspaceMismatch)?;
-                self.conv3.forward(hidden, h, w, scratch, l0, false)?;
+                self.conv3.forward(ex, hidden, h, w, l0, false, None)?;
                 resize::resize_bilinear_planned(plan, l0, 1, logits)?;
             }
             None => {
-                self.conv3.forward(hidden, h, w, scratch, logits, false)?;
+                self.conv3.forward(ex, hidden, h, w, logits, false, None)?;
             }
         }
         if p.len() != logits.len() {

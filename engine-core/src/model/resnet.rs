@@ -10,7 +10,7 @@ use super::layers::Conv;
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::format::{names, ModelConfig};
-use crate::kernels::{activation, pool};
+use crate::kernels::{pool, Exec};
 
 #[derive(Debug)]
 struct Bottleneck {
@@ -37,8 +37,6 @@ pub(crate) struct ResNetPlan {
     pub t2: usize,
     /// Downsample branch.
     pub ds: usize,
-    /// Convolution scratch.
-    pub scratch: usize,
     /// layer2/3/4 outputs: (channels, h, w).
     pub outs: [(usize, usize, usize); 3],
 }
@@ -50,7 +48,6 @@ pub(crate) struct ResNetBufs<'a> {
     pub t1: &'a mut [f32],
     pub t2: &'a mut [f32],
     pub ds: &'a mut [f32],
-    pub scratch: &'a mut [f32],
     pub outs: [&'a mut [f32]; 3],
 }
 
@@ -86,7 +83,7 @@ impl ResNet {
 
     /// Walk the shapes once and size every buffer.
     pub(crate) fn plan(&self, h: usize, w: usize) -> ResNetPlan {
-        let mut p = ResNetPlan { scratch: self.stem.scratch_len(h, w), ..ResNetPlan::default() };
+        let mut p = ResNetPlan::default();
         let (mut h, mut w) = (self.stem.out_side(h), self.stem.out_side(w));
         p.act = self.stem.c_out * h * w;
         // max-pool 3x3 s2 p1
@@ -97,13 +94,10 @@ impl ResNet {
         for (si, blocks) in self.stages.iter().enumerate() {
             for blk in blocks {
                 p.t1 = p.t1.max(blk.conv1.c_out * h * w);
-                p.scratch = p.scratch.max(blk.conv1.scratch_len(h, w)).max(blk.conv2.scratch_len(h, w));
                 let (oh, ow) = (blk.conv2.out_side(h), blk.conv2.out_side(w));
                 p.t2 = p.t2.max(blk.conv2.c_out * oh * ow);
-                p.scratch = p.scratch.max(blk.conv3.scratch_len(oh, ow));
                 if let Some(ds) = &blk.downsample {
                     p.ds = p.ds.max(ds.c_out * oh * ow);
-                    p.scratch = p.scratch.max(ds.scratch_len(h, w));
                 }
                 c = blk.conv3.c_out;
                 h = oh;
@@ -120,9 +114,10 @@ impl ResNet {
     }
 
     /// Run the body on input [3, h, w]; writes layer2/3/4 into `bufs.outs`.
-    pub(crate) fn forward(&self, input: &[f32], h: usize, w: usize, bufs: ResNetBufs<'_>) -> Result<(), InferError> {
-        let ResNetBufs { a, b, t1, t2, ds, scratch, outs } = bufs;
-        let (h1, w1) = self.stem.forward(input, h, w, scratch, a, true)?;
+    /// Bias, ReLU and the residual join are fused into the convolutions.
+    pub(crate) fn forward(&self, ex: &Exec<'_>, input: &[f32], h: usize, w: usize, bufs: ResNetBufs<'_>) -> Result<(), InferError> {
+        let ResNetBufs { a, b, t1, t2, ds, outs } = bufs;
+        let (h1, w1) = self.stem.forward(ex, input, h, w, a, true, None)?;
         let c = self.stem.c_out;
         let (mut h, mut w) = (pool_side(h1), pool_side(w1));
         let n = c * h * w;
@@ -131,18 +126,17 @@ impl ResNet {
         let mut outs = outs.into_iter();
         for (si, blocks) in self.stages.iter().enumerate() {
             for blk in blocks {
-                let (h_, w_) = blk.conv1.forward(x, h, w, scratch, t1, true)?;
-                let (oh, ow) = blk.conv2.forward(t1, h_, w_, scratch, t2, true)?;
-                blk.conv3.forward(t2, oh, ow, scratch, y, false)?;
-                let m = blk.conv3.c_out * oh * ow;
-                let out = y.get_mut(..m).ok_or(InferError::WorkspaceMismatch)?;
-                match &blk.downsample {
+                let (h_, w_) = blk.conv1.forward(ex, x, h, w, t1, true, None)?;
+                let (oh, ow) = blk.conv2.forward(ex, t1, h_, w_, t2, true, None)?;
+                // out = relu(conv3(t2) + identity or downsample(x)).
+                let identity: &[f32] = match &blk.downsample {
                     Some(dsc) => {
-                        dsc.forward(x, h, w, scratch, ds, false)?;
-                        activation::add_relu_inplace(out, ds.get(..m).ok_or(InferError::WorkspaceMismatch)?)?;
+                        dsc.forward(ex, x, h, w, ds, false, None)?;
+                        ds
                     }
-                    None => activation::add_relu_inplace(out, x.get(..m).ok_or(InferError::WorkspaceMismatch)?)?,
-                }
+                    None => x,
+                };
+                blk.conv3.forward(ex, t2, oh, ow, y, true, Some(identity))?;
                 core::mem::swap(&mut x, &mut y);
                 h = oh;
                 w = ow;

@@ -9,6 +9,7 @@ use super::position::PositionPlan;
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::format::ModelConfig;
+use crate::kernels::Exec;
 
 #[derive(Debug)]
 pub(crate) struct TwoStage {
@@ -46,6 +47,7 @@ impl TwoStage {
     /// differently). Returns nothing; results live in `bufs` and `topk`.
     pub(crate) fn forward(
         &self,
+        ex: &Exec<'_>,
         memory: &[f32],
         plan: &PositionPlan,
         bufs: TwoStageBufs<'_>,
@@ -64,11 +66,11 @@ impl TwoStage {
                 o.fill(0.0);
             }
         }
-        self.enc_output.forward(out_mem, s, h1)?;
+        self.enc_output.forward(ex, out_mem, s, h1)?;
         let h1 = h1.get_mut(..s * d).ok_or(InferError::WorkspaceMismatch)?;
-        self.enc_output_norm.layer_norm(h1, s)?;
-        self.class_embed.forward(h1, s, class)?;
-        self.bbox_embed.forward(h1, s, out_mem, h2, coord)?;
+        self.enc_output_norm.layer_norm(ex, h1, s)?;
+        self.class_embed.forward(ex, h1, s, class)?;
+        self.bbox_embed.forward(ex, h1, s, out_mem, h2, coord)?;
         let coord = coord.get_mut(..s * 4).ok_or(InferError::WorkspaceMismatch)?;
         for (c, p) in coord.iter_mut().zip(&plan.proposals) {
             *c += p;

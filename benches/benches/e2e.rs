@@ -1,0 +1,39 @@
+//! End-to-end frames/s of the full-size model (f32 weights; f16 files are
+//! widened to f32 at load, so inference is the same) at 1 thread and at
+//! all threads. `cargo bench -p benches --bench e2e`.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a benchmark: fail loudly
+
+use criterion::{criterion_group, criterion_main, Criterion, SamplingMode, Throughput};
+use engine_core::{infer_with, Frame, Pixels, Workspace};
+use engine_std::threads::{host_options, Pool};
+
+fn e2e(c: &mut Criterion) {
+    let model = benches::full_model().unwrap();
+    let (w, h, px) = benches::thermal_frame().unwrap();
+    let frame = Frame { width: w, height: h, pixels: Pixels::Gray16(&px) };
+    let all = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let mut g = c.benchmark_group("e2e_full_m4_512");
+    // Seconds per frame: flat sampling, one frame per sample, ten samples.
+    g.sampling_mode(SamplingMode::Flat).sample_size(10);
+    g.warm_up_time(std::time::Duration::from_millis(1)).measurement_time(std::time::Duration::from_secs(1));
+    g.throughput(Throughput::Elements(1)); // frames
+    let mut counts = vec![1];
+    if all > 1 {
+        counts.push(all);
+    }
+    for threads in counts {
+        let pool = Pool::new(threads);
+        let mut ws = Workspace::with_threads(&model, threads);
+        let opts = host_options(if threads > 1 { Some(&pool) } else { None });
+        g.bench_function(format!("threads_{threads}"), |b| {
+            b.iter(|| {
+                let out = infer_with(&model, &mut ws, &frame, &opts, None).unwrap();
+                out.detections.len()
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, e2e);
+criterion_main!(benches);

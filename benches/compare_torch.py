@@ -1,0 +1,156 @@
+#!/usr/bin/env python3
+"""Time the same full-size Gaze-DETR checkpoint in PyTorch eager, ONNX Runtime
+(when installed and the export works) and the Rust engine, in one run, and
+print seconds per frame and the ratios.
+
+Developer tool (not CI). Needs the reference venv (golden-tests/reference,
+torch) and, optionally, `pip install onnxruntime onnx`.
+
+    cargo build --release -p engine-std --bin gaze-detr
+    cargo run --release -p benches --bin full-weights      # writes target/gaze-bench/*
+    /work/venv/bin/python benches/compare_torch.py [--threads 1,2] [--iters 5] [--no-onnx]
+
+The checkpoint is the golden generator's full-size M4 state dict
+(`full_m4.source.safetensors`); the engine runs its conversion
+(`full_m4.gaze.safetensors`). All runtimes get the same 16-bit 640x512 frame
+and the same thread count; each is warmed up once, then timed `--iters`
+times; the median is reported. Runs of the three are interleaved per
+thread count, so a busy machine slows them alike.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "golden-tests" / "reference"))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from PIL import Image  # noqa: E402
+
+import gaze_detr_ref as ref  # noqa: E402
+
+
+def median_time(fn, iters: int) -> tuple[float, list[float]]:
+    fn()  # warm-up
+    ts = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts), ts
+
+
+def engine_time(gaze: Path, weights: Path, frame: Path, threads: int, iters: int) -> dict:
+    cmd = [str(gaze), "bench", "--weights", str(weights), "--threads", str(threads), "--iters", str(iters),
+           "--image", str(frame), "--json"]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def export_onnx(model, x, orig, path: Path, timeout_s: int) -> str | None:
+    """Export with the TorchScript exporter; returns an error text or None."""
+    import signal
+
+    def alarm(*_):
+        raise TimeoutError(f"export took over {timeout_s} s")
+
+    old = signal.signal(signal.SIGALRM, alarm)
+    signal.alarm(timeout_s)
+    try:
+        with torch.no_grad():
+            torch.onnx.export(model, (x, orig), str(path), opset_version=17, dynamo=False)
+        return None
+    except Exception as e:  # noqa: BLE001 - any failure means "skip ONNX"
+        return f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    bench_dir = ROOT / "target" / "gaze-bench"
+    ap.add_argument("--source", type=Path, default=bench_dir / "full_m4.source.safetensors")
+    ap.add_argument("--weights", type=Path, default=bench_dir / "full_m4.gaze.safetensors")
+    ap.add_argument("--gaze", type=Path, default=ROOT / "target" / "release" / "gaze-detr")
+    ap.add_argument("--frame", type=Path, default=ROOT / "golden-tests" / "data" / "frames" / "thermal16_640x512.png")
+    ap.add_argument("--threads", default="1,2")
+    ap.add_argument("--iters", type=int, default=5)
+    ap.add_argument("--no-onnx", action="store_true")
+    ap.add_argument("--json", type=Path, help="also write the results here")
+    a = ap.parse_args()
+
+    for p in (a.source, a.weights, a.gaze, a.frame):
+        if not p.exists():
+            print(f"missing {p} (see the usage at the top of this script)", file=sys.stderr)
+            return 2
+    model = ref.load_checkpoint(str(a.source)).eval()
+    cfg = model.cfg
+    pix = np.array(Image.open(a.frame))
+    x = ref.preprocess(pix, cfg, torch.float32)
+    orig = (pix.shape[0], pix.shape[1])
+
+    ort_sess_for = None
+    onnx_note = "skipped (--no-onnx)"
+    if not a.no_onnx:
+        try:
+            import onnxruntime as ort
+
+            onnx_path = bench_dir / "full_m4.onnx"
+            err = None if onnx_path.exists() else export_onnx(model, x, orig, onnx_path, 600)
+            if err is None:
+                def ort_sess_for(threads: int):
+                    so = ort.SessionOptions()
+                    so.intra_op_num_threads = threads
+                    so.inter_op_num_threads = 1
+                    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+                    return ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
+                onnx_note = f"onnxruntime {ort.__version__}"
+            else:
+                onnx_note = f"skipped: export failed ({err})"
+        except ImportError:
+            onnx_note = "skipped: onnxruntime not installed"
+
+    rows = []
+    for n in [int(t) for t in a.threads.split(",") if t.strip()]:
+        torch.set_num_threads(n)
+        with torch.inference_mode():
+            t_torch, _ = median_time(lambda: model(x, orig), a.iters)
+        t_ort = None
+        if ort_sess_for is not None:
+            sess = ort_sess_for(n)
+            feed = {sess.get_inputs()[0].name: x.numpy()}
+            t_ort, _ = median_time(lambda: sess.run(None, feed), a.iters)
+        eng = engine_time(a.gaze, a.weights, a.frame, n, a.iters)
+        t_eng = eng["median_ms"] / 1e3
+        rows.append({"threads": n, "torch_s": t_torch, "onnxruntime_s": t_ort, "engine_s": t_eng,
+                     "engine_stages_ms": eng.get("stages", {}), "engine_kernels": eng.get("kernels")})
+
+    print(f"machine: {os.cpu_count()} CPUs; torch {torch.__version__}; ONNX Runtime: {onnx_note}")
+    print(f"model: full-size M4 (DINO-4scale R50 + priority head, RPFM, PAQI), input {cfg.input_size}, "
+          f"frame {a.frame.name}, median of {a.iters}")
+    hdr = f"{'threads':>7} {'torch s':>9} {'ORT s':>9} {'engine s':>9} {'torch/eng':>10} {'ORT/eng':>9}"
+    print(hdr)
+    for r in rows:
+        ort_s = f"{r['onnxruntime_s']:9.3f}" if r["onnxruntime_s"] else f"{'-':>9}"
+        ort_r = f"{r['onnxruntime_s'] / r['engine_s']:8.2f}x" if r["onnxruntime_s"] else f"{'-':>9}"
+        print(f"{r['threads']:>7} {r['torch_s']:9.3f} {ort_s} {r['engine_s']:9.3f} "
+              f"{r['torch_s'] / r['engine_s']:9.2f}x {ort_r}")
+    if len(rows) > 1:
+        print(f"engine scaling {rows[0]['threads']} -> {rows[-1]['threads']} threads: "
+              f"{rows[0]['engine_s'] / rows[-1]['engine_s']:.2f}x")
+    if a.json:
+        a.json.write_text(json.dumps({"onnx": onnx_note, "rows": rows}, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

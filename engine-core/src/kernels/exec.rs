@@ -1,0 +1,397 @@
+//! How kernels run: which code path ([`KernelMode`] and [`CpuFeatures`]),
+//! on how many threads ([`Parallel`]), with which per-thread scratch
+//! ([`Scratch`]). An [`Exec`] bundles the three for one call.
+//!
+//! # CPU features
+//!
+//! The core is `no_std` and does not probe the CPU. The host states what
+//! the CPU can do: `engine-std` detects it at run time
+//! (`is_x86_feature_detected!`) and firmware knows its part. The fast
+//! kernels are compiled with `#[target_feature(enable = "avx2,fma")]`, so one
+//! binary built for baseline x86-64 serves CPUs with and without AVX2; they
+//! run only when [`CpuFeatures`] says the CPU has them. Stating a feature
+//! the CPU lacks is undefined behaviour (an illegal instruction at best),
+//! which is why [`CpuFeatures::with_avx2_fma`] is `unsafe`; the safe
+//! constructors never claim more than the compiler was told
+//! ([`CpuFeatures::compiled`]).
+//!
+//! # Kernel modes
+//!
+//! * [`KernelMode::Auto`] (default): the fastest path the stated features
+//!   allow (AVX2 + FMA microkernels on x86-64 when stated; otherwise the
+//!   portable path).
+//! * [`KernelMode::Portable`]: the same packed, blocked algorithms with plain
+//!   Rust microkernels that LLVM vectorises for the compile target (no
+//!   `unsafe` SIMD, no FMA contraction).
+//! * [`KernelMode::Reference`]: the naive loops (`*_reference`), exact libm
+//!   `expf`, scalar sampling: slow, obviously correct, the oracle for tests.
+//!
+//! Results differ between modes by rounding only (FMA vs. multiply-add, a
+//! polynomial `exp` vs. libm). Within one mode, results are bit-identical for
+//! any thread count and any [`Parallel`] implementation: work is split over
+//! outputs only, never over a reduction, and every output element is
+//! computed by the same instruction sequence wherever its tile falls.
+//!
+//! # Threads
+//!
+//! [`Parallel`] is the host's parallel-for. The core never trusts it for
+//! memory safety: tasks are claimed through an atomic counter (so a task
+//! runs exactly once even if the host calls the closure too often, in any
+//! order, on any thread), tasks the host never got to are run on the calling
+//! thread afterwards, and each running task holds one of the
+//! [`Scratch`] slots through an atomic flag. The atomic counter is also
+//! what balances load: a worker that is descheduled (a busy core) simply
+//! claims fewer tasks.
+
+use alloc::vec;
+use alloc::vec::Vec;
+use core::fmt;
+use core::marker::PhantomData;
+use core::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+/// What the CPU running the inference can do, as stated by the host.
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub struct CpuFeatures {
+    avx2_fma: bool,
+}
+
+impl CpuFeatures {
+    /// No optional feature: the portable path.
+    pub const fn none() -> Self {
+        Self { avx2_fma: false }
+    }
+
+    /// Exactly what this crate was compiled for (`-C target-feature` /
+    /// `-C target-cpu`): always true of the CPU the binary runs on.
+    pub const fn compiled() -> Self {
+        Self {
+            avx2_fma: cfg!(all(
+                target_arch = "x86_64",
+                target_feature = "avx2",
+                target_feature = "fma"
+            )),
+        }
+    }
+
+    /// Also claim AVX2 and FMA (x86-64; ignored on other architectures).
+    ///
+    /// # Safety
+    /// The CPU that runs inference with these features must support AVX2
+    /// and FMA (and the OS must save the YMM registers), e.g. as reported by
+    /// `is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")`.
+    #[must_use]
+    pub const unsafe fn with_avx2_fma(self) -> Self {
+        Self {
+            avx2_fma: cfg!(target_arch = "x86_64"),
+        }
+    }
+
+    /// Whether AVX2 + FMA may be used.
+    pub const fn avx2_fma(&self) -> bool {
+        self.avx2_fma
+    }
+}
+
+impl Default for CpuFeatures {
+    /// [`CpuFeatures::compiled`].
+    fn default() -> Self {
+        Self::compiled()
+    }
+}
+
+impl fmt::Debug for CpuFeatures {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("CpuFeatures")
+            .field("avx2_fma", &self.avx2_fma)
+            .finish()
+    }
+}
+
+/// Which kernels run (see the module documentation).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum KernelMode {
+    /// The fastest path the stated [`CpuFeatures`] allow.
+    #[default]
+    Auto,
+    /// Packed/blocked kernels with plain-Rust microkernels (no explicit SIMD).
+    Portable,
+    /// The naive reference loops (the test oracle).
+    Reference,
+}
+
+/// The code path an [`Exec`] resolved to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Path {
+    /// AVX2 + FMA microkernels.
+    Avx2Fma,
+    /// Plain-Rust microkernels.
+    Portable,
+    /// Naive loops.
+    Reference,
+}
+
+impl Path {
+    /// Resolve a mode against the stated features.
+    pub fn select(mode: KernelMode, cpu: CpuFeatures) -> Self {
+        match mode {
+            KernelMode::Reference => Self::Reference,
+            KernelMode::Portable => Self::Portable,
+            KernelMode::Auto if cpu.avx2_fma() => Self::Avx2Fma,
+            KernelMode::Auto => Self::Portable,
+        }
+    }
+}
+
+/// The host's parallel-for.
+///
+/// `for_each(n, f)` must call `f(i)` for `i` in `0..n` and return when every
+/// call has returned; calls may run concurrently on up to
+/// [`threads`](Parallel::threads) threads (the calling thread included), in
+/// any order. The core stays memory-safe and correct even if an
+/// implementation calls `f` fewer or more times (see the module docs), but
+/// only a faithful one gives the speed-up.
+pub trait Parallel: Sync {
+    /// How many calls may run at once (at least 1).
+    fn threads(&self) -> usize;
+    /// Run `f(0) .. f(n-1)`, possibly in parallel; return when all are done.
+    fn for_each(&self, n: usize, f: &(dyn Fn(usize) + Sync));
+}
+
+/// The calling thread only.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Sequential;
+
+impl Parallel for Sequential {
+    fn threads(&self) -> usize {
+        1
+    }
+    fn for_each(&self, n: usize, f: &(dyn Fn(usize) + Sync)) {
+        for i in 0..n {
+            f(i);
+        }
+    }
+}
+
+/// Floats of one scratch slot: one packed `A` block (`MC x KC`) and one
+/// packed `B` block (`KC x NC`) of the GEMM driver, 64-byte aligned.
+pub const SLOT_FLOATS: usize = super::packed::SLOT_FLOATS;
+
+/// Per-thread scratch for the packed kernels: `slots` regions of
+/// [`SLOT_FLOATS`] floats, planned once (the only allocation).
+pub struct Scratch {
+    buf: Vec<f32>,
+    /// First 64-byte-aligned float of `buf`.
+    base: usize,
+    busy: Vec<AtomicBool>,
+}
+
+impl Scratch {
+    /// Scratch for up to `threads` concurrent tasks (at least one slot).
+    pub fn new(threads: usize) -> Self {
+        let slots = threads.max(1);
+        let buf = vec![0.0f32; slots * SLOT_FLOATS + 16];
+        let base = buf.as_ptr().align_offset(64).min(15);
+        Self {
+            buf,
+            base,
+            busy: (0..slots).map(|_| AtomicBool::new(false)).collect(),
+        }
+    }
+
+    /// Number of slots (the most threads that can work at once).
+    pub fn slots(&self) -> usize {
+        self.busy.len()
+    }
+
+    /// Bytes held.
+    pub fn bytes(&self) -> usize {
+        self.buf.len() * 4 + self.busy.len()
+    }
+}
+
+impl fmt::Debug for Scratch {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Scratch")
+            .field("slots", &self.slots())
+            .finish()
+    }
+}
+
+/// Shared handle on the scratch slots of one [`Exec`].
+struct Slots<'a> {
+    ptr: *mut f32,
+    busy: &'a [AtomicBool],
+    _m: PhantomData<&'a mut [f32]>,
+}
+
+// SAFETY: the raw pointer is only turned into a slice while the slot's
+// `busy` flag is held (acquired with a compare-exchange, released after the
+// slice is dropped), so at most one thread touches a slot at a time.
+unsafe impl Sync for Slots<'_> {}
+
+impl Slots<'_> {
+    /// Run `f` with exclusive use of a free slot; `None` if every slot is
+    /// taken.
+    fn with_free<R>(&self, f: impl FnOnce(&mut [f32]) -> R) -> Option<R> {
+        for (i, flag) in self.busy.iter().enumerate() {
+            if flag
+                .compare_exchange(false, true, Ordering::Acquire, Ordering::Relaxed)
+                .is_ok()
+            {
+                // SAFETY: slot i spans floats i*SLOT_FLOATS .. (i+1)*SLOT_FLOATS
+                // past `ptr`, inside the buffer (`Scratch::new` allocated
+                // slots * SLOT_FLOATS + 16 floats and `base` <= 15); holding
+                // the flag makes this the only live reference to it; the
+                // exclusive borrow of the `Scratch` in `Exec::new` keeps the
+                // buffer alive and unaliased for 'a.
+                let s = unsafe {
+                    core::slice::from_raw_parts_mut(self.ptr.add(i * SLOT_FLOATS), SLOT_FLOATS)
+                };
+                let r = f(s);
+                flag.store(false, Ordering::Release);
+                return Some(r);
+            }
+        }
+        None
+    }
+}
+
+/// Everything a kernel call needs to know about how to run.
+pub struct Exec<'a> {
+    path: Path,
+    par: &'a dyn Parallel,
+    slots: Slots<'a>,
+}
+
+impl fmt::Debug for Exec<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Exec")
+            .field("path", &self.path)
+            .field("threads", &self.threads())
+            .finish()
+    }
+}
+
+impl<'a> Exec<'a> {
+    /// Resolve `mode` against `cpu`; run parallel loops through `par` on at
+    /// most `scratch.slots()` threads at once.
+    pub fn new(
+        mode: KernelMode,
+        cpu: CpuFeatures,
+        par: &'a dyn Parallel,
+        scratch: &'a mut Scratch,
+    ) -> Self {
+        let busy = &scratch.busy[..];
+        // SAFETY: `base` <= 15 < buf.len() (the buffer has 16 spare floats).
+        let ptr = unsafe { scratch.buf.as_mut_ptr().add(scratch.base) };
+        for f in busy {
+            f.store(false, Ordering::Relaxed);
+        }
+        Self {
+            path: Path::select(mode, cpu),
+            par,
+            slots: Slots {
+                ptr,
+                busy,
+                _m: PhantomData,
+            },
+        }
+    }
+
+    /// The resolved code path.
+    pub fn path(&self) -> Path {
+        self.path
+    }
+
+    /// Threads that can work at once (host threads, capped by the slots).
+    pub fn threads(&self) -> usize {
+        self.par.threads().clamp(1, self.slots.busy.len())
+    }
+
+    /// Run `body(task, slot)` for every task in `0..n`, each exactly once,
+    /// in parallel where the host allows; `slot` is [`SLOT_FLOATS`] floats
+    /// of exclusive scratch.
+    pub(crate) fn run(&self, n: usize, body: &(dyn Fn(usize, &mut [f32]) + Sync)) {
+        if n == 0 {
+            return;
+        }
+        let next = AtomicUsize::new(0);
+        let work = |_: usize| {
+            // A worker takes a slot, then claims tasks until none is left.
+            let _ = self.slots.with_free(|slot| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                if i >= n {
+                    break;
+                }
+                body(i, slot);
+            });
+        };
+        let workers = self.threads().min(n);
+        if workers > 1 {
+            self.par.for_each(workers, &work);
+        }
+        // Whatever the host did not run (or everything, sequentially).
+        work(0);
+    }
+}
+
+impl Exec<'_> {
+    /// Split `out` into consecutive chunks of `chunk` elements (the last
+    /// may be shorter) and run `body(index, chunk)` for each, in parallel
+    /// where the host allows.
+    pub fn for_chunks(
+        &self,
+        out: &mut [f32],
+        chunk: usize,
+        body: &(dyn Fn(usize, &mut [f32]) + Sync),
+    ) {
+        let chunk = chunk.max(1);
+        let n = out.len().div_ceil(chunk);
+        let shared = SharedMut::new(out);
+        self.run(n, &|i, _slot| {
+            // SAFETY: task i owns elements i*chunk .. (i+1)*chunk, disjoint
+            // from every other task's, and each task runs once.
+            let part = unsafe { shared.part(i * chunk, chunk) };
+            body(i, part);
+        });
+    }
+}
+
+/// Disjoint mutable access to parts of one slice from parallel tasks.
+pub(crate) struct SharedMut<'a> {
+    ptr: *mut f32,
+    len: usize,
+    _m: PhantomData<&'a mut [f32]>,
+}
+
+// SAFETY: only hands out slices through `part`, whose contract requires the
+// callers to request disjoint ranges.
+unsafe impl Sync for SharedMut<'_> {}
+
+impl<'a> SharedMut<'a> {
+    pub(crate) fn new(s: &'a mut [f32]) -> Self {
+        Self {
+            ptr: s.as_mut_ptr(),
+            len: s.len(),
+            _m: PhantomData,
+        }
+    }
+
+    /// The raw base pointer and length (for kernels writing strided tiles).
+    pub(crate) fn raw(&self) -> (*mut f32, usize) {
+        (self.ptr, self.len)
+    }
+
+    /// `start..start+len` of the slice (clamped to its end).
+    ///
+    /// # Safety
+    /// No two live results may overlap (tasks claim disjoint ranges).
+    #[allow(clippy::mut_from_ref)] // the point of the type; see the contract
+    pub(crate) unsafe fn part(&self, start: usize, len: usize) -> &'a mut [f32] {
+        let start = start.min(self.len);
+        let len = len.min(self.len - start);
+        // SAFETY: start + len <= self.len, inside the borrowed slice;
+        // disjointness is the caller's contract.
+        unsafe { core::slice::from_raw_parts_mut(self.ptr.add(start), len) }
+    }
+}

@@ -1,0 +1,368 @@
+//! GEMM microkernels: one `MR x NR` = 6 x 16 tile of `C` from a packed `A`
+//! micro-panel (`kc x 6`, `a[p*6 + r]`) and a packed `B` micro-panel
+//! (`kc x 16`, `b[p*16 + j]`).
+//!
+//! * [`avx2`]: 12 YMM accumulators, two `B` loads and six broadcasts per
+//!   `p`, `vfmadd231ps` (compiled with `#[target_feature]`, called only when
+//!   the host stated AVX2 + FMA).
+//! * [`portable`]: the same tile as two 6 x 8 halves in plain Rust (12
+//!   vectors of 4 on baseline SSE2, fits its 16 registers), separate
+//!   multiply and add.
+//!
+//! [`tile`] is the driver's entry: full tiles of the AVX2 path go straight
+//! to `C`; partial tiles (and every portable tile) go through a 6 x 16 local
+//! tile, with the same arithmetic, so an element's bits do not depend on
+//! where the tile boundaries fall.
+
+use super::exec::Path;
+
+/// Rows of the register tile.
+pub(crate) const MR: usize = 6;
+/// Columns of the register tile (and of a packed `B` panel).
+pub(crate) const NR: usize = 16;
+
+/// How the accumulators start (first `KC` slab: zero or the bias; later
+/// slabs: the partial sums already in `C`).
+#[derive(Clone, Copy)]
+pub(crate) enum Init<'a> {
+    Zero,
+    Load,
+    /// Bias per column: `bias[j]` for the tile's columns (at least `cols`).
+    Cols(&'a [f32]),
+    /// Bias per row: `bias[r]` for the tile's rows (at least `rows`).
+    Rows(&'a [f32]),
+}
+
+/// What happens before the last store: `+ residual`, then ReLU.
+#[derive(Clone, Copy)]
+pub(crate) struct Fin<'a> {
+    /// Residual tile origin and row stride (same layout as `C`).
+    pub residual: Option<(&'a [f32], usize)>,
+    pub relu: bool,
+}
+
+impl Fin<'_> {
+    pub(crate) const NONE: Fin<'static> = Fin {
+        residual: None,
+        relu: false,
+    };
+}
+
+/// The `A` micro-panel of a tile.
+#[derive(Clone, Copy)]
+pub(crate) enum APanel<'a> {
+    /// Packed: `a[p*6 + r]`, `kc * 6` floats.
+    Packed(&'a [f32]),
+    /// Straight from a row-major matrix: row `r` of the tile at
+    /// `a[r*lda ..][..kc]` (the slice starts at the tile's first row and
+    /// depth `pc`); rows past the tile's `rows` are never read.
+    Rows(&'a [f32], usize),
+}
+
+impl APanel<'_> {
+    /// Whether the panel holds what a `rows`-row, `kc`-deep tile reads.
+    fn fits(&self, kc: usize, rows: usize) -> bool {
+        match *self {
+            APanel::Packed(a) => a.len() >= kc * MR,
+            APanel::Rows(a, lda) => kc == 0 || (lda >= kc && a.len() >= (rows - 1) * lda + kc),
+        }
+    }
+    /// Row base pointers and the step between consecutive depths. Rows past
+    /// `rows` repeat the last row (read, computed, never stored).
+    fn pointers(&self, rows: usize) -> ([*const f32; MR], usize) {
+        match *self {
+            APanel::Packed(a) => {
+                let p = a.as_ptr();
+                (core::array::from_fn(|r| p.wrapping_add(r)), MR)
+            }
+            APanel::Rows(a, lda) => {
+                let p = a.as_ptr();
+                (
+                    core::array::from_fn(|r| p.wrapping_add(r.min(rows - 1) * lda)),
+                    1,
+                )
+            }
+        }
+    }
+    /// `A[r][p]` (portable path).
+    fn at(&self, r: usize, p: usize, rows: usize) -> f32 {
+        match *self {
+            APanel::Packed(a) => a.get(p * MR + r).copied().unwrap_or(0.0),
+            APanel::Rows(a, lda) => a.get(r.min(rows - 1) * lda + p).copied().unwrap_or(0.0),
+        }
+    }
+}
+
+/// Compute one tile of `C`: rows `0..rows`, columns `0..cols` (at most
+/// 6 x 16) of `C` at `c` with row stride `ldc`.
+///
+/// # Safety
+/// `c` must be valid for reads and writes of `C[r*ldc + j]`, `r < rows`,
+/// `j < cols`, with no other thread accessing those elements meanwhile.
+/// `a` and `b` (`kc * 16` floats) are checked; a short slice computes
+/// nothing.
+#[allow(clippy::too_many_arguments)] // a BLAS microkernel's signature
+#[inline]
+pub(crate) unsafe fn tile(
+    path: Path,
+    kc: usize,
+    a: APanel<'_>,
+    b: &[f32],
+    c: *mut f32,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+    init: Init<'_>,
+    fin: Fin<'_>,
+) {
+    if rows == 0 || cols == 0 || rows > MR || cols > NR || b.len() < kc * NR || !a.fits(kc, rows) {
+        return;
+    }
+    let full = rows == MR && cols == NR && ldc >= NR;
+    #[cfg(target_arch = "x86_64")]
+    if path == Path::Avx2Fma
+        && full
+        && bias_fits(init, rows, cols)
+        && residual_fits(fin, rows, cols)
+    {
+        // SAFETY: the caller stated AVX2 + FMA (the path is only selected
+        // then); `a`/`b` lengths are checked above; `c` covers the full
+        // 6 x 16 tile per this function's contract (rows == 6, cols == 16);
+        // bias and residual lengths are checked by `bias_fits` /
+        // `residual_fits`.
+        let (ap, step) = a.pointers(rows);
+        unsafe { avx2::kernel(kc, &ap, step, b.as_ptr(), c, ldc, init, fin) };
+        return;
+    }
+    let _ = full;
+    // Local tile: the same arithmetic, then a masked store.
+    let mut t = [[0.0f32; NR]; MR];
+    match init {
+        Init::Zero => {}
+        Init::Load => {
+            for (r, tr) in t.iter_mut().enumerate().take(rows) {
+                for (j, v) in tr.iter_mut().enumerate().take(cols) {
+                    // SAFETY: r < rows, j < cols: inside the caller's tile.
+                    *v = unsafe { *c.add(r * ldc + j) };
+                }
+            }
+        }
+        Init::Cols(bias) => {
+            for tr in t.iter_mut() {
+                for (v, &bv) in tr.iter_mut().zip(bias.iter().take(cols)) {
+                    *v = bv;
+                }
+            }
+        }
+        Init::Rows(bias) => {
+            for (tr, &bv) in t.iter_mut().zip(bias.iter().take(rows)) {
+                tr.fill(bv);
+            }
+        }
+    }
+    match path {
+        #[cfg(target_arch = "x86_64")]
+        Path::Avx2Fma => {
+            let (ap, step) = a.pointers(rows);
+            // SAFETY: as above; the local tile is 6 x 16 with stride 16.
+            unsafe {
+                avx2::kernel(
+                    kc,
+                    &ap,
+                    step,
+                    b.as_ptr(),
+                    t.as_mut_ptr().cast(),
+                    NR,
+                    Init::Load,
+                    Fin::NONE,
+                )
+            }
+        }
+        _ => match a {
+            APanel::Packed(ap) => portable::kernel(kc, ap, b, &mut t),
+            APanel::Rows(..) => {
+                // Gather the panel (the portable path packs here instead
+                // of in the driver); 256 x 6 floats on the stack.
+                let mut buf = [0.0f32; 256 * MR];
+                let mut p0 = 0;
+                while p0 < kc {
+                    let kk = (kc - p0).min(256);
+                    for p in 0..kk {
+                        for r in 0..MR {
+                            buf[p * MR + r] = a.at(r, p0 + p, rows);
+                        }
+                    }
+                    portable::kernel(kk, &buf[..kk * MR], &b[p0 * NR..], &mut t);
+                    p0 += kk;
+                }
+            }
+        },
+    }
+    for (r, tr) in t.iter().enumerate().take(rows) {
+        for (j, &v) in tr.iter().enumerate().take(cols) {
+            let mut v = v;
+            if let Some((res, ldr)) = fin.residual {
+                v += res.get(r * ldr + j).copied().unwrap_or(0.0);
+            }
+            if fin.relu && v < 0.0 {
+                v = 0.0;
+            }
+            // SAFETY: r < rows, j < cols: inside the caller's tile.
+            unsafe { *c.add(r * ldc + j) = v };
+        }
+    }
+}
+
+fn bias_fits(init: Init<'_>, rows: usize, cols: usize) -> bool {
+    match init {
+        Init::Zero | Init::Load => true,
+        Init::Cols(b) => b.len() >= cols,
+        Init::Rows(b) => b.len() >= rows,
+    }
+}
+
+fn residual_fits(fin: Fin<'_>, rows: usize, cols: usize) -> bool {
+    match fin.residual {
+        None => true,
+        Some((res, ldr)) => ldr >= cols && res.len() >= (rows - 1) * ldr + cols,
+    }
+}
+
+pub(crate) mod portable {
+    use super::{MR, NR};
+
+    /// `t[r][j] += sum_p a[p*6 + r] * b[p*16 + j]` (lengths checked by the
+    /// caller), as two 6 x 8 halves so the accumulators stay in registers.
+    pub(crate) fn kernel(kc: usize, a: &[f32], b: &[f32], t: &mut [[f32; NR]; MR]) {
+        const H: usize = NR / 2;
+        for half in 0..2 {
+            let mut acc = [[0.0f32; H]; MR];
+            for (r, row) in acc.iter_mut().enumerate() {
+                row.copy_from_slice(&t[r][half * H..(half + 1) * H]);
+            }
+            for (ap, bp) in a.chunks_exact(MR).zip(b.chunks_exact(NR)).take(kc) {
+                let Ok(bv) = <&[f32; H]>::try_from(&bp[half * H..(half + 1) * H]) else {
+                    continue;
+                };
+                for (row, &x) in acc.iter_mut().zip(ap) {
+                    for j in 0..H {
+                        row[j] += x * bv[j];
+                    }
+                }
+            }
+            for (r, row) in acc.iter().enumerate() {
+                t[r][half * H..(half + 1) * H].copy_from_slice(row);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod avx2 {
+    use super::{Fin, Init, MR, NR};
+    use core::arch::x86_64::*;
+
+    /// The 6 x 16 AVX2/FMA tile, stored to `c` (row stride `ldc`). Row `r`
+    /// of `A` at depth `p` is `*a[r].add(p * step)`.
+    ///
+    /// # Safety
+    /// The CPU supports AVX2 and FMA; `a[r].add(p * step)` is readable for
+    /// `r < 6`, `p < kc`; `b` holds `kc * 16` floats; `c` is valid for reads
+    /// (when `init` is `Load`) and writes of a full 6 x 16 tile with stride
+    /// `ldc`; a `Cols` bias holds 16 floats, a `Rows` bias 6; a residual
+    /// covers a full tile with its stride.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) unsafe fn kernel(
+        kc: usize,
+        a: &[*const f32; MR],
+        step: usize,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        init: Init<'_>,
+        fin: Fin<'_>,
+    ) {
+        let z = _mm256_setzero_ps();
+        let mut acc = [[z; 2]; MR];
+        // Start fetching the C tile now; it is stored after the k loop.
+        for r in 0..MR {
+            let row = c.wrapping_add(r * ldc).cast::<i8>();
+            _mm_prefetch::<_MM_HINT_T0>(row);
+            _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(60));
+        }
+        match init {
+            Init::Zero => {}
+            Init::Load => {
+                for (r, row) in acc.iter_mut().enumerate() {
+                    // SAFETY: full tile readable (contract).
+                    unsafe {
+                        row[0] = _mm256_loadu_ps(c.add(r * ldc));
+                        row[1] = _mm256_loadu_ps(c.add(r * ldc + 8));
+                    }
+                }
+            }
+            Init::Cols(bias) => {
+                // SAFETY: 16 bias values (contract).
+                let (b0, b1) = unsafe {
+                    (
+                        _mm256_loadu_ps(bias.as_ptr()),
+                        _mm256_loadu_ps(bias.as_ptr().add(8)),
+                    )
+                };
+                for row in acc.iter_mut() {
+                    *row = [b0, b1];
+                }
+            }
+            Init::Rows(bias) => {
+                for (row, &v) in acc.iter_mut().zip(bias) {
+                    let x = _mm256_set1_ps(v);
+                    *row = [x, x];
+                }
+            }
+        }
+        let mut bp = b;
+        let mut off = 0;
+        for _ in 0..kc {
+            // SAFETY: p < kc: a[r] + p*step and b[p*16 .. p*16+16] are in
+            // bounds (contract); `bp` advances by one panel row.
+            unsafe {
+                let b0 = _mm256_loadu_ps(bp);
+                let b1 = _mm256_loadu_ps(bp.add(8));
+                for (row, &ar) in acc.iter_mut().zip(a) {
+                    let x = _mm256_broadcast_ss(&*ar.add(off));
+                    row[0] = _mm256_fmadd_ps(x, b0, row[0]);
+                    row[1] = _mm256_fmadd_ps(x, b1, row[1]);
+                }
+                off += step;
+                bp = bp.add(NR);
+            }
+        }
+        if let Some((res, ldr)) = fin.residual {
+            let rp = res.as_ptr();
+            for (r, row) in acc.iter_mut().enumerate() {
+                // SAFETY: the residual covers a full tile (contract).
+                unsafe {
+                    row[0] = _mm256_add_ps(row[0], _mm256_loadu_ps(rp.add(r * ldr)));
+                    row[1] = _mm256_add_ps(row[1], _mm256_loadu_ps(rp.add(r * ldr + 8)));
+                }
+            }
+        }
+        if fin.relu {
+            for row in acc.iter_mut() {
+                // max(0, x) returns x when x is NaN (second operand), like
+                // torch.relu; -0.0 stays -0.0 as in the scalar path.
+                row[0] = _mm256_max_ps(z, row[0]);
+                row[1] = _mm256_max_ps(z, row[1]);
+            }
+        }
+        for (r, row) in acc.iter().enumerate() {
+            // SAFETY: full tile writable (contract).
+            unsafe {
+                _mm256_storeu_ps(c.add(r * ldc), row[0]);
+                _mm256_storeu_ps(c.add(r * ldc + 8), row[1]);
+            }
+        }
+        let _ = NR;
+    }
+}

@@ -1,0 +1,772 @@
+//! Packed, blocked, multi-threaded GEMM: `C = A B (+ bias) (+ residual)
+//! (ReLU)`, with `C` row-major (`m x n`, row stride `ldc`).
+//!
+//! Blocking (BLIS order): for each `KC`-deep slab of `k`, a block of `B`
+//! (`KC x NC`, as 16-wide panels) and a block of `A` (`MC x KC`, as 6-row
+//! panels) are packed, and every 6 x 16 tile of the block product is one
+//! microkernel call ([`super::micro`]) with the `B` micro-panel in L1 and
+//! the `A` block in L2. Weights are packed once at load ([`PackedA`] for
+//! convolution weights, [`PackedB`] for linear weights); activations are
+//! packed per call into the [`Scratch`](super::Scratch) slot of the thread
+//! doing the work, so a call never allocates.
+//!
+//! Operands: `A` is a row-major matrix ([`AOp::Rows`]) or prepacked;
+//! `B` is row-major `k x n` ([`BOp::Kn`]), `n x k` ([`BOp::Nk`], i.e. a
+//! transposed matrix such as a `Linear` weight), prepacked, or the implicit
+//! patch matrix of a convolution ([`BOp::Patches`], packed straight from
+//! the image: no im2col buffer).
+//!
+//! Threads: tasks split the *output* (row blocks when `B` is prepacked,
+//! column blocks when `A` is, both otherwise); the `k` loop and its order
+//! are the same for every task, so results do not depend on the split.
+//! [`Path::Reference`] runs a naive triple loop instead (bias first, then
+//! products in increasing `p`, then the residual, then ReLU).
+
+use alloc::vec;
+use alloc::vec::Vec;
+
+use super::exec::{Exec, Path, SharedMut};
+use super::micro::{self, APanel, Fin, Init, MR, NR};
+use super::{at_least, exact, mul, KernelError};
+
+/// Depth of a packed slab.
+pub(crate) const KC: usize = 256;
+/// Rows of a packed `A` block (a multiple of `MR`).
+pub(crate) const MC: usize = 72;
+/// Columns of a packed `B` block (a multiple of `NR`).
+pub(crate) const NC: usize = 256;
+/// Floats of one scratch slot: an `A` block and a `B` block.
+pub(crate) const SLOT_FLOATS: usize = MC * KC + KC * NC;
+const _: () = assert!(MC % MR == 0 && NC % NR == 0 && SLOT_FLOATS % 16 == 0);
+
+/// A float buffer whose first element is 64-byte aligned.
+#[derive(Clone)]
+struct Aligned {
+    buf: Vec<f32>,
+    off: usize,
+    len: usize,
+}
+
+impl Aligned {
+    fn zeros(len: usize) -> Self {
+        let buf = vec![0.0f32; len + 16];
+        let off = buf.as_ptr().align_offset(64).min(15);
+        Self { buf, off, len }
+    }
+    fn as_slice(&self) -> &[f32] {
+        &self.buf[self.off..self.off + self.len]
+    }
+    fn as_mut_slice(&mut self) -> &mut [f32] {
+        &mut self.buf[self.off..self.off + self.len]
+    }
+}
+
+/// A matrix `W` `[n, k]` (a PyTorch `Linear` weight `[out, in]`) packed as
+/// the `B = W^T` operand: `ceil(n / 16)` panels of `k x 16` (zero padded).
+#[derive(Clone)]
+pub struct PackedB {
+    data: Aligned,
+    n: usize,
+    k: usize,
+}
+
+impl core::fmt::Debug for PackedB {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "PackedB({} x {})", self.n, self.k)
+    }
+}
+
+impl PackedB {
+    /// Pack `w` `[n, k]` row-major (`B[p][j] = w[j*k + p]`).
+    pub fn from_nk(w: &[f32], n: usize, k: usize) -> Result<Self, KernelError> {
+        const K: &str = "PackedB::from_nk";
+        exact(K, "w (n*k)", mul(K, n, k)?, w.len())?;
+        let panels = n.div_ceil(NR);
+        let mut data = Aligned::zeros(mul(K, mul(K, panels, k)?, NR)?);
+        let d = data.as_mut_slice();
+        for (j, row) in w.chunks_exact(k.max(1)).enumerate().take(n) {
+            let (q, jj) = (j / NR, j % NR);
+            let panel = &mut d[q * k * NR..(q + 1) * k * NR];
+            for (p, &v) in row.iter().enumerate() {
+                panel[p * NR + jj] = v;
+            }
+        }
+        Ok(Self { data, n, k })
+    }
+
+    /// Stack the rows of several `[n_i, k]` matrices (e.g. two linear
+    /// layers that read the same input) into one `[sum n_i, k]` operand.
+    pub fn from_nk_stacked(parts: &[(&[f32], usize)], k: usize) -> Result<Self, KernelError> {
+        const K: &str = "PackedB::from_nk_stacked";
+        let mut all = Vec::new();
+        let mut n = 0;
+        for &(w, ni) in parts {
+            exact(K, "part (n_i*k)", mul(K, ni, k)?, w.len())?;
+            all.extend_from_slice(w);
+            n += ni;
+        }
+        Self::from_nk(&all, n, k)
+    }
+
+    /// Columns of `B` (rows of `W`).
+    pub fn n(&self) -> usize {
+        self.n
+    }
+    /// Depth.
+    pub fn k(&self) -> usize {
+        self.k
+    }
+    /// `B[p][j] = W[j][p]`.
+    pub fn at(&self, p: usize, j: usize) -> f32 {
+        self.data.as_slice()[(j / NR) * self.k * NR + p * NR + j % NR]
+    }
+    /// Bytes of packed data.
+    pub fn bytes(&self) -> usize {
+        self.data.len * 4
+    }
+    /// The `kc x 16` micro-panel of columns `16q..16q+16` from depth `pc`.
+    fn micro(&self, q: usize, pc: usize, kc: usize) -> &[f32] {
+        let s = self.data.as_slice();
+        let start = q * self.k * NR + pc * NR;
+        s.get(start..start + kc * NR).unwrap_or(&[])
+    }
+}
+
+/// A matrix `[m, k]` (a convolution weight `[c_out, c_in*kh*kw]`) packed as
+/// the `A` operand: `ceil(m / 6)` panels of `k x 6` (zero padded).
+#[derive(Clone)]
+pub struct PackedA {
+    data: Aligned,
+    m: usize,
+    k: usize,
+}
+
+impl core::fmt::Debug for PackedA {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "PackedA({} x {})", self.m, self.k)
+    }
+}
+
+impl PackedA {
+    /// Pack `w` `[m, k]` row-major.
+    pub fn from_rows(w: &[f32], m: usize, k: usize) -> Result<Self, KernelError> {
+        const K: &str = "PackedA::from_rows";
+        exact(K, "w (m*k)", mul(K, m, k)?, w.len())?;
+        let panels = m.div_ceil(MR);
+        let mut data = Aligned::zeros(mul(K, mul(K, panels, k)?, MR)?);
+        let d = data.as_mut_slice();
+        for (i, row) in w.chunks_exact(k.max(1)).enumerate().take(m) {
+            let (q, r) = (i / MR, i % MR);
+            let panel = &mut d[q * k * MR..(q + 1) * k * MR];
+            for (p, &v) in row.iter().enumerate() {
+                panel[p * MR + r] = v;
+            }
+        }
+        Ok(Self { data, m, k })
+    }
+    /// Rows.
+    pub fn m(&self) -> usize {
+        self.m
+    }
+    /// Depth.
+    pub fn k(&self) -> usize {
+        self.k
+    }
+    /// `A[i][p]`.
+    pub fn at(&self, i: usize, p: usize) -> f32 {
+        self.data.as_slice()[(i / MR) * self.k * MR + p * MR + i % MR]
+    }
+    /// Bytes of packed data.
+    pub fn bytes(&self) -> usize {
+        self.data.len * 4
+    }
+    fn micro(&self, q: usize, pc: usize, kc: usize) -> &[f32] {
+        let s = self.data.as_slice();
+        let start = q * self.k * MR + pc * MR;
+        s.get(start..start + kc * MR).unwrap_or(&[])
+    }
+}
+
+/// The geometry of a convolution whose patch matrix is `B`
+/// (`k = c_in*kh*kw` rows, `n = h_out*w_out` columns).
+#[derive(Clone, Copy, Debug)]
+pub struct Patches<'a> {
+    /// `[c_in, h, w]`.
+    pub input: &'a [f32],
+    pub c_in: usize,
+    pub h: usize,
+    pub w: usize,
+    pub kh: usize,
+    pub kw: usize,
+    pub stride: usize,
+    pub pad: usize,
+    pub h_out: usize,
+    pub w_out: usize,
+}
+
+impl Patches<'_> {
+    /// `B[p][j]`: input pixel for patch row `p = (ci*kh + dy)*kw + dx` and
+    /// output pixel `j = oy*w_out + ox` (0 in the padding).
+    pub fn at(&self, p: usize, j: usize) -> f32 {
+        let khw = self.kh * self.kw;
+        let (ci, r) = (p / khw, p % khw);
+        let (dy, dx) = (r / self.kw, r % self.kw);
+        let (oy, ox) = (j / self.w_out, j % self.w_out);
+        let (iy, ix) = (oy * self.stride + dy, ox * self.stride + dx);
+        if iy < self.pad || ix < self.pad || iy - self.pad >= self.h || ix - self.pad >= self.w {
+            return 0.0;
+        }
+        self.input
+            .get((ci * self.h + iy - self.pad) * self.w + ix - self.pad)
+            .copied()
+            .unwrap_or(0.0)
+    }
+}
+
+/// The `A` operand.
+#[derive(Clone, Copy, Debug)]
+pub enum AOp<'a> {
+    /// `A[i][p] = a[i*lda + p]`.
+    Rows { a: &'a [f32], lda: usize },
+    /// Prepacked.
+    Packed(&'a PackedA),
+}
+
+/// The `B` operand.
+#[derive(Clone, Copy, Debug)]
+pub enum BOp<'a> {
+    /// `B[p][j] = b[p*ldb + j]`.
+    Kn { b: &'a [f32], ldb: usize },
+    /// `B[p][j] = b[j*ldb + p]`.
+    Nk { b: &'a [f32], ldb: usize },
+    /// Prepacked.
+    Packed(&'a PackedB),
+    /// A convolution's patch matrix.
+    Patches(Patches<'a>),
+}
+
+/// Where the bias goes.
+#[derive(Clone, Copy, Debug)]
+pub enum Bias<'a> {
+    None,
+    /// One value per column (linear layers), length `n`.
+    Cols(&'a [f32]),
+    /// One value per row (convolution channels), length `m`.
+    Rows(&'a [f32]),
+}
+
+/// What is fused into the store: `C = relu?(bias + A B + residual)`.
+#[derive(Clone, Copy, Debug)]
+pub struct Epilogue<'a> {
+    pub bias: Bias<'a>,
+    /// Added after the product; same shape as `C`, row stride given.
+    pub residual: Option<(&'a [f32], usize)>,
+    pub relu: bool,
+}
+
+impl<'a> Epilogue<'a> {
+    /// Nothing but the product.
+    pub const NONE: Epilogue<'static> = Epilogue {
+        bias: Bias::None,
+        residual: None,
+        relu: false,
+    };
+    /// Bias per column (a linear layer).
+    pub fn cols(bias: &'a [f32]) -> Self {
+        Self {
+            bias: Bias::Cols(bias),
+            residual: None,
+            relu: false,
+        }
+    }
+    /// Bias per row (a convolution).
+    pub fn rows(bias: &'a [f32]) -> Self {
+        Self {
+            bias: Bias::Rows(bias),
+            residual: None,
+            relu: false,
+        }
+    }
+    /// Also apply ReLU.
+    #[must_use]
+    pub fn relu(mut self, on: bool) -> Self {
+        self.relu = on;
+        self
+    }
+    /// Also add `residual` (row stride `ld`).
+    #[must_use]
+    pub fn residual(mut self, residual: &'a [f32], ld: usize) -> Self {
+        self.residual = Some((residual, ld));
+        self
+    }
+}
+
+/// Elements a strided `rows x cols` matrix with row stride `ld` spans.
+fn span(kernel: &'static str, rows: usize, cols: usize, ld: usize) -> Result<usize, KernelError> {
+    if rows == 0 || cols == 0 {
+        return Ok(0);
+    }
+    at_least(kernel, "row stride (at least the row length)", cols, ld)?;
+    super::add(kernel, mul(kernel, rows - 1, ld)?, cols)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn check(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &AOp<'_>,
+    b: &BOp<'_>,
+    c: &[f32],
+    ldc: usize,
+    epi: &Epilogue<'_>,
+) -> Result<(), KernelError> {
+    const K: &str = "gemm";
+    match a {
+        AOp::Rows { a, lda } => at_least(K, "a (rows*lda)", span(K, m, k, *lda)?, a.len())?,
+        AOp::Packed(p) => {
+            exact(K, "packed A rows (m)", m, p.m)?;
+            exact(K, "packed A depth (k)", k, p.k)?;
+        }
+    }
+    match b {
+        BOp::Kn { b, ldb } => at_least(K, "b (k rows of ldb)", span(K, k, n, *ldb)?, b.len())?,
+        BOp::Nk { b, ldb } => at_least(K, "b (n rows of ldb)", span(K, n, k, *ldb)?, b.len())?,
+        BOp::Packed(p) => {
+            exact(K, "packed B columns (n)", n, p.n)?;
+            exact(K, "packed B depth (k)", k, p.k)?;
+        }
+        BOp::Patches(g) => {
+            exact(
+                K,
+                "patch rows (c_in*kh*kw)",
+                mul(K, mul(K, g.c_in, g.kh)?, g.kw)?,
+                k,
+            )?;
+            exact(
+                K,
+                "patch columns (h_out*w_out)",
+                mul(K, g.h_out, g.w_out)?,
+                n,
+            )?;
+            exact(
+                K,
+                "input (c_in*h*w)",
+                mul(K, mul(K, g.c_in, g.h)?, g.w)?,
+                g.input.len(),
+            )?;
+            at_least(K, "stride (minimum)", 1, g.stride)?;
+            let (oh, ow) = super::conv::conv2d_out_dims(g.h, g.w, g.kh, g.kw, g.stride, g.pad)?;
+            exact(K, "h_out", oh, g.h_out)?;
+            exact(K, "w_out", ow, g.w_out)?;
+        }
+    }
+    at_least(K, "c (m rows of ldc)", span(K, m, n, ldc)?, c.len())?;
+    match epi.bias {
+        Bias::None => {}
+        Bias::Cols(v) => exact(K, "bias (n)", n, v.len())?,
+        Bias::Rows(v) => exact(K, "bias (m)", m, v.len())?,
+    }
+    if let Some((r, ld)) = epi.residual {
+        at_least(
+            K,
+            "residual (m rows of its stride)",
+            span(K, m, n, ld)?,
+            r.len(),
+        )?;
+    }
+    Ok(())
+}
+
+/// `C[i][j] = relu?(bias + sum_p A[i][p] B[p][j] + residual[i][j])` for
+/// `i < m`, `j < n` (other elements of `C` untouched). Validates every
+/// length first; never panics.
+#[allow(clippy::too_many_arguments)] // BLAS-style
+pub fn gemm(
+    ex: &Exec<'_>,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: AOp<'_>,
+    b: BOp<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    epi: Epilogue<'_>,
+) -> Result<(), KernelError> {
+    check(m, n, k, &a, &b, c, ldc, &epi)?;
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    if ex.path() == Path::Reference {
+        reference(m, n, k, &a, &b, c, ldc, &epi);
+        return Ok(());
+    }
+    // Partition the output into tasks.
+    let threads = ex.threads();
+    let (mt, nt) = match (&a, &b) {
+        (_, BOp::Packed(_)) => (MC, n.div_ceil(NR) * NR),
+        (AOp::Packed(_), _) => (m.div_ceil(MR) * MR, task_cols(n, threads)),
+        _ => (MC, NC),
+    };
+    let (tm, tn) = (m.div_ceil(mt), n.div_ceil(nt));
+    let out = SharedMut::new(c);
+    let path = ex.path();
+    let body = |task: usize, slot: &mut [f32]| {
+        let (ti, tj) = (task / tn, task % tn);
+        let i0 = ti * mt;
+        let j0 = tj * nt;
+        let rows = mt.min(m - i0);
+        let cols = nt.min(n - j0);
+        // SAFETY (of the tiles written below): this task writes only rows
+        // i0..i0+rows and columns j0..j0+cols of C, a region no other task
+        // touches (tasks partition the output and each runs once).
+        block(
+            path, m, n, k, &a, &b, &out, ldc, &epi, i0, rows, j0, cols, slot,
+        );
+    };
+    ex.run(tm * tn, &body);
+    Ok(())
+}
+
+/// Column block per task when only `B` is packed at run time: wide
+/// (`NC`) on one thread; on several, narrow enough for ~4 tasks a thread.
+fn task_cols(n: usize, threads: usize) -> usize {
+    if threads <= 1 {
+        return NC;
+    }
+    let want = n.div_ceil(4 * threads).div_ceil(NR) * NR;
+    want.clamp(4 * NR, NC)
+}
+
+/// One task: rows `i0..i0+rows`, columns `j0..j0+cols` of C.
+#[allow(clippy::too_many_arguments)]
+fn block(
+    path: Path,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &AOp<'_>,
+    b: &BOp<'_>,
+    out: &SharedMut<'_>,
+    ldc: usize,
+    epi: &Epilogue<'_>,
+    i0: usize,
+    rows: usize,
+    j0: usize,
+    cols: usize,
+    slot: &mut [f32],
+) {
+    let (abuf, bbuf) = slot.split_at_mut(MC * KC);
+    let (cptr, clen) = out.raw();
+    let _ = (m, n);
+    if k == 0 {
+        // The product is empty: C = relu?(bias + residual).
+        for i in i0..i0 + rows {
+            for j in j0..j0 + cols {
+                let mut v = match epi.bias {
+                    Bias::None => 0.0,
+                    Bias::Cols(b) => b.get(j).copied().unwrap_or(0.0),
+                    Bias::Rows(b) => b.get(i).copied().unwrap_or(0.0),
+                };
+                if let Some((res, ld)) = epi.residual {
+                    v += res.get(i * ld + j).copied().unwrap_or(0.0);
+                }
+                if epi.relu && v < 0.0 {
+                    v = 0.0;
+                }
+                let off = i * ldc + j;
+                if off < clen {
+                    // SAFETY: inside C (checked) and owned by this task.
+                    unsafe { *cptr.add(off) = v };
+                }
+            }
+        }
+        return;
+    }
+    let mut pc = 0;
+    loop {
+        let kc = KC.min(k - pc);
+        let first = pc == 0;
+        let last = pc + kc >= k;
+        // Column sub-blocks of at most NC (one when B is prepacked).
+        let mut jb = j0;
+        while jb < j0 + cols {
+            let nb = match b {
+                BOp::Packed(_) => cols,
+                _ => NC.min(j0 + cols - jb),
+            };
+            let npan = nb.div_ceil(NR);
+            if !matches!(b, BOp::Packed(_)) {
+                pack_b(b, pc, kc, jb, nb, &mut bbuf[..npan * kc * NR]);
+            }
+            let mut ib = i0;
+            while ib < i0 + rows {
+                let mb = MC.min(i0 + rows - ib);
+                let mpan = mb.div_ceil(MR);
+                // The AVX2 kernel reads a row-major A in place; the
+                // portable one reads it packed.
+                let pack = path != Path::Avx2Fma;
+                if let (AOp::Rows { a, lda }, true) = (a, pack) {
+                    pack_a(a, *lda, ib, mb, pc, kc, &mut abuf[..mpan * kc * MR]);
+                }
+                for q in 0..npan {
+                    let j = jb + q * NR;
+                    let nr = NR.min(jb + nb - j);
+                    let bp: &[f32] = match b {
+                        BOp::Packed(p) => p.micro(j / NR, pc, kc),
+                        _ => &bbuf[q * kc * NR..(q + 1) * kc * NR],
+                    };
+                    for r in 0..mpan {
+                        let i = ib + r * MR;
+                        let mr = MR.min(ib + mb - i);
+                        let ap = match a {
+                            AOp::Packed(p) => APanel::Packed(p.micro(i / MR, pc, kc)),
+                            AOp::Rows { .. } if pack => {
+                                APanel::Packed(&abuf[r * kc * MR..(r + 1) * kc * MR])
+                            }
+                            AOp::Rows { a, lda } => {
+                                APanel::Rows(a.get(i * lda + pc..).unwrap_or(&[]), *lda)
+                            }
+                        };
+                        let init = if first {
+                            match epi.bias {
+                                Bias::None => Init::Zero,
+                                Bias::Cols(v) => Init::Cols(v.get(j..).unwrap_or(&[])),
+                                Bias::Rows(v) => Init::Rows(v.get(i..).unwrap_or(&[])),
+                            }
+                        } else {
+                            Init::Load
+                        };
+                        let fin = if last {
+                            Fin {
+                                residual: epi
+                                    .residual
+                                    .map(|(res, ld)| (res.get(i * ld + j..).unwrap_or(&[]), ld)),
+                                relu: epi.relu,
+                            }
+                        } else {
+                            Fin::NONE
+                        };
+                        let off = i * ldc + j;
+                        if off < clen {
+                            // SAFETY: `check` validated that C spans m rows
+                            // of stride ldc with n columns, and i + mr <= m,
+                            // j + nr <= n, so the tile lies inside C; the
+                            // region belongs to this task only (see `gemm`).
+                            unsafe {
+                                micro::tile(path, kc, ap, bp, cptr.add(off), ldc, mr, nr, init, fin)
+                            };
+                        }
+                    }
+                }
+                ib += mb;
+            }
+            jb += nb;
+        }
+        pc += kc;
+        if pc >= k {
+            break;
+        }
+    }
+}
+
+/// Pack rows `i0..i0+mb`, depth `pc..pc+kc` of a row-major `A` as
+/// `ceil(mb/6)` panels of `kc x 6` (rows past `mb` zero).
+fn pack_a(a: &[f32], lda: usize, i0: usize, mb: usize, pc: usize, kc: usize, dst: &mut [f32]) {
+    for (q, panel) in dst.chunks_exact_mut(kc * MR).enumerate() {
+        let ib = i0 + q * MR;
+        let rows = MR.min(i0 + mb - ib);
+        if rows < MR {
+            panel.fill(0.0);
+        }
+        for r in 0..rows {
+            let Some(src) = a.get((ib + r) * lda + pc..(ib + r) * lda + pc + kc) else {
+                continue;
+            };
+            for (d, &v) in panel.chunks_exact_mut(MR).zip(src) {
+                d[r] = v;
+            }
+        }
+    }
+}
+
+/// Pack depth `pc..pc+kc`, columns `j0..j0+nb` of `B` as `ceil(nb/16)`
+/// panels of `kc x 16` (columns past `nb` zero).
+fn pack_b(b: &BOp<'_>, pc: usize, kc: usize, j0: usize, nb: usize, dst: &mut [f32]) {
+    if nb % NR != 0 {
+        // Zero the padding columns of the last panel.
+        let q = nb / NR;
+        let panel = &mut dst[q * kc * NR..(q + 1) * kc * NR];
+        for row in panel.chunks_exact_mut(NR) {
+            row[nb % NR..].fill(0.0);
+        }
+    }
+    match *b {
+        BOp::Kn { b, ldb } => {
+            for p in 0..kc {
+                let Some(src) = b.get((pc + p) * ldb + j0..(pc + p) * ldb + j0 + nb) else {
+                    continue;
+                };
+                write_run(dst, kc, p, 0, Run::Copy(src));
+            }
+        }
+        BOp::Nk { b, ldb } => {
+            for (q, panel) in dst.chunks_exact_mut(kc * NR).enumerate() {
+                let jb = q * NR;
+                for jj in 0..NR.min(nb - jb) {
+                    let j = j0 + jb + jj;
+                    let Some(src) = b.get(j * ldb + pc..j * ldb + pc + kc) else {
+                        continue;
+                    };
+                    for (row, &v) in panel.chunks_exact_mut(NR).zip(src) {
+                        row[jj] = v;
+                    }
+                }
+            }
+        }
+        BOp::Patches(g) => pack_patches(&g, pc, kc, j0, nb, dst),
+        BOp::Packed(_) => {}
+    }
+}
+
+/// A run of consecutive columns to write into the panel layout.
+enum Run<'s> {
+    Zero(usize),
+    Copy(&'s [f32]),
+    /// `len` values `src[0], src[s], src[2s], ...`.
+    Strided(&'s [f32], usize, usize),
+}
+
+/// Write `run` into row `p` of the packed block `dst` starting at block
+/// column `col` (split at panel boundaries).
+fn write_run(dst: &mut [f32], kc: usize, p: usize, col: usize, run: Run<'_>) {
+    let len = match run {
+        Run::Zero(l) => l,
+        Run::Copy(s) => s.len(),
+        Run::Strided(_, l, _) => l,
+    };
+    let mut done = 0;
+    while done < len {
+        let c = col + done;
+        let (q, off) = (c / NR, c % NR);
+        let take = (NR - off).min(len - done);
+        let start = q * kc * NR + p * NR + off;
+        let Some(d) = dst.get_mut(start..start + take) else {
+            return;
+        };
+        match run {
+            Run::Zero(_) => d.fill(0.0),
+            Run::Copy(s) => d.copy_from_slice(&s[done..done + take]),
+            Run::Strided(s, _, st) => {
+                for (t, o) in d.iter_mut().enumerate() {
+                    *o = s.get((done + t) * st).copied().unwrap_or(0.0);
+                }
+            }
+        }
+        done += take;
+    }
+}
+
+/// Pack the patch matrix rows `pc..pc+kc`, output pixels `j0..j0+nb`
+/// straight from the image, one output-row segment at a time.
+fn pack_patches(g: &Patches<'_>, pc: usize, kc: usize, j0: usize, nb: usize, dst: &mut [f32]) {
+    let (s, pad, w) = (g.stride, g.pad, g.w);
+    let khw = g.kh * g.kw;
+    let plane = g.h * w;
+    for p in 0..kc {
+        let kidx = pc + p;
+        let (ci, r) = (kidx / khw, kidx % khw);
+        let (dy, dx) = (r / g.kw, r % g.kw);
+        let Some(chan) = g.input.get(ci * plane..(ci + 1) * plane) else {
+            continue;
+        };
+        // Output columns whose input column is inside the image:
+        // pad <= ox*s + dx < pad + w.
+        let ox_lo = if dx >= pad { 0 } else { (pad - dx).div_ceil(s) };
+        let ox_hi = if dx >= pad + w {
+            0
+        } else {
+            (pad + w - dx).div_ceil(s)
+        }
+        .min(g.w_out);
+        let mut j = j0;
+        while j < j0 + nb {
+            let (oy, ox0) = (j / g.w_out, j % g.w_out);
+            let seg = (g.w_out - ox0).min(j0 + nb - j);
+            let col = j - j0;
+            let iy = oy * s + dy;
+            if iy < pad || iy - pad >= g.h {
+                write_run(dst, kc, p, col, Run::Zero(seg));
+            } else {
+                let src = &chan[(iy - pad) * w..(iy - pad + 1) * w];
+                let lo = ox_lo.clamp(ox0, ox0 + seg);
+                let hi = ox_hi.clamp(lo, ox0 + seg);
+                if lo > ox0 {
+                    write_run(dst, kc, p, col, Run::Zero(lo - ox0));
+                }
+                if hi > lo {
+                    let ix0 = lo * s + dx - pad;
+                    let c0 = col + (lo - ox0);
+                    if s == 1 {
+                        write_run(dst, kc, p, c0, Run::Copy(&src[ix0..ix0 + (hi - lo)]));
+                    } else {
+                        write_run(dst, kc, p, c0, Run::Strided(&src[ix0..], hi - lo, s));
+                    }
+                }
+                if ox0 + seg > hi {
+                    write_run(dst, kc, p, col + (hi - ox0), Run::Zero(ox0 + seg - hi));
+                }
+            }
+            j += seg;
+        }
+    }
+}
+
+fn a_at(a: &AOp<'_>, i: usize, p: usize) -> f32 {
+    match a {
+        AOp::Rows { a, lda } => a[i * lda + p],
+        AOp::Packed(pa) => pa.at(i, p),
+    }
+}
+
+fn b_at(b: &BOp<'_>, p: usize, j: usize) -> f32 {
+    match b {
+        BOp::Kn { b, ldb } => b[p * ldb + j],
+        BOp::Nk { b, ldb } => b[j * ldb + p],
+        BOp::Packed(pb) => pb.at(p, j),
+        BOp::Patches(g) => g.at(p, j),
+    }
+}
+
+/// The naive loop (lengths already checked).
+#[allow(clippy::too_many_arguments)]
+fn reference(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &AOp<'_>,
+    b: &BOp<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    epi: &Epilogue<'_>,
+) {
+    for i in 0..m {
+        for j in 0..n {
+            let mut s = match epi.bias {
+                Bias::None => 0.0,
+                Bias::Cols(v) => v[j],
+                Bias::Rows(v) => v[i],
+            };
+            for p in 0..k {
+                s += a_at(a, i, p) * b_at(b, p, j);
+            }
+            if let Some((r, ld)) = epi.residual {
+                s += r[i * ld + j];
+            }
+            if epi.relu && s < 0.0 {
+                s = 0.0;
+            }
+            c[i * ldc + j] = s;
+        }
+    }
+}

@@ -1,0 +1,374 @@
+//! Multi-scale bilinear sampling with a weighted sum (the core of
+//! multi-scale deformable attention, `grid_sample` semantics).
+//!
+//! The value maps are token-major: level `l` holds `h_l * w_l` rows of a
+//! matrix with row stride `ld`, starting at row `start_l`; a sample reads
+//! the channel group `ch0 .. ch0 + out.len()` of a row. A location
+//! `(lx, ly)` is normalized (`[0, 1]` across the map) and unnormalized as
+//! `grid_sample(align_corners=False)` does: `x = ((2 lx - 1 + 1) w - 1) / 2`;
+//! corners outside the map count as zero.
+//!
+//! `out = sum_i a_i * bilinear(map_{l(i)}, loc_i)`, samples in order, the
+//! four corners of each in the order (x0, y0), (x1, y0), (x0, y1), (x1, y1).
+//! The AVX2 path keeps the channel group in registers across all samples
+//! and gathers each corner's channels with vector loads and FMAs; the other
+//! paths add `(a * w_corner) * v` in scalar order.
+
+use super::exec::Path;
+use super::{exact, KernelError};
+
+/// One level's map inside the value matrix.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Level {
+    /// First row of the level.
+    pub start: usize,
+    pub h: usize,
+    pub w: usize,
+}
+
+/// The four corners of one sample: token indices (`usize::MAX` when
+/// outside) and bilinear weights already multiplied by the sample weight.
+#[derive(Clone, Copy)]
+struct Corners {
+    tok: [usize; 4],
+    f: [f32; 4],
+}
+
+#[inline(always)]
+fn corners(lv: &Level, lx: f32, ly: f32, a: f32) -> Option<Corners> {
+    let (w, h) = (lv.w as f32, lv.h as f32);
+    let gx = 2.0 * lx - 1.0;
+    let gy = 2.0 * ly - 1.0;
+    let x = ((gx + 1.0) * w - 1.0) / 2.0;
+    let y = ((gy + 1.0) * h - 1.0) / 2.0;
+    if !(x.is_finite() && y.is_finite()) {
+        return None;
+    }
+    let x0 = libm::floorf(x);
+    let y0 = libm::floorf(y);
+    let (x1, y1) = (x0 + 1.0, y0 + 1.0);
+    let cs = [
+        (x0, y0, (x1 - x) * (y1 - y)),
+        (x1, y0, (x - x0) * (y1 - y)),
+        (x0, y1, (x1 - x) * (y - y0)),
+        (x1, y1, (x - x0) * (y - y0)),
+    ];
+    let mut out = Corners {
+        tok: [usize::MAX; 4],
+        f: [0.0; 4],
+    };
+    for (i, (cx, cy, wgt)) in cs.into_iter().enumerate() {
+        if cx < 0.0 || cy < 0.0 || cx >= w || cy >= h {
+            continue;
+        }
+        out.tok[i] = lv.start + cy as usize * lv.w + cx as usize;
+        out.f[i] = a * wgt;
+    }
+    Some(out)
+}
+
+/// `out = sum_i weights[i] * bilinear(levels[i / points], locs[i])` over the
+/// channel group `ch0 .. ch0 + out.len()` of `value` (rows of stride `ld`).
+/// `locs` holds `(lx, ly)` pairs, one per weight; `levels.len() * points`
+/// samples. Rows outside `value` read as zero (never panics).
+#[allow(clippy::too_many_arguments)] // the sampling problem is these arrays
+pub fn sample_sum(
+    path: Path,
+    value: &[f32],
+    ld: usize,
+    ch0: usize,
+    levels: &[Level],
+    points: usize,
+    locs: &[f32],
+    weights: &[f32],
+    out: &mut [f32],
+) -> Result<(), KernelError> {
+    const K: &str = "sample_sum";
+    let n = levels.len() * points;
+    exact(K, "weights (levels*points)", n, weights.len())?;
+    exact(K, "locs (2*levels*points)", 2 * n, locs.len())?;
+    if ch0 + out.len() > ld {
+        return Err(KernelError::Shape {
+            kernel: K,
+            what: "channel group (within the row stride)",
+            expected: ld,
+            got: ch0 + out.len(),
+        });
+    }
+    let rows = value.len() / ld.max(1);
+    let hd = out.len();
+    #[cfg(target_arch = "x86_64")]
+    if path == Path::Avx2Fma && hd % 8 == 0 && hd > 0 {
+        // SAFETY: the caller stated AVX2 + FMA (Path::Avx2Fma is only
+        // selected then). Every row read is checked against `rows` (so
+        // `tok * ld + ch0 + hd <= value.len()`, with ch0 + hd <= ld).
+        unsafe {
+            match hd {
+                32 => avx2::sample::<4>(value, ld, ch0, rows, levels, points, locs, weights, out),
+                16 => avx2::sample::<2>(value, ld, ch0, rows, levels, points, locs, weights, out),
+                64 => avx2::sample::<8>(value, ld, ch0, rows, levels, points, locs, weights, out),
+                _ => avx2::sample_any(value, ld, ch0, rows, levels, points, locs, weights, out),
+            }
+        }
+        return Ok(());
+    }
+    out.fill(0.0);
+    for (i, (&a, loc)) in weights.iter().zip(locs.chunks_exact(2)).enumerate() {
+        let Some(lv) = levels.get(i / points.max(1)) else {
+            break;
+        };
+        let Some(cs) = corners(lv, loc[0], loc[1], a) else {
+            continue;
+        };
+        for (&tok, &f) in cs.tok.iter().zip(&cs.f) {
+            if tok >= rows {
+                continue;
+            }
+            let base = tok * ld + ch0;
+            let Some(row) = value.get(base..base + hd) else {
+                continue;
+            };
+            for (o, v) in out.iter_mut().zip(row) {
+                *o += f * v;
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{corners, Level};
+    use core::arch::x86_64::*;
+
+    /// Corner table of up to 8 samples at a time: token index (or
+    /// `usize::MAX`) and weight of each of the four corners, computed with
+    /// vector arithmetic (the same formula as `corners`, FMA-free).
+    struct Table {
+        tok: [[usize; 8]; 4],
+        f: [[f32; 8]; 4],
+    }
+
+    /// Fill the corner table for samples `i0 .. i0 + cnt` (cnt <= 8).
+    ///
+    /// # Safety
+    /// AVX2 available.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn table(
+        levels: &[Level],
+        points: usize,
+        locs: &[f32],
+        weights: &[f32],
+        i0: usize,
+        cnt: usize,
+        rows: usize,
+        t: &mut Table,
+    ) {
+        let mut lx = [0.0f32; 8];
+        let mut ly = [0.0f32; 8];
+        let mut a = [0.0f32; 8];
+        let mut w = [1.0f32; 8];
+        let mut h = [1.0f32; 8];
+        let mut wi = [0i32; 8];
+        let mut st = [0i32; 8];
+        for k in 0..cnt {
+            let i = i0 + k;
+            let lv = levels.get(i / points.max(1)).copied().unwrap_or_default();
+            lx[k] = locs.get(2 * i).copied().unwrap_or(f32::NAN);
+            ly[k] = locs.get(2 * i + 1).copied().unwrap_or(f32::NAN);
+            a[k] = weights.get(i).copied().unwrap_or(0.0);
+            w[k] = lv.w as f32;
+            h[k] = lv.h as f32;
+            wi[k] = lv.w as i32;
+            st[k] = lv.start as i32;
+        }
+        // SAFETY (all loads/stores below): the arrays hold 8 values.
+        let ld = |v: &[f32; 8]| unsafe { _mm256_loadu_ps(v.as_ptr()) };
+        let ldi = |v: &[i32; 8]| unsafe { _mm256_loadu_si256(v.as_ptr().cast()) };
+        let (vw, vh, va) = (ld(&w), ld(&h), ld(&a));
+        let one = _mm256_set1_ps(1.0);
+        let two = _mm256_set1_ps(2.0);
+        let zero = _mm256_setzero_ps();
+        // x = ((2 lx - 1 + 1) w - 1) / 2, as the scalar path rounds it.
+        let gx = _mm256_sub_ps(_mm256_mul_ps(two, ld(&lx)), one);
+        let gy = _mm256_sub_ps(_mm256_mul_ps(two, ld(&ly)), one);
+        let x = _mm256_div_ps(
+            _mm256_sub_ps(_mm256_mul_ps(_mm256_add_ps(gx, one), vw), one),
+            two,
+        );
+        let y = _mm256_div_ps(
+            _mm256_sub_ps(_mm256_mul_ps(_mm256_add_ps(gy, one), vh), one),
+            two,
+        );
+        // Finite: x - x == 0 (NaN for NaN and +-inf).
+        let fin = _mm256_and_ps(
+            _mm256_cmp_ps::<_CMP_EQ_OQ>(_mm256_sub_ps(x, x), zero),
+            _mm256_cmp_ps::<_CMP_EQ_OQ>(_mm256_sub_ps(y, y), zero),
+        );
+        let x0 = _mm256_floor_ps(x);
+        let y0 = _mm256_floor_ps(y);
+        let x1 = _mm256_add_ps(x0, one);
+        let y1 = _mm256_add_ps(y0, one);
+        let (wx0, wx1) = (_mm256_sub_ps(x1, x), _mm256_sub_ps(x, x0));
+        let (wy0, wy1) = (_mm256_sub_ps(y1, y), _mm256_sub_ps(y, y0));
+        let corners = [
+            (x0, y0, wx0, wy0),
+            (x1, y0, wx1, wy0),
+            (x0, y1, wx0, wy1),
+            (x1, y1, wx1, wy1),
+        ];
+        let (vwi, vst) = (ldi(&wi), ldi(&st));
+        for (c, (cx, cy, wx, wy)) in corners.into_iter().enumerate() {
+            let inside = _mm256_and_ps(
+                _mm256_and_ps(
+                    _mm256_cmp_ps::<_CMP_GE_OQ>(cx, zero),
+                    _mm256_cmp_ps::<_CMP_GE_OQ>(cy, zero),
+                ),
+                _mm256_and_ps(
+                    _mm256_cmp_ps::<_CMP_LT_OQ>(cx, vw),
+                    _mm256_cmp_ps::<_CMP_LT_OQ>(cy, vh),
+                ),
+            );
+            let ok = _mm256_and_ps(inside, fin);
+            let f = _mm256_and_ps(_mm256_mul_ps(va, _mm256_mul_ps(wx, wy)), ok);
+            // Clamp before converting so masked-off lanes stay in range.
+            let cxi = _mm256_cvttps_epi32(_mm256_and_ps(cx, ok));
+            let cyi = _mm256_cvttps_epi32(_mm256_and_ps(cy, ok));
+            let tok = _mm256_add_epi32(vst, _mm256_add_epi32(_mm256_mullo_epi32(cyi, vwi), cxi));
+            let mut fo = [0.0f32; 8];
+            let mut to = [0i32; 8];
+            let mut mo = [0.0f32; 8];
+            // SAFETY: the arrays hold 8 values.
+            unsafe {
+                _mm256_storeu_ps(fo.as_mut_ptr(), f);
+                _mm256_storeu_si256(to.as_mut_ptr().cast(), tok);
+                _mm256_storeu_ps(mo.as_mut_ptr(), ok);
+            }
+            for k in 0..8 {
+                let valid = k < cnt && mo[k].to_bits() != 0 && (to[k] as usize) < rows;
+                t.tok[c][k] = if valid { to[k] as usize } else { usize::MAX };
+                t.f[c][k] = if valid { fo[k] } else { 0.0 };
+            }
+        }
+    }
+
+    /// Channel group of `8 * NV` floats in `NV` YMM accumulators; corner
+    /// tables for eight samples at a time, their rows prefetched before
+    /// they are accumulated.
+    ///
+    /// # Safety
+    /// AVX2 + FMA available; `out.len() == 8 * NV`; `ch0 + out.len() <= ld`;
+    /// `rows * ld <= value.len()`.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn sample<const NV: usize>(
+        value: &[f32],
+        ld: usize,
+        ch0: usize,
+        rows: usize,
+        levels: &[Level],
+        points: usize,
+        locs: &[f32],
+        weights: &[f32],
+        out: &mut [f32],
+    ) {
+        let mut acc = [_mm256_setzero_ps(); NV];
+        let vp = value.as_ptr();
+        let n = weights.len().min(locs.len() / 2);
+        let mut t = Table {
+            tok: [[usize::MAX; 8]; 4],
+            f: [[0.0; 8]; 4],
+        };
+        let mut i0 = 0;
+        while i0 < n {
+            let cnt = (n - i0).min(8);
+            // SAFETY: AVX2 available (contract).
+            unsafe { table(levels, points, locs, weights, i0, cnt, rows, &mut t) };
+            for c in 0..4 {
+                for &tok in &t.tok[c][..cnt] {
+                    if tok != usize::MAX {
+                        // Every cache line of the channel group (prefetches
+                        // never fault; the address is inside `value`).
+                        let row = vp.wrapping_add(tok * ld + ch0).cast::<i8>();
+                        let mut off = 0;
+                        while off < 32 * NV {
+                            _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(off));
+                            off += 64;
+                        }
+                        _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(32 * NV - 1));
+                    }
+                }
+            }
+            for k in 0..cnt {
+                for c in 0..4 {
+                    let tok = t.tok[c][k];
+                    if tok == usize::MAX {
+                        continue;
+                    }
+                    let fv = _mm256_set1_ps(t.f[c][k]);
+                    for (v, a) in acc.iter_mut().enumerate() {
+                        // SAFETY: tok < rows, ch0 + 8*NV <= ld: the 8 floats
+                        // at tok*ld + ch0 + 8v lie inside `value`.
+                        let x = unsafe { _mm256_loadu_ps(vp.add(tok * ld + ch0 + 8 * v)) };
+                        *a = _mm256_fmadd_ps(fv, x, *a);
+                    }
+                }
+            }
+            i0 += cnt;
+        }
+        for (v, a) in acc.iter().enumerate() {
+            if let Some(dst) = out.get_mut(8 * v..8 * v + 8) {
+                // SAFETY: `dst` holds 8 floats.
+                unsafe { _mm256_storeu_ps(dst.as_mut_ptr(), *a) };
+            }
+        }
+    }
+
+    /// Any multiple of 8 channels, accumulating in `out`.
+    ///
+    /// # Safety
+    /// As [`sample`], with `out.len() % 8 == 0`.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn sample_any(
+        value: &[f32],
+        ld: usize,
+        ch0: usize,
+        rows: usize,
+        levels: &[Level],
+        points: usize,
+        locs: &[f32],
+        weights: &[f32],
+        out: &mut [f32],
+    ) {
+        out.fill(0.0);
+        let vp = value.as_ptr();
+        let hd = out.len();
+        for (i, (&a, loc)) in weights.iter().zip(locs.chunks_exact(2)).enumerate() {
+            let Some(lv) = levels.get(i / points.max(1)) else {
+                break;
+            };
+            let Some(cs) = corners(lv, loc[0], loc[1], a) else {
+                continue;
+            };
+            for (&tok, &f) in cs.tok.iter().zip(&cs.f) {
+                if tok >= rows {
+                    continue;
+                }
+                let fv = _mm256_set1_ps(f);
+                let mut c = 0;
+                while c + 8 <= hd {
+                    // SAFETY: tok < rows and ch0 + hd <= ld keep the load in
+                    // `value`; c + 8 <= hd keeps the store in `out`.
+                    unsafe {
+                        let x = _mm256_loadu_ps(vp.add(tok * ld + ch0 + c));
+                        let o = out.as_mut_ptr().add(c);
+                        _mm256_storeu_ps(o, _mm256_fmadd_ps(fv, x, _mm256_loadu_ps(o)));
+                    }
+                    c += 8;
+                }
+            }
+        }
+    }
+}

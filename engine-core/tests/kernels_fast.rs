@@ -1,0 +1,626 @@
+//! The packed, SIMD and threaded kernels against their reference paths:
+//! every mode ([`KernelMode::Reference`], `Portable`, `Auto` with the CPU's
+//! detected features), every operand kind and epilogue, odd sizes, and
+//! bit-identical results for any thread count.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)] // tests: a failed unwrap is a failed test
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use engine_core::kernels::*;
+
+fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add(0x2545_F491_4F6C_DD1D);
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            ((s >> 40) as f32) / ((1u64 << 23) as f32) - 1.0
+        })
+        .collect()
+}
+
+/// The CPU's features, as a host would state them.
+fn host() -> CpuFeatures {
+    #[allow(unused_mut)]
+    let mut cpu = CpuFeatures::compiled();
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        // SAFETY: detected just now.
+        cpu = unsafe { cpu.with_avx2_fma() };
+    }
+    cpu
+}
+
+const FAST: [KernelMode; 2] = [KernelMode::Portable, KernelMode::Auto];
+
+/// A parallel-for on scoped std threads, with a twist: `stride` threads
+/// take indices round-robin, so tasks land on different threads each run.
+struct Threads(usize);
+
+impl Parallel for Threads {
+    fn threads(&self) -> usize {
+        self.0
+    }
+    fn for_each(&self, n: usize, f: &(dyn Fn(usize) + Sync)) {
+        let next = AtomicUsize::new(0);
+        std::thread::scope(|s| {
+            for _ in 0..self.0 {
+                s.spawn(|| loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= n {
+                        break;
+                    }
+                    f(i);
+                });
+            }
+        });
+    }
+}
+
+/// A host that never runs anything (the core must finish the work itself).
+struct Lazy;
+
+impl Parallel for Lazy {
+    fn threads(&self) -> usize {
+        4
+    }
+    fn for_each(&self, _n: usize, _f: &(dyn Fn(usize) + Sync)) {}
+}
+
+/// A host that calls every index three times, concurrently.
+struct Eager;
+
+impl Parallel for Eager {
+    fn threads(&self) -> usize {
+        3
+    }
+    fn for_each(&self, n: usize, f: &(dyn Fn(usize) + Sync)) {
+        std::thread::scope(|s| {
+            for _ in 0..3 {
+                s.spawn(|| (0..n).for_each(f));
+            }
+        });
+    }
+}
+
+fn max_rel(got: &[f32], want: &[f32], scale: &[f32]) -> f32 {
+    got.iter()
+        .zip(want)
+        .zip(scale)
+        .map(|((g, w), s)| (g - w).abs() / (s + 1e-30))
+        .fold(0.0, f32::max)
+}
+
+const SIZES: &[(usize, usize, usize)] = &[
+    (1, 1, 1),
+    (1, 17, 3),
+    (7, 16, 256),
+    (6, 16, 257),
+    (13, 33, 300),
+    (72, 47, 513),
+    (73, 256, 64),
+    (130, 270, 600),
+    (5, 3, 0),
+];
+
+#[test]
+fn gemm_every_operand_and_epilogue_matches_reference() {
+    let cpu = host();
+    for (t, &(m, n, k)) in SIZES.iter().enumerate() {
+        let seed = 10 * t as u64;
+        let a = rand_vec(m * k, seed);
+        let w = rand_vec(n * k, seed + 1); // [n, k]
+        let wt: Vec<f32> = (0..k * n).map(|i| w[(i % n) * k + i / n]).collect(); // [k, n]
+        let bias_c = rand_vec(n, seed + 2);
+        let bias_r = rand_vec(m, seed + 3);
+        let res = rand_vec(m * n, seed + 4);
+        let pb = PackedB::from_nk(&w, n, k).unwrap();
+        let pa = PackedA::from_rows(&a, m, k).unwrap();
+        // Scale for the error bound: sum |a||b| + |bias| + |res|.
+        let mut scale = vec![0.0f32; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                let s: f32 = (0..k).map(|p| (a[i * k + p] * w[j * k + p]).abs()).sum();
+                scale[i * n + j] = s + bias_c[j].abs() + bias_r[i].abs() + res[i * n + j].abs();
+            }
+        }
+        let aops = [AOp::Rows { a: &a, lda: k }, AOp::Packed(&pa)];
+        let bops = [
+            BOp::Packed(&pb),
+            BOp::Nk { b: &w, ldb: k },
+            BOp::Kn { b: &wt, ldb: n },
+        ];
+        let epis = [
+            Epilogue::NONE,
+            Epilogue::cols(&bias_c),
+            Epilogue::rows(&bias_r).relu(true),
+            Epilogue::cols(&bias_c).residual(&res, n).relu(true),
+        ];
+        for epi in epis {
+            let mut scratch = Scratch::new(1);
+            let mut want = vec![f32::NAN; m * n];
+            let ex = Exec::new(KernelMode::Reference, cpu, &Sequential, &mut scratch);
+            gemm(&ex, m, n, k, aops[0], bops[0], &mut want, n, epi).unwrap();
+            for (ai, aop) in aops.iter().enumerate() {
+                for (bi, bop) in bops.iter().enumerate() {
+                    for mode in FAST {
+                        let ex = Exec::new(mode, cpu, &Sequential, &mut scratch);
+                        let mut got = vec![f32::NAN; m * n];
+                        gemm(&ex, m, n, k, *aop, *bop, &mut got, n, epi).unwrap();
+                        let e = max_rel(&got, &want, &scale);
+                        assert!(
+                            e <= 1e-5,
+                            "{m}x{n}x{k} a{ai} b{bi} {mode:?} {epi:?}: rel err {e}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn gemm_strided_output_leaves_other_columns_alone() {
+    let cpu = host();
+    let (m, n, k, ldc) = (9, 20, 33, 29);
+    let a = rand_vec(m * k, 1);
+    let w = rand_vec(n * k, 2);
+    let pb = PackedB::from_nk(&w, n, k).unwrap();
+    let mut scratch = Scratch::new(1);
+    for mode in [
+        KernelMode::Reference,
+        KernelMode::Portable,
+        KernelMode::Auto,
+    ] {
+        let mut c = vec![7.0f32; (m - 1) * ldc + n];
+        let ex = Exec::new(mode, cpu, &Sequential, &mut scratch);
+        gemm(
+            &ex,
+            m,
+            n,
+            k,
+            AOp::Rows { a: &a, lda: k },
+            BOp::Packed(&pb),
+            &mut c,
+            ldc,
+            Epilogue::NONE,
+        )
+        .unwrap();
+        for i in 0..m - 1 {
+            assert!(
+                c[i * ldc + n..(i + 1) * ldc].iter().all(|&v| v == 7.0),
+                "{mode:?} row {i} padding touched"
+            );
+        }
+    }
+}
+
+#[test]
+fn results_are_bit_identical_for_any_thread_count() {
+    let cpu = host();
+    let (m, n, k) = (301, 130, 700);
+    let a = rand_vec(m * k, 5);
+    let w = rand_vec(n * k, 6);
+    let bias = rand_vec(n, 7);
+    let pb = PackedB::from_nk(&w, n, k).unwrap();
+    let pa = PackedA::from_rows(&w, n, k).unwrap();
+    let bt = rand_vec(k * m, 8);
+    for mode in FAST {
+        let run = |par: &dyn Parallel, slots: usize| {
+            let mut scratch = Scratch::new(slots);
+            let ex = Exec::new(mode, cpu, par, &mut scratch);
+            let mut c1 = vec![0.0f32; m * n];
+            gemm(
+                &ex,
+                m,
+                n,
+                k,
+                AOp::Rows { a: &a, lda: k },
+                BOp::Packed(&pb),
+                &mut c1,
+                n,
+                Epilogue::cols(&bias).relu(true),
+            )
+            .unwrap();
+            let mut c2 = vec![0.0f32; n * m];
+            gemm(
+                &ex,
+                n,
+                m,
+                k,
+                AOp::Packed(&pa),
+                BOp::Kn { b: &bt, ldb: m },
+                &mut c2,
+                m,
+                Epilogue::NONE,
+            )
+            .unwrap();
+            let mut c3 = vec![0.0f32; m * n];
+            gemm(
+                &ex,
+                m,
+                n,
+                k,
+                AOp::Rows { a: &a, lda: k },
+                BOp::Nk { b: &w, ldb: k },
+                &mut c3,
+                n,
+                Epilogue::NONE,
+            )
+            .unwrap();
+            (c1, c2, c3)
+        };
+        let one = run(&Sequential, 1);
+        for threads in [2, 3, 8] {
+            assert!(
+                run(&Threads(threads), threads) == one,
+                "{mode:?}: {threads} threads differ from 1"
+            );
+        }
+        // Fewer slots than host threads, a host that runs nothing, and one
+        // that runs every index three times: still the same bits.
+        assert!(run(&Threads(4), 2) == one, "{mode:?}: 4 threads on 2 slots");
+        assert!(run(&Lazy, 4) == one, "{mode:?}: lazy host");
+        assert!(run(&Eager, 3) == one, "{mode:?}: eager host");
+    }
+}
+
+#[test]
+fn conv_patches_match_conv2d_reference() {
+    let cpu = host();
+    #[rustfmt::skip]
+    let cases = [
+        // c_in, h, w, c_out, k, stride, pad
+        (3, 19, 21, 4, 7, 2, 3),
+        (5, 9, 8, 6, 3, 1, 1),
+        (4, 11, 10, 3, 3, 2, 1),
+        (6, 9, 7, 5, 1, 2, 0),
+        (17, 13, 65, 9, 3, 1, 1),
+        (3, 17, 17, 65, 3, 2, 1),
+        (65, 6, 6, 17, 3, 1, 1),
+        (8, 33, 31, 16, 1, 1, 1),
+        (16, 40, 40, 8, 3, 1, 1),
+        (2, 1, 1, 3, 3, 1, 1),
+    ];
+    for (t, &(ci, h, w, co, kk, s, p)) in cases.iter().enumerate() {
+        let (oh, ow) = conv2d_out_dims(h, w, kk, kk, s, p).unwrap();
+        let x = rand_vec(ci * h * w, 100 + t as u64);
+        let wt = rand_vec(co * ci * kk * kk, 200 + t as u64);
+        let b = rand_vec(co, 300 + t as u64);
+        let res = rand_vec(co * oh * ow, 400 + t as u64);
+        let mut want = vec![0.0f32; co * oh * ow];
+        conv2d_reference(&x, ci, h, w, &wt, Some(&b), co, kk, kk, s, p, &mut want).unwrap();
+        let mut scale = vec![0.0f32; co * oh * ow];
+        let xa: Vec<f32> = x.iter().map(|v| v.abs()).collect();
+        let wa: Vec<f32> = wt.iter().map(|v| v.abs()).collect();
+        let ba: Vec<f32> = b.iter().map(|v| v.abs()).collect();
+        conv2d_reference(&xa, ci, h, w, &wa, Some(&ba), co, kk, kk, s, p, &mut scale).unwrap();
+        for (sv, r) in scale.iter_mut().zip(&res) {
+            *sv += r.abs();
+        }
+        let want_fused: Vec<f32> = want
+            .iter()
+            .zip(&res)
+            .map(|(v, r)| (v + r).max(0.0))
+            .collect();
+        let pa = PackedA::from_rows(&wt, co, ci * kk * kk).unwrap();
+        let g = Patches {
+            input: &x,
+            c_in: ci,
+            h,
+            w,
+            kh: kk,
+            kw: kk,
+            stride: s,
+            pad: p,
+            h_out: oh,
+            w_out: ow,
+        };
+        for mode in [
+            KernelMode::Reference,
+            KernelMode::Portable,
+            KernelMode::Auto,
+        ] {
+            for threads in [1, 3] {
+                let mut scratch = Scratch::new(threads);
+                let par = Threads(threads);
+                let ex = Exec::new(mode, cpu, &par, &mut scratch);
+                let mut got = vec![f32::NAN; co * oh * ow];
+                let npix = oh * ow;
+                let epi = Epilogue::rows(&b).residual(&res, npix).relu(true);
+                gemm(
+                    &ex,
+                    co,
+                    npix,
+                    ci * kk * kk,
+                    AOp::Packed(&pa),
+                    BOp::Patches(g),
+                    &mut got,
+                    npix,
+                    epi,
+                )
+                .unwrap();
+                let e = max_rel(&got, &want_fused, &scale);
+                assert!(
+                    e <= 1e-5,
+                    "conv case {t} {mode:?} threads {threads}: rel err {e}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn gemm_rejects_bad_shapes() {
+    let cpu = host();
+    let mut scratch = Scratch::new(1);
+    let ex = Exec::new(KernelMode::Auto, cpu, &Sequential, &mut scratch);
+    let a = vec![0.0f32; 12];
+    let pb = PackedB::from_nk(&[0.0; 8], 2, 4).unwrap();
+    let mut c = vec![0.0f32; 6];
+    // m * k > a.len()
+    assert!(gemm(
+        &ex,
+        4,
+        2,
+        4,
+        AOp::Rows { a: &a, lda: 4 },
+        BOp::Packed(&pb),
+        &mut c,
+        2,
+        Epilogue::NONE
+    )
+    .is_err());
+    // packed B of the wrong depth
+    assert!(gemm(
+        &ex,
+        3,
+        2,
+        3,
+        AOp::Rows { a: &a, lda: 4 },
+        BOp::Packed(&pb),
+        &mut c,
+        2,
+        Epilogue::NONE
+    )
+    .is_err());
+    // short C, bias of the wrong length, lda < k
+    assert!(gemm(
+        &ex,
+        3,
+        2,
+        4,
+        AOp::Rows { a: &a, lda: 4 },
+        BOp::Packed(&pb),
+        &mut c[..5],
+        2,
+        Epilogue::NONE
+    )
+    .is_err());
+    assert!(gemm(
+        &ex,
+        3,
+        2,
+        4,
+        AOp::Rows { a: &a, lda: 4 },
+        BOp::Packed(&pb),
+        &mut c,
+        2,
+        Epilogue::cols(&[1.0])
+    )
+    .is_err());
+    assert!(gemm(
+        &ex,
+        3,
+        2,
+        4,
+        AOp::Rows { a: &a, lda: 3 },
+        BOp::Packed(&pb),
+        &mut c,
+        2,
+        Epilogue::NONE
+    )
+    .is_err());
+    assert!(gemm(
+        &ex,
+        3,
+        2,
+        4,
+        AOp::Rows { a: &a, lda: 4 },
+        BOp::Packed(&pb),
+        &mut c,
+        2,
+        Epilogue::NONE
+    )
+    .is_ok());
+    assert!(PackedB::from_nk(&[0.0; 7], 2, 4).is_err());
+    assert!(PackedA::from_rows(&[0.0; 7], 2, 4).is_err());
+}
+
+#[test]
+fn softmax_fast_paths_are_close_to_libm() {
+    let cpu = host();
+    let mut scratch = Scratch::new(1);
+    let paths: Vec<Path> = FAST
+        .iter()
+        .map(|&m| Exec::new(m, cpu, &Sequential, &mut scratch).path())
+        .collect();
+    for len in [1, 7, 8, 9, 16, 31, 906, 1000] {
+        for spread in [0.1f32, 5.0, 40.0] {
+            let x: Vec<f32> = rand_vec(len, len as u64)
+                .iter()
+                .map(|v| v * spread)
+                .collect();
+            let mut want = x.clone();
+            softmax_inplace(&mut want);
+            for &p in &paths {
+                let mut got = x.clone();
+                softmax_with(p, &mut got);
+                for (g, w) in got.iter().zip(&want) {
+                    assert!(
+                        (g - w).abs() <= 2e-6 * w.abs() + 1e-37,
+                        "{p:?} len {len} spread {spread}: {g} vs {w}"
+                    );
+                }
+            }
+        }
+    }
+    for &p in &paths {
+        let mut e: [f32; 0] = [];
+        softmax_with(p, &mut e);
+        let mut v = [f32::NEG_INFINITY; 9];
+        softmax_with(p, &mut v);
+        assert!(v.iter().all(|x| x.is_nan()), "{p:?}: all -inf -> NaN");
+        let mut v = [0.0, f32::NAN, 1.0];
+        softmax_with(p, &mut v);
+        assert!(v.iter().all(|x| x.is_nan()), "{p:?}: NaN poisons the row");
+        let mut v = [1.0, f32::NEG_INFINITY, 1.0, -200.0];
+        softmax_with(p, &mut v);
+        assert_eq!(
+            v,
+            [0.5, 0.0, 0.5, 0.0],
+            "{p:?}: -inf and underflow give exact zeros"
+        );
+    }
+    for x in [
+        -100.0f32, -87.0, -10.5, -1.0, -1e-3, 0.0, 1e-3, 0.7, 10.0, 88.0,
+    ] {
+        let (g, w) = (exp_fast(x), libm::expf(x));
+        assert!(
+            (g - w).abs() <= 3e-7 * w + 1.2e-38,
+            "exp_fast({x}) = {g}, libm {w}"
+        );
+    }
+    assert!(exp_fast(f32::NAN).is_nan());
+    assert_eq!(exp_fast(f32::NEG_INFINITY), 0.0);
+    assert_eq!(exp_fast(f32::INFINITY), f32::INFINITY);
+}
+
+#[test]
+fn sampling_fast_paths_match_reference() {
+    let cpu = host();
+    let mut scratch = Scratch::new(1);
+    let levels = [
+        Level {
+            start: 0,
+            h: 7,
+            w: 9,
+        },
+        Level {
+            start: 63,
+            h: 4,
+            w: 5,
+        },
+        Level {
+            start: 83,
+            h: 1,
+            w: 1,
+        },
+    ];
+    let rows = 84;
+    for hd in [8usize, 16, 24, 32, 64, 5] {
+        let ld = hd * 3 + 1;
+        let value = rand_vec(rows * ld, hd as u64);
+        for points in [1usize, 3, 4] {
+            let n = levels.len() * points;
+            // Locations inside, on the border, outside and non-finite.
+            let mut locs = rand_vec(2 * n, 7 + points as u64);
+            for (i, l) in locs.iter_mut().enumerate() {
+                *l = match i % 11 {
+                    3 => -0.2,
+                    5 => 1.05,
+                    7 if i == 7 => f32::NAN,
+                    9 if i == 9 => f32::INFINITY,
+                    _ => 0.5 + 0.6 * *l,
+                };
+            }
+            let weights = rand_vec(n, 3);
+            let ch0 = hd;
+            let mut want = vec![0.0f32; hd];
+            let ex = Exec::new(KernelMode::Reference, cpu, &Sequential, &mut scratch);
+            sample_sum(
+                ex.path(),
+                &value,
+                ld,
+                ch0,
+                &levels,
+                points,
+                &locs,
+                &weights,
+                &mut want,
+            )
+            .unwrap();
+            for mode in FAST {
+                let ex = Exec::new(mode, cpu, &Sequential, &mut scratch);
+                let mut got = vec![f32::NAN; hd];
+                sample_sum(
+                    ex.path(),
+                    &value,
+                    ld,
+                    ch0,
+                    &levels,
+                    points,
+                    &locs,
+                    &weights,
+                    &mut got,
+                )
+                .unwrap();
+                for (g, w) in got.iter().zip(&want) {
+                    assert!(
+                        (g - w).abs() <= 1e-5,
+                        "hd {hd} points {points} {mode:?}: {g} vs {w}"
+                    );
+                }
+            }
+        }
+    }
+    // Bad shapes are errors.
+    let v = vec![0.0f32; 10];
+    let mut out = [0.0f32; 4];
+    assert!(sample_sum(
+        Path::Reference,
+        &v,
+        4,
+        1,
+        &levels,
+        1,
+        &[0.5; 6],
+        &[1.0; 3],
+        &mut out
+    )
+    .is_err());
+    assert!(sample_sum(
+        Path::Reference,
+        &v,
+        4,
+        0,
+        &levels,
+        1,
+        &[0.5; 5],
+        &[1.0; 3],
+        &mut out
+    )
+    .is_err());
+}
+
+#[test]
+fn modes_and_features_resolve_as_documented() {
+    assert_eq!(Path::select(KernelMode::Reference, host()), Path::Reference);
+    assert_eq!(Path::select(KernelMode::Portable, host()), Path::Portable);
+    assert_eq!(
+        Path::select(KernelMode::Auto, CpuFeatures::none()),
+        Path::Portable
+    );
+    assert_eq!(CpuFeatures::default(), CpuFeatures::compiled());
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        assert_eq!(Path::select(KernelMode::Auto, host()), Path::Avx2Fma);
+    }
+    let mut s = Scratch::new(0);
+    assert_eq!(s.slots(), 1);
+    let ex = Exec::new(KernelMode::Auto, host(), &Threads(8), &mut s);
+    assert_eq!(ex.threads(), 1, "threads are capped by the scratch slots");
+}
