@@ -10,6 +10,12 @@
 //!   detections, finite boxes and a priority map summing to 1 (1e-4), the
 //!   same result twice, and zero heap allocations in `infer` (f32 and f16
 //!   weights, PAQI gate accepting and rejecting).
+//! * `fast_kernels_match_reference_on_random_models`: 64 random valid models
+//!   run with `KernelMode::Reference` (the naive loops), then with the
+//!   portable packed kernels and with the host's fastest (AVX2 + FMA when
+//!   detected): every stage within `MODE_RTOL` of the reference, the same
+//!   top-K set and PAQI peaks/gate (or a near tie in the reference), the same
+//!   detections.
 //! * `mutated_files_never_panic`: byte flips, truncations, inserted and
 //!   overwritten bytes (biased to the JSON header) of every tiny case's
 //!   converted file: `Model::from_bytes` returns (never panics), and a file
@@ -720,5 +726,180 @@ fn shape_neutral_sizes_at_their_caps() {
     for (key, value) in [("input_size", serde_json::json!([side + 1, 64])), ("priority_grid", serde_json::json!([grid + 1, 8]))] {
         let e = Model::from_bytes(&with(&|v| v[key] = value.clone())).unwrap_err();
         assert!(matches!(e, LoadError::Limit { .. }), "{key}: {e}");
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Fast kernels against the reference kernels, whole models.
+
+/// Every stage, in pipeline order.
+#[derive(Default)]
+struct Stages(Vec<(String, Vec<f32>, Vec<i64>)>);
+
+impl StageSink for Stages {
+    fn f32(&mut self, name: &str, _shape: &[usize], data: &[f32]) {
+        self.0.push((name.to_owned(), data.to_vec(), Vec::new()));
+    }
+    fn i64(&mut self, name: &str, _shape: &[usize], data: &[i64]) {
+        self.0.push((name.to_owned(), Vec::new(), data.to_vec()));
+    }
+}
+
+impl Stages {
+    fn f(&self, name: &str) -> &[f32] {
+        self.0.iter().find(|s| s.0 == name).map_or(&[], |s| &s.1)
+    }
+    fn i(&self, name: &str) -> &[i64] {
+        self.0.iter().find(|s| s.0 == name).map_or(&[], |s| &s.2)
+    }
+}
+
+/// Relative tolerance of the fast paths against the reference, on the scale
+/// `1 + max |reference|` of each stage. The modes differ by rounding only
+/// (FMA contraction, summation order inside a GEMM panel, a polynomial
+/// `exp`): about 1e-7 relative per operation, grown through up to 16
+/// residual blocks, 2 + 2 transformer layers and the normalizations of a
+/// random (untrained, so poorly conditioned) model. Measured worst over the
+/// 64 cases: 1.0e-5 (`memory`, AVX2 + FMA); printed by the test.
+const MODE_RTOL: f64 = 2e-4;
+
+fn scaled_err(a: &[f32], e: &[f32]) -> f64 {
+    let scale = 1.0 + e.iter().fold(0.0f64, |m, &v| m.max(f64::from(v).abs()));
+    a.iter().zip(e).fold(0.0f64, |m, (&x, &y)| m.max((f64::from(x) - f64::from(y)).abs())) / scale
+}
+
+/// The reference's top-K margin: score of the last selected token minus the
+/// best unselected (scores = max class logit, as two-stage selection ranks).
+fn topk_margin(reference: &Stages, classes: usize) -> f64 {
+    let logits = reference.f("enc.outputs_class");
+    let chosen: std::collections::HashSet<i64> = reference.i("enc.topk_indices").iter().copied().collect();
+    let best_unselected = logits
+        .chunks(classes)
+        .enumerate()
+        .filter(|(t, _)| !chosen.contains(&(*t as i64)))
+        .map(|(_, c)| c.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v)))
+        .fold(f32::NEG_INFINITY, f32::max);
+    let last = reference.f("enc.topk_scores").last().copied().unwrap_or(f32::INFINITY);
+    f64::from(last) - f64::from(best_unselected)
+}
+
+#[test]
+fn fast_kernels_match_reference_on_random_models() {
+    const CASES: u32 = 64;
+    static WORST: std::sync::Mutex<Vec<(String, f64)>> = std::sync::Mutex::new(Vec::new());
+    static NEAR_TIES: AtomicUsize = AtomicUsize::new(0);
+    static COMPARED: AtomicUsize = AtomicUsize::new(0);
+    let (_, host_cpu) = golden_tests::engine_check::host_kernels();
+    let modes = [
+        ("portable", engine_core::KernelMode::Portable, engine_core::CpuFeatures::none()),
+        ("auto", engine_core::KernelMode::Auto, host_cpu),
+    ];
+    proptest!(config(CASES), |(c in choices(), seed in any::<u64>(), frames in frames())| {
+        let cfg = build_config(&c);
+        let file = weight_file(&cfg, seed);
+        let model = Model::from_bytes(&file).map_err(|e| TestCaseError::fail(format!("valid file rejected: {e}")))?;
+        let mut ws = Workspace::new(&model);
+        let (w, h, fmt, pseed) = frames[0];
+        let px = make_pixels(w, h, fmt, pseed);
+        let frame = frame_of(&px, w, h);
+        let run = |ws: &mut Workspace, kernels, cpu, forced: Option<&[u32]>| -> Result<Stages, TestCaseError> {
+            let mut s = Stages::default();
+            let opts = InferOptions { kernels, cpu, forced_topk: forced, ..InferOptions::default() };
+            infer_with(&model, ws, &frame, &opts, Some(&mut s)).map_err(|e| TestCaseError::fail(format!("{e}")))?;
+            Ok(s)
+        };
+        let reference = run(&mut ws, engine_core::KernelMode::Reference, engine_core::CpuFeatures::none(), None)?;
+        let forced: Vec<u32> = reference.i("enc.topk_indices").iter().map(|&i| i as u32).collect();
+        let score_scale = 1.0 + reference.f("enc.topk_scores").iter().fold(0.0f64, |m, &v| m.max(f64::from(v).abs()));
+        let tol = |name: &str| MODE_RTOL * if name.starts_with("post.") { score_scale } else { 1.0 };
+        for (mode_name, kernels, cpu) in modes {
+            // The mode's own top-K must be the reference's unless the
+            // reference's boundary margin is within rounding.
+            let natural = run(&mut ws, kernels, cpu, None)?;
+            let margin = topk_margin(&reference, cfg.num_classes);
+            let mut a = natural.i("enc.topk_indices").to_vec();
+            let mut e = reference.i("enc.topk_indices").to_vec();
+            a.sort_unstable();
+            e.sort_unstable();
+            prop_assert!(a == e || margin <= MODE_RTOL * score_scale,
+                "{mode_name}: top-K set differs with margin {margin:e}");
+            let fast = run(&mut ws, kernels, cpu, Some(&forced))?;
+            // PAQI's discrete choices: equal, or a near tie in the reference
+            // (then the stages after it are not comparable).
+            let mut comparable = true;
+            if cfg.modules.paqi {
+                let (rp, fp) = (reference.f("paqi.peaks"), fast.f("paqi.peaks"));
+                let same_cells = rp.len() == fp.len() && rp.chunks(3).zip(fp.chunks(3)).all(|(r, f)| r[0] == f[0] && r[1] == f[1]);
+                let same_gate = reference.i("paqi.accepted") == fast.i("paqi.accepted");
+                if !(same_cells && same_gate) {
+                    let map = reference.f("priority.map");
+                    let peak_gap = rp.chunks(3).zip(fp.chunks(3)).fold(0.0f64, |m, (r, f)| m.max((f64::from(r[2]) - f64::from(f[2])).abs()));
+                    let map_max = map.iter().fold(0.0f64, |m, &v| m.max(f64::from(v)));
+                    let (rs, fs) = (reference.f("paqi.gate_stats"), fast.f("paqi.gate_stats"));
+                    let gate_close = scaled_err(&fs[..2], &rs[..2]) <= MODE_RTOL;
+                    prop_assert!(peak_gap <= MODE_RTOL * map_max.max(1e-30) * 10.0 || (same_cells && gate_close),
+                        "{mode_name}: PAQI choice differs without a near tie (peaks {rp:?} vs {fp:?}, gate {rs:?} vs {fs:?})");
+                    NEAR_TIES.fetch_add(1, Relaxed);
+                    comparable = false;
+                }
+            }
+            prop_assert_eq!(reference.0.len(), fast.0.len(), "{}: different stage lists", mode_name);
+            for ((name, re, _), (fname, fe, fi)) in reference.0.iter().zip(&fast.0) {
+                prop_assert_eq!(name, fname);
+                let after_paqi = name.starts_with("paqi.refpoints") || name.starts_with("dec.") || name.starts_with("pred_") || name.starts_with("post.");
+                if !comparable && after_paqi {
+                    continue;
+                }
+                if name.starts_with("post.") || name == "paqi.gate_stats" {
+                    continue; // below: matched detections / the gate above
+                }
+                if re.is_empty() && fe.is_empty() {
+                    prop_assert_eq!(reference.i(name), fi.as_slice(), "{}: {} differs", mode_name, name);
+                    continue;
+                }
+                prop_assert_eq!(re.len(), fe.len(), "{}: {} size", mode_name, name);
+                let err = scaled_err(fe, re);
+                {
+                    let mut w = WORST.lock().unwrap();
+                    let key = format!("{mode_name} {name}");
+                    match w.iter_mut().find(|(k, _)| *k == key) {
+                        Some(slot) => slot.1 = slot.1.max(err),
+                        None => w.push((key, err)),
+                    }
+                }
+                prop_assert!(err <= tol(name), "{mode_name}: {name} differs by {err:e} (scaled) > {:e}", tol(name));
+            }
+            if comparable {
+                // Detections: pair by (query, label); unpaired ones must sit
+                // at the selection boundary.
+                let key = |s: &Stages| -> Vec<(i64, i64)> { s.i("post.query_index").iter().copied().zip(s.i("post.labels").iter().copied()).collect() };
+                let (rk, fk) = (key(&reference), key(&fast));
+                let (rs, fs) = (reference.f("post.scores"), fast.f("post.scores"));
+                let (rb, fb) = (reference.f("post.boxes"), fast.f("post.boxes"));
+                let last = rs.last().copied().unwrap_or(0.0);
+                let box_scale = 1.0 + w.max(h) as f64;
+                for (i, k) in rk.iter().enumerate() {
+                    match fk.iter().position(|x| x == k) {
+                        Some(j) => {
+                            prop_assert!((f64::from(rs[i]) - f64::from(fs[j])).abs() <= MODE_RTOL, "{mode_name}: score of {k:?}");
+                            let be = scaled_err(&fb[4 * j..4 * j + 4], &rb[4 * i..4 * i + 4]) * (1.0 + rb[4 * i..4 * i + 4].iter().fold(0.0f64, |m, &v| m.max(f64::from(v).abs()))) / box_scale;
+                            prop_assert!(be <= MODE_RTOL, "{mode_name}: box of {k:?} differs by {be:e} of the frame");
+                        }
+                        None => prop_assert!(f64::from(rs[i] - last) <= 2.0 * MODE_RTOL, "{mode_name}: detection {k:?} (score {}) lost", rs[i]),
+                    }
+                }
+            }
+            COMPARED.fetch_add(1, Relaxed);
+        }
+    });
+    let mut worst = WORST.lock().unwrap().clone();
+    worst.sort_by(|a, b| b.1.total_cmp(&a.1));
+    eprintln!(
+        "fast vs reference kernels: {} model runs compared, {} PAQI near ties; worst scaled errors (tolerance {MODE_RTOL:e}):",
+        COMPARED.load(Relaxed),
+        NEAR_TIES.load(Relaxed)
+    );
+    for (k, e) in worst.iter().take(12) {
+        eprintln!("  {k}: {e:.3e}");
     }
 }
