@@ -1,14 +1,15 @@
-//! End-to-end frames/s of the full-size model (f32 weights; f16 files are
-//! widened to f32 at load, so inference is the same) at 1 thread and at
-//! all threads. `cargo bench -p benches --bench e2e`.
+//! End-to-end frames/s of the full-size model, f32 and f16 weight files
+//! (f16 weights stay half in memory and are widened block by block in the
+//! GEMM, `engine_core::kernels::f16`), at 1 thread and at all threads, in
+//! one run. `cargo bench -p benches --bench e2e`.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a benchmark: fail loudly
 
 use criterion::{criterion_group, criterion_main, Criterion, SamplingMode, Throughput};
+use engine_core::format::WeightDtype;
 use engine_core::{infer_with, Frame, Pixels, Workspace};
 use engine_std::threads::{host_options, Pool};
 
 fn e2e(c: &mut Criterion) {
-    let model = benches::full_model().unwrap();
     let (w, h, px) = benches::thermal_frame().unwrap();
     let frame = Frame { width: w, height: h, pixels: Pixels::Gray16(&px) };
     let all = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -21,16 +22,19 @@ fn e2e(c: &mut Criterion) {
     if all > 1 {
         counts.push(all);
     }
-    for threads in counts {
-        let pool = Pool::new(threads);
-        let mut ws = Workspace::with_threads(&model, threads);
-        let opts = host_options(if threads > 1 { Some(&pool) } else { None });
-        g.bench_function(format!("threads_{threads}"), |b| {
-            b.iter(|| {
-                let out = infer_with(&model, &mut ws, &frame, &opts, None).unwrap();
-                out.detections.len()
-            })
-        });
+    for (dtype, name) in [(WeightDtype::F32, "f32"), (WeightDtype::F16, "f16")] {
+        let model = benches::full_model_as(dtype).unwrap();
+        for &threads in &counts {
+            let pool = Pool::new(threads);
+            let mut ws = Workspace::with_threads(&model, threads);
+            let opts = host_options(if threads > 1 { Some(&pool) } else { None });
+            g.bench_function(format!("{name}/threads_{threads}"), |b| {
+                b.iter(|| {
+                    let out = infer_with(&model, &mut ws, &frame, &opts, None).unwrap();
+                    out.detections.len()
+                })
+            });
+        }
     }
     g.finish();
 }

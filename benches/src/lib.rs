@@ -50,7 +50,24 @@ pub fn cache_dir() -> PathBuf {
 
 /// The full-size model, loaded.
 pub fn full_model() -> Result<engine_core::Model> {
-    let (_, w) = full_weights(&cache_dir())?;
+    full_model_as(engine_core::format::WeightDtype::F32)
+}
+
+/// The full-size model converted with weights of `dtype` (the f16 file is
+/// `full_m4.gaze-f16.safetensors`, made from the same source on first use).
+pub fn full_model_as(dtype: engine_core::format::WeightDtype) -> Result<engine_core::Model> {
+    let (src, w32) = full_weights(&cache_dir())?;
+    let w = match dtype {
+        engine_core::format::WeightDtype::F32 => w32,
+        engine_core::format::WeightDtype::F16 => {
+            let w16 = cache_dir().join("full_m4.gaze-f16.safetensors");
+            if !w16.is_file() {
+                let bytes = golden_tests::engine_check::convert_case_as(&full_case()?, &src, dtype).map_err(|e| format!("convert: {e}"))?;
+                std::fs::write(&w16, &bytes).map_err(|e| format!("{}: {e}", w16.display()))?;
+            }
+            w16
+        }
+    };
     let bytes = std::fs::read(&w).map_err(|e| format!("{}: {e}", w.display()))?;
     engine_core::Model::from_bytes(&bytes).map_err(|e| format!("load: {e}"))
 }

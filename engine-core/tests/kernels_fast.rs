@@ -27,9 +27,9 @@ fn host() -> CpuFeatures {
     #[allow(unused_mut)]
     let mut cpu = CpuFeatures::compiled();
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") && std::is_x86_feature_detected!("f16c") {
         // SAFETY: detected just now.
-        cpu = unsafe { cpu.with_avx2_fma() };
+        cpu = unsafe { cpu.with_avx2_fma_f16c() };
     }
     cpu
 }
@@ -616,11 +616,63 @@ fn modes_and_features_resolve_as_documented() {
     );
     assert_eq!(CpuFeatures::default(), CpuFeatures::compiled());
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") && std::is_x86_feature_detected!("f16c") {
         assert_eq!(Path::select(KernelMode::Auto, host()), Path::Avx2Fma);
     }
     let mut s = Scratch::new(0);
     assert_eq!(s.slots(), 1);
     let ex = Exec::new(KernelMode::Auto, host(), &Threads(8), &mut s);
     assert_eq!(ex.threads(), 1, "threads are capped by the scratch slots");
+}
+
+/// Half-stored weights (an f16 file) give exactly the results of the same
+/// values stored as f32, in every mode and for any thread count: widening
+/// is exact and the arithmetic after it is the same.
+#[test]
+fn half_stored_weights_match_f32_stored_bit_for_bit() {
+    let cpu = host();
+    let round = |v: &[f32]| -> Vec<f32> { v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect() };
+    for (t, &(m, n, k)) in SIZES.iter().enumerate() {
+        let seed = 500 + 10 * t as u64;
+        let a = round(&rand_vec(m * k, seed));
+        let w = round(&rand_vec(n * k, seed + 1));
+        let x = rand_vec(m * k, seed + 2); // activations stay f32
+        let xt = rand_vec(k * n, seed + 4); // [k, n]
+        let bias = rand_vec(n, seed + 3);
+        let pb = PackedB::from_nk(&w, n, k).unwrap();
+        let pb16 = pb.clone().into_f16();
+        let pa = PackedA::from_rows(&a, m, k).unwrap();
+        let pa16 = pa.clone().into_f16();
+        assert!(pb16.is_f16() && pa16.is_f16() && !pb.is_f16());
+        assert!(pb16.bytes() * 2 == pb.bytes() && pa16.bytes() * 2 == pa.bytes());
+        for p in 0..k.min(5) {
+            for j in 0..n.min(5) {
+                assert_eq!(pb16.at(p, j).to_bits(), w[j * k + p].to_bits());
+            }
+        }
+        for mode in [KernelMode::Reference, KernelMode::Portable, KernelMode::Auto] {
+            for threads in [1, 3] {
+                let mut scratch = Scratch::new(threads);
+                let par = Threads(threads);
+                let ex = Exec::new(mode, cpu, &par, &mut scratch);
+                let run = |aop: AOp<'_>, bop: BOp<'_>, rows: usize, cols: usize| {
+                    let mut c = vec![f32::NAN; rows * cols];
+                    gemm(&ex, rows, cols, k, aop, bop, &mut c, cols, Epilogue::NONE).unwrap();
+                    c
+                };
+                let bits = |v: Vec<f32>| -> Vec<u32> { v.into_iter().map(f32::to_bits).collect() };
+                // Linear weights as B (x W^T + b), m rows of activations.
+                let mut f32_b = vec![0.0f32; m * n];
+                let mut f16_b = vec![0.0f32; m * n];
+                let epi = Epilogue::cols(&bias).relu(true);
+                gemm(&ex, m, n, k, AOp::Rows { a: &x, lda: k }, BOp::Packed(&pb), &mut f32_b, n, epi).unwrap();
+                gemm(&ex, m, n, k, AOp::Rows { a: &x, lda: k }, BOp::Packed(&pb16), &mut f16_b, n, epi).unwrap();
+                assert_eq!(bits(f32_b), bits(f16_b), "B {m}x{n}x{k} {mode:?} threads {threads}");
+                // Convolution-style weights as A, activations [k, n] as B.
+                let c32 = run(AOp::Packed(&pa), BOp::Kn { b: &xt, ldb: n }, m, n);
+                let c16 = run(AOp::Packed(&pa16), BOp::Kn { b: &xt, ldb: n }, m, n);
+                assert_eq!(bits(c32), bits(c16), "A {m}x{n}x{k} {mode:?} threads {threads}");
+            }
+        }
+    }
 }

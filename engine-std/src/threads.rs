@@ -25,10 +25,10 @@ pub fn host_cpu() -> CpuFeatures {
     #[allow(unused_mut)]
     let mut cpu = CpuFeatures::compiled();
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-        // SAFETY: both features were just detected on this CPU (which also
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") && std::is_x86_feature_detected!("f16c") {
+        // SAFETY: the three features were just detected on this CPU (which also
         // checks that the OS saves the YMM state).
-        cpu = unsafe { cpu.with_avx2_fma() };
+        cpu = unsafe { cpu.with_avx2_fma_f16c() };
     }
     cpu
 }

@@ -40,13 +40,15 @@ impl StageSink for Collect {
 }
 
 impl Collect {
-    fn f32(&self, name: &str) -> Result<(&[usize], &[f32])> {
+    /// An f32 stage.
+    pub fn f32(&self, name: &str) -> Result<(&[usize], &[f32])> {
         match self.stages.get(name) {
             Some(Captured::F32(s, d)) => Ok((s, d)),
             _ => Err(Error::invalid(format!("engine did not report f32 stage `{name}`"))),
         }
     }
-    fn i64(&self, name: &str) -> Result<(&[usize], &[i64])> {
+    /// An i64 stage.
+    pub fn i64(&self, name: &str) -> Result<(&[usize], &[i64])> {
         match self.stages.get(name) {
             Some(Captured::I64(s, d)) => Ok((s, d)),
             _ => Err(Error::invalid(format!("engine did not report i64 stage `{name}`"))),
@@ -115,14 +117,16 @@ pub fn host_kernels() -> (KernelMode, CpuFeatures) {
     };
     let mut cpu = CpuFeatures::compiled();
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-        // SAFETY: both features were just detected on this CPU.
-        cpu = unsafe { cpu.with_avx2_fma() };
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") && std::is_x86_feature_detected!("f16c") {
+        // SAFETY: the three features were just detected on this CPU.
+        cpu = unsafe { cpu.with_avx2_fma_f16c() };
     }
     (mode, cpu)
 }
 
-fn run(model: &Model, ws: &mut Workspace, frame: &Frame<'_>, forced: Option<&[u32]>) -> Result<Collect> {
+/// Run the engine with the host's kernels (see [`host_kernels`]), every
+/// stage collected; `forced`: the two-stage ranking to use.
+pub fn run(model: &Model, ws: &mut Workspace, frame: &Frame<'_>, forced: Option<&[u32]>) -> Result<Collect> {
     let mut sink = Collect::default();
     let (kernels, cpu) = host_kernels();
     let opts = InferOptions { forced_topk: forced, kernels, cpu, ..InferOptions::default() };
@@ -234,6 +238,11 @@ pub fn check_case(model: &Model, ws: &mut Workspace, case: &Case, frame_name: &s
 /// non-derivable settings (input size, heads, num_select, grid) from the
 /// case's config.json.
 pub fn convert_case(case: &Case, source: &Path) -> Result<Vec<u8>> {
+    convert_case_as(case, source, engine_core::format::WeightDtype::F32)
+}
+
+/// [`convert_case`] writing weights of `dtype`.
+pub fn convert_case_as(case: &Case, source: &Path, dtype: engine_core::format::WeightDtype) -> Result<Vec<u8>> {
     let cfg: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(case.config_path()).map_err(|e| Error::invalid(format!("config: {e}")))?,
     )
@@ -243,7 +252,7 @@ pub fn convert_case(case: &Case, source: &Path) -> Result<Vec<u8>> {
         let a = cfg.get(k)?.as_array()?;
         Some([a.first()?.as_u64()? as usize, a.get(1)?.as_u64()? as usize])
     };
-    let mut opts = converters::ConvertOptions::default();
+    let mut opts = converters::ConvertOptions { dtype, ..converters::ConvertOptions::default() };
     if let Some(v) = pair("input_size") {
         opts.input_size = v;
     }

@@ -167,3 +167,41 @@ fn bad_frames_are_typed_errors() {
     let tall = vec![9u16; 3 * 2000];
     assert!(infer(&m, &mut ws, &Frame { width: 3, height: 2000, pixels: Pixels::Gray16(&tall) }).is_ok());
 }
+
+/// f16 files (issue 7): one dtype for every tensor, finite half values.
+#[test]
+fn f16_files_with_mixed_dtypes_or_non_finite_halves_are_rejected() {
+    let c = list_cases(Suite::Tiny).unwrap().into_iter().find(|c| c.name == "tiny_m4").unwrap();
+    let f = golden_tests::engine_check::convert_case_as(&c, &c.model_safetensors_path(), engine_core::format::WeightDtype::F16).unwrap();
+    assert!(Model::from_bytes(&f).is_ok());
+    // A group mixing dtypes: the weight of a layer in f32 beside its f16
+    // bias (the values widened exactly, so only the dtype is wrong).
+    let weight = "transformer.encoder.layers.0.linear1.weight".to_string();
+    let e = load_err(&rebuild(&f, |t, _| {
+        let v = t.get_mut(&weight).unwrap();
+        v.0 = Dtype::F32;
+        v.2 = v.2.chunks_exact(2).flat_map(|h| half::f16::from_le_bytes([h[0], h[1]]).to_f32().to_le_bytes()).collect();
+    }));
+    assert!(matches!(&e, LoadError::DType { name, expected: "F16", .. } if *name == weight), "{e}");
+    // Declared f32 by the config while the tensors are f16.
+    let e = load_err(&rebuild(&f, |_, md| {
+        let c = md.get_mut(META_CONFIG).unwrap();
+        *c = c.replace("\"dtype\":\"f16\"", "\"dtype\":\"f32\"");
+    }));
+    assert!(matches!(e, LoadError::DType { expected: "F32", .. }), "{e}");
+    // Half NaN, +inf, -inf anywhere in a tensor.
+    for (bits, what) in [(0x7e00u16, "NaN"), (0x7c00, "+inf"), (0xfc00, "-inf"), (0x7c01, "signalling NaN")] {
+        let e = load_err(&rebuild(&f, |t, _| {
+            let v = t.get_mut(&weight).unwrap();
+            let at = v.2.len() / 2 / 2 * 2; // an element in the middle
+            v.2[at..at + 2].copy_from_slice(&bits.to_le_bytes());
+        }));
+        assert!(matches!(&e, LoadError::NonFinite { name } if *name == weight), "{what}: {e}");
+    }
+    // The largest finite half loads.
+    let big = rebuild(&f, |t, _| {
+        let v = t.get_mut(&weight).unwrap();
+        v.2[..2].copy_from_slice(&0x7bffu16.to_le_bytes());
+    });
+    assert!(Model::from_bytes(&big).is_ok());
+}

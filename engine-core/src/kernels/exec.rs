@@ -7,11 +7,11 @@
 //! The core is `no_std` and does not probe the CPU. The host states what
 //! the CPU can do: `engine-std` detects it at run time
 //! (`is_x86_feature_detected!`) and firmware knows its part. The fast
-//! kernels are compiled with `#[target_feature(enable = "avx2,fma")]`, so one
+//! kernels are compiled with `#[target_feature(enable = "avx2,fma")]` (and F16C for f16 weights), so one
 //! binary built for baseline x86-64 serves CPUs with and without AVX2; they
 //! run only when [`CpuFeatures`] says the CPU has them. Stating a feature
 //! the CPU lacks is undefined behaviour (an illegal instruction at best),
-//! which is why [`CpuFeatures::with_avx2_fma`] is `unsafe`; the safe
+//! which is why [`CpuFeatures::with_avx2_fma_f16c`] is `unsafe`; the safe
 //! constructors never claim more than the compiler was told
 //! ([`CpuFeatures::compiled`]).
 //!
@@ -68,19 +68,22 @@ impl CpuFeatures {
             avx2_fma: cfg!(all(
                 target_arch = "x86_64",
                 target_feature = "avx2",
-                target_feature = "fma"
+                target_feature = "fma",
+                target_feature = "f16c"
             )),
         }
     }
 
-    /// Also claim AVX2 and FMA (x86-64; ignored on other architectures).
+    /// Also claim AVX2, FMA and F16C (x86-64; ignored on other
+    /// architectures). The three come together on every x86-64 CPU with
+    /// AVX2 (F16C widens f16 weights, see `kernels::f16`).
     ///
     /// # Safety
-    /// The CPU that runs inference with these features must support AVX2
-    /// and FMA (and the OS must save the YMM registers), e.g. as reported by
-    /// `is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")`.
+    /// The CPU that runs inference with these features must support AVX2,
+    /// FMA and F16C (and the OS must save the YMM registers), e.g. as
+    /// reported by `is_x86_feature_detected!` for "avx2", "fma" and "f16c".
     #[must_use]
-    pub const unsafe fn with_avx2_fma(self) -> Self {
+    pub const unsafe fn with_avx2_fma_f16c(self) -> Self {
         Self {
             avx2_fma: cfg!(target_arch = "x86_64"),
         }

@@ -31,6 +31,7 @@
 pub mod activation;
 pub mod conv;
 pub mod exec;
+pub(crate) mod f16;
 pub mod gemm;
 mod micro;
 pub mod norm;

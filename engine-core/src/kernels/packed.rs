@@ -61,11 +61,55 @@ impl Aligned {
     }
 }
 
+/// The values of a packed operand: f32, or IEEE half bits (an f16 weight
+/// file's weights, kept in half precision and widened block by block into
+/// the scratch by the driver, see [`super::f16`]).
+#[derive(Clone)]
+enum Store {
+    F32(Aligned),
+    F16(Vec<u16>),
+}
+
+impl Store {
+    fn bytes(&self) -> usize {
+        match self {
+            Store::F32(a) => a.len * 4,
+            Store::F16(h) => h.len() * 2,
+        }
+    }
+    fn get(&self, i: usize) -> f32 {
+        match self {
+            Store::F32(a) => a.as_slice().get(i).copied().unwrap_or(0.0),
+            Store::F16(h) => h.get(i).map_or(0.0, |&b| half::f16::from_bits(b).to_f32()),
+        }
+    }
+    fn slice(&self, start: usize, len: usize) -> Micro<'_> {
+        match self {
+            Store::F32(a) => Micro::F32(a.as_slice().get(start..start + len).unwrap_or(&[])),
+            Store::F16(h) => Micro::F16(h.get(start..start + len).unwrap_or(&[])),
+        }
+    }
+    /// Round every value to half (nearest, ties to even): exact for values
+    /// that were read from an f16 file.
+    fn into_f16(self) -> Self {
+        match self {
+            Store::F32(a) => Store::F16(a.as_slice().iter().map(|&v| half::f16::from_f32(v).to_bits()).collect()),
+            h => h,
+        }
+    }
+}
+
+/// A micro-panel of a packed operand.
+enum Micro<'a> {
+    F32(&'a [f32]),
+    F16(&'a [u16]),
+}
+
 /// A matrix `W` `[n, k]` (a PyTorch `Linear` weight `[out, in]`) packed as
 /// the `B = W^T` operand: `ceil(n / 16)` panels of `k x 16` (zero padded).
 #[derive(Clone)]
 pub struct PackedB {
-    data: Aligned,
+    data: Store,
     n: usize,
     k: usize,
 }
@@ -91,7 +135,20 @@ impl PackedB {
                 panel[p * NR + jj] = v;
             }
         }
-        Ok(Self { data, n, k })
+        Ok(Self { data: Store::F32(data), n, k })
+    }
+
+    /// The same operand with its values stored as IEEE half (rounded to
+    /// nearest, ties to even: exact for weights read from an f16 file).
+    /// Products still accumulate in f32.
+    #[must_use]
+    pub fn into_f16(self) -> Self {
+        Self { data: self.data.into_f16(), ..self }
+    }
+
+    /// Whether the values are stored as half.
+    pub fn is_f16(&self) -> bool {
+        matches!(self.data, Store::F16(_))
     }
 
     /// Stack the rows of several `[n_i, k]` matrices (e.g. two linear
@@ -118,17 +175,15 @@ impl PackedB {
     }
     /// `B[p][j] = W[j][p]`.
     pub fn at(&self, p: usize, j: usize) -> f32 {
-        self.data.as_slice()[(j / NR) * self.k * NR + p * NR + j % NR]
+        self.data.get((j / NR) * self.k * NR + p * NR + j % NR)
     }
     /// Bytes of packed data.
     pub fn bytes(&self) -> usize {
-        self.data.len * 4
+        self.data.bytes()
     }
     /// The `kc x 16` micro-panel of columns `16q..16q+16` from depth `pc`.
-    fn micro(&self, q: usize, pc: usize, kc: usize) -> &[f32] {
-        let s = self.data.as_slice();
-        let start = q * self.k * NR + pc * NR;
-        s.get(start..start + kc * NR).unwrap_or(&[])
+    fn micro(&self, q: usize, pc: usize, kc: usize) -> Micro<'_> {
+        self.data.slice(q * self.k * NR + pc * NR, kc * NR)
     }
 }
 
@@ -136,7 +191,7 @@ impl PackedB {
 /// the `A` operand: `ceil(m / 6)` panels of `k x 6` (zero padded).
 #[derive(Clone)]
 pub struct PackedA {
-    data: Aligned,
+    data: Store,
     m: usize,
     k: usize,
 }
@@ -162,7 +217,16 @@ impl PackedA {
                 panel[p * MR + r] = v;
             }
         }
-        Ok(Self { data, m, k })
+        Ok(Self { data: Store::F32(data), m, k })
+    }
+    /// The same operand stored as IEEE half (see [`PackedB::into_f16`]).
+    #[must_use]
+    pub fn into_f16(self) -> Self {
+        Self { data: self.data.into_f16(), ..self }
+    }
+    /// Whether the values are stored as half.
+    pub fn is_f16(&self) -> bool {
+        matches!(self.data, Store::F16(_))
     }
     /// Rows.
     pub fn m(&self) -> usize {
@@ -174,16 +238,14 @@ impl PackedA {
     }
     /// `A[i][p]`.
     pub fn at(&self, i: usize, p: usize) -> f32 {
-        self.data.as_slice()[(i / MR) * self.k * MR + p * MR + i % MR]
+        self.data.get((i / MR) * self.k * MR + p * MR + i % MR)
     }
     /// Bytes of packed data.
     pub fn bytes(&self) -> usize {
-        self.data.len * 4
+        self.data.bytes()
     }
-    fn micro(&self, q: usize, pc: usize, kc: usize) -> &[f32] {
-        let s = self.data.as_slice();
-        let start = q * self.k * MR + pc * MR;
-        s.get(start..start + kc * MR).unwrap_or(&[])
+    fn micro(&self, q: usize, pc: usize, kc: usize) -> Micro<'_> {
+        self.data.slice(q * self.k * MR + pc * MR, kc * MR)
     }
 }
 
@@ -503,6 +565,17 @@ fn block(
             while ib < i0 + rows {
                 let mb = MC.min(i0 + rows - ib);
                 let mpan = mb.div_ceil(MR);
+                // Half-precision weights as A: widen this block's panels
+                // once; every B panel of the column block reuses them.
+                if let AOp::Packed(p) = a {
+                    for r in 0..mpan {
+                        if let Micro::F16(h) = p.micro((ib + r * MR) / MR, pc, kc) {
+                            if let Some(d) = abuf.get_mut(r * kc * MR..(r + 1) * kc * MR) {
+                                super::f16::widen(path, h, d);
+                            }
+                        }
+                    }
+                }
                 // The AVX2 kernel reads a row-major A in place; the
                 // portable one reads it packed.
                 let pack = path != Path::Avx2Fma;
@@ -513,14 +586,28 @@ fn block(
                     let j = jb + q * NR;
                     let nr = NR.min(jb + nb - j);
                     let bp: &[f32] = match b {
-                        BOp::Packed(p) => p.micro(j / NR, pc, kc),
+                        BOp::Packed(p) => match p.micro(j / NR, pc, kc) {
+                            Micro::F32(s) => s,
+                            // Half-precision weights as B: widen the panel
+                            // once for the block's MC / 6 row panels.
+                            Micro::F16(h) => {
+                                let d = &mut bbuf[..kc * NR];
+                                super::f16::widen(path, h, d);
+                                d
+                            }
+                        },
                         _ => &bbuf[q * kc * NR..(q + 1) * kc * NR],
                     };
                     for r in 0..mpan {
                         let i = ib + r * MR;
                         let mr = MR.min(ib + mb - i);
                         let ap = match a {
-                            AOp::Packed(p) => APanel::Packed(p.micro(i / MR, pc, kc)),
+                            AOp::Packed(p) => match p.micro(i / MR, pc, kc) {
+                                Micro::F32(s) => APanel::Packed(s),
+                                Micro::F16(_) => APanel::Packed(
+                                    abuf.get(r * kc * MR..(r + 1) * kc * MR).unwrap_or(&[]),
+                                ),
+                            },
                             AOp::Rows { .. } if pack => {
                                 APanel::Packed(&abuf[r * kc * MR..(r + 1) * kc * MR])
                             }

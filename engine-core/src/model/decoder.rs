@@ -84,8 +84,8 @@ impl Decoder {
             layers.push(DecoderLayer {
                 cross_attn: DeformableAttention::load(st, &format!("{p}.cross_attn"), d, cfg.nheads, cfg.num_levels, cfg.dec_points)?,
                 norm1: Norm::load(st, &format!("{p}.norm1"), d)?,
-                qk_proj: Linear::stacked(&[(&in_w[..dd], &in_b[..d], d), (&in_w[dd..2 * dd], &in_b[d..2 * d], d)], d)?,
-                v_proj: Linear::stacked(&[(&in_w[2 * dd..], &in_b[2 * d..], d)], d)?,
+                qk_proj: Linear::stacked(&[(&in_w[..dd], &in_b[..d], d), (&in_w[dd..2 * dd], &in_b[d..2 * d], d)], d, st.half_weights())?,
+                v_proj: Linear::stacked(&[(&in_w[2 * dd..], &in_b[2 * d..], d)], d, st.half_weights())?,
                 out_proj: Linear::load(st, &format!("{p}.self_attn.out_proj"), d, d)?,
                 norm2: Norm::load(st, &format!("{p}.norm2"), d)?,
                 linear1: Linear::load(st, &format!("{p}.linear1"), cfg.dim_feedforward, d)?,

@@ -71,7 +71,7 @@ impl DeformableAttention {
         let att_w = st.take(&format!("{prefix}.attention_weights.weight"), &[hlp, d])?;
         let att_b = st.take(&format!("{prefix}.attention_weights.bias"), &[hlp])?;
         Ok(Self {
-            query_proj: Linear::stacked(&[(&off_w, &off_b, hlp * 2), (&att_w, &att_b, hlp)], d)?,
+            query_proj: Linear::stacked(&[(&off_w, &off_b, hlp * 2), (&att_w, &att_b, hlp)], d, st.half_weights())?,
             value_proj: Linear::load(st, &format!("{prefix}.value_proj"), d, d)?,
             output_proj: Linear::load(st, &format!("{prefix}.output_proj"), d, d)?,
             heads,

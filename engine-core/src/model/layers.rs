@@ -37,7 +37,10 @@ impl Conv {
     ) -> Result<Self, LoadError> {
         let w = st.take(&format!("{prefix}.weight"), &[c_out, c_in, k, k])?;
         let b = st.take(&format!("{prefix}.bias"), &[c_out])?;
-        let w = PackedA::from_rows(&w, c_out, c_in * k * k)?;
+        let mut w = PackedA::from_rows(&w, c_out, c_in * k * k)?;
+        if st.half_weights() {
+            w = w.into_f16();
+        }
         Ok(Self { w, b, c_in, c_out, k, stride, pad })
     }
 
@@ -104,14 +107,22 @@ impl Linear {
     pub(crate) fn load(st: &mut TensorStore, prefix: &str, out: usize, inp: usize) -> Result<Self, LoadError> {
         let w = st.take(&format!("{prefix}.weight"), &[out, inp])?;
         let b = st.take(&format!("{prefix}.bias"), &[out])?;
-        Ok(Self { w: PackedB::from_nk(&w, out, inp)?, b, inp, out })
+        let mut w = PackedB::from_nk(&w, out, inp)?;
+        if st.half_weights() {
+            w = w.into_f16();
+        }
+        Ok(Self { w, b, inp, out })
     }
 
     /// Several linear layers over the same input as one (outputs side by
     /// side: the first layer's columns, then the second's, ...).
-    pub(crate) fn stacked(parts: &[(&[f32], &[f32], usize)], inp: usize) -> Result<Self, LoadError> {
+    /// `half`: keep the weights as IEEE half (an f16 file's).
+    pub(crate) fn stacked(parts: &[(&[f32], &[f32], usize)], inp: usize, half: bool) -> Result<Self, LoadError> {
         let ws: Vec<(&[f32], usize)> = parts.iter().map(|&(w, _, n)| (w, n)).collect();
-        let w = PackedB::from_nk_stacked(&ws, inp)?;
+        let mut w = PackedB::from_nk_stacked(&ws, inp)?;
+        if half {
+            w = w.into_f16();
+        }
         let b: Vec<f32> = parts.iter().flat_map(|&(_, b, _)| b.iter().copied()).collect();
         let out = b.len();
         Ok(Self { w, b, inp, out })

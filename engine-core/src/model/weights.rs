@@ -14,22 +14,34 @@ use safetensors::tensor::{Dtype, SafeTensors};
 use crate::error::LoadError;
 use crate::format::{self, limits, ModelConfig, WeightDtype};
 
-/// Tensors of a validated file, widened to f32, taken out one by one while
-/// the model is assembled. Whatever is left at the end is a bug in the model
-/// assembly (the spec table and the model disagree), reported as an error.
+/// Tensors of a validated file (borrowed from the caller's bytes), taken
+/// out one by one while the model is assembled and only then decoded to
+/// f32, so loading holds at most one decoded tensor beside the model being
+/// built. Whatever is left at the end is a bug in the model assembly (the
+/// spec table and the model disagree), reported as an error.
 #[derive(Debug)]
-pub(crate) struct TensorStore {
-    tensors: BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+pub(crate) struct TensorStore<'a> {
+    tensors: BTreeMap<String, (Vec<usize>, &'a [u8])>,
+    dtype: WeightDtype,
 }
 
-impl TensorStore {
-    /// Take a tensor, checking its shape once more.
+impl TensorStore<'_> {
+    /// Take a tensor as f32 (f16 widened exactly), checking its shape once
+    /// more.
     pub(crate) fn take(&mut self, name: &str, shape: &[usize]) -> Result<Vec<f32>, LoadError> {
-        let (s, data) = self.tensors.remove(name).ok_or_else(|| LoadError::MissingTensor { name: name.to_string() })?;
+        let (s, bytes) = self.tensors.remove(name).ok_or_else(|| LoadError::MissingTensor { name: name.to_string() })?;
         if s.as_slice() != shape {
             return Err(LoadError::Shape { name: name.to_string(), expected: shape.to_vec(), found: s });
         }
-        Ok(data)
+        let n = s.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+        n.and_then(|n| decode(bytes, self.dtype, n))
+            .ok_or_else(|| LoadError::Shape { name: name.to_string(), expected: shape.to_vec(), found: s.clone() })
+    }
+
+    /// Whether the file stores half-precision weights (the GEMM weights
+    /// then stay half in memory, see `kernels::f16`).
+    pub(crate) fn half_weights(&self) -> bool {
+        self.dtype == WeightDtype::F16
     }
 
     /// Error if anything was not taken.
@@ -47,7 +59,7 @@ fn dtype_name(d: Dtype) -> String {
 
 /// Parse and validate a converted file. Returns the configuration and the
 /// tensors; nothing is trusted from the file before it is checked.
-pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore), LoadError> {
+pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore<'_>), LoadError> {
     // Cap the JSON header before the parser sees it (the crate's own cap is
     // 100 MB).
     let len_bytes: [u8; 8] = bytes
@@ -104,17 +116,36 @@ pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore), LoadError
         if n > limits::MAX_TENSOR_ELEMS {
             return Err(LoadError::Limit { what: "tensor elements", value: n, limit: limits::MAX_TENSOR_ELEMS });
         }
-        let data = decode(view.data(), cfg.dtype, n).ok_or_else(|| LoadError::Shape {
-            name: spec.name.clone(),
-            expected: spec.shape.clone(),
-            found: view.shape().to_vec(),
-        })?;
-        if data.iter().any(|v| !v.is_finite()) {
+        let data = view.data();
+        let width = match cfg.dtype {
+            WeightDtype::F32 => 4,
+            WeightDtype::F16 => 2,
+        };
+        if n.checked_mul(width) != Some(data.len()) {
+            return Err(LoadError::Shape { name: spec.name.clone(), expected: spec.shape.clone(), found: view.shape().to_vec() });
+        }
+        if !all_finite(data, cfg.dtype) {
             return Err(LoadError::NonFinite { name: spec.name.clone() });
         }
         tensors.insert(spec.name.clone(), (spec.shape.clone(), data));
     }
-    Ok((cfg, TensorStore { tensors }))
+    let dtype = cfg.dtype;
+    Ok((cfg, TensorStore { tensors, dtype }))
+}
+
+/// Whether every little-endian value is finite (no NaN, no infinity): an
+/// f16 value with all exponent bits set, or such an f32.
+fn all_finite(bytes: &[u8], dtype: WeightDtype) -> bool {
+    match dtype {
+        WeightDtype::F32 => bytes.chunks_exact(4).all(|c| {
+            let b = u32::from_le_bytes([c.first().copied().unwrap_or(0), c.get(1).copied().unwrap_or(0), c.get(2).copied().unwrap_or(0), c.get(3).copied().unwrap_or(0)]);
+            b & 0x7f80_0000 != 0x7f80_0000
+        }),
+        WeightDtype::F16 => bytes.chunks_exact(2).all(|c| {
+            let b = u16::from_le_bytes([c.first().copied().unwrap_or(0), c.get(1).copied().unwrap_or(0)]);
+            b & 0x7c00 != 0x7c00
+        }),
+    }
 }
 
 /// Little-endian bytes to f32 (f16 widened exactly). `None` if the byte

@@ -1,0 +1,99 @@
+//! IEEE half (binary16) weights widened to f32 for the f32 kernels.
+//!
+//! f16 weight files keep their weights in half precision in memory (half
+//! the bytes of f32, spec section on dtypes); the GEMM driver widens the
+//! block it is about to use into its per-thread scratch, where the block is
+//! reused by many microkernel calls (see [`super::packed`]), so the
+//! arithmetic and accumulation stay f32 and the conversion costs a few
+//! percent of the block's multiply-adds at most.
+//!
+//! * [`Path::Avx2Fma`]: F16C `vcvtph2ps`, 8 values per instruction (the
+//!   host states F16C together with AVX2 + FMA, see
+//!   [`super::CpuFeatures::with_avx2_fma_f16c`]).
+//! * Otherwise: `half::f16::to_f32` (exact; LLVM lowers it to F16C only
+//!   where the compile target has it).
+//!
+//! Both are exact (every half value is an f32 value), so the paths agree
+//! bit for bit; NaN payloads are never met (the loader rejects non-finite
+//! weights).
+
+use super::exec::Path;
+
+/// `dst[i] = src[i]` widened, for `i < min(src.len(), dst.len())`.
+pub(crate) fn widen(path: Path, src: &[u16], dst: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if path == Path::Avx2Fma {
+        // SAFETY: `Path::Avx2Fma` is only selected when the host stated
+        // AVX2 + FMA + F16C (`CpuFeatures::with_avx2_fma_f16c`, an unsafe
+        // claim whose contract is that the CPU has them).
+        unsafe { widen_f16c(src, dst) };
+        return;
+    }
+    let _ = path;
+    widen_portable(src, dst);
+}
+
+/// The portable conversion.
+pub(crate) fn widen_portable(src: &[u16], dst: &mut [f32]) {
+    for (d, &s) in dst.iter_mut().zip(src) {
+        *d = half::f16::from_bits(s).to_f32();
+    }
+}
+
+/// The F16C conversion.
+///
+/// # Safety
+/// The CPU must support AVX and F16C.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx,f16c")]
+unsafe fn widen_f16c(src: &[u16], dst: &mut [f32]) {
+    use core::arch::x86_64::{__m128i, _mm256_cvtph_ps, _mm256_storeu_ps, _mm_loadu_si128};
+    let n = src.len().min(dst.len());
+    let full = n / 8 * 8;
+    let mut i = 0;
+    while i < full {
+        // SAFETY: i + 8 <= n <= both lengths, so the 16-byte load and the
+        // 32-byte store stay inside `src` and `dst` (unaligned accesses).
+        unsafe {
+            let h = _mm_loadu_si128(src.as_ptr().add(i).cast::<__m128i>());
+            _mm256_storeu_ps(dst.as_mut_ptr().add(i), _mm256_cvtph_ps(h));
+        }
+        i += 8;
+    }
+    widen_portable(&src[full..n], &mut dst[full..n]);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn portable_matches_known_values() {
+        let src = [0x3c00u16, 0xc000, 0x7bff, 0x0001, 0x03ff, 0x0400, 0x8000, 0x3555];
+        let mut dst = [0.0f32; 8];
+        widen_portable(&src, &mut dst);
+        assert_eq!(dst[..6], [1.0, -2.0, 65504.0, 5.960_464_5e-8, 6.097_555e-5, 6.103_515_6e-5]);
+        assert_eq!(dst[6].to_bits(), 0x8000_0000);
+        assert_eq!(dst[7], 0.333_251_95); // 0x3555 = 1365/4096
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn f16c_matches_portable_on_every_finite_half() {
+        if !(std::is_x86_feature_detected!("avx") && std::is_x86_feature_detected!("f16c")) {
+            return;
+        }
+        // Every bit pattern whose exponent is not all ones, at every
+        // offset mod 8 (tails included).
+        let all: alloc::vec::Vec<u16> = (0..=u16::MAX).filter(|b| b & 0x7c00 != 0x7c00).collect();
+        for start in 0..8 {
+            let src = &all[start..];
+            let mut a = alloc::vec![0.0f32; src.len()];
+            let mut b = alloc::vec![0.0f32; src.len()];
+            widen_portable(src, &mut a);
+            // SAFETY: AVX and F16C were detected just above.
+            unsafe { widen_f16c(src, &mut b) };
+            assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+        }
+    }
+}
