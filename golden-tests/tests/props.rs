@@ -8,7 +8,7 @@
 //!   it must load, and inference on random frames of random size and pixel
 //!   format must succeed with every stage finite, the documented number of
 //!   detections, finite boxes and a priority map summing to 1 (1e-4), the
-//!   same result twice, and zero heap allocations in `infer` (f32 and f16
+//!   same result twice and in a fresh workspace, and zero heap allocations in `infer` (f32 and f16
 //!   weights, PAQI gate accepting and rejecting).
 //! * `fast_kernels_match_reference_on_random_models`: 64 random valid models
 //!   run with `KernelMode::Reference` (the naive loops), then with the
@@ -370,7 +370,13 @@ fn random_valid_models_load_and_run() {
             let out = out.map_err(|e| TestCaseError::fail(format!("{e}")))?;
             prop_assert_eq!(allocs, 0, "allocations during infer");
             let again: Vec<_> = out.detections.iter().map(|d| (d.score.to_bits(), d.label, d.query, d.bbox.map(f32::to_bits))).collect();
-            prop_assert_eq!(first, again, "inference is not deterministic");
+            prop_assert_eq!(&first, &again, "inference is not deterministic");
+            // A workspace that ran other frames (its shared stage arena
+            // holds their leftovers) gives the bits of a fresh one.
+            let mut fresh_ws = Workspace::new(&model);
+            let fresh = infer(&model, &mut fresh_ws, &frame).map_err(|e| TestCaseError::fail(format!("{e}")))?;
+            let fresh: Vec<_> = fresh.detections.iter().map(|d| (d.score.to_bits(), d.label, d.query, d.bbox.map(f32::to_bits))).collect();
+            prop_assert_eq!(&first, &fresh, "a used workspace changed the result");
         }
     });
     let [none, accepted, rejected] = RUNS.each_ref().map(|r| r.load(Relaxed));

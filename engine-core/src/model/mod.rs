@@ -284,7 +284,9 @@ pub struct Workspace {
     taps_y: Vec<Tap>,
     taps_x: Vec<Tap>,
     input: Vec<f32>,
-    bb: [Vec<f32>; 5],
+    /// Scratch shared by the stages in turn (see [`ArenaPlan`]).
+    arena: Vec<f32>,
+    plan: ArenaPlan,
     slots: Scratch,
     feats: [Vec<f32>; 3],
     srcs: Vec<Vec<f32>>,
@@ -294,17 +296,8 @@ pub struct Workspace {
     prio_map: Vec<f32>,
     rpfm_pl: Vec<f32>,
     memory: Vec<f32>,
-    enc_query: Vec<f32>,
-    enc_tmp: Vec<f32>,
-    enc_hidden: Vec<f32>,
-    attn_value: Vec<f32>,
-    attn_proj: Vec<f32>,
-    attn_sampled: Vec<f32>,
-    ts_out_mem: Vec<f32>,
     ts_class: Vec<f32>,
     ts_coord: Vec<f32>,
-    ts_h1: Vec<f32>,
-    ts_h2: Vec<f32>,
     ts_order: Vec<u32>,
     ts_scores: Vec<f32>,
     topk: Vec<u32>,
@@ -317,7 +310,6 @@ pub struct Workspace {
     ref_unsig: Vec<f32>,
     refs: Vec<f32>,
     hs: Vec<f32>,
-    dec: [Vec<f32>; 11],
     pred_logits: Vec<f32>,
     pred_boxes: Vec<f32>,
     post_prob: Vec<f32>,
@@ -325,6 +317,55 @@ pub struct Workspace {
     dets: Vec<Detection>,
     post_f32: Vec<f32>,
     post_i64: Vec<i64>,
+}
+
+/// Rows of the encoder FFN computed at once: its hidden activations
+/// (`FFN_ROWS x dim_feedforward`) are the largest encoder buffer, and a
+/// multiple of the GEMM's row block (72) keeps the results bit-identical to
+/// an all-rows pass.
+pub(crate) const FFN_ROWS: usize = 576;
+
+/// The scratch each stage needs, carved in turn out of one arena: the
+/// backbone's, the encoder's, the two-stage selection's and the decoder's
+/// temporaries are never live at the same time (every value that crosses a
+/// stage lives in its own buffer: `feats`, `srcs`, `memory`, `tgt`, ...),
+/// so the arena is as large as the largest stage, not their sum.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct ArenaPlan {
+    /// Backbone: two activation buffers, the bottleneck's two inner
+    /// buffers, the downsample branch.
+    bb: [usize; 5],
+    /// Encoder layer: query [S, d], tmp [S, d], FFN hidden
+    /// [min(S, FFN_ROWS), ffn], then the attention's value [S, d], the
+    /// fused offset/weight projection [S, 3*H*L*P] and the sampled [S, d].
+    enc: [usize; 6],
+    /// Two-stage: output memory, two MLP hidden buffers, all [S, d].
+    ts: [usize; 3],
+    /// Decoder layer: the attention's three buffers (sized for the S
+    /// tokens of the value), then the eleven of `decoder::DecoderBufs`.
+    dec: [usize; 14],
+}
+
+impl ArenaPlan {
+    fn floats(&self) -> usize {
+        let sum = |v: &[usize]| v.iter().sum::<usize>();
+        sum(&self.bb).max(sum(&self.enc)).max(sum(&self.ts)).max(sum(&self.dec))
+    }
+}
+
+/// Consecutive regions of `lens` floats at the start of `arena`.
+fn carve<'a, const N: usize>(arena: &'a mut [f32], lens: &[usize; N]) -> Result<[&'a mut [f32]; N], InferError> {
+    let mut out: [&'a mut [f32]; N] = core::array::from_fn(|_| <&mut [f32]>::default());
+    let mut rest = arena;
+    for (o, &len) in out.iter_mut().zip(lens) {
+        if len > rest.len() {
+            return Err(InferError::WorkspaceMismatch);
+        }
+        let (a, b) = core::mem::take(&mut rest).split_at_mut(len);
+        *o = a;
+        rest = b;
+    }
+    Ok(out)
 }
 
 impl Workspace {
@@ -353,12 +394,36 @@ impl Workspace {
         let classes = cfg.num_classes;
         let select = cfg.num_select.min(nq * classes);
         let z = |n: usize| vec![0.0f32; n];
+        let attn = [s * d, rows * hlp * 3, rows * d];
+        let [av, ap, asm] = attn;
+        let plan = ArenaPlan {
+            bb: [bp.act, bp.act, bp.t1, bp.t2, bp.ds],
+            enc: [s * d, s * d, s.min(FFN_ROWS) * cfg.dim_feedforward, av, ap, asm],
+            ts: [s * d, s * d, s * d],
+            dec: [
+                av,
+                ap,
+                asm,
+                nq * 2 * d,                      // sine
+                nq * d,                          // qpos
+                nq * d,                          // qk_in
+                nq * 2 * d,                      // qk
+                nq * d,                          // v
+                nq * nq,                         // scores
+                nq * d,                          // attn_out
+                nq * d,                          // tmp
+                nq * cfg.dim_feedforward.max(d), // hidden
+                nq * d,                          // hidden2
+                nq * 4,                          // delta
+            ],
+        };
         Self {
             cfg: cfg.clone(),
             taps_y: vec![Tap::default(); ih],
             taps_x: vec![Tap::default(); iw],
             input: z(3 * ih * iw),
-            bb: [z(bp.act), z(bp.act), z(bp.t1), z(bp.t2), z(bp.ds)],
+            arena: z(plan.floats()),
+            plan,
             slots: Scratch::new(threads),
             feats: bp.outs.map(|(c, h, w)| z(c * h * w)),
             srcs: model.plan.shapes.iter().map(|(h, w)| z(d * h * w)).collect(),
@@ -368,17 +433,8 @@ impl Workspace {
             prio_map: z(if has_prio { hp * wp } else { 0 }),
             rpfm_pl: z(if cfg.modules.rpfm { max_hw } else { 0 }),
             memory: z(s * d),
-            enc_query: z(s * d),
-            enc_tmp: z(s * d),
-            enc_hidden: z(s * cfg.dim_feedforward),
-            attn_value: z(s * d),
-            attn_proj: z(rows * hlp * 3),
-            attn_sampled: z(rows * d),
-            ts_out_mem: z(s * d),
             ts_class: z(s * classes),
             ts_coord: z(s * 4),
-            ts_h1: z(s * d),
-            ts_h2: z(s * d),
             ts_order: vec![0; s],
             ts_scores: z(s),
             topk: vec![0; cfg.num_queries],
@@ -391,19 +447,6 @@ impl Workspace {
             ref_unsig: z(nq * 4),
             refs: z((cfg.dec_layers + 1) * nq * 4),
             hs: z(cfg.dec_layers * nq * d),
-            dec: [
-                z(nq * 2 * d),                          // sine
-                z(nq * d),                              // qpos
-                z(nq * d),                              // qk_in
-                z(nq * 2 * d),                          // qk
-                z(nq * d),                              // v
-                z(nq * nq),                             // scores
-                z(nq * d),                              // attn_out
-                z(nq * d),                              // tmp
-                z(nq * cfg.dim_feedforward.max(d)),     // hidden
-                z(nq * d),                              // hidden2
-                z(nq * 4),                              // delta
-            ],
             pred_logits: z(nq * classes),
             pred_boxes: z(nq * 4),
             post_prob: z(nq * classes),
@@ -423,24 +466,15 @@ impl Workspace {
     pub fn bytes(&self) -> usize {
         use core::mem::size_of;
         let f = |v: &Vec<f32>| v.len() * 4;
-        let mut n = f(&self.input) + self.slots.bytes() + f(&self.prio_hidden) + f(&self.prio_logits0);
-        n += self.bb.iter().chain(self.feats.iter()).chain(self.srcs.iter()).chain(self.dec.iter()).map(f).sum::<usize>();
+        let mut n = f(&self.input) + f(&self.arena) + self.slots.bytes() + f(&self.prio_hidden) + f(&self.prio_logits0);
+        n += self.feats.iter().chain(self.srcs.iter()).map(f).sum::<usize>();
         for v in [
             &self.prio_logits,
             &self.prio_map,
             &self.rpfm_pl,
             &self.memory,
-            &self.enc_query,
-            &self.enc_tmp,
-            &self.enc_hidden,
-            &self.attn_value,
-            &self.attn_proj,
-            &self.attn_sampled,
-            &self.ts_out_mem,
             &self.ts_class,
             &self.ts_coord,
-            &self.ts_h1,
-            &self.ts_h2,
             &self.ts_scores,
             &self.topk_scores,
             &self.tgt,
@@ -514,7 +548,7 @@ pub fn infer_with<'w>(
     // 2. Backbone.
     begin(Stage::Backbone);
     {
-        let [a, b, t1, t2, ds] = &mut ws.bb;
+        let [a, b, t1, t2, ds] = carve(&mut ws.arena, &ws.plan.bb)?;
         let [f2, f3, f4] = &mut ws.feats;
         let bufs = resnet::ResNetBufs { a, b, t1, t2, ds, outs: [f2, f3, f4] };
         model.backbone.forward(ex, &ws.input, ih, iw, bufs)?;
@@ -574,12 +608,8 @@ pub fn infer_with<'w>(
     end(Stage::Neck);
     begin(Stage::Encoder);
     for layer in &model.encoder {
-        let bufs = encoder::EncoderBufs {
-            query: &mut ws.enc_query,
-            tmp: &mut ws.enc_tmp,
-            hidden: &mut ws.enc_hidden,
-            attn: AttnBufs { value: &mut ws.attn_value, proj: &mut ws.attn_proj, sampled: &mut ws.attn_sampled, timer },
-        };
+        let [query, tmp, hidden, value, proj, sampled] = carve(&mut ws.arena, &ws.plan.enc)?;
+        let bufs = encoder::EncoderBufs { query, tmp, hidden, attn: AttnBufs { value, proj, sampled, timer } };
         layer.forward(ex, &mut ws.memory, plan, bufs)?;
     }
     end(Stage::Encoder);
@@ -590,12 +620,13 @@ pub fn infer_with<'w>(
     let nd = cfg.num_queries;
     let classes = cfg.num_classes;
     {
+        let [out_mem, h1, h2] = carve(&mut ws.arena, &ws.plan.ts)?;
         let bufs = two_stage::TwoStageBufs {
-            out_mem: &mut ws.ts_out_mem,
+            out_mem,
             class: &mut ws.ts_class,
             coord: &mut ws.ts_coord,
-            h1: &mut ws.ts_h1,
-            h2: &mut ws.ts_h2,
+            h1,
+            h2,
             order: &mut ws.ts_order,
             scores: &mut ws.ts_scores,
         };
@@ -656,7 +687,8 @@ pub fn infer_with<'w>(
         let (before, after) = ws.refs.split_at_mut((i + 1) * nq4);
         let refs = &before[i * nq4..];
         let new_refs = &mut after[..nq4];
-        let [sine, qpos, qk_in, qk, v, scores, attn_out, tmp, hidden, hidden2, delta] = &mut ws.dec;
+        let [value, proj, sampled, sine, qpos, qk_in, qk, v, scores, attn_out, tmp, hidden, hidden2, delta] =
+            carve(&mut ws.arena, &ws.plan.dec)?;
         let bufs = decoder::DecoderBufs {
             sine,
             qpos,
@@ -669,7 +701,7 @@ pub fn infer_with<'w>(
             hidden,
             hidden2,
             delta,
-            attn: AttnBufs { value: &mut ws.attn_value, proj: &mut ws.attn_proj, sampled: &mut ws.attn_sampled, timer },
+            attn: AttnBufs { value, proj, sampled, timer },
         };
         let hs = &mut ws.hs[i * nqd..(i + 1) * nqd];
         model.decoder.layer(
@@ -696,7 +728,7 @@ pub fn infer_with<'w>(
     model.decoder.class_head.forward(ex, hs_last, nq, &mut ws.pred_logits)?;
     {
         let head = model.decoder.bbox_head(last).ok_or(InferError::WorkspaceMismatch)?;
-        let [_, _, _, _, _, _, _, _, hidden, hidden2, delta] = &mut ws.dec;
+        let [_, _, _, _, _, _, _, _, _, _, _, hidden, hidden2, delta] = carve(&mut ws.arena, &ws.plan.dec)?;
         head.forward(ex, hs_last, nq, hidden, hidden2, delta)?;
         let ref_last = &ws.refs[last * nq4..(last + 1) * nq4];
         for ((o, &dl), &r) in ws.pred_boxes[..nq4].iter_mut().zip(delta.iter()).zip(ref_last) {
