@@ -120,6 +120,7 @@ def main() -> int:
             onnx_note = "skipped: onnxruntime not installed"
 
     rows = []
+    ort_check = None
     for n in [int(t) for t in a.threads.split(",") if t.strip()]:
         torch.set_num_threads(n)
         with torch.inference_mode():
@@ -128,6 +129,14 @@ def main() -> int:
         if ort_sess_for is not None:
             sess = ort_sess_for(n)
             feed = {sess.get_inputs()[0].name: x.numpy()}
+            if ort_check is None:
+                # The exported graph returns the reference's output dict in
+                # order: its detections must be PyTorch's.
+                with torch.inference_mode():
+                    o = model(x, orig)
+                got = dict(zip(o.keys(), sess.run(None, feed)))
+                ort_check = max(float(np.abs(got[k] - o[k].numpy()).max()) for k in ("pred_logits", "pred_boxes"))
+                print(f"ONNX Runtime vs PyTorch: max |diff| of pred_logits / pred_boxes {ort_check:.2e}", flush=True)
             t_ort, _ = median_time(lambda: sess.run(None, feed), a.iters)
         eng = engine_time(a.gaze, a.weights, a.frame, n, a.iters)
         t_eng = eng["median_ms"] / 1e3

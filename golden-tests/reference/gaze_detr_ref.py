@@ -534,7 +534,8 @@ class GazeDETR(nn.Module):
     def _paqi_peaks(self, p):
         """Greedy peaks with square-window suppression (spec 4.1) and the gate (4.2)."""
         cfg = self.cfg
-        hp, wp = p.shape
+        # Plain ints (under the ONNX tracer, sizes would be traced tensors).
+        hp, wp = int(p.shape[0]), int(p.shape[1])
         work = p.clone()
         suppressed = torch.zeros_like(p, dtype=torch.bool)
         peaks = []
