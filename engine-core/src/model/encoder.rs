@@ -26,7 +26,7 @@ pub(crate) struct EncoderBufs<'a> {
     pub query: &'a mut [f32],
     /// [S, d]
     pub tmp: &'a mut [f32],
-    /// [min(S, FFN_ROWS), ffn]
+    /// [rows, ffn]: a block of tokens (at least min(S, FFN_ROWS) rows)
     pub hidden: &'a mut [f32],
     pub attn: AttnBufs<'a>,
 }
@@ -57,12 +57,13 @@ impl EncoderLayer {
         // tmp = src + attn(src + pos); src = LN1(tmp).
         self.attn.forward(ex, query, s, Refs::Points(&plan.enc_ref), src, &plan.shapes, &plan.starts, attn, Some(src), tmp)?;
         self.norm1.layer_norm_into(ex, tmp, src, s)?;
-        // tmp = src + FFN(src), FFN_ROWS tokens at a time (the hidden
-        // buffer holds one block); src = LN2(tmp).
+        // tmp = src + FFN(src), as many tokens at a time as the hidden
+        // buffer holds (see `FFN_ROWS`); src = LN2(tmp).
         let d = self.linear1.inp;
+        let block = (hidden.len() / self.linear1.out.max(1)).max(1);
         let mut r0 = 0;
         while r0 < s {
-            let rows = super::FFN_ROWS.min(s - r0);
+            let rows = block.min(s - r0);
             let x = src.get(r0 * d..(r0 + rows) * d).ok_or(InferError::WorkspaceMismatch)?;
             let y = tmp.get_mut(r0 * d..(r0 + rows) * d).ok_or(InferError::WorkspaceMismatch)?;
             self.linear1.forward_with(ex, x, rows, hidden, true, None)?;

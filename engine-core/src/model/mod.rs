@@ -319,10 +319,12 @@ pub struct Workspace {
     post_i64: Vec<i64>,
 }
 
-/// Rows of the encoder FFN computed at once: its hidden activations
-/// (`FFN_ROWS x dim_feedforward`) are the largest encoder buffer, and a
-/// multiple of the GEMM's row block (72) keeps the results bit-identical to
-/// an all-rows pass.
+/// Fewest rows of the encoder FFN computed at once. Its hidden activations
+/// (`rows x dim_feedforward`) are the largest encoder buffer; the planner
+/// gives it as many rows (a multiple of the GEMM's 72-row block) as fit
+/// beside the other encoder buffers in the arena the other stages need
+/// anyway, and at least this many. Any split gives the same bits (the GEMM's
+/// results do not depend on its row blocking).
 pub(crate) const FFN_ROWS: usize = 576;
 
 /// The scratch each stage needs, carved in turn out of one arena: the
@@ -396,9 +398,9 @@ impl Workspace {
         let z = |n: usize| vec![0.0f32; n];
         let attn = [s * d, rows * hlp * 3, rows * d];
         let [av, ap, asm] = attn;
-        let plan = ArenaPlan {
+        let mut plan = ArenaPlan {
             bb: [bp.act, bp.act, bp.t1, bp.t2, bp.ds],
-            enc: [s * d, s * d, s.min(FFN_ROWS) * cfg.dim_feedforward, av, ap, asm],
+            enc: [s * d, s * d, 0, av, ap, asm],
             ts: [s * d, s * d, s * d],
             dec: [
                 av,
@@ -417,6 +419,11 @@ impl Workspace {
                 nq * 4,                          // delta
             ],
         };
+        let ffn = cfg.dim_feedforward.max(1);
+        let others = plan.floats();
+        let fixed: usize = plan.enc.iter().sum();
+        let fit = others.saturating_sub(fixed) / ffn / 72 * 72;
+        plan.enc[2] = fit.max(FFN_ROWS).min(s) * ffn;
         Self {
             cfg: cfg.clone(),
             taps_y: vec![Tap::default(); ih],
