@@ -131,12 +131,15 @@ def main() -> int:
             feed = {sess.get_inputs()[0].name: x.numpy()}
             if ort_check is None:
                 # The exported graph returns the reference's output dict in
-                # order: its detections must be PyTorch's.
+                # order. Scores are compared, not per-query tensors: the
+                # frame's top-900 has near-ties (margin 1.2e-4), which ONNX
+                # Runtime may order differently, pairing queries with other
+                # tgt_embed rows (spec section 7).
                 with torch.inference_mode():
                     o = model(x, orig)
                 got = dict(zip(o.keys(), sess.run(None, feed)))
-                ort_check = max(float(np.abs(got[k] - o[k].numpy()).max()) for k in ("pred_logits", "pred_boxes"))
-                print(f"ONNX Runtime vs PyTorch: max |diff| of pred_logits / pred_boxes {ort_check:.2e}", flush=True)
+                ort_check = max(float(np.abs(np.sort(got[k]) - np.sort(o[k].numpy())).max()) for k in ("enc.topk_scores", "post.scores"))
+                print(f"ONNX Runtime vs PyTorch: max |diff| of the sorted two-stage and final scores {ort_check:.2e}", flush=True)
             t_ort, _ = median_time(lambda: sess.run(None, feed), a.iters)
         eng = engine_time(a.gaze, a.weights, a.frame, n, a.iters)
         t_eng = eng["median_ms"] / 1e3
