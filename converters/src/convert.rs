@@ -262,11 +262,22 @@ fn convert_with<W: Write>(
     cfg.source_sha256 = Some(source_sha256);
     let specs = tensor_specs(&cfg);
     let plan = plan(&sd, &cfg, &specs, opts, &mut report)?;
-    let head = header(&cfg, &specs, opts, &report)?;
+    // f16: each tensor's exponent from its largest magnitude (a first pass
+    // over the values; the header that records them precedes the data).
+    let exps = match cfg.dtype {
+        WeightDtype::F32 => Vec::new(),
+        WeightDtype::F16 => {
+            let mut scratch = Report::default();
+            plan.iter()
+                .map(|step| Ok(format::f16_exponent(values(step, &mut scratch)?.iter().fold(0.0f64, |m, v| m.max(v.abs())))))
+                .collect::<Result<Vec<i32>, ConvertError>>()?
+        }
+    };
+    let head = header(&cfg, &specs, &exps, opts, &report)?;
     let data_len: usize = specs.iter().map(|s| s.numel() * dtype_tag(cfg.dtype).1).sum();
     let total = 8 + head.len() + data_len;
     let mut out = open(total)?;
-    write_data(&cfg, &specs, &plan, &head, &mut out, &mut report)?;
+    write_data(&cfg, &specs, &plan, &exps, &head, &mut out, &mut report)?;
     report.output_tensors = specs.len();
     report.output_bytes = total;
     Ok((cfg, report, out))
@@ -729,7 +740,7 @@ fn values(step: &Step<'_, '_>, report: &mut Report) -> Result<Vec<f64>, ConvertE
 }
 
 /// The safetensors JSON header (tensors in spec order), padded to 8 bytes.
-fn header(cfg: &ModelConfig, specs: &[TensorSpec], opts: &ConvertOptions, report: &Report) -> Result<Vec<u8>, ConvertError> {
+fn header(cfg: &ModelConfig, specs: &[TensorSpec], exps: &[i32], opts: &ConvertOptions, report: &Report) -> Result<Vec<u8>, ConvertError> {
     let (tag, esize) = dtype_tag(cfg.dtype);
     let mut meta = BTreeMap::new();
     meta.insert(META_FORMAT.to_owned(), FORMAT_NAME.to_owned());
@@ -739,6 +750,10 @@ fn header(cfg: &ModelConfig, specs: &[TensorSpec], opts: &ConvertOptions, report
         meta.insert(META_SOURCE.to_owned(), s.clone());
     }
     meta.insert(META_DROPPED.to_owned(), report.dropped.iter().map(|d| d.name.as_str()).collect::<Vec<_>>().join(","));
+    if cfg.dtype == WeightDtype::F16 {
+        let json = serde_json::to_string(exps).map_err(|e| ConvertError::Io { reason: format!("serializing the header: {e}") })?;
+        meta.insert(format::META_F16_EXPONENTS.to_owned(), json);
+    }
 
     let json_err = |e: serde_json::Error| ConvertError::Io { reason: format!("serializing the header: {e}") };
     let mut header = serde_json::Map::new();
@@ -759,6 +774,7 @@ fn write_data<W: Write>(
     cfg: &ModelConfig,
     specs: &[TensorSpec],
     plan: &[Step<'_, '_>],
+    exps: &[i32],
     head: &[u8],
     out: &mut W,
     report: &mut Report,
@@ -770,10 +786,15 @@ fn write_data<W: Write>(
         return Err(ConvertError::Io { reason: "internal: plan and tensor list differ".into() });
     }
     let mut buf = Vec::new();
-    for (spec, step) in specs.iter().zip(plan) {
-        let v = values(step, report)?;
+    for (i, (spec, step)) in specs.iter().zip(plan).enumerate() {
+        let mut v = values(step, report)?;
         if v.len() != spec.numel() {
             return Err(ConvertError::Shape { name: spec.name.clone(), expected: spec.shape.clone(), found: vec![v.len()] });
+        }
+        if let Some(&e) = exps.get(i) {
+            // Exact in f64: a power of two within +-2^40.
+            let up = pow2(e);
+            v.iter_mut().for_each(|x| *x *= up);
         }
         buf.clear();
         encode(&spec.name, &v, cfg.dtype, &mut buf)?;

@@ -598,6 +598,17 @@ fn f64_f16_bf16_sources_convert() {
     }
 }
 
+/// The exponents of an f16 file, by tensor name (independent parse).
+fn f16_exponents(bytes: &[u8]) -> BTreeMap<String, i32> {
+    let (_, meta) = SafeTensors::read_metadata(bytes).unwrap();
+    let md = meta.metadata().clone().unwrap();
+    let cfg = format::parse_config(md.get(META_CONFIG).unwrap()).unwrap();
+    let exps: Vec<i32> = serde_json::from_str(md.get(format::META_F16_EXPONENTS).expect("f16 file without exponents")).unwrap();
+    let specs = tensor_specs(&cfg);
+    assert_eq!(exps.len(), specs.len());
+    specs.into_iter().map(|s| s.name).zip(exps).collect()
+}
+
 #[test]
 fn f16_output_is_half_the_size_and_within_f16_rounding() {
     let case = tiny("tiny_m4");
@@ -609,18 +620,46 @@ fn f16_output_is_half_the_size_and_within_f16_rounding() {
     let ratio = b.bytes.len() as f64 / a.bytes.len() as f64;
     assert!(ratio <= 0.52, "f16 file is {ratio:.3} of the f32 one");
     let (ta, tb) = (out_tensors(&a.bytes), out_tensors(&b.bytes));
+    let exps = f16_exponents(&b.bytes);
     for (n, x) in &ta {
         let y = &tb[n];
         assert_eq!(y.dtype, Dtype::F16);
+        let e = exps[n];
+        // The exponent puts the tensor's largest |value| in [2^14, 2^15).
+        let max = x.f32s().iter().fold(0.0f64, |m, v| m.max(f64::from(*v).abs()));
+        if max > 0.0 {
+            let scaled = max * 2f64.powi(e);
+            assert!((16384.0 * (1.0 - 2f64.powi(-20))..32768.0).contains(&scaled), "{n}: max {max} * 2^{e} = {scaled}");
+        }
         for (p, q) in x.f32s().iter().zip(y.data.chunks_exact(2)) {
-            let h = f64::from(half::f16::from_le_bytes([q[0], q[1]]).to_f32());
+            let h = f64::from(half::f16::from_le_bytes([q[0], q[1]]).to_f32()) * 2f64.powi(-e);
             let p = f64::from(*p);
-            // f16 spacing at |p| (2^-24 in the subnormal range); half of it
-            // is the rounding error, plus the f32 rounding of the reference.
-            let spacing = if p.abs() < 6.103515625e-5 { 2f64.powi(-24) } else { 2f64.powi(p.abs().log2().floor() as i32 - 10) };
+            // Half spacing at |p * 2^e| (2^-24 in the subnormal range),
+            // scaled back; half of it is the rounding error, plus the f32
+            // rounding of the f32 file's value.
+            let ps = p.abs() * 2f64.powi(e);
+            let spacing = if ps < 6.103515625e-5 { 2f64.powi(-24) } else { 2f64.powi(ps.log2().floor() as i32 - 10) } * 2f64.powi(-e);
             assert!((h - p).abs() <= 0.5 * spacing + p.abs() * 2f64.powi(-23), "{n}: f16 {h} vs f32 {p}");
         }
     }
+}
+
+/// Small weights (BN folding makes them) keep half's 11 significant bits:
+/// the per-tensor exponent moves them out of half's subnormal range.
+#[test]
+fn f16_keeps_small_weights_precise() {
+    let case = tiny("tiny_m0");
+    let mut ts = load_st(&read(&case.model_safetensors_path()));
+    let t = find(&mut ts, "transformer.enc_output.weight");
+    let small: Vec<f32> = t.f32s().iter().map(|v| v * 1e-4).collect();
+    t.set_f32s(&small);
+    let out = conv_st(&save_st(&ts), &ConvertOptions { dtype: WeightDtype::F16, ..opts_for(&case) }).unwrap();
+    let e = f16_exponents(&out.bytes)["transformer.enc_output.weight"];
+    assert!(e > 14, "exponent {e}");
+    let got = out_tensors(&out.bytes)["transformer.enc_output.weight"].data.chunks_exact(2).map(|q| f64::from(half::f16::from_le_bytes([q[0], q[1]]).to_f32()) * 2f64.powi(-e)).collect::<Vec<_>>();
+    let worst = got.iter().zip(&small).filter(|(_, s)| s.abs() > 1e-7).map(|(g, s)| (g - f64::from(*s)).abs() / f64::from(s.abs())).fold(0.0, f64::max);
+    // Relative rounding of a normal half (2^-11), not of a subnormal one.
+    assert!(worst <= 2f64.powi(-11) * 1.01, "worst relative error {worst:e}");
 }
 
 #[test]
@@ -629,8 +668,14 @@ fn f16_overflow_is_an_error() {
     let mut ts = load_st(&read(&case.model_safetensors_path()));
     let t = find(&mut ts, "transformer.enc_output.bias");
     let mut v = t.f32s();
+    // 1e5 is beyond half's range but within its reach with an exponent;
+    // 1e20 is not (the exponent is capped at -40: 1e20 * 2^-40 = 9.1e7).
     v[2] = 1.0e5;
     t.set_f32s(&v);
+    let fine = conv_st(&save_st(&ts), &ConvertOptions { dtype: WeightDtype::F16, ..opts_for(&case) }).unwrap();
+    assert_eq!(f16_exponents(&fine.bytes)["transformer.enc_output.bias"], 14 - 16);
+    v[2] = 1.0e20;
+    find(&mut ts, "transformer.enc_output.bias").set_f32s(&v);
     let bytes = save_st(&ts);
     assert!(conv_st(&bytes, &opts_for(&case)).is_ok());
     let err = conv_st(&bytes, &ConvertOptions { dtype: WeightDtype::F16, ..opts_for(&case) }).unwrap_err();

@@ -40,6 +40,47 @@ pub const FORMAT_VERSION: u32 = 1;
 pub const META_FORMAT: &str = "gaze_detr.format";
 /// Metadata key holding the configuration JSON.
 pub const META_CONFIG: &str = "gaze_detr.config";
+/// Metadata key of f16 files: a JSON array of integer exponents, one per
+/// tensor in [`tensor_specs`] order, each in `-F16_EXP_MAX..=F16_EXP_MAX`;
+/// a tensor's values are its stored halves times `2^-e` (an absent key:
+/// every `e = 0`, plain IEEE half). The converter picks `e` per tensor with
+/// [`f16_exponent`] so that the largest magnitude lands in `[2^14, 2^15)`:
+/// BatchNorm folding leaves convolution weights of 1e-3 and below (a quarter
+/// of some trained ResNet-50 layers' weights fall under half's smallest
+/// normal, 6.1e-5, where half keeps fewer than 11 significant bits). The
+/// scale is a power of two, so undoing it in f32 is exact.
+pub const META_F16_EXPONENTS: &str = "gaze_detr.f16_exponents";
+/// Largest |exponent| in [`META_F16_EXPONENTS`].
+pub const F16_EXP_MAX: i32 = 40;
+
+/// The exponent `e` for a tensor whose largest |value| is `max_abs`:
+/// `max_abs * 2^e` in `[2^14, 2^15)`, clamped to `+-F16_EXP_MAX` (0 for an
+/// all-zero or non-finite maximum).
+pub fn f16_exponent(max_abs: f64) -> i32 {
+    if !(max_abs.is_finite() && max_abs > 0.0) {
+        return 0;
+    }
+    // floor(log2(max_abs)) from the f64 exponent field (max_abs is normal
+    // or subnormal; subnormals clamp anyway).
+    let biased = ((max_abs.to_bits() >> 52) & 0x7ff) as i32;
+    let floor_log2 = biased - 1023;
+    (14 - floor_log2).clamp(-F16_EXP_MAX, F16_EXP_MAX)
+}
+
+/// Parse [`META_F16_EXPONENTS`] for a file of `n` tensors: `n` integers,
+/// each within `+-F16_EXP_MAX`.
+pub fn parse_f16_exponents(json: &str, n: usize) -> Result<Vec<i32>, LoadError> {
+    let v: Vec<i64> = serde_json::from_str(json).map_err(|_| LoadError::Metadata { what: "gaze_detr.f16_exponents is not an array of integers" })?;
+    if v.len() != n {
+        return Err(LoadError::Metadata { what: "gaze_detr.f16_exponents: not one exponent per tensor" });
+    }
+    v.into_iter()
+        .map(|e| match i32::try_from(e) {
+            Ok(e) if (-F16_EXP_MAX..=F16_EXP_MAX).contains(&e) => Ok(e),
+            _ => Err(LoadError::Metadata { what: "gaze_detr.f16_exponents: an exponent is beyond +-40" }),
+        })
+        .collect()
+}
 
 /// Documented resource caps (issue 8). A file or configuration beyond any of
 /// them is rejected with [`LoadError::Limit`] before anything is allocated.

@@ -631,20 +631,34 @@ fn modes_and_features_resolve_as_documented() {
 #[test]
 fn half_stored_weights_match_f32_stored_bit_for_bit() {
     let cpu = host();
-    let round = |v: &[f32]| -> Vec<f32> { v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect() };
+    // Values that are halves times 2^-e: the tensor exponent of an f16
+    // file (per row of W for B, so columns of B have different factors).
+    let round = |v: &[f32], e: &dyn Fn(usize) -> i32, row: usize| -> Vec<f32> {
+        v.iter()
+            .enumerate()
+            .map(|(i, &x)| {
+                let sc = 2.0f32.powi(e(i / row.max(1)));
+                half::f16::from_f32(x * sc).to_f32() / sc
+            })
+            .collect()
+    };
+    let col_exp = |j: usize| [0, 20, -7, 33][j % 4];
     for (t, &(m, n, k)) in SIZES.iter().enumerate() {
         let seed = 500 + 10 * t as u64;
-        let a = round(&rand_vec(m * k, seed));
-        let w = round(&rand_vec(n * k, seed + 1));
+        let a = round(&rand_vec(m * k, seed), &|_| 25, k);
+        let w = round(&rand_vec(n * k, seed + 1), &col_exp, k);
         let x = rand_vec(m * k, seed + 2); // activations stay f32
         let xt = rand_vec(k * n, seed + 4); // [k, n]
         let bias = rand_vec(n, seed + 3);
         let pb = PackedB::from_nk(&w, n, k).unwrap();
-        let pb16 = pb.clone().into_f16();
+        let exps: Vec<i32> = (0..n).map(col_exp).collect();
+        let pb16 = pb.clone().into_f16_cols(&exps);
         let pa = PackedA::from_rows(&a, m, k).unwrap();
-        let pa16 = pa.clone().into_f16();
+        let pa16 = pa.clone().into_f16(25);
         assert!(pb16.is_f16() && pa16.is_f16() && !pb.is_f16());
-        assert!(pb16.bytes() * 2 == pb.bytes() && pa16.bytes() * 2 == pa.bytes());
+        // Half the bytes, plus one f32 factor per (padded) column of B / for A.
+        assert_eq!(pb16.bytes(), pb.bytes() / 2 + n.div_ceil(16) * 16 * 4);
+        assert_eq!(pa16.bytes(), pa.bytes() / 2 + 4);
         for p in 0..k.min(5) {
             for j in 0..n.min(5) {
                 assert_eq!(pb16.at(p, j).to_bits(), w[j * k + p].to_bits());

@@ -1,7 +1,8 @@
 """Reference outputs for f16 weight files (issue 7): every case's model with
 its weights prepared exactly as `gaze-detr-convert --dtype f16` prepares them
 (FrozenBatchNorm folded into the preceding convolution in float64, then every
-tensor rounded to IEEE half, nearest-even), run in float32 by the unmodified
+tensor scaled by its power-of-two exponent, rounded to IEEE half, nearest-even,
+and scaled back), run in float32 by the unmodified
 reference. Writes `expected_f16w.<frame>.safetensors` (detections, heads,
 two-stage choice, PAQI, priority map) beside each case's fixtures, and prints
 how far those detections are from the float32 weights' (the spec's f16
@@ -28,9 +29,23 @@ KEEP = ["post.scores", "post.labels", "post.boxes", "post.query_index", "pred_lo
 BN_EPS = 1e-5  # format.rs BN_EPS, the converter's folding epsilon
 
 
+F16_EXP_MAX = 40  # format.rs F16_EXP_MAX
+
+
+def f16_exponent(max_abs: float) -> int:
+    """format.rs f16_exponent: max |value| * 2^e lands in [2^14, 2^15)."""
+    if not (np.isfinite(max_abs) and max_abs > 0):
+        return 0
+    return int(np.clip(14 - np.floor(np.log2(max_abs)), -F16_EXP_MAX, F16_EXP_MAX))
+
+
 def half(a: np.ndarray) -> np.ndarray:
-    """Round (from float64 or float32) to half, nearest-even, back to float32."""
-    return a.astype(np.float16).astype(np.float32)
+    """What an f16 file holds for a tensor (from float64 or float32): scaled
+    by its exponent 2^e, rounded to half (nearest-even), scaled back (exact),
+    as float32."""
+    a = np.asarray(a, dtype=np.float64)
+    e = f16_exponent(float(np.abs(a).max()) if a.size else 0.0)
+    return ((a * 2.0 ** e).astype(np.float16).astype(np.float64) * 2.0 ** -e).astype(np.float32)
 
 
 def conv_of(bn_name: str) -> str:

@@ -6,7 +6,7 @@
 
 use std::collections::BTreeMap;
 
-use engine_core::format::{META_CONFIG, META_FORMAT};
+use engine_core::format::{META_CONFIG, META_F16_EXPONENTS, META_FORMAT};
 use engine_core::{infer, Frame, InferError, LoadError, Model, Pixels, Workspace};
 use golden_tests::engine_check::convert_case;
 use golden_tests::fixtures::{list_cases, Suite};
@@ -183,12 +183,41 @@ fn f16_files_with_mixed_dtypes_or_non_finite_halves_are_rejected() {
         v.2 = v.2.chunks_exact(2).flat_map(|h| half::f16::from_le_bytes([h[0], h[1]]).to_f32().to_le_bytes()).collect();
     }));
     assert!(matches!(&e, LoadError::DType { name, expected: "F16", .. } if *name == weight), "{e}");
-    // Declared f32 by the config while the tensors are f16.
+    // Declared f32 by the config while the tensors are f16 (with and
+    // without the f16 exponents, which an f32 file must not carry).
+    let e = load_err(&rebuild(&f, |_, md| {
+        let c = md.get_mut(META_CONFIG).unwrap();
+        *c = c.replace("\"dtype\":\"f16\"", "\"dtype\":\"f32\"");
+        md.remove(META_F16_EXPONENTS);
+    }));
+    assert!(matches!(e, LoadError::DType { expected: "F32", .. }), "{e}");
     let e = load_err(&rebuild(&f, |_, md| {
         let c = md.get_mut(META_CONFIG).unwrap();
         *c = c.replace("\"dtype\":\"f16\"", "\"dtype\":\"f32\"");
     }));
-    assert!(matches!(e, LoadError::DType { expected: "F32", .. }), "{e}");
+    assert!(matches!(e, LoadError::Metadata { .. }), "{e}");
+    // The per-tensor exponents: one integer per tensor, within +-40.
+    let exps: Vec<i64> = {
+        let (_, meta) = SafeTensors::read_metadata(&f).unwrap();
+        serde_json::from_str(&meta.metadata().as_ref().unwrap()[META_F16_EXPONENTS]).unwrap()
+    };
+    for (what, json) in [
+        ("one too few", serde_json::to_string(&exps[1..]).unwrap()),
+        ("one too many", serde_json::to_string(&[exps.clone(), vec![0]].concat()).unwrap()),
+        ("beyond +-40", serde_json::to_string(&[vec![41], exps[1..].to_vec()].concat()).unwrap()),
+        ("not integers", exps.iter().map(|e| format!("{e}.5")).collect::<Vec<_>>().join(",")),
+        ("an object", "{}".to_owned()),
+    ] {
+        let e = load_err(&rebuild(&f, |_, md| {
+            md.insert(META_F16_EXPONENTS.into(), json.clone());
+        }));
+        assert!(matches!(e, LoadError::Metadata { .. }), "{what}: {e}");
+    }
+    // Without the key the halves are plain IEEE half: it loads.
+    assert!(Model::from_bytes(&rebuild(&f, |_, md| {
+        md.remove(META_F16_EXPONENTS);
+    }))
+    .is_ok());
     // Half NaN, +inf, -inf anywhere in a tensor.
     for (bits, what) in [(0x7e00u16, "NaN"), (0x7c00, "+inf"), (0xfc00, "-inf"), (0x7c01, "signalling NaN")] {
         let e = load_err(&rebuild(&f, |t, _| {

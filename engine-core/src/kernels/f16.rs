@@ -13,30 +13,84 @@
 //! * Otherwise: `half::f16::to_f32` (exact; LLVM lowers it to F16C only
 //!   where the compile target has it).
 //!
-//! Both are exact (every half value is an f32 value), so the paths agree
-//! bit for bit; NaN payloads are never met (the loader rejects non-finite
-//! weights).
+//! Each tensor's halves carry a power-of-two factor (the file's
+//! per-tensor exponent, `format::META_F16_EXPONENTS`), applied here. Both
+//! paths are exact (every half value times a power of two within +-2^40 is
+//! an f32 value), so they agree bit for bit; NaN payloads are never met (the
+//! loader rejects non-finite weights).
 
 use super::exec::Path;
 
-/// `dst[i] = src[i]` widened, for `i < min(src.len(), dst.len())`.
-pub(crate) fn widen(path: Path, src: &[u16], dst: &mut [f32]) {
+/// `dst[i] = src[i]` widened, times its factor (a power of two: exact),
+/// for `i < min(src.len(), dst.len())`: `scales[0]` for every element when
+/// `scales` has one entry, `scales[i % 16]` when it has 16 (the columns of
+/// a 16-wide panel), 0 otherwise.
+pub(crate) fn widen(path: Path, src: &[u16], scales: &[f32], dst: &mut [f32]) {
+    let (one, cols) = match scales.len() {
+        1 => (scales.first().copied().unwrap_or(0.0), None),
+        16 => (1.0, <&[f32; 16]>::try_from(scales).ok()),
+        _ => (0.0, None),
+    };
     #[cfg(target_arch = "x86_64")]
     if path == Path::Avx2Fma {
         // SAFETY: `Path::Avx2Fma` is only selected when the host stated
         // AVX2 + FMA + F16C (`CpuFeatures::with_avx2_fma_f16c`, an unsafe
         // claim whose contract is that the CPU has them).
-        unsafe { widen_f16c(src, dst) };
+        unsafe {
+            match cols {
+                Some(c) => widen_f16c_cols(src, c, dst),
+                None => widen_f16c(src, one, dst),
+            }
+        }
         return;
     }
     let _ = path;
-    widen_portable(src, dst);
+    match cols {
+        Some(c) => widen_portable_cols(src, c, dst),
+        None => widen_portable(src, one, dst),
+    }
 }
 
-/// The portable conversion.
-pub(crate) fn widen_portable(src: &[u16], dst: &mut [f32]) {
+/// The portable conversion, one factor.
+pub(crate) fn widen_portable(src: &[u16], scale: f32, dst: &mut [f32]) {
     for (d, &s) in dst.iter_mut().zip(src) {
-        *d = half::f16::from_bits(s).to_f32();
+        *d = half::f16::from_bits(s).to_f32() * scale;
+    }
+}
+
+/// The portable conversion, a factor per column of 16.
+pub(crate) fn widen_portable_cols(src: &[u16], cols: &[f32; 16], dst: &mut [f32]) {
+    for (i, (d, &s)) in dst.iter_mut().zip(src).enumerate() {
+        *d = half::f16::from_bits(s).to_f32() * cols[i % 16];
+    }
+}
+
+/// The F16C conversion, a factor per column of 16.
+///
+/// # Safety
+/// The CPU must support AVX and F16C.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx,f16c")]
+unsafe fn widen_f16c_cols(src: &[u16], cols: &[f32; 16], dst: &mut [f32]) {
+    use core::arch::x86_64::{__m128i, _mm256_cvtph_ps, _mm256_loadu_ps, _mm256_mul_ps, _mm256_storeu_ps, _mm_loadu_si128};
+    let n = src.len().min(dst.len());
+    let full = n / 16 * 16;
+    // SAFETY: `cols` holds 16 floats.
+    let (c0, c1) = unsafe { (_mm256_loadu_ps(cols.as_ptr()), _mm256_loadu_ps(cols.as_ptr().add(8))) };
+    let mut i = 0;
+    while i < full {
+        // SAFETY: i + 16 <= n <= both lengths: two 16-byte loads and two
+        // 32-byte stores inside `src` and `dst` (unaligned accesses).
+        unsafe {
+            let h0 = _mm_loadu_si128(src.as_ptr().add(i).cast::<__m128i>());
+            let h1 = _mm_loadu_si128(src.as_ptr().add(i + 8).cast::<__m128i>());
+            _mm256_storeu_ps(dst.as_mut_ptr().add(i), _mm256_mul_ps(_mm256_cvtph_ps(h0), c0));
+            _mm256_storeu_ps(dst.as_mut_ptr().add(i + 8), _mm256_mul_ps(_mm256_cvtph_ps(h1), c1));
+        }
+        i += 16;
+    }
+    for (j, (d, &s)) in dst[full..n].iter_mut().zip(&src[full..n]).enumerate() {
+        *d = half::f16::from_bits(s).to_f32() * cols[j % 16];
     }
 }
 
@@ -46,21 +100,22 @@ pub(crate) fn widen_portable(src: &[u16], dst: &mut [f32]) {
 /// The CPU must support AVX and F16C.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx,f16c")]
-unsafe fn widen_f16c(src: &[u16], dst: &mut [f32]) {
-    use core::arch::x86_64::{__m128i, _mm256_cvtph_ps, _mm256_storeu_ps, _mm_loadu_si128};
+unsafe fn widen_f16c(src: &[u16], scale: f32, dst: &mut [f32]) {
+    use core::arch::x86_64::{__m128i, _mm256_cvtph_ps, _mm256_mul_ps, _mm256_set1_ps, _mm256_storeu_ps, _mm_loadu_si128};
     let n = src.len().min(dst.len());
     let full = n / 8 * 8;
+    let sc = _mm256_set1_ps(scale);
     let mut i = 0;
     while i < full {
         // SAFETY: i + 8 <= n <= both lengths, so the 16-byte load and the
         // 32-byte store stay inside `src` and `dst` (unaligned accesses).
         unsafe {
             let h = _mm_loadu_si128(src.as_ptr().add(i).cast::<__m128i>());
-            _mm256_storeu_ps(dst.as_mut_ptr().add(i), _mm256_cvtph_ps(h));
+            _mm256_storeu_ps(dst.as_mut_ptr().add(i), _mm256_mul_ps(_mm256_cvtph_ps(h), sc));
         }
         i += 8;
     }
-    widen_portable(&src[full..n], &mut dst[full..n]);
+    widen_portable(&src[full..n], scale, &mut dst[full..n]);
 }
 
 #[cfg(test)]
@@ -71,7 +126,7 @@ mod tests {
     fn portable_matches_known_values() {
         let src = [0x3c00u16, 0xc000, 0x7bff, 0x0001, 0x03ff, 0x0400, 0x8000, 0x3555];
         let mut dst = [0.0f32; 8];
-        widen_portable(&src, &mut dst);
+        widen_portable(&src, 1.0, &mut dst);
         assert_eq!(dst[..6], [1.0, -2.0, 65504.0, 5.960_464_5e-8, 6.097_555e-5, 6.103_515_6e-5]);
         assert_eq!(dst[6].to_bits(), 0x8000_0000);
         assert_eq!(dst[7], 0.333_251_95); // 0x3555 = 1365/4096
@@ -90,9 +145,16 @@ mod tests {
             let src = &all[start..];
             let mut a = alloc::vec![0.0f32; src.len()];
             let mut b = alloc::vec![0.0f32; src.len()];
-            widen_portable(src, &mut a);
-            // SAFETY: AVX and F16C were detected just above.
-            unsafe { widen_f16c(src, &mut b) };
+            for scale in [1.0f32, 0.5f32.powi(40), 2.0f32.powi(40)] {
+                widen_portable(src, scale, &mut a);
+                // SAFETY: AVX and F16C were detected just above.
+                unsafe { widen_f16c(src, scale, &mut b) };
+                assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+            }
+            let cols: [f32; 16] = core::array::from_fn(|j| 2.0f32.powi(j as i32 * 5 - 40));
+            widen_portable_cols(src, &cols, &mut a);
+            // SAFETY: as above.
+            unsafe { widen_f16c_cols(src, &cols, &mut b) };
             assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
         }
     }

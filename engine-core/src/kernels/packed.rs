@@ -63,46 +63,72 @@ impl Aligned {
 
 /// The values of a packed operand: f32, or IEEE half bits (an f16 weight
 /// file's weights, kept in half precision and widened block by block into
-/// the scratch by the driver, see [`super::f16`]).
+/// the scratch by the driver, see [`super::f16`]) with power-of-two factors:
+/// one for a [`PackedA`], one per column for a [`PackedB`] (whose columns may
+/// come from several tensors, each with its own exponent).
 #[derive(Clone)]
 enum Store {
     F32(Aligned),
-    F16(Vec<u16>),
+    /// `value = half * scale`.
+    F16 { bits: Vec<u16>, scales: Vec<f32> },
 }
 
 impl Store {
     fn bytes(&self) -> usize {
         match self {
             Store::F32(a) => a.len * 4,
-            Store::F16(h) => h.len() * 2,
+            Store::F16 { bits, scales } => bits.len() * 2 + scales.len() * 4,
         }
     }
-    fn get(&self, i: usize) -> f32 {
+    /// Element `i` of the packed layout, scaled by `scales[si]`.
+    fn get(&self, i: usize, si: usize) -> f32 {
         match self {
             Store::F32(a) => a.as_slice().get(i).copied().unwrap_or(0.0),
-            Store::F16(h) => h.get(i).map_or(0.0, |&b| half::f16::from_bits(b).to_f32()),
+            Store::F16 { bits, scales } => {
+                bits.get(i).map_or(0.0, |&b| half::f16::from_bits(b).to_f32()) * scales.get(si).copied().unwrap_or(0.0)
+            }
         }
     }
-    fn slice(&self, start: usize, len: usize) -> Micro<'_> {
+    /// `len` elements from `start`, with the scales `sc` (a range of
+    /// `scales`) of an f16 store.
+    fn slice(&self, start: usize, len: usize, sc: core::ops::Range<usize>) -> Micro<'_> {
         match self {
             Store::F32(a) => Micro::F32(a.as_slice().get(start..start + len).unwrap_or(&[])),
-            Store::F16(h) => Micro::F16(h.get(start..start + len).unwrap_or(&[])),
+            Store::F16 { bits, scales } => {
+                Micro::F16(bits.get(start..start + len).unwrap_or(&[]), scales.get(sc).unwrap_or(&[]))
+            }
         }
     }
-    /// Round every value to half (nearest, ties to even): exact for values
-    /// that were read from an f16 file.
-    fn into_f16(self) -> Self {
+    /// Store `value * 2^e(i)` rounded to half (nearest, ties to even), where
+    /// `e(i)` = `exps[si(i)]`, and the factors `2^-e`: exact for values read
+    /// from an f16 file with those exponents (`format::META_F16_EXPONENTS`).
+    fn into_f16(self, exps: &[i32], si: impl Fn(usize) -> usize) -> Self {
         match self {
-            Store::F32(a) => Store::F16(a.as_slice().iter().map(|&v| half::f16::from_f32(v).to_bits()).collect()),
+            Store::F32(a) => {
+                let up: Vec<f32> = exps.iter().map(|&e| pow2(e)).collect();
+                let bits = a
+                    .as_slice()
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &v)| half::f16::from_f32(v * up.get(si(i)).copied().unwrap_or(1.0)).to_bits())
+                    .collect();
+                Store::F16 { bits, scales: exps.iter().map(|&e| pow2(-e)).collect() }
+            }
             h => h,
         }
     }
 }
 
-/// A micro-panel of a packed operand.
+/// A micro-panel of a packed operand (halves with their factors: one, or
+/// one per column of a 16-wide `B` panel).
 enum Micro<'a> {
     F32(&'a [f32]),
-    F16(&'a [u16]),
+    F16(&'a [u16], &'a [f32]),
+}
+
+/// `2^k` as f32, `k` clamped to the normal range.
+fn pow2(k: i32) -> f32 {
+    f32::from_bits(((k.clamp(-126, 127) + 127) as u32) << 23)
 }
 
 /// A matrix `W` `[n, k]` (a PyTorch `Linear` weight `[out, in]`) packed as
@@ -138,17 +164,32 @@ impl PackedB {
         Ok(Self { data: Store::F32(data), n, k })
     }
 
-    /// The same operand with its values stored as IEEE half (rounded to
-    /// nearest, ties to even: exact for weights read from an f16 file).
+    /// The same operand with its values stored as IEEE half: `value * 2^e`
+    /// rounded to nearest (ties to even) and the factor `2^-e` applied when
+    /// the driver widens a block; exact for weights read from an f16 file
+    /// with exponent `e` (`format::META_F16_EXPONENTS`; 0: plain half).
     /// Products still accumulate in f32.
     #[must_use]
-    pub fn into_f16(self) -> Self {
-        Self { data: self.data.into_f16(), ..self }
+    pub fn into_f16(self, e: i32) -> Self {
+        let n = self.n;
+        self.into_f16_cols(&alloc::vec![e; n])
+    }
+
+    /// [`into_f16`](Self::into_f16) with an exponent per column of `B`
+    /// (row of `W`): stacked layers from tensors with different exponents.
+    /// Missing entries count as 0.
+    #[must_use]
+    pub fn into_f16_cols(self, col_exps: &[i32]) -> Self {
+        let (k, panels) = (self.k, self.n.div_ceil(NR));
+        let exps: Vec<i32> = (0..panels * NR).map(|j| col_exps.get(j).copied().unwrap_or(0)).collect();
+        // Packed element i is column (i / (k*16))*16 + i % 16.
+        let data = self.data.into_f16(&exps, |i| (i / (k * NR).max(1)) * NR + i % NR);
+        Self { data, ..self }
     }
 
     /// Whether the values are stored as half.
     pub fn is_f16(&self) -> bool {
-        matches!(self.data, Store::F16(_))
+        matches!(self.data, Store::F16 { .. })
     }
 
     /// Stack the rows of several `[n_i, k]` matrices (e.g. two linear
@@ -175,7 +216,7 @@ impl PackedB {
     }
     /// `B[p][j] = W[j][p]`.
     pub fn at(&self, p: usize, j: usize) -> f32 {
-        self.data.get((j / NR) * self.k * NR + p * NR + j % NR)
+        self.data.get((j / NR) * self.k * NR + p * NR + j % NR, j)
     }
     /// Bytes of packed data.
     pub fn bytes(&self) -> usize {
@@ -183,7 +224,7 @@ impl PackedB {
     }
     /// The `kc x 16` micro-panel of columns `16q..16q+16` from depth `pc`.
     fn micro(&self, q: usize, pc: usize, kc: usize) -> Micro<'_> {
-        self.data.slice(q * self.k * NR + pc * NR, kc * NR)
+        self.data.slice(q * self.k * NR + pc * NR, kc * NR, q * NR..(q + 1) * NR)
     }
 }
 
@@ -221,12 +262,12 @@ impl PackedA {
     }
     /// The same operand stored as IEEE half (see [`PackedB::into_f16`]).
     #[must_use]
-    pub fn into_f16(self) -> Self {
-        Self { data: self.data.into_f16(), ..self }
+    pub fn into_f16(self, e: i32) -> Self {
+        Self { data: self.data.into_f16(&[e], |_| 0), ..self }
     }
     /// Whether the values are stored as half.
     pub fn is_f16(&self) -> bool {
-        matches!(self.data, Store::F16(_))
+        matches!(self.data, Store::F16 { .. })
     }
     /// Rows.
     pub fn m(&self) -> usize {
@@ -238,14 +279,14 @@ impl PackedA {
     }
     /// `A[i][p]`.
     pub fn at(&self, i: usize, p: usize) -> f32 {
-        self.data.get((i / MR) * self.k * MR + p * MR + i % MR)
+        self.data.get((i / MR) * self.k * MR + p * MR + i % MR, 0)
     }
     /// Bytes of packed data.
     pub fn bytes(&self) -> usize {
         self.data.bytes()
     }
     fn micro(&self, q: usize, pc: usize, kc: usize) -> Micro<'_> {
-        self.data.slice(q * self.k * MR + pc * MR, kc * MR)
+        self.data.slice(q * self.k * MR + pc * MR, kc * MR, 0..1)
     }
 }
 
@@ -569,9 +610,9 @@ fn block(
                 // once; every B panel of the column block reuses them.
                 if let AOp::Packed(p) = a {
                     for r in 0..mpan {
-                        if let Micro::F16(h) = p.micro((ib + r * MR) / MR, pc, kc) {
+                        if let Micro::F16(h, sc) = p.micro((ib + r * MR) / MR, pc, kc) {
                             if let Some(d) = abuf.get_mut(r * kc * MR..(r + 1) * kc * MR) {
-                                super::f16::widen(path, h, d);
+                                super::f16::widen(path, h, sc, d);
                             }
                         }
                     }
@@ -590,9 +631,9 @@ fn block(
                             Micro::F32(s) => s,
                             // Half-precision weights as B: widen the panel
                             // once for the block's MC / 6 row panels.
-                            Micro::F16(h) => {
+                            Micro::F16(h, sc) => {
                                 let d = &mut bbuf[..kc * NR];
-                                super::f16::widen(path, h, d);
+                                super::f16::widen(path, h, sc, d);
                                 d
                             }
                         },
@@ -604,7 +645,7 @@ fn block(
                         let ap = match a {
                             AOp::Packed(p) => match p.micro(i / MR, pc, kc) {
                                 Micro::F32(s) => APanel::Packed(s),
-                                Micro::F16(_) => APanel::Packed(
+                                Micro::F16(..) => APanel::Packed(
                                     abuf.get(r * kc * MR..(r + 1) * kc * MR).unwrap_or(&[]),
                                 ),
                             },

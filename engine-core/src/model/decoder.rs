@@ -78,14 +78,15 @@ impl Decoder {
         let mut layers = Vec::new();
         for i in 0..cfg.dec_layers {
             let p = names::dec_layer(i);
-            let in_w = st.take(&format!("{p}.self_attn.in_proj_weight"), &[3 * d, d])?;
+            let (in_w, e) = st.take_scaled(&format!("{p}.self_attn.in_proj_weight"), &[3 * d, d])?;
+            let half = st.half_weights().then_some([e, e]);
             let in_b = st.take(&format!("{p}.self_attn.in_proj_bias"), &[3 * d])?;
             let dd = d * d;
             layers.push(DecoderLayer {
                 cross_attn: DeformableAttention::load(st, &format!("{p}.cross_attn"), d, cfg.nheads, cfg.num_levels, cfg.dec_points)?,
                 norm1: Norm::load(st, &format!("{p}.norm1"), d)?,
-                qk_proj: Linear::stacked(&[(&in_w[..dd], &in_b[..d], d), (&in_w[dd..2 * dd], &in_b[d..2 * d], d)], d, st.half_weights())?,
-                v_proj: Linear::stacked(&[(&in_w[2 * dd..], &in_b[2 * d..], d)], d, st.half_weights())?,
+                qk_proj: Linear::stacked(&[(&in_w[..dd], &in_b[..d], d), (&in_w[dd..2 * dd], &in_b[d..2 * d], d)], d, half.as_ref().map(|h| &h[..]))?,
+                v_proj: Linear::stacked(&[(&in_w[2 * dd..], &in_b[2 * d..], d)], d, half.as_ref().map(|h| &h[..1]))?,
                 out_proj: Linear::load(st, &format!("{p}.self_attn.out_proj"), d, d)?,
                 norm2: Norm::load(st, &format!("{p}.norm2"), d)?,
                 linear1: Linear::load(st, &format!("{p}.linear1"), cfg.dim_feedforward, d)?,

@@ -66,12 +66,13 @@ impl DeformableAttention {
         points: usize,
     ) -> Result<Self, LoadError> {
         let hlp = heads * levels * points;
-        let off_w = st.take(&format!("{prefix}.sampling_offsets.weight"), &[hlp * 2, d])?;
+        let (off_w, e_off) = st.take_scaled(&format!("{prefix}.sampling_offsets.weight"), &[hlp * 2, d])?;
         let off_b = st.take(&format!("{prefix}.sampling_offsets.bias"), &[hlp * 2])?;
-        let att_w = st.take(&format!("{prefix}.attention_weights.weight"), &[hlp, d])?;
+        let (att_w, e_att) = st.take_scaled(&format!("{prefix}.attention_weights.weight"), &[hlp, d])?;
+        let half = st.half_weights().then_some([e_off, e_att]);
         let att_b = st.take(&format!("{prefix}.attention_weights.bias"), &[hlp])?;
         Ok(Self {
-            query_proj: Linear::stacked(&[(&off_w, &off_b, hlp * 2), (&att_w, &att_b, hlp)], d, st.half_weights())?,
+            query_proj: Linear::stacked(&[(&off_w, &off_b, hlp * 2), (&att_w, &att_b, hlp)], d, half.as_ref().map(|h| &h[..]))?,
             value_proj: Linear::load(st, &format!("{prefix}.value_proj"), d, d)?,
             output_proj: Linear::load(st, &format!("{prefix}.output_proj"), d, d)?,
             heads,

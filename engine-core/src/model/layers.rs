@@ -35,11 +35,11 @@ impl Conv {
         stride: usize,
         pad: usize,
     ) -> Result<Self, LoadError> {
-        let w = st.take(&format!("{prefix}.weight"), &[c_out, c_in, k, k])?;
+        let (w, e) = st.take_scaled(&format!("{prefix}.weight"), &[c_out, c_in, k, k])?;
         let b = st.take(&format!("{prefix}.bias"), &[c_out])?;
         let mut w = PackedA::from_rows(&w, c_out, c_in * k * k)?;
         if st.half_weights() {
-            w = w.into_f16();
+            w = w.into_f16(e);
         }
         Ok(Self { w, b, c_in, c_out, k, stride, pad })
     }
@@ -105,23 +105,25 @@ pub(crate) struct Linear {
 
 impl Linear {
     pub(crate) fn load(st: &mut TensorStore, prefix: &str, out: usize, inp: usize) -> Result<Self, LoadError> {
-        let w = st.take(&format!("{prefix}.weight"), &[out, inp])?;
+        let (w, e) = st.take_scaled(&format!("{prefix}.weight"), &[out, inp])?;
         let b = st.take(&format!("{prefix}.bias"), &[out])?;
         let mut w = PackedB::from_nk(&w, out, inp)?;
         if st.half_weights() {
-            w = w.into_f16();
+            w = w.into_f16(e);
         }
         Ok(Self { w, b, inp, out })
     }
 
     /// Several linear layers over the same input as one (outputs side by
     /// side: the first layer's columns, then the second's, ...).
-    /// `half`: keep the weights as IEEE half (an f16 file's).
-    pub(crate) fn stacked(parts: &[(&[f32], &[f32], usize)], inp: usize, half: bool) -> Result<Self, LoadError> {
+    /// `half`: keep the weights as IEEE half (an f16 file's), each part
+    /// with its tensor's exponent (`exps[i]` for part i).
+    pub(crate) fn stacked(parts: &[(&[f32], &[f32], usize)], inp: usize, half: Option<&[i32]>) -> Result<Self, LoadError> {
         let ws: Vec<(&[f32], usize)> = parts.iter().map(|&(w, _, n)| (w, n)).collect();
         let mut w = PackedB::from_nk_stacked(&ws, inp)?;
-        if half {
-            w = w.into_f16();
+        if let Some(exps) = half {
+            let cols: Vec<i32> = parts.iter().zip(exps).flat_map(|(&(_, _, n), &e)| core::iter::repeat(e).take(n)).collect();
+            w = w.into_f16_cols(&cols);
         }
         let b: Vec<f32> = parts.iter().flat_map(|&(_, b, _)| b.iter().copied()).collect();
         let out = b.len();

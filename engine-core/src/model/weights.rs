@@ -21,7 +21,8 @@ use crate::format::{self, limits, ModelConfig, WeightDtype};
 /// spec table and the model disagree), reported as an error.
 #[derive(Debug)]
 pub(crate) struct TensorStore<'a> {
-    tensors: BTreeMap<String, (Vec<usize>, &'a [u8])>,
+    /// Shape, bytes and (f16 files) the exponent `e` of each tensor.
+    tensors: BTreeMap<String, (Vec<usize>, &'a [u8], i32)>,
     dtype: WeightDtype,
 }
 
@@ -29,13 +30,22 @@ impl TensorStore<'_> {
     /// Take a tensor as f32 (f16 widened exactly), checking its shape once
     /// more.
     pub(crate) fn take(&mut self, name: &str, shape: &[usize]) -> Result<Vec<f32>, LoadError> {
-        let (s, bytes) = self.tensors.remove(name).ok_or_else(|| LoadError::MissingTensor { name: name.to_string() })?;
+        self.take_scaled(name, shape).map(|(v, _)| v)
+    }
+
+    /// [`take`](Self::take), also returning the tensor's f16 exponent `e`
+    /// (0 for f32 files): `values * 2^e` are exactly the stored halves, for
+    /// keeping them half in memory (`PackedA::into_f16`).
+    pub(crate) fn take_scaled(&mut self, name: &str, shape: &[usize]) -> Result<(Vec<f32>, i32), LoadError> {
+        let (s, bytes, e) = self.tensors.remove(name).ok_or_else(|| LoadError::MissingTensor { name: name.to_string() })?;
         if s.as_slice() != shape {
             return Err(LoadError::Shape { name: name.to_string(), expected: shape.to_vec(), found: s });
         }
         let n = s.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
-        n.and_then(|n| decode(bytes, self.dtype, n))
-            .ok_or_else(|| LoadError::Shape { name: name.to_string(), expected: shape.to_vec(), found: s.clone() })
+        let v = n
+            .and_then(|n| decode(bytes, self.dtype, n, e))
+            .ok_or_else(|| LoadError::Shape { name: name.to_string(), expected: shape.to_vec(), found: s.clone() })?;
+        Ok((v, e))
     }
 
     /// Whether the file stores half-precision weights (the GEMM weights
@@ -103,8 +113,14 @@ pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore<'_>), LoadE
         WeightDtype::F32 => (Dtype::F32, "F32"),
         WeightDtype::F16 => (Dtype::F16, "F16"),
     };
+    // f16 files: the per-tensor exponents, in spec order (absent: plain half).
+    let exponents = match (cfg.dtype, md.get(format::META_F16_EXPONENTS)) {
+        (WeightDtype::F16, Some(j)) => format::parse_f16_exponents(j, specs.len())?,
+        (WeightDtype::F32, Some(_)) => return Err(LoadError::Metadata { what: "gaze_detr.f16_exponents in an f32 file" }),
+        (_, None) => alloc::vec![0; specs.len()],
+    };
     let mut tensors = BTreeMap::new();
-    for spec in &specs {
+    for (spec, &e) in specs.iter().zip(&exponents) {
         let view = st.tensor(&spec.name).map_err(|_| LoadError::MissingTensor { name: spec.name.clone() })?;
         if view.shape() != spec.shape.as_slice() {
             return Err(LoadError::Shape { name: spec.name.clone(), expected: spec.shape.clone(), found: view.shape().to_vec() });
@@ -127,7 +143,7 @@ pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore<'_>), LoadE
         if !all_finite(data, cfg.dtype) {
             return Err(LoadError::NonFinite { name: spec.name.clone() });
         }
-        tensors.insert(spec.name.clone(), (spec.shape.clone(), data));
+        tensors.insert(spec.name.clone(), (spec.shape.clone(), data, e));
     }
     let dtype = cfg.dtype;
     Ok((cfg, TensorStore { tensors, dtype }))
@@ -148,9 +164,9 @@ fn all_finite(bytes: &[u8], dtype: WeightDtype) -> bool {
     }
 }
 
-/// Little-endian bytes to f32 (f16 widened exactly). `None` if the byte
-/// length does not match `n` elements.
-fn decode(bytes: &[u8], dtype: WeightDtype, n: usize) -> Option<Vec<f32>> {
+/// Little-endian bytes to f32 (f16 widened and scaled by `2^-e`, both
+/// exact). `None` if the byte length does not match `n` elements.
+fn decode(bytes: &[u8], dtype: WeightDtype, n: usize, e: i32) -> Option<Vec<f32>> {
     match dtype {
         WeightDtype::F32 => {
             if bytes.len() != n.checked_mul(4)? {
@@ -162,9 +178,19 @@ fn decode(bytes: &[u8], dtype: WeightDtype, n: usize) -> Option<Vec<f32>> {
             if bytes.len() != n.checked_mul(2)? {
                 return None;
             }
-            bytes.chunks_exact(2).map(|c| <[u8; 2]>::try_from(c).ok().map(|b| f16_to_f32(u16::from_le_bytes(b)))).collect()
+            let scale = pow2_f32(e.checked_neg()?);
+            bytes
+                .chunks_exact(2)
+                .map(|c| <[u8; 2]>::try_from(c).ok().map(|b| f16_to_f32(u16::from_le_bytes(b)) * scale))
+                .collect()
         }
     }
+}
+
+/// `2^k` as f32 for `|k| <= 126` (the exponents are within +-40).
+pub(crate) fn pow2_f32(k: i32) -> f32 {
+    let biased = k.clamp(-126, 127).checked_add(127).unwrap_or(127);
+    f32::from_bits(u32::try_from(biased).unwrap_or(127) << 23)
 }
 
 /// IEEE half to single, exact (subnormals, inf and NaN included).
