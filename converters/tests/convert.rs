@@ -625,11 +625,15 @@ fn f16_output_is_half_the_size_and_within_f16_rounding() {
         let y = &tb[n];
         assert_eq!(y.dtype, Dtype::F16);
         let e = exps[n];
-        // The exponent puts the tensor's largest |value| in [2^14, 2^15).
+        // Plain half for a largest |value| in [2^-4, 2^15), else the
+        // exponent puts it in [2^14, 2^15).
         let max = x.f32s().iter().fold(0.0f64, |m, v| m.max(f64::from(*v).abs()));
-        if max > 0.0 {
+        let near = |v: f64, lo: f64, hi: f64| v >= lo * (1.0 - 2f64.powi(-20)) && v < hi;
+        if near(max, 0.0625, 32768.0) {
+            assert_eq!(e, 0, "{n}: max {max}");
+        } else if max > 0.0 {
             let scaled = max * 2f64.powi(e);
-            assert!((16384.0 * (1.0 - 2f64.powi(-20))..32768.0).contains(&scaled), "{n}: max {max} * 2^{e} = {scaled}");
+            assert!(near(scaled, 16384.0, 32768.0), "{n}: max {max} * 2^{e} = {scaled}");
         }
         for (p, q) in x.f32s().iter().zip(y.data.chunks_exact(2)) {
             let h = f64::from(half::f16::from_le_bytes([q[0], q[1]]).to_f32()) * 2f64.powi(-e);

@@ -44,8 +44,8 @@ pub const META_CONFIG: &str = "gaze_detr.config";
 /// tensor in [`tensor_specs`] order, each in `-F16_EXP_MAX..=F16_EXP_MAX`;
 /// a tensor's values are its stored halves times `2^-e` (an absent key:
 /// every `e = 0`, plain IEEE half). The converter picks `e` per tensor with
-/// [`f16_exponent`] so that the largest magnitude lands in `[2^14, 2^15)`:
-/// BatchNorm folding leaves convolution weights of 1e-3 and below (a quarter
+/// [`f16_exponent`], which scales tensors of small (or huge) magnitude so
+/// that their largest value lands in `[2^14, 2^15)`: BatchNorm folding leaves convolution weights of 1e-3 and below (a quarter
 /// of some trained ResNet-50 layers' weights fall under half's smallest
 /// normal, 6.1e-5, where half keeps fewer than 11 significant bits). The
 /// scale is a power of two, so undoing it in f32 is exact.
@@ -53,15 +53,18 @@ pub const META_F16_EXPONENTS: &str = "gaze_detr.f16_exponents";
 /// Largest |exponent| in [`META_F16_EXPONENTS`].
 pub const F16_EXP_MAX: i32 = 40;
 
-/// The exponent `e` for a tensor whose largest |value| is `max_abs`:
-/// `max_abs * 2^e` in `[2^14, 2^15)`, clamped to `+-F16_EXP_MAX` (0 for an
-/// all-zero or non-finite maximum).
+/// The exponent `e` for a tensor whose largest |value| is `max_abs`: 0 when
+/// `max_abs` is in `[2^-4, 2^15)` (plain half: values down to `max_abs *
+/// 2^-10` are normal, smaller ones barely move a dot product, and the
+/// kernels skip the factor), else the `e` that puts `max_abs * 2^e` in
+/// `[2^14, 2^15)`, clamped to `+-F16_EXP_MAX` (0 for an all-zero or
+/// non-finite maximum).
 pub fn f16_exponent(max_abs: f64) -> i32 {
-    if !(max_abs.is_finite() && max_abs > 0.0) {
+    if !(max_abs.is_finite() && max_abs > 0.0) || (0.0625..32768.0).contains(&max_abs) {
         return 0;
     }
-    // floor(log2(max_abs)) from the f64 exponent field (max_abs is normal
-    // or subnormal; subnormals clamp anyway).
+    // floor(log2(max_abs)) from the f64 exponent field (subnormal maxima
+    // clamp anyway).
     let biased = ((max_abs.to_bits() >> 52) & 0x7ff) as i32;
     let floor_log2 = biased - 1023;
     (14 - floor_log2).clamp(-F16_EXP_MAX, F16_EXP_MAX)

@@ -33,8 +33,9 @@ F16_EXP_MAX = 40  # format.rs F16_EXP_MAX
 
 
 def f16_exponent(max_abs: float) -> int:
-    """format.rs f16_exponent: max |value| * 2^e lands in [2^14, 2^15)."""
-    if not (np.isfinite(max_abs) and max_abs > 0):
+    """format.rs f16_exponent: 0 for max |value| in [2^-4, 2^15), else the e
+    that puts max |value| * 2^e in [2^14, 2^15)."""
+    if not (np.isfinite(max_abs) and max_abs > 0) or 0.0625 <= max_abs < 32768.0:
         return 0
     return int(np.clip(14 - np.floor(np.log2(max_abs)), -F16_EXP_MAX, F16_EXP_MAX))
 

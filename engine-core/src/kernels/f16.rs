@@ -26,8 +26,10 @@ use super::exec::Path;
 /// `scales` has one entry, `scales[i % 16]` when it has 16 (the columns of
 /// a 16-wide panel), 0 otherwise.
 pub(crate) fn widen(path: Path, src: &[u16], scales: &[f32], dst: &mut [f32]) {
+    // Most tensors have exponent 0: then no multiply at all.
     let (one, cols) = match scales.len() {
         1 => (scales.first().copied().unwrap_or(0.0), None),
+        16 if scales.iter().all(|&s| s == 1.0) => (1.0, None),
         16 => (1.0, <&[f32; 16]>::try_from(scales).ok()),
         _ => (0.0, None),
     };
@@ -105,13 +107,15 @@ unsafe fn widen_f16c(src: &[u16], scale: f32, dst: &mut [f32]) {
     let n = src.len().min(dst.len());
     let full = n / 8 * 8;
     let sc = _mm256_set1_ps(scale);
+    let unit = scale == 1.0;
     let mut i = 0;
     while i < full {
         // SAFETY: i + 8 <= n <= both lengths, so the 16-byte load and the
         // 32-byte store stay inside `src` and `dst` (unaligned accesses).
         unsafe {
             let h = _mm_loadu_si128(src.as_ptr().add(i).cast::<__m128i>());
-            _mm256_storeu_ps(dst.as_mut_ptr().add(i), _mm256_mul_ps(_mm256_cvtph_ps(h), sc));
+            let v = _mm256_cvtph_ps(h);
+            _mm256_storeu_ps(dst.as_mut_ptr().add(i), if unit { v } else { _mm256_mul_ps(v, sc) });
         }
         i += 8;
     }
