@@ -70,3 +70,53 @@ fn demo_model_matches_pytorch_on_the_example_frames() {
     assert!(worst_iou >= 0.999, "min IoU {worst_iou}");
     assert!(worst_score <= 1e-4, "max score diff {worst_score}");
 }
+
+/// The f16 conversion of the same checkpoint (`gaze-detr-demo-m4.f16.safetensors`)
+/// against the f32 file, engine against engine (spec section 7's f16
+/// criterion on a trained model): the same PAQI gate decision and peak
+/// cells on every frame, and each of the f32 path's top detections (its best
+/// 3, and every one above the CLI's 0.3 threshold: what a user is shown) has
+/// an f16 detection of the same label with IoU >= 0.95 and |score
+/// difference| <= 0.01.
+#[test]
+fn demo_model_f16_matches_f32_on_the_example_frames() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
+    let f32_bytes = std::fs::read(dir.join("gaze-detr-demo-m4.safetensors")).unwrap();
+    let f16_bytes = std::fs::read(dir.join("gaze-detr-demo-m4.f16.safetensors")).unwrap();
+    assert!(f16_bytes.len() as f64 <= 0.52 * f32_bytes.len() as f64, "f16 file {} vs f32 {}", f16_bytes.len(), f32_bytes.len());
+    let m32 = Model::from_bytes(&f32_bytes).unwrap();
+    let m16 = Model::from_bytes(&f16_bytes).unwrap();
+    assert_eq!(m16.config().dtype, engine_core::format::WeightDtype::F16);
+    let (mut w32, mut w16) = (Workspace::new(&m32), Workspace::new(&m16));
+    let mut names: Vec<_> = std::fs::read_dir(dir.join("frames")).unwrap().map(|e| e.unwrap().path()).collect();
+    names.sort();
+    let (mut worst_iou, mut worst_score, mut checked) = (1.0f64, 0.0f64, 0usize);
+    for path in &names {
+        let pixels = FramePixels::load(path).unwrap();
+        let a = infer(&m32, &mut w32, &pixels.frame()).unwrap();
+        let a_dets = a.detections.to_vec();
+        let (a_gate, a_peaks) = (a.gate, a.peaks.to_vec());
+        let b = infer(&m16, &mut w16, &pixels.frame()).unwrap();
+        let name = path.file_name().unwrap().to_string_lossy();
+        assert_eq!(a_gate.map(|g| g.accepted), b.gate.map(|g| g.accepted), "{name}: gate decision");
+        let cells = |p: &[engine_core::Peak]| p.iter().map(|p| (p.x, p.y)).collect::<Vec<_>>();
+        assert_eq!(cells(&a_peaks), cells(b.peaks), "{name}: PAQI peak cells");
+        let mut used = vec![false; b.detections.len()];
+        for (k, d) in a_dets.iter().enumerate().take_while(|(k, d)| *k < 3 || d.score >= 0.3) {
+            let best = b
+                .detections
+                .iter()
+                .enumerate()
+                .filter(|(i, e)| !used[*i] && e.label == d.label)
+                .map(|(i, e)| (i, iou(e.bbox, d.bbox), (f64::from(e.score) - f64::from(d.score)).abs()))
+                .filter(|m| m.1 >= 0.95 && m.2 <= 0.01)
+                .max_by(|x, y| x.1.total_cmp(&y.1))
+                .unwrap_or_else(|| panic!("{name}: f32 detection {k} (score {}) has no f16 partner with IoU >= 0.95 and |score diff| <= 0.01", d.score));
+            used[best.0] = true;
+            worst_iou = worst_iou.min(best.1);
+            worst_score = worst_score.max(best.2);
+            checked += 1;
+        }
+    }
+    println!("demo model f16 vs f32: {checked} top detections, min IoU {worst_iou:.4}, max |score diff| {worst_score:.2e}");
+}
