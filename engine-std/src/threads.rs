@@ -13,7 +13,7 @@
 //! ```
 
 use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 
@@ -76,6 +76,31 @@ struct Shared {
     state: Mutex<State>,
     work: Condvar,
     done: Condvar,
+    /// Mirrors `State::epoch` and `State::running`, for spinning without
+    /// the lock: a frame makes a few hundred parallel calls, and waking a
+    /// sleeping thread costs tens of microseconds on a VM.
+    epoch: AtomicU64,
+    running: AtomicUsize,
+}
+
+/// How long a thread polls for the next job (or for the workers to finish)
+/// before sleeping on the condition variable.
+const SPIN: std::time::Duration = std::time::Duration::from_micros(200);
+
+/// Poll `ready` for up to [`SPIN`]; whether it became true.
+fn spin_until(ready: impl Fn() -> bool) -> bool {
+    let t0 = std::time::Instant::now();
+    loop {
+        for _ in 0..64 {
+            if ready() {
+                return true;
+            }
+            std::hint::spin_loop();
+        }
+        if t0.elapsed() >= SPIN {
+            return ready();
+        }
+    }
 }
 
 impl Shared {
@@ -139,6 +164,8 @@ fn run_indices(f: &(dyn Fn(usize) + Sync), n: usize, next: &AtomicUsize) {
 fn worker(sh: &Shared) {
     let mut seen = 0u64;
     loop {
+        // The next job usually follows within microseconds.
+        let _ = spin_until(|| sh.epoch.load(Ordering::Acquire) != seen);
         let job = {
             let mut st = sh.lock();
             loop {
@@ -162,6 +189,7 @@ fn worker(sh: &Shared) {
         let mut st = sh.lock();
         st.panicked |= !ok;
         st.running -= 1;
+        sh.running.store(st.running, Ordering::Release);
         if st.running == 0 {
             sh.done.notify_all();
         }
@@ -193,9 +221,12 @@ impl Parallel for Pool {
             st.epoch = st.epoch.wrapping_add(1);
             st.running = self.workers.len();
             st.panicked = false;
+            self.shared.running.store(st.running, Ordering::Release);
+            self.shared.epoch.store(st.epoch, Ordering::Release);
             self.shared.work.notify_all();
         }
         let mine = catch_unwind(AssertUnwindSafe(|| run_indices(f, n, &next)));
+        let _ = spin_until(|| self.shared.running.load(Ordering::Acquire) == 0);
         let panicked = {
             let mut st = self.shared.lock();
             while st.running > 0 {
