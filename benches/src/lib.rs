@@ -11,7 +11,6 @@ use std::time::{Duration, Instant};
 use engine_core::{Stage, StageTimer};
 use golden_tests::engine_check::convert_case;
 use golden_tests::fixtures::{list_cases, Case, Suite};
-use golden_tests::weightgen::{to_safetensors_bytes, Manifest};
 
 /// A benchmark setup error (message only).
 pub type Result<T> = std::result::Result<T, String>;
@@ -31,12 +30,8 @@ pub fn full_weights(dir: &Path) -> Result<(PathBuf, PathBuf)> {
     if src.is_file() && out.is_file() {
         return Ok((src, out));
     }
-    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     let case = full_case()?;
-    let manifest = Manifest::load(&case.manifest_path()).map_err(|e| format!("manifest: {e}"))?;
-    let tensors = manifest.generate().map_err(|e| format!("weight generation: {e}"))?;
-    let sd = to_safetensors_bytes(&tensors, None).map_err(|e| format!("safetensors: {e}"))?;
-    std::fs::write(&src, &sd).map_err(|e| format!("{}: {e}", src.display()))?;
+    golden_tests::engine_check::write_full_source(&case, &src).map_err(|e| format!("weights: {e}"))?;
     let bytes = convert_case(&case, &src).map_err(|e| format!("convert: {e}"))?;
     std::fs::write(&out, &bytes).map_err(|e| format!("{}: {e}", out.display()))?;
     Ok((src, out))

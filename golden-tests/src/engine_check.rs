@@ -241,6 +241,19 @@ pub fn convert_case(case: &Case, source: &Path) -> Result<Vec<u8>> {
     convert_case_as(case, source, engine_core::format::WeightDtype::F32)
 }
 
+/// Regenerate a full-size case's source state dict from its weight
+/// manifest (bit-exact, see `weightgen`) and write it to `path` as
+/// safetensors, ready for [`convert_case`] / [`convert_case_as`].
+pub fn write_full_source(case: &Case, path: &Path) -> Result<()> {
+    let tensors = crate::weightgen::Manifest::load(&case.manifest_path())?.generate()?;
+    let sd = crate::weightgen::to_safetensors_bytes(&tensors, None)?;
+    drop(tensors);
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|e| Error::invalid(format!("{}: {e}", dir.display())))?;
+    }
+    std::fs::write(path, &sd).map_err(|e| Error::invalid(format!("{}: {e}", path.display())))
+}
+
 /// [`convert_case`] writing weights of `dtype`.
 pub fn convert_case_as(case: &Case, source: &Path, dtype: engine_core::format::WeightDtype) -> Result<Vec<u8>> {
     let cfg: serde_json::Value = serde_json::from_str(

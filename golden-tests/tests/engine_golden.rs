@@ -5,9 +5,8 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a failure should stop with its message
 
 use engine_core::{Model, Workspace};
-use golden_tests::engine_check::{check_case, convert_case};
+use golden_tests::engine_check::{check_case, convert_case, write_full_source};
 use golden_tests::fixtures::{list_cases, Suite};
-use golden_tests::weightgen::{to_safetensors_bytes, Manifest};
 
 fn check_all_frames(model: &Model, case: &golden_tests::fixtures::Case, label: &str) -> usize {
     let mut ws = Workspace::new(model);
@@ -45,13 +44,8 @@ fn full_size_case_matches_reference_stage_by_stage() {
     assert!(!cases.is_empty(), "the full-size case is missing");
     let mut failures = 0;
     for case in &cases {
-        let manifest = Manifest::load(&case.manifest_path()).unwrap();
-        let tensors = manifest.generate().unwrap();
-        let sd = to_safetensors_bytes(&tensors, None).unwrap();
-        let dir = std::env::temp_dir().join(format!("gaze-golden-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join(format!("{}.safetensors", case.name));
-        std::fs::write(&path, &sd).unwrap();
+        let path = std::env::temp_dir().join(format!("gaze-golden-{}", std::process::id())).join(format!("{}.safetensors", case.name));
+        write_full_source(case, &path).unwrap();
         let bytes = convert_case(case, &path).unwrap();
         std::fs::remove_file(&path).ok();
         let model = Model::from_bytes(&bytes).unwrap();

@@ -16,9 +16,8 @@
 use engine_core::format::WeightDtype;
 use engine_core::{Model, Workspace};
 use golden_tests::compare::{match_detections, Detections};
-use golden_tests::engine_check::{convert_case_as, run, FramePixels};
+use golden_tests::engine_check::{convert_case_as, run, write_full_source, FramePixels};
 use golden_tests::fixtures::{list_cases, Case, Expected, Suite, Tolerances};
-use golden_tests::weightgen::{to_safetensors_bytes, Manifest};
 
 /// Reference detections that must be found again (the best this many).
 const TOP: usize = 10;
@@ -175,20 +174,13 @@ fn full_size_case_f16_matches_f32_reference() {
     assert!(!cases.is_empty());
     let mut s = summary();
     for case in &cases {
-        let tensors = Manifest::load(&case.manifest_path()).unwrap().generate().unwrap();
-        let sd = to_safetensors_bytes(&tensors, None).unwrap();
-        drop(tensors);
         let dir = std::env::temp_dir().join(format!("gaze-f16-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join(format!("{}.safetensors", case.name));
-        std::fs::write(&path, &sd).unwrap();
-        drop(sd);
+        write_full_source(case, &path).unwrap();
         let f32_bytes = convert_case_as(case, &path, WeightDtype::F32).unwrap();
         let f16_bytes = convert_case_as(case, &path, WeightDtype::F16).unwrap();
         std::fs::remove_dir_all(&dir).ok();
-        let f32_len = f32_bytes.len();
         check(case, &f32_bytes, &f16_bytes, &mut s);
-        let _ = f32_len;
     }
     print(&s);
 }

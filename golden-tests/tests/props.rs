@@ -36,7 +36,7 @@ use std::sync::OnceLock;
 
 use engine_core::format::{self, limits, ModelConfig, Modules, PaqiConfig, WeightDtype, FORMAT_NAME, META_CONFIG, META_FORMAT};
 use engine_core::{infer, infer_with, Frame, InferOptions, LoadError, Model, Pixels, StageSink, Workspace};
-use golden_tests::engine_check::convert_case;
+use golden_tests::engine_check::{convert_case, Captured, Collect};
 use golden_tests::fixtures::{list_cases, Suite};
 use proptest::prelude::*;
 use proptest::sample::Index;
@@ -738,26 +738,14 @@ fn shape_neutral_sizes_at_their_caps() {
 // ---------------------------------------------------------------------------
 // Fast kernels against the reference kernels, whole models.
 
-/// Every stage, in pipeline order.
-#[derive(Default)]
-struct Stages(Vec<(String, Vec<f32>, Vec<i64>)>);
-
-impl StageSink for Stages {
-    fn f32(&mut self, name: &str, _shape: &[usize], data: &[f32]) {
-        self.0.push((name.to_owned(), data.to_vec(), Vec::new()));
-    }
-    fn i64(&mut self, name: &str, _shape: &[usize], data: &[i64]) {
-        self.0.push((name.to_owned(), Vec::new(), data.to_vec()));
-    }
+/// A collected f32 stage (empty when not reported).
+fn f<'c>(c: &'c Collect, name: &str) -> &'c [f32] {
+    c.f32(name).map_or(&[], |(_, d)| d)
 }
 
-impl Stages {
-    fn f(&self, name: &str) -> &[f32] {
-        self.0.iter().find(|s| s.0 == name).map_or(&[], |s| &s.1)
-    }
-    fn i(&self, name: &str) -> &[i64] {
-        self.0.iter().find(|s| s.0 == name).map_or(&[], |s| &s.2)
-    }
+/// A collected i64 stage (empty when not reported).
+fn i<'c>(c: &'c Collect, name: &str) -> &'c [i64] {
+    c.i64(name).map_or(&[], |(_, d)| d)
 }
 
 /// Relative tolerance of the fast paths against the reference, on the scale
@@ -776,16 +764,16 @@ fn scaled_err(a: &[f32], e: &[f32]) -> f64 {
 
 /// The reference's top-K margin: score of the last selected token minus the
 /// best unselected (scores = max class logit, as two-stage selection ranks).
-fn topk_margin(reference: &Stages, classes: usize) -> f64 {
-    let logits = reference.f("enc.outputs_class");
-    let chosen: std::collections::HashSet<i64> = reference.i("enc.topk_indices").iter().copied().collect();
+fn topk_margin(reference: &Collect, classes: usize) -> f64 {
+    let logits = f(reference, "enc.outputs_class");
+    let chosen: std::collections::HashSet<i64> = i(reference, "enc.topk_indices").iter().copied().collect();
     let best_unselected = logits
         .chunks(classes)
         .enumerate()
         .filter(|(t, _)| !chosen.contains(&(*t as i64)))
         .map(|(_, c)| c.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v)))
         .fold(f32::NEG_INFINITY, f32::max);
-    let last = reference.f("enc.topk_scores").last().copied().unwrap_or(f32::INFINITY);
+    let last = f(reference, "enc.topk_scores").last().copied().unwrap_or(f32::INFINITY);
     f64::from(last) - f64::from(best_unselected)
 }
 
@@ -808,23 +796,23 @@ fn fast_kernels_match_reference_on_random_models() {
         let (w, h, fmt, pseed) = frames[0];
         let px = make_pixels(w, h, fmt, pseed);
         let frame = frame_of(&px, w, h);
-        let run = |ws: &mut Workspace, kernels, cpu, forced: Option<&[u32]>| -> Result<Stages, TestCaseError> {
-            let mut s = Stages::default();
+        let run = |ws: &mut Workspace, kernels, cpu, forced: Option<&[u32]>| -> Result<Collect, TestCaseError> {
+            let mut s = Collect::default();
             let opts = InferOptions { kernels, cpu, forced_topk: forced, ..InferOptions::default() };
             infer_with(&model, ws, &frame, &opts, Some(&mut s)).map_err(|e| TestCaseError::fail(format!("{e}")))?;
             Ok(s)
         };
         let reference = run(&mut ws, engine_core::KernelMode::Reference, engine_core::CpuFeatures::none(), None)?;
-        let forced: Vec<u32> = reference.i("enc.topk_indices").iter().map(|&i| i as u32).collect();
-        let score_scale = 1.0 + reference.f("enc.topk_scores").iter().fold(0.0f64, |m, &v| m.max(f64::from(v).abs()));
+        let forced: Vec<u32> = i(&reference, "enc.topk_indices").iter().map(|&i| i as u32).collect();
+        let score_scale = 1.0 + f(&reference, "enc.topk_scores").iter().fold(0.0f64, |m, &v| m.max(f64::from(v).abs()));
         let tol = |name: &str| MODE_RTOL * if name.starts_with("post.") { score_scale } else { 1.0 };
         for (mode_name, kernels, cpu) in modes {
             // The mode's own top-K must be the reference's unless the
             // reference's boundary margin is within rounding.
             let natural = run(&mut ws, kernels, cpu, None)?;
             let margin = topk_margin(&reference, cfg.num_classes);
-            let mut a = natural.i("enc.topk_indices").to_vec();
-            let mut e = reference.i("enc.topk_indices").to_vec();
+            let mut a = i(&natural, "enc.topk_indices").to_vec();
+            let mut e = i(&reference, "enc.topk_indices").to_vec();
             a.sort_unstable();
             e.sort_unstable();
             prop_assert!(a == e || margin <= MODE_RTOL * score_scale,
@@ -834,14 +822,14 @@ fn fast_kernels_match_reference_on_random_models() {
             // (then the stages after it are not comparable).
             let mut comparable = true;
             if cfg.modules.paqi {
-                let (rp, fp) = (reference.f("paqi.peaks"), fast.f("paqi.peaks"));
+                let (rp, fp) = (f(&reference, "paqi.peaks"), f(&fast, "paqi.peaks"));
                 let same_cells = rp.len() == fp.len() && rp.chunks(3).zip(fp.chunks(3)).all(|(r, f)| r[0] == f[0] && r[1] == f[1]);
-                let same_gate = reference.i("paqi.accepted") == fast.i("paqi.accepted");
+                let same_gate = i(&reference, "paqi.accepted") == i(&fast, "paqi.accepted");
                 if !(same_cells && same_gate) {
-                    let map = reference.f("priority.map");
+                    let map = f(&reference, "priority.map");
                     let peak_gap = rp.chunks(3).zip(fp.chunks(3)).fold(0.0f64, |m, (r, f)| m.max((f64::from(r[2]) - f64::from(f[2])).abs()));
                     let map_max = map.iter().fold(0.0f64, |m, &v| m.max(f64::from(v)));
-                    let (rs, fs) = (reference.f("paqi.gate_stats"), fast.f("paqi.gate_stats"));
+                    let (rs, fs) = (f(&reference, "paqi.gate_stats"), f(&fast, "paqi.gate_stats"));
                     let gate_close = scaled_err(&fs[..2], &rs[..2]) <= MODE_RTOL;
                     prop_assert!(peak_gap <= MODE_RTOL * map_max.max(1e-30) * 10.0 || (same_cells && gate_close),
                         "{mode_name}: PAQI choice differs without a near tie (peaks {rp:?} vs {fp:?}, gate {rs:?} vs {fs:?})");
@@ -849,9 +837,13 @@ fn fast_kernels_match_reference_on_random_models() {
                     comparable = false;
                 }
             }
-            prop_assert_eq!(reference.0.len(), fast.0.len(), "{}: different stage lists", mode_name);
-            for ((name, re, _), (fname, fe, fi)) in reference.0.iter().zip(&fast.0) {
+            prop_assert_eq!(reference.stages.len(), fast.stages.len(), "{}: different stage lists", mode_name);
+            for ((name, rc), (fname, fc)) in reference.stages.iter().zip(&fast.stages) {
                 prop_assert_eq!(name, fname);
+                let (re, fe): (&[f32], &[f32]) = match (rc, fc) {
+                    (Captured::F32(_, r), Captured::F32(_, x)) => (r, x),
+                    _ => (&[], &[]),
+                };
                 let after_paqi = name.starts_with("paqi.refpoints") || name.starts_with("dec.") || name.starts_with("pred_") || name.starts_with("post.");
                 if !comparable && after_paqi {
                     continue;
@@ -859,8 +851,8 @@ fn fast_kernels_match_reference_on_random_models() {
                 if name.starts_with("post.") || name == "paqi.gate_stats" {
                     continue; // below: matched detections / the gate above
                 }
-                if re.is_empty() && fe.is_empty() {
-                    prop_assert_eq!(reference.i(name), fi.as_slice(), "{}: {} differs", mode_name, name);
+                if let (Captured::I64(_, ri), Captured::I64(_, fi)) = (rc, fc) {
+                    prop_assert_eq!(ri, fi, "{}: {} differs", mode_name, name);
                     continue;
                 }
                 prop_assert_eq!(re.len(), fe.len(), "{}: {} size", mode_name, name);
@@ -878,10 +870,10 @@ fn fast_kernels_match_reference_on_random_models() {
             if comparable {
                 // Detections: pair by (query, label); unpaired ones must sit
                 // at the selection boundary.
-                let key = |s: &Stages| -> Vec<(i64, i64)> { s.i("post.query_index").iter().copied().zip(s.i("post.labels").iter().copied()).collect() };
+                let key = |s: &Collect| -> Vec<(i64, i64)> { i(s, "post.query_index").iter().copied().zip(i(s, "post.labels").iter().copied()).collect() };
                 let (rk, fk) = (key(&reference), key(&fast));
-                let (rs, fs) = (reference.f("post.scores"), fast.f("post.scores"));
-                let (rb, fb) = (reference.f("post.boxes"), fast.f("post.boxes"));
+                let (rs, fs) = (f(&reference, "post.scores"), f(&fast, "post.scores"));
+                let (rb, fb) = (f(&reference, "post.boxes"), f(&fast, "post.boxes"));
                 let last = rs.last().copied().unwrap_or(0.0);
                 let box_scale = 1.0 + w.max(h) as f64;
                 for (i, k) in rk.iter().enumerate() {

@@ -21,6 +21,13 @@
 
 use super::exec::Path;
 
+/// `2^k` as f32 (exact), `k` clamped to the normal range `-126..=127`: the
+/// factor of a tensor exponent (`format::META_F16_EXPONENTS`).
+pub(crate) fn pow2(k: i32) -> f32 {
+    let biased = k.clamp(-126, 127) + 127; // 1..=254
+    f32::from_bits(biased.unsigned_abs() << 23)
+}
+
 /// `dst[i] = src[i]` widened, times its factor (a power of two: exact),
 /// for `i < min(src.len(), dst.len())`: `scales[0]` for every element when
 /// `scales` has one entry, `scales[i % 16]` when it has 16 (the columns of

@@ -26,6 +26,7 @@ use alloc::vec;
 use alloc::vec::Vec;
 
 use super::exec::{Exec, Path, SharedMut};
+use super::f16::pow2;
 use super::micro::{self, APanel, Fin, Init, MR, NR};
 use super::{at_least, exact, mul, KernelError};
 
@@ -126,10 +127,6 @@ enum Micro<'a> {
     F16(&'a [u16], &'a [f32]),
 }
 
-/// `2^k` as f32, `k` clamped to the normal range.
-fn pow2(k: i32) -> f32 {
-    f32::from_bits(((k.clamp(-126, 127) + 127) as u32) << 23)
-}
 
 /// A matrix `W` `[n, k]` (a PyTorch `Linear` weight `[out, in]`) packed as
 /// the `B = W^T` operand: `ceil(n / 16)` panels of `k x 16` (zero padded).

@@ -153,14 +153,8 @@ pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore<'_>), LoadE
 /// f16 value with all exponent bits set, or such an f32.
 fn all_finite(bytes: &[u8], dtype: WeightDtype) -> bool {
     match dtype {
-        WeightDtype::F32 => bytes.chunks_exact(4).all(|c| {
-            let b = u32::from_le_bytes([c.first().copied().unwrap_or(0), c.get(1).copied().unwrap_or(0), c.get(2).copied().unwrap_or(0), c.get(3).copied().unwrap_or(0)]);
-            b & 0x7f80_0000 != 0x7f80_0000
-        }),
-        WeightDtype::F16 => bytes.chunks_exact(2).all(|c| {
-            let b = u16::from_le_bytes([c.first().copied().unwrap_or(0), c.get(1).copied().unwrap_or(0)]);
-            b & 0x7c00 != 0x7c00
-        }),
+        WeightDtype::F32 => bytes.chunks_exact(4).all(|c| c.try_into().is_ok_and(|b| u32::from_le_bytes(b) & 0x7f80_0000 != 0x7f80_0000)),
+        WeightDtype::F16 => bytes.chunks_exact(2).all(|c| c.try_into().is_ok_and(|b| u16::from_le_bytes(b) & 0x7c00 != 0x7c00)),
     }
 }
 
@@ -178,19 +172,13 @@ fn decode(bytes: &[u8], dtype: WeightDtype, n: usize, e: i32) -> Option<Vec<f32>
             if bytes.len() != n.checked_mul(2)? {
                 return None;
             }
-            let scale = pow2_f32(e.checked_neg()?);
+            let scale = crate::kernels::f16::pow2(e.checked_neg()?);
             bytes
                 .chunks_exact(2)
                 .map(|c| <[u8; 2]>::try_from(c).ok().map(|b| f16_to_f32(u16::from_le_bytes(b)) * scale))
                 .collect()
         }
     }
-}
-
-/// `2^k` as f32 for `|k| <= 126` (the exponents are within +-40).
-pub(crate) fn pow2_f32(k: i32) -> f32 {
-    let biased = k.clamp(-126, 127).checked_add(127).unwrap_or(127);
-    f32::from_bits(u32::try_from(biased).unwrap_or(127) << 23)
 }
 
 /// IEEE half to single, exact (subnormals, inf and NaN included).
