@@ -124,6 +124,45 @@ pub fn fma_peak_gflops() -> f64 {
     0.0
 }
 
+/// The single-thread AVX-512F FMA peak in GFLOP/s (12 chains of 16-wide
+/// FMAs, best of 20 runs); 0 without AVX-512F. On this project's Xeon it
+/// is about 1.85x the AVX2 peak (two 512-bit FMA ports).
+pub fn fma512_peak_gflops() -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx512f") {
+        let iters = 4_000_000u64;
+        let mut best = 0.0f64;
+        for _ in 0..20 {
+            let t = Instant::now();
+            // SAFETY: AVX-512F was just detected.
+            let x = unsafe { fma512_loop(iters) };
+            std::hint::black_box(x);
+            best = best.max((iters * 12 * 32) as f64 / t.elapsed().as_secs_f64() / 1e9);
+        }
+        return best;
+    }
+    0.0
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn fma512_loop(iters: u64) -> f32 {
+    use std::arch::x86_64::*;
+    let mut acc = [_mm512_set1_ps(0.0); 12];
+    let a = _mm512_set1_ps(0.999_999);
+    let b = _mm512_set1_ps(1e-7);
+    for _ in 0..iters {
+        for r in acc.iter_mut() {
+            *r = _mm512_fmadd_ps(*r, a, b);
+        }
+    }
+    let mut s = _mm512_setzero_ps();
+    for r in acc {
+        s = _mm512_add_ps(s, r);
+    }
+    _mm512_reduce_add_ps(s)
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn fma_loop(iters: u64) -> f32 {

@@ -52,6 +52,15 @@ impl fmt::Display for LoadError {
     }
 }
 
+impl core::error::Error for LoadError {
+    fn source(&self) -> Option<&(dyn core::error::Error + 'static)> {
+        match self {
+            Self::Kernel(e) => Some(e),
+            _ => None,
+        }
+    }
+}
+
 impl From<crate::kernels::KernelError> for LoadError {
     fn from(e: crate::kernels::KernelError) -> Self {
         Self::Kernel(e)
@@ -87,6 +96,15 @@ impl fmt::Display for InferError {
             }
             Self::WorkspaceMismatch => write!(f, "the workspace was planned for a different model"),
             Self::Kernel(e) => write!(f, "internal shape error: {e}"),
+        }
+    }
+}
+
+impl core::error::Error for InferError {
+    fn source(&self) -> Option<&(dyn core::error::Error + 'static)> {
+        match self {
+            Self::Kernel(e) => Some(e),
+            _ => None,
         }
     }
 }

@@ -350,13 +350,13 @@ impl ModelConfig {
                 return bad("backbone_blocks must be 1..=64 each");
             }
         }
-        if self.d_model % self.nheads != 0 {
+        if !self.d_model.is_multiple_of(self.nheads) {
             return bad("d_model must be a multiple of nheads");
         }
-        if self.d_model % 4 != 0 {
+        if !self.d_model.is_multiple_of(4) {
             return bad("d_model must be a multiple of 4 (sine embeddings interleave sin/cos)");
         }
-        if self.d_model % self.gn_groups != 0 {
+        if !self.d_model.is_multiple_of(self.gn_groups) {
             return bad("d_model must be a multiple of gn_groups");
         }
         if self.num_select == 0 {

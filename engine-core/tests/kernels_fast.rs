@@ -30,6 +30,10 @@ fn host() -> CpuFeatures {
     if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") && std::is_x86_feature_detected!("f16c") {
         // SAFETY: detected just now.
         cpu = unsafe { cpu.with_avx2_fma_f16c() };
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: detected just now.
+            cpu = unsafe { cpu.with_avx512f() };
+        }
     }
     cpu
 }
@@ -617,8 +621,15 @@ fn modes_and_features_resolve_as_documented() {
     assert_eq!(CpuFeatures::default(), CpuFeatures::compiled());
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") && std::is_x86_feature_detected!("f16c") {
-        assert_eq!(Path::select(KernelMode::Auto, host()), Path::Avx2Fma);
+        let want = if std::is_x86_feature_detected!("avx512f") { Path::Avx512 } else { Path::Avx2Fma };
+        assert_eq!(Path::select(KernelMode::Auto, host()), want);
+        assert_eq!(Path::select(KernelMode::Avx2, host()), Path::Avx2Fma);
+        // AVX-512F alone (without the AVX2 claim) selects nothing new.
+        // SAFETY: nothing runs with these features; only `select` reads them.
+        let only512 = unsafe { CpuFeatures::none().with_avx512f() };
+        assert_eq!(Path::select(KernelMode::Auto, only512), Path::Portable);
     }
+    assert_eq!(Path::select(KernelMode::Avx2, CpuFeatures::none()), Path::Portable);
     let mut s = Scratch::new(0);
     assert_eq!(s.slots(), 1);
     let ex = Exec::new(KernelMode::Auto, host(), &Threads(8), &mut s);
@@ -689,4 +700,70 @@ fn half_stored_weights_match_f32_stored_bit_for_bit() {
             }
         }
     }
+}
+
+/// The AVX-512 GEMM (6 x 32 tiles over pairs of 16-column panels, partial
+/// pairs on the AVX2 tile) gives exactly the AVX2 path's bits: every
+/// operand kind, epilogue, f16-stored weights, strided output, sizes that
+/// leave partial pairs and partial rows. Skipped (with a note) on a CPU
+/// without AVX-512F.
+#[test]
+fn avx512_gemm_gives_the_avx2_bits() {
+    let cpu = host();
+    if Path::select(KernelMode::Auto, cpu) != Path::Avx512 {
+        eprintln!("no AVX-512F here: avx512_gemm_gives_the_avx2_bits checks nothing");
+        return;
+    }
+    let sizes: Vec<(usize, usize, usize)> = SIZES
+        .iter()
+        .copied()
+        .chain([(6, 32, 40), (12, 48, 256), (19, 64, 300), (71, 95, 129), (37, 512, 70)])
+        .collect();
+    let mut checked = 0;
+    for (t, &(m, n, k)) in sizes.iter().enumerate() {
+        let seed = 900 + 10 * t as u64;
+        let a = rand_vec(m * k, seed);
+        let w = rand_vec(n * k, seed + 1);
+        let wt: Vec<f32> = (0..k * n).map(|i| w[(i % n) * k + i / n]).collect();
+        let bias_c = rand_vec(n, seed + 2);
+        let bias_r = rand_vec(m, seed + 3);
+        let ldc = n + 3;
+        let res = rand_vec(m * ldc, seed + 4);
+        let pb = PackedB::from_nk(&w, n, k).unwrap();
+        let pb16 = pb.clone().into_f16(3);
+        let pa = PackedA::from_rows(&a, m, k).unwrap();
+        let pa16 = pa.clone().into_f16(-2);
+        let aops = [AOp::Rows { a: &a, lda: k }, AOp::Packed(&pa), AOp::Packed(&pa16)];
+        let bops = [
+            BOp::Packed(&pb),
+            BOp::Packed(&pb16),
+            BOp::Nk { b: &w, ldb: k },
+            BOp::Kn { b: &wt, ldb: n },
+        ];
+        let epis = [
+            Epilogue::NONE,
+            Epilogue::cols(&bias_c).relu(true),
+            Epilogue::rows(&bias_r),
+            Epilogue::cols(&bias_c).residual(&res, ldc).relu(true),
+        ];
+        for epi in epis {
+            for (ai, aop) in aops.iter().copied().enumerate() {
+                for (bi, bop) in bops.iter().copied().enumerate() {
+                    let mut out = [vec![7.0f32; m * ldc], vec![7.0f32; m * ldc]];
+                    for (mode, c) in [KernelMode::Avx2, KernelMode::Auto].into_iter().zip(out.iter_mut()) {
+                        let mut scratch = Scratch::new(2);
+                        let ex = Exec::new(mode, cpu, &Threads(2), &mut scratch);
+                        gemm(&ex, m, n, k, aop, bop, c, ldc, epi).unwrap();
+                    }
+                    let same = out[0].iter().zip(&out[1]).all(|(x, y)| x.to_bits() == y.to_bits());
+                    assert!(same, "{m}x{n}x{k} a{ai} b{bi} {epi:?}: AVX-512 bits differ from AVX2");
+                    for i in 0..m {
+                        assert!(out[1][i * ldc + n..(i + 1) * ldc].iter().all(|&v| v == 7.0), "padding written");
+                    }
+                    checked += 1;
+                }
+            }
+        }
+    }
+    assert_eq!(checked, sizes.len() * 4 * 3 * 4);
 }

@@ -17,13 +17,14 @@ use crate::threads::{host_options, kernels_name, Pool};
 
 /// Usage of `gaze-detr bench`.
 pub const USAGE: &str = "\
-gaze-detr bench --weights W [--threads N] [--iters N] [--kernels auto|portable|reference]
+gaze-detr bench --weights W [--threads N] [--iters N] [--kernels auto|avx2|portable|reference]
                 [--image IMAGE] [--json]
 
 Times inference of one frame: one warm-up run, then N runs (default 5),
 reporting the median, min and max milliseconds per frame and the median per
 stage (preprocess, backbone, neck, encoder, two_stage, decoder, post, and
 `sampling`: the deformable-attention sampling inside encoder and decoder).
+--kernels avx2 runs the AVX2 kernels on an AVX-512 CPU (same results).
 --threads N splits each frame over N threads (0: one per core; default 1).
 Without --image the frame is a synthetic 16-bit 640x512 thermal pattern.
 --json prints one JSON object (keys median_ms, min_ms, max_ms, stages, ...).";
@@ -45,7 +46,8 @@ pub fn parse_kernels(v: Option<&str>) -> Result<KernelMode> {
         None | Some("auto") => Ok(KernelMode::Auto),
         Some("portable") => Ok(KernelMode::Portable),
         Some("reference") => Ok(KernelMode::Reference),
-        Some(o) => Err(Error::usage(format!("--kernels: `{o}` is not auto, portable or reference"))),
+        Some("avx2") => Ok(KernelMode::Avx2),
+        Some(o) => Err(Error::usage(format!("--kernels: `{o}` is not auto, avx2, portable or reference"))),
     }
 }
 

@@ -551,7 +551,7 @@ impl Curve {
             } else {
                 fp += 1;
             }
-            let last_of_score = pooled.get(i + 1).map_or(true, |n| n.0 != s);
+            let last_of_score = pooled.get(i + 1).is_none_or(|n| n.0 != s);
             if last_of_score {
                 points.push(OpPoint::new(Some(s), tp, fp, gt));
             }

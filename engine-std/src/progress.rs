@@ -35,7 +35,7 @@ impl Progress {
             return;
         }
         let now = Instant::now();
-        let due = self.last.map_or(true, |t| now.duration_since(t) >= Duration::from_millis(100));
+        let due = self.last.is_none_or(|t| now.duration_since(t) >= Duration::from_millis(100));
         if due || self.done == self.total {
             self.last = Some(now);
             self.draw(now);

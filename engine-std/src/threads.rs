@@ -19,8 +19,8 @@ use std::thread::JoinHandle;
 
 use engine_core::{CpuFeatures, InferOptions, KernelMode, Parallel};
 
-/// The CPU features of the machine this runs on (AVX2 + FMA on x86-64 when
-/// present).
+/// The CPU features of the machine this runs on (AVX2 + FMA + F16C, and
+/// AVX-512F, on x86-64 when present).
 pub fn host_cpu() -> CpuFeatures {
     #[allow(unused_mut)]
     let mut cpu = CpuFeatures::compiled();
@@ -29,6 +29,11 @@ pub fn host_cpu() -> CpuFeatures {
         // SAFETY: the three features were just detected on this CPU (which also
         // checks that the OS saves the YMM state).
         cpu = unsafe { cpu.with_avx2_fma_f16c() };
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: detected just now (the check includes the OS saving
+            // the ZMM state).
+            cpu = unsafe { cpu.with_avx512f() };
+        }
     }
     cpu
 }
@@ -37,6 +42,7 @@ pub fn host_cpu() -> CpuFeatures {
 pub fn kernels_name(mode: KernelMode) -> &'static str {
     match engine_core::kernels::Path::select(mode, host_cpu()) {
         engine_core::kernels::Path::Avx2Fma => "avx2+fma",
+        engine_core::kernels::Path::Avx512 => "avx512f+avx2+fma",
         engine_core::kernels::Path::Portable => "portable",
         engine_core::kernels::Path::Reference => "reference",
     }

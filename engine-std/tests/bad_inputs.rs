@@ -25,7 +25,7 @@ fn bad_images() {
     // Corrupt PNG: a real header, then garbage.
     let png = std::fs::read(frame(THERMAL8)).unwrap();
     let mut corrupt = png[..64].to_vec();
-    corrupt.extend(std::iter::repeat(0xA5u8).take(500));
+    corrupt.extend(std::iter::repeat_n(0xA5u8, 500));
     std::fs::write(d.join("corrupt.png"), &corrupt).unwrap();
     detect(&w, &[s(&d.join("corrupt.png"))], &out).fails(1, "corrupt.png: cannot decode");
     // Truncated PNG.

@@ -14,7 +14,7 @@ fn main() {
     let suite = if a[2].starts_with("full") { Suite::Full } else { Suite::Tiny };
     let case = list_cases(suite).unwrap().into_iter().find(|c| c.name == a[2]).unwrap();
     let frames = case.frames().unwrap();
-    for f in frames.iter().filter(|f| a.get(3).map_or(true, |x| x == *f)) {
+    for f in frames.iter().filter(|f| a.get(3).is_none_or(|x| x == *f)) {
         let t = std::time::Instant::now();
         let out = check_case(&model, &mut ws, &case, f).unwrap();
         println!("== {} / {f}: {} failures, forced ranking: {} ({:?})", a[2], out.failures.len(), out.forced, t.elapsed());

@@ -180,7 +180,7 @@ fn compare_values(
         if !ok {
             violations += 1;
         }
-        if worst.map_or(true, |(_, r, _, _)| ratio > r) {
+        if worst.is_none_or(|(_, r, _, _)| ratio > r) {
             worst = Some((i, ratio, a, b));
         }
     }
@@ -264,7 +264,7 @@ pub fn compare_exact_i64(name: &str, actual: &[i64], expected: &[i64], shape: &[
         let diff = (i128::from(a) - i128::from(b)).unsigned_abs();
         if diff > 0 {
             violations += 1;
-            if worst.map_or(true, |(_, w)| diff > w) {
+            if worst.is_none_or(|(_, w)| diff > w) {
                 worst = Some((i, diff));
             }
             if b != 0 {
@@ -825,7 +825,7 @@ pub fn match_detections(
                 continue;
             }
             let iou = box_iou_xyxy(actual.box_at(i), eb);
-            if iou >= min_iou && best.map_or(true, |(_, b)| iou > b) {
+            if iou >= min_iou && best.is_none_or(|(_, b)| iou > b) {
                 best = Some((i, iou));
             }
         }

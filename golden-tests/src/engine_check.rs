@@ -108,11 +108,12 @@ impl CheckOutcome {
 }
 
 /// The kernels the checks run: the fastest this CPU has (AVX2 + FMA when
-/// detected), or `GAZE_KERNELS=portable|reference|auto` to pick one.
+/// detected), or `GAZE_KERNELS=portable|reference|avx2|auto` to pick one.
 pub fn host_kernels() -> (KernelMode, CpuFeatures) {
     let mode = match std::env::var("GAZE_KERNELS").as_deref() {
         Ok("portable") => KernelMode::Portable,
         Ok("reference") => KernelMode::Reference,
+        Ok("avx2") => KernelMode::Avx2,
         _ => KernelMode::Auto,
     };
     let mut cpu = CpuFeatures::compiled();
@@ -120,6 +121,10 @@ pub fn host_kernels() -> (KernelMode, CpuFeatures) {
     if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") && std::is_x86_feature_detected!("f16c") {
         // SAFETY: the three features were just detected on this CPU.
         cpu = unsafe { cpu.with_avx2_fma_f16c() };
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: detected just now.
+            cpu = unsafe { cpu.with_avx512f() };
+        }
     }
     (mode, cpu)
 }

@@ -152,7 +152,7 @@ pub fn check_stages(expected: &Expected, modules: Modules, omitted: &[String]) -
     let expect_shape = |name: &str, want: &[Option<usize>], problems: &mut Vec<String>| {
         if let Some(s) = shape(name) {
             let ok = s.len() == want.len()
-                && s.iter().zip(want).all(|(&d, w)| w.map_or(true, |w| w == d));
+                && s.iter().zip(want).all(|(&d, w)| w.is_none_or(|w| w == d));
             if !ok {
                 let want: Vec<String> = want
                     .iter()

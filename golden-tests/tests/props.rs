@@ -12,8 +12,9 @@
 //!   weights, PAQI gate accepting and rejecting).
 //! * `fast_kernels_match_reference_on_random_models`: 64 random valid models
 //!   run with `KernelMode::Reference` (the naive loops), then with the
-//!   portable packed kernels and with the host's fastest (AVX2 + FMA when
-//!   detected): every stage within `MODE_RTOL` of the reference, the same
+//!   portable packed kernels, the AVX2 + FMA ones and the host's fastest
+//!   (the AVX-512 GEMM when detected, which must give the AVX2 path's bits
+//!   in every stage): every stage within `MODE_RTOL` of the reference, the same
 //!   top-K set and PAQI peaks/gate (or a near tie in the reference), the same
 //!   detections.
 //! * `mutated_files_never_panic`: byte flips, truncations, inserted and
@@ -786,8 +787,11 @@ fn fast_kernels_match_reference_on_random_models() {
     let (_, host_cpu) = golden_tests::engine_check::host_kernels();
     let modes = [
         ("portable", engine_core::KernelMode::Portable, engine_core::CpuFeatures::none()),
+        ("avx2", engine_core::KernelMode::Avx2, host_cpu),
         ("auto", engine_core::KernelMode::Auto, host_cpu),
     ];
+    let avx512 = engine_core::kernels::Path::select(engine_core::KernelMode::Auto, host_cpu) == engine_core::kernels::Path::Avx512;
+    static BIT_EQUAL: AtomicUsize = AtomicUsize::new(0);
     proptest!(config(CASES), |(c in choices(), seed in any::<u64>(), frames in frames())| {
         let cfg = build_config(&c);
         let file = weight_file(&cfg, seed);
@@ -802,6 +806,21 @@ fn fast_kernels_match_reference_on_random_models() {
             infer_with(&model, ws, &frame, &opts, Some(&mut s)).map_err(|e| TestCaseError::fail(format!("{e}")))?;
             Ok(s)
         };
+        if avx512 {
+            // The AVX-512 GEMM computes every element with the AVX2 tile's
+            // FMA chain: the whole model must give the same bits.
+            let (a2, a5) = (run(&mut ws, engine_core::KernelMode::Avx2, host_cpu, None)?, run(&mut ws, engine_core::KernelMode::Auto, host_cpu, None)?);
+            prop_assert_eq!(a2.stages.len(), a5.stages.len());
+            for ((name, x), (_, y)) in a2.stages.iter().zip(&a5.stages) {
+                let same = match (x, y) {
+                    (Captured::F32(_, x), Captured::F32(_, y)) => x.len() == y.len() && x.iter().zip(y.iter()).all(|(p, q)| p.to_bits() == q.to_bits()),
+                    (Captured::I64(_, x), Captured::I64(_, y)) => x == y,
+                    _ => false,
+                };
+                prop_assert!(same, "avx512 vs avx2: {} differs", name);
+            }
+            BIT_EQUAL.fetch_add(1, Relaxed);
+        }
         let reference = run(&mut ws, engine_core::KernelMode::Reference, engine_core::CpuFeatures::none(), None)?;
         let forced: Vec<u32> = i(&reference, "enc.topk_indices").iter().map(|&i| i as u32).collect();
         let score_scale = 1.0 + f(&reference, "enc.topk_scores").iter().fold(0.0f64, |m, &v| m.max(f64::from(v).abs()));
@@ -893,8 +912,9 @@ fn fast_kernels_match_reference_on_random_models() {
     let mut worst = WORST.lock().unwrap().clone();
     worst.sort_by(|a, b| b.1.total_cmp(&a.1));
     eprintln!(
-        "fast vs reference kernels: {} model runs compared, {} PAQI near ties; worst scaled errors (tolerance {MODE_RTOL:e}):",
+        "fast vs reference kernels: {} model runs compared, {} of them AVX-512 = AVX2 bit for bit, {} PAQI near ties; worst scaled errors (tolerance {MODE_RTOL:e}):",
         COMPARED.load(Relaxed),
+        BIT_EQUAL.load(Relaxed),
         NEAR_TIES.load(Relaxed)
     );
     for (k, e) in worst.iter().take(12) {

@@ -18,7 +18,8 @@
 //! # Kernel modes
 //!
 //! * [`KernelMode::Auto`] (default): the fastest path the stated features
-//!   allow (AVX2 + FMA microkernels on x86-64 when stated; otherwise the
+//!   allow (the AVX-512F GEMM with AVX2 + FMA elsewhere when both are
+//!   stated, AVX2 + FMA microkernels when only those are; otherwise the
 //!   portable path).
 //! * [`KernelMode::Portable`]: the same packed, blocked algorithms with plain
 //!   Rust microkernels that LLVM vectorises for the compile target (no
@@ -53,12 +54,16 @@ use core::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 #[derive(Clone, Copy, PartialEq, Eq)]
 pub struct CpuFeatures {
     avx2_fma: bool,
+    avx512f: bool,
 }
 
 impl CpuFeatures {
     /// No optional feature: the portable path.
     pub const fn none() -> Self {
-        Self { avx2_fma: false }
+        Self {
+            avx2_fma: false,
+            avx512f: false,
+        }
     }
 
     /// Exactly what this crate was compiled for (`-C target-feature` /
@@ -70,6 +75,13 @@ impl CpuFeatures {
                 target_feature = "avx2",
                 target_feature = "fma",
                 target_feature = "f16c"
+            )),
+            avx512f: cfg!(all(
+                target_arch = "x86_64",
+                target_feature = "avx2",
+                target_feature = "fma",
+                target_feature = "f16c",
+                target_feature = "avx512f"
             )),
         }
     }
@@ -86,12 +98,36 @@ impl CpuFeatures {
     pub const unsafe fn with_avx2_fma_f16c(self) -> Self {
         Self {
             avx2_fma: cfg!(target_arch = "x86_64"),
+            avx512f: self.avx512f,
+        }
+    }
+
+    /// Also claim AVX-512F (x86-64; ignored on other architectures). It
+    /// is used only together with AVX2 + FMA + F16C
+    /// ([`with_avx2_fma_f16c`](Self::with_avx2_fma_f16c)): the GEMM then
+    /// runs 6 x 32 ZMM tiles, every other kernel stays on AVX2.
+    ///
+    /// # Safety
+    /// The CPU that runs inference with these features must support
+    /// AVX-512F (and the OS must save the ZMM and mask registers), e.g. as
+    /// reported by `is_x86_feature_detected!("avx512f")`.
+    #[must_use]
+    pub const unsafe fn with_avx512f(self) -> Self {
+        Self {
+            avx2_fma: self.avx2_fma,
+            avx512f: cfg!(target_arch = "x86_64"),
         }
     }
 
     /// Whether AVX2 + FMA may be used.
     pub const fn avx2_fma(&self) -> bool {
         self.avx2_fma
+    }
+
+    /// Whether the AVX-512 GEMM may be used (AVX-512F and AVX2 + FMA + F16C
+    /// stated).
+    pub const fn avx512f(&self) -> bool {
+        self.avx512f && self.avx2_fma
     }
 }
 
@@ -106,6 +142,7 @@ impl fmt::Debug for CpuFeatures {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.debug_struct("CpuFeatures")
             .field("avx2_fma", &self.avx2_fma)
+            .field("avx512f", &self.avx512f)
             .finish()
     }
 }
@@ -118,6 +155,9 @@ pub enum KernelMode {
     Auto,
     /// Packed/blocked kernels with plain-Rust microkernels (no explicit SIMD).
     Portable,
+    /// The AVX2 + FMA kernels even where AVX-512F is stated (the same bits
+    /// as `Auto` there, slower); the portable path without AVX2.
+    Avx2,
     /// The naive reference loops (the test oracle).
     Reference,
 }
@@ -127,6 +167,11 @@ pub enum KernelMode {
 pub enum Path {
     /// AVX2 + FMA microkernels.
     Avx2Fma,
+    /// The AVX2 + FMA path with the GEMM on 6 x 32 AVX-512F tiles. Bit for
+    /// bit the same results as [`Path::Avx2Fma`]: every output element is
+    /// the same FMA chain in the same order, only more of them per
+    /// instruction.
+    Avx512,
     /// Plain-Rust microkernels.
     Portable,
     /// Naive loops.
@@ -139,9 +184,18 @@ impl Path {
         match mode {
             KernelMode::Reference => Self::Reference,
             KernelMode::Portable => Self::Portable,
+            KernelMode::Avx2 if cpu.avx2_fma() => Self::Avx2Fma,
+            KernelMode::Avx2 => Self::Portable,
+            KernelMode::Auto if cpu.avx512f() => Self::Avx512,
             KernelMode::Auto if cpu.avx2_fma() => Self::Avx2Fma,
             KernelMode::Auto => Self::Portable,
         }
+    }
+
+    /// Whether the AVX2 + FMA (+ F16C) kernels may run: [`Path::Avx2Fma`]
+    /// and [`Path::Avx512`], which uses them outside the GEMM.
+    pub const fn avx2(self) -> bool {
+        matches!(self, Self::Avx2Fma | Self::Avx512)
     }
 }
 

@@ -41,7 +41,7 @@ pub(crate) fn widen(path: Path, src: &[u16], scales: &[f32], dst: &mut [f32]) {
         _ => (0.0, None),
     };
     #[cfg(target_arch = "x86_64")]
-    if path == Path::Avx2Fma {
+    if path.avx2() {
         // SAFETY: `Path::Avx2Fma` is only selected when the host stated
         // AVX2 + FMA + F16C (`CpuFeatures::with_avx2_fma_f16c`, an unsafe
         // claim whose contract is that the CPU has them).

@@ -32,7 +32,7 @@ const KC: usize = 256;
 /// floats = 32 KiB of stack, stays in L1/L2 while each `MR x KC` sliver of
 /// `A` is reused across all its `NC / NR` panels.
 const NC: usize = 32;
-const _: () = assert!(NC % NR == 0 && NC >= NR);
+const _: () = assert!(NC.is_multiple_of(NR) && NC >= NR);
 
 /// Where the bias goes.
 #[derive(Clone, Copy)]

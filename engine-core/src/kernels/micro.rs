@@ -5,6 +5,10 @@
 //! * [`avx2`]: 12 YMM accumulators, two `B` loads and six broadcasts per
 //!   `p`, `vfmadd231ps` (compiled with `#[target_feature]`, called only when
 //!   the host stated AVX2 + FMA).
+//! * [`avx512`]: a 6 x 32 tile over two adjacent `B` panels ([`tile_pair`]):
+//!   12 ZMM accumulators, two `B` loads and six broadcasts per `p`. Every
+//!   element is the same FMA chain as in the AVX2 tile, so both give the
+//!   same bits.
 //! * [`portable`]: the same tile as two 6 x 8 halves in plain Rust (12
 //!   vectors of 4 on baseline SSE2, fits its 16 registers), separate
 //!   multiply and add.
@@ -120,13 +124,13 @@ pub(crate) unsafe fn tile(
     }
     let full = rows == MR && cols == NR && ldc >= NR;
     #[cfg(target_arch = "x86_64")]
-    if path == Path::Avx2Fma
+    if path.avx2()
         && full
         && bias_fits(init, rows, cols)
         && residual_fits(fin, rows, cols)
     {
-        // SAFETY: the caller stated AVX2 + FMA (the path is only selected
-        // then); `a`/`b` lengths are checked above; `c` covers the full
+        // SAFETY: the caller stated AVX2 + FMA (the AVX2 paths are only
+        // selected then); `a`/`b` lengths are checked above; `c` covers the full
         // 6 x 16 tile per this function's contract (rows == 6, cols == 16);
         // bias and residual lengths are checked by `bias_fits` /
         // `residual_fits`.
@@ -162,7 +166,7 @@ pub(crate) unsafe fn tile(
     }
     match path {
         #[cfg(target_arch = "x86_64")]
-        Path::Avx2Fma => {
+        Path::Avx2Fma | Path::Avx512 => {
             let (ap, step) = a.pointers(rows);
             // SAFETY: as above; the local tile is 6 x 16 with stride 16.
             unsafe {
@@ -209,6 +213,65 @@ pub(crate) unsafe fn tile(
             }
             // SAFETY: r < rows, j < cols: inside the caller's tile.
             unsafe { *c.add(r * ldc + j) = v };
+        }
+    }
+}
+
+/// Compute a 6 x 32 tile of `C` from one `A` micro-panel and two adjacent
+/// `B` micro-panels (`b0`: columns `0..16`, `b1`: `16..32`), on
+/// [`Path::Avx512`]: one AVX-512 call for a full tile, otherwise (and on
+/// every other path) two [`tile`] calls. `cols` counts both panels (at
+/// most 32); the bias and residual are given as for one 32-wide tile.
+///
+/// # Safety
+/// As [`tile`], for the `rows x cols` tile.
+#[allow(clippy::too_many_arguments)] // a BLAS microkernel's signature
+#[inline]
+pub(crate) unsafe fn tile_pair(
+    path: Path,
+    kc: usize,
+    a: APanel<'_>,
+    b0: &[f32],
+    b1: &[f32],
+    c: *mut f32,
+    ldc: usize,
+    rows: usize,
+    cols: usize,
+    init: Init<'_>,
+    fin: Fin<'_>,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if path == Path::Avx512
+        && rows == MR
+        && cols == 2 * NR
+        && ldc >= 2 * NR
+        && b0.len() >= kc * NR
+        && b1.len() >= kc * NR
+        && a.fits(kc, rows)
+        && bias_fits(init, rows, cols)
+        && residual_fits(fin, rows, cols)
+    {
+        // SAFETY: Path::Avx512 is only selected when the host stated
+        // AVX-512F and AVX2 + FMA; panel lengths, bias and residual are
+        // checked just above; `c` covers the full 6 x 32 tile (contract).
+        let (ap, step) = a.pointers(rows);
+        unsafe { avx512::kernel(kc, &ap, step, b0.as_ptr(), b1.as_ptr(), c, ldc, init, fin) };
+        return;
+    }
+    let c1 = cols.saturating_sub(NR).min(NR);
+    let init1 = match init {
+        Init::Cols(bias) => Init::Cols(bias.get(NR..).unwrap_or(&[])),
+        other => other,
+    };
+    let fin1 = Fin {
+        residual: fin.residual.map(|(res, ldr)| (res.get(NR..).unwrap_or(&[]), ldr)),
+        relu: fin.relu,
+    };
+    // SAFETY: the two halves are inside the caller's tile.
+    unsafe {
+        tile(path, kc, a, b0, c, ldc, rows, cols.min(NR), init, fin);
+        if c1 > 0 {
+            tile(path, kc, a, b1, c.wrapping_add(NR), ldc, rows, c1, init1, fin1);
         }
     }
 }
@@ -364,5 +427,117 @@ pub(crate) mod avx2 {
             }
         }
         let _ = NR;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod avx512 {
+    use super::{Fin, Init, MR, NR};
+    use core::arch::x86_64::*;
+
+    /// The 6 x 32 AVX-512F tile over two `B` panels, stored to `c` (row
+    /// stride `ldc`). Row `r` of `A` at depth `p` is `*a[r].add(p * step)`.
+    /// Per element: the initial value, `fma(a, b, acc)` for `p` in order,
+    /// `+ residual`, ReLU: the AVX2 tile's sequence.
+    ///
+    /// # Safety
+    /// The CPU supports AVX-512F; `a[r].add(p * step)` is readable for
+    /// `r < 6`, `p < kc`; `b0` and `b1` hold `kc * 16` floats each; `c` is
+    /// valid for reads (when `init` is `Load`) and writes of a full 6 x 32
+    /// tile with stride `ldc`; a `Cols` bias holds 32 floats, a `Rows`
+    /// bias 6; a residual covers a full 6 x 32 tile with its stride.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f")]
+    pub(crate) unsafe fn kernel(
+        kc: usize,
+        a: &[*const f32; MR],
+        step: usize,
+        b0: *const f32,
+        b1: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        init: Init<'_>,
+        fin: Fin<'_>,
+    ) {
+        let z = _mm512_setzero_ps();
+        let mut acc = [[z; 2]; MR];
+        for r in 0..MR {
+            let row = c.wrapping_add(r * ldc).cast::<i8>();
+            _mm_prefetch::<_MM_HINT_T0>(row);
+            _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(64));
+        }
+        match init {
+            Init::Zero => {}
+            Init::Load => {
+                for (r, row) in acc.iter_mut().enumerate() {
+                    // SAFETY: full tile readable (contract).
+                    unsafe {
+                        row[0] = _mm512_loadu_ps(c.add(r * ldc));
+                        row[1] = _mm512_loadu_ps(c.add(r * ldc + NR));
+                    }
+                }
+            }
+            Init::Cols(bias) => {
+                // SAFETY: 32 bias values (contract).
+                let (v0, v1) = unsafe {
+                    (
+                        _mm512_loadu_ps(bias.as_ptr()),
+                        _mm512_loadu_ps(bias.as_ptr().add(NR)),
+                    )
+                };
+                for row in acc.iter_mut() {
+                    *row = [v0, v1];
+                }
+            }
+            Init::Rows(bias) => {
+                for (row, &v) in acc.iter_mut().zip(bias) {
+                    let x = _mm512_set1_ps(v);
+                    *row = [x, x];
+                }
+            }
+        }
+        let (mut p0, mut p1) = (b0, b1);
+        let mut off = 0;
+        for _ in 0..kc {
+            // SAFETY: p < kc: a[r] + p*step, b0/b1[p*16 .. p*16+16] are in
+            // bounds (contract); the panel pointers advance by one row.
+            unsafe {
+                let v0 = _mm512_loadu_ps(p0);
+                let v1 = _mm512_loadu_ps(p1);
+                for (row, &ar) in acc.iter_mut().zip(a) {
+                    let x = _mm512_set1_ps(*ar.add(off));
+                    row[0] = _mm512_fmadd_ps(x, v0, row[0]);
+                    row[1] = _mm512_fmadd_ps(x, v1, row[1]);
+                }
+                off += step;
+                p0 = p0.add(NR);
+                p1 = p1.add(NR);
+            }
+        }
+        if let Some((res, ldr)) = fin.residual {
+            let rp = res.as_ptr();
+            for (r, row) in acc.iter_mut().enumerate() {
+                // SAFETY: the residual covers a full tile (contract).
+                unsafe {
+                    row[0] = _mm512_add_ps(row[0], _mm512_loadu_ps(rp.add(r * ldr)));
+                    row[1] = _mm512_add_ps(row[1], _mm512_loadu_ps(rp.add(r * ldr + NR)));
+                }
+            }
+        }
+        if fin.relu {
+            for row in acc.iter_mut() {
+                // As in the AVX2 tile: NaN passes (second operand), -0.0
+                // stays.
+                row[0] = _mm512_max_ps(z, row[0]);
+                row[1] = _mm512_max_ps(z, row[1]);
+            }
+        }
+        for (r, row) in acc.iter().enumerate() {
+            // SAFETY: full tile writable (contract).
+            unsafe {
+                _mm512_storeu_ps(c.add(r * ldc), row[0]);
+                _mm512_storeu_ps(c.add(r * ldc + NR), row[1]);
+            }
+        }
     }
 }

@@ -91,8 +91,7 @@ impl fmt::Display for KernelError {
     }
 }
 
-// No `core::error::Error` impl: it needs Rust 1.81 and the crate's MSRV is
-// 1.80 (the std layer wraps this type in its own error).
+impl core::error::Error for KernelError {}
 
 /// `a * b`, or `Overflow` for `kernel`.
 #[inline]

@@ -38,7 +38,7 @@ pub(crate) const MC: usize = 72;
 pub(crate) const NC: usize = 256;
 /// Floats of one scratch slot: an `A` block and a `B` block.
 pub(crate) const SLOT_FLOATS: usize = MC * KC + KC * NC;
-const _: () = assert!(MC % MR == 0 && NC % NR == 0 && SLOT_FLOATS % 16 == 0);
+const _: () = assert!(MC.is_multiple_of(MR) && NC.is_multiple_of(NR) && SLOT_FLOATS.is_multiple_of(16));
 
 /// A float buffer whose first element is 64-byte aligned.
 #[derive(Clone)]
@@ -616,25 +616,36 @@ fn block(
                 }
                 // The AVX2 kernel reads a row-major A in place; the
                 // portable one reads it packed.
-                let pack = path != Path::Avx2Fma;
+                let pack = !path.avx2();
                 if let (AOp::Rows { a, lda }, true) = (a, pack) {
                     pack_a(a, *lda, ib, mb, pc, kc, &mut abuf[..mpan * kc * MR]);
                 }
-                for q in 0..npan {
+                // Column panels one at a time, or two at a time for the
+                // 6 x 32 AVX-512 tiles (same bits either way).
+                let step = if path == Path::Avx512 { 2 } else { 1 };
+                let mut q = 0;
+                while q < npan {
+                    let qn = step.min(npan - q);
                     let j = jb + q * NR;
-                    let nr = NR.min(jb + nb - j);
-                    let bp: &[f32] = match b {
-                        BOp::Packed(p) => match p.micro(j / NR, pc, kc) {
-                            Micro::F32(s) => s,
-                            // Half-precision weights as B: widen the panel
-                            // once for the block's MC / 6 row panels.
-                            Micro::F16(h, sc) => {
-                                let d = &mut bbuf[..kc * NR];
-                                super::f16::widen(path, h, sc, d);
-                                d
-                            }
-                        },
-                        _ => &bbuf[q * kc * NR..(q + 1) * kc * NR],
+                    let nr = (qn * NR).min(jb + nb - j);
+                    let (bp0, bp1): (&[f32], &[f32]) = match b {
+                        BOp::Packed(p) => {
+                            let (bl, br) = bbuf.split_at_mut(kc * NR);
+                            let b0 = widened(path, p.micro(j / NR, pc, kc), bl);
+                            let b1 = match br.get_mut(..kc * NR) {
+                                Some(buf) if qn == 2 => {
+                                    widened(path, p.micro(j / NR + 1, pc, kc), buf)
+                                }
+                                _ => &[],
+                            };
+                            (b0, b1)
+                        }
+                        _ => {
+                            let panel = |q: usize| {
+                                bbuf.get(q * kc * NR..(q + 1) * kc * NR).unwrap_or(&[])
+                            };
+                            (panel(q), if qn == 2 { panel(q + 1) } else { &[] })
+                        }
                     };
                     for r in 0..mpan {
                         let i = ib + r * MR;
@@ -679,10 +690,23 @@ fn block(
                             // j + nr <= n, so the tile lies inside C; the
                             // region belongs to this task only (see `gemm`).
                             unsafe {
-                                micro::tile(path, kc, ap, bp, cptr.add(off), ldc, mr, nr, init, fin)
+                                micro::tile_pair(
+                                    path,
+                                    kc,
+                                    ap,
+                                    bp0,
+                                    bp1,
+                                    cptr.add(off),
+                                    ldc,
+                                    mr,
+                                    nr,
+                                    init,
+                                    fin,
+                                )
                             };
                         }
                     }
+                    q += qn;
                 }
                 ib += mb;
             }
@@ -691,6 +715,19 @@ fn block(
         pc += kc;
         if pc >= k {
             break;
+        }
+    }
+}
+
+/// A prepacked `B` micro-panel as f32: the packed floats, or half bits
+/// widened into `buf` (once per panel for the block's `MC / 6` row
+/// panels).
+fn widened<'b>(path: Path, m: Micro<'b>, buf: &'b mut [f32]) -> &'b [f32] {
+    match m {
+        Micro::F32(s) => s,
+        Micro::F16(h, sc) => {
+            super::f16::widen(path, h, sc, buf);
+            buf
         }
     }
 }
@@ -718,7 +755,7 @@ fn pack_a(a: &[f32], lda: usize, i0: usize, mb: usize, pc: usize, kc: usize, dst
 /// Pack depth `pc..pc+kc`, columns `j0..j0+nb` of `B` as `ceil(nb/16)`
 /// panels of `kc x 16` (columns past `nb` zero).
 fn pack_b(b: &BOp<'_>, pc: usize, kc: usize, j0: usize, nb: usize, dst: &mut [f32]) {
-    if nb % NR != 0 {
+    if !nb.is_multiple_of(NR) {
         // Zero the padding columns of the last panel.
         let q = nb / NR;
         let panel = &mut dst[q * kc * NR..(q + 1) * kc * NR];

@@ -98,7 +98,7 @@ pub fn sample_sum(
     let rows = value.len() / ld.max(1);
     let hd = out.len();
     #[cfg(target_arch = "x86_64")]
-    if path == Path::Avx2Fma && hd % 8 == 0 && hd > 0 {
+    if path.avx2() && hd.is_multiple_of(8) && hd > 0 {
         // SAFETY: the caller stated AVX2 + FMA (Path::Avx2Fma is only
         // selected then). Every row read is checked against `rows` (so
         // `tok * ld + ch0 + hd <= value.len()`, with ch0 + hd <= ld).

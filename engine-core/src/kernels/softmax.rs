@@ -129,7 +129,7 @@ pub fn softmax_with(path: Path, x: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: Path::Avx2Fma is only selected when the host stated
         // AVX2 + FMA.
-        Path::Avx2Fma => unsafe { avx2::softmax(x) },
+        Path::Avx2Fma | Path::Avx512 => unsafe { avx2::softmax(x) },
         _ => softmax_portable(x),
     }
 }

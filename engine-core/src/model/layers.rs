@@ -122,7 +122,7 @@ impl Linear {
         let ws: Vec<(&[f32], usize)> = parts.iter().map(|&(w, _, n)| (w, n)).collect();
         let mut w = PackedB::from_nk_stacked(&ws, inp)?;
         if let Some(exps) = half {
-            let cols: Vec<i32> = parts.iter().zip(exps).flat_map(|(&(_, _, n), &e)| core::iter::repeat(e).take(n)).collect();
+            let cols: Vec<i32> = parts.iter().zip(exps).flat_map(|(&(_, _, n), &e)| core::iter::repeat_n(e, n)).collect();
             w = w.into_f16_cols(&cols);
         }
         let b: Vec<f32> = parts.iter().flat_map(|&(_, b, _)| b.iter().copied()).collect();

@@ -76,7 +76,7 @@ impl Paqi {
             let mut best: Option<(usize, f32)> = None;
             for (i, (&v, &s)) in p.iter().zip(suppressed.iter()).enumerate() {
                 // Strictly greater keeps the smallest index on ties.
-                if !s && best.map_or(true, |(_, bv)| v > bv) {
+                if !s && best.is_none_or(|(_, bv)| v > bv) {
                     best = Some((i, v));
                 }
             }

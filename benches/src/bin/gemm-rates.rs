@@ -1,0 +1,75 @@
+//! Quick GEMM rates (no criterion): the model's main shapes on one thread,
+//! AVX2 and (where the CPU has it) AVX-512 kernels, best of `--iters`
+//! (default 5) runs, next to both FMA peaks measured in the same process.
+//! `cargo run --release -p benches --bin gemm-rates [-- --iters N]`
+#![allow(clippy::unwrap_used, clippy::expect_used)] // a developer tool: fail loudly
+
+use std::time::Instant;
+
+use engine_core::kernels::{gemm, AOp, BOp, Epilogue, Exec, KernelMode, Path, PackedA, PackedB, Patches, Scratch, Sequential};
+use engine_std::threads::host_cpu;
+
+fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            ((s >> 40) as f32) / ((1u64 << 23) as f32) - 1.0
+        })
+        .collect()
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let iters: usize = args.iter().position(|a| a == "--iters").and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok()).unwrap_or(5);
+    let cpu = host_cpu();
+    let (p2, p5) = (benches::fma_peak_gflops(), benches::fma512_peak_gflops());
+    println!("FMA peak, one thread: AVX2 {p2:.1} GFLOP/s, AVX-512 {p5:.1} GFLOP/s");
+    let mut modes = vec![("avx2", KernelMode::Avx2, p2)];
+    if Path::select(KernelMode::Auto, cpu) == Path::Avx512 {
+        modes.push(("avx512", KernelMode::Auto, p5));
+    }
+    let mut scratch = Scratch::new(1);
+    let linear = [(5440, 2048, 256), (5440, 256, 2048), (5440, 256, 256), (900, 256, 256), (900, 2048, 256), (900, 256, 2048)];
+    for (m, n, k) in linear {
+        let a = rand_vec(m * k, 1);
+        let w = PackedB::from_nk(&rand_vec(n * k, 2), n, k).unwrap();
+        let bias = rand_vec(n, 3);
+        let mut out = vec![0.0f32; m * n];
+        for (name, mode, peak) in &modes {
+            let mut best = f64::INFINITY;
+            for _ in 0..iters {
+                let ex = Exec::new(*mode, cpu, &Sequential, &mut scratch);
+                let t = Instant::now();
+                gemm(&ex, m, n, k, AOp::Rows { a: &a, lda: k }, BOp::Packed(&w), &mut out, n, Epilogue::cols(&bias)).unwrap();
+                best = best.min(t.elapsed().as_secs_f64());
+            }
+            let g = 2.0 * (m * n * k) as f64 / best / 1e9;
+            println!("linear {m:>5}x{n:>4}x{k:>4} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
+        }
+    }
+    // Convolutions as GEMM: (c_in, c_out, side, kernel, stride).
+    let convs = [(256, 256, 64, 3, 1), (64, 64, 128, 3, 1), (64, 256, 128, 1, 1), (256, 64, 128, 1, 1), (128, 128, 64, 3, 1), (512, 512, 16, 3, 1), (1024, 256, 32, 1, 1), (3, 64, 512, 7, 2)];
+    for (ci, co, side, kk, stride) in convs {
+        let pad = kk / 2;
+        let out_side = (side + 2 * pad - kk) / stride + 1;
+        let x = rand_vec(ci * side * side, 4);
+        let wt = PackedA::from_rows(&rand_vec(co * ci * kk * kk, 5), co, ci * kk * kk).unwrap();
+        let bias = rand_vec(co, 6);
+        let mut out = vec![0.0f32; co * out_side * out_side];
+        for (name, mode, peak) in &modes {
+            let mut best = f64::INFINITY;
+            for _ in 0..iters {
+                let ex = Exec::new(*mode, cpu, &Sequential, &mut scratch);
+                let p = Patches { input: &x, c_in: ci, h: side, w: side, kh: kk, kw: kk, stride, pad, h_out: out_side, w_out: out_side };
+                let t = Instant::now();
+                gemm(&ex, co, out_side * out_side, ci * kk * kk, AOp::Packed(&wt), BOp::Patches(p), &mut out, out_side * out_side, Epilogue::rows(&bias)).unwrap();
+                best = best.min(t.elapsed().as_secs_f64());
+            }
+            let g = 2.0 * (co * ci * kk * kk * out_side * out_side) as f64 / best / 1e9;
+            println!("conv {kk}x{kk}/{stride} {ci:>4}->{co:<4} on {side:>3}^2 {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
+        }
+    }
+}
