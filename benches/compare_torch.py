@@ -48,9 +48,9 @@ def median_time(fn, iters: int) -> tuple[float, list[float]]:
     return statistics.median(ts), ts
 
 
-def engine_time(gaze: Path, weights: Path, frame: Path, threads: int, iters: int) -> dict:
+def engine_time(gaze: Path, weights: Path, frame: Path, threads: int, iters: int, kernels: str = "auto") -> dict:
     cmd = [str(gaze), "bench", "--weights", str(weights), "--threads", str(threads), "--iters", str(iters),
-           "--image", str(frame), "--json"]
+           "--image", str(frame), "--kernels", kernels, "--json"]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 
@@ -86,6 +86,8 @@ def main() -> int:
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--no-onnx", action="store_true")
     ap.add_argument("--json", type=Path, help="also write the results here")
+    ap.add_argument("--avx2", action="store_true",
+                    help="also time the engine with --kernels avx2 (the deployment CPU's kernels on an AVX-512 machine)")
     a = ap.parse_args()
 
     for p in (a.source, a.weights, a.gaze, a.frame):
@@ -143,19 +145,28 @@ def main() -> int:
             t_ort, _ = median_time(lambda: sess.run(None, feed), a.iters)
         eng = engine_time(a.gaze, a.weights, a.frame, n, a.iters)
         t_eng = eng["median_ms"] / 1e3
+        t_avx2 = engine_time(a.gaze, a.weights, a.frame, n, a.iters, "avx2")["median_ms"] / 1e3 if a.avx2 else None
         rows.append({"threads": n, "torch_s": t_torch, "onnxruntime_s": t_ort, "engine_s": t_eng,
+                     "engine_avx2_s": t_avx2,
                      "engine_stages_ms": eng.get("stages", {}), "engine_kernels": eng.get("kernels")})
 
     print(f"machine: {os.cpu_count()} CPUs; torch {torch.__version__}; ONNX Runtime: {onnx_note}")
     print(f"model: full-size M4 (DINO-4scale R50 + priority head, RPFM, PAQI), input {cfg.input_size}, "
           f"frame {a.frame.name}, median of {a.iters}")
+    print(f"engine kernels: {rows[0]['engine_kernels'] if rows else '-'}")
     hdr = f"{'threads':>7} {'torch s':>9} {'ORT s':>9} {'engine s':>9} {'torch/eng':>10} {'ORT/eng':>9}"
+    if a.avx2:
+        hdr += f" {'eng avx2 s':>10} {'ORT/avx2':>9}"
     print(hdr)
     for r in rows:
         ort_s = f"{r['onnxruntime_s']:9.3f}" if r["onnxruntime_s"] else f"{'-':>9}"
         ort_r = f"{r['onnxruntime_s'] / r['engine_s']:8.2f}x" if r["onnxruntime_s"] else f"{'-':>9}"
-        print(f"{r['threads']:>7} {r['torch_s']:9.3f} {ort_s} {r['engine_s']:9.3f} "
-              f"{r['torch_s'] / r['engine_s']:9.2f}x {ort_r}")
+        line = (f"{r['threads']:>7} {r['torch_s']:9.3f} {ort_s} {r['engine_s']:9.3f} "
+                f"{r['torch_s'] / r['engine_s']:9.2f}x {ort_r}")
+        if r["engine_avx2_s"]:
+            line += f" {r['engine_avx2_s']:10.3f}"
+            line += f" {r['onnxruntime_s'] / r['engine_avx2_s']:8.2f}x" if r["onnxruntime_s"] else f" {'-':>9}"
+        print(line)
     if len(rows) > 1:
         print(f"engine scaling {rows[0]['threads']} -> {rows[-1]['threads']} threads: "
               f"{rows[0]['engine_s'] / rows[-1]['engine_s']:.2f}x")

@@ -1,7 +1,7 @@
 //! Quick GEMM rates (no criterion): the model's main shapes on one thread,
 //! AVX2 and (where the CPU has it) AVX-512 kernels, best of `--iters`
 //! (default 5) runs, next to both FMA peaks measured in the same process.
-//! `cargo run --release -p benches --bin gemm-rates [-- --iters N]`
+//! `cargo run --release -p benches --bin gemm-rates [-- --iters N] [--threads N]`
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a developer tool: fail loudly
 
 use std::time::Instant;
@@ -24,14 +24,18 @@ fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let iters: usize = args.iter().position(|a| a == "--iters").and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok()).unwrap_or(5);
+    let threads: usize = args.iter().position(|a| a == "--threads").and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok()).unwrap_or(1);
+    let pool = engine_std::threads::Pool::new(threads.max(1));
+    let par: &dyn engine_core::kernels::Parallel = if threads > 1 { &pool } else { &Sequential };
     let cpu = host_cpu();
     let (p2, p5) = (benches::fma_peak_gflops(), benches::fma512_peak_gflops());
-    println!("FMA peak, one thread: AVX2 {p2:.1} GFLOP/s, AVX-512 {p5:.1} GFLOP/s");
+    println!("FMA peak, one thread: AVX2 {p2:.1} GFLOP/s, AVX-512 {p5:.1} GFLOP/s; GEMMs on {threads} thread(s), % of threads x peak");
+    let (p2, p5) = (p2 * threads as f64, p5 * threads as f64);
     let mut modes = vec![("avx2", KernelMode::Avx2, p2)];
     if Path::select(KernelMode::Auto, cpu) == Path::Avx512 {
         modes.push(("avx512", KernelMode::Auto, p5));
     }
-    let mut scratch = Scratch::new(1);
+    let mut scratch = Scratch::new(threads.max(1));
     let linear = [(5440, 2048, 256), (5440, 256, 2048), (5440, 256, 256), (900, 256, 256), (900, 2048, 256), (900, 256, 2048)];
     for (m, n, k) in linear {
         let a = rand_vec(m * k, 1);
@@ -41,7 +45,7 @@ fn main() {
         for (name, mode, peak) in &modes {
             let mut best = f64::INFINITY;
             for _ in 0..iters {
-                let ex = Exec::new(*mode, cpu, &Sequential, &mut scratch);
+                let ex = Exec::new(*mode, cpu, par, &mut scratch);
                 let t = Instant::now();
                 gemm(&ex, m, n, k, AOp::Rows { a: &a, lda: k }, BOp::Packed(&w), &mut out, n, Epilogue::cols(&bias)).unwrap();
                 best = best.min(t.elapsed().as_secs_f64());
@@ -51,7 +55,7 @@ fn main() {
         }
     }
     // Convolutions as GEMM: (c_in, c_out, side, kernel, stride).
-    let convs = [(256, 256, 64, 3, 1), (64, 64, 128, 3, 1), (64, 256, 128, 1, 1), (256, 64, 128, 1, 1), (128, 128, 64, 3, 1), (512, 512, 16, 3, 1), (1024, 256, 32, 1, 1), (3, 64, 512, 7, 2)];
+    let convs = [(256, 256, 64, 3, 1), (64, 64, 128, 3, 1), (64, 64, 127, 3, 1), (64, 256, 128, 1, 1), (64, 256, 127, 1, 1), (256, 64, 128, 1, 1), (128, 128, 64, 3, 1), (512, 512, 16, 3, 1), (1024, 256, 32, 1, 1), (3, 64, 512, 7, 2)];
     for (ci, co, side, kk, stride) in convs {
         let pad = kk / 2;
         let out_side = (side + 2 * pad - kk) / stride + 1;
@@ -62,7 +66,7 @@ fn main() {
         for (name, mode, peak) in &modes {
             let mut best = f64::INFINITY;
             for _ in 0..iters {
-                let ex = Exec::new(*mode, cpu, &Sequential, &mut scratch);
+                let ex = Exec::new(*mode, cpu, par, &mut scratch);
                 let p = Patches { input: &x, c_in: ci, h: side, w: side, kh: kk, kw: kk, stride, pad, h_out: out_side, w_out: out_side };
                 let t = Instant::now();
                 gemm(&ex, co, out_side * out_side, ci * kk * kk, AOp::Packed(&wt), BOp::Patches(p), &mut out, out_side * out_side, Epilogue::rows(&bias)).unwrap();

@@ -504,7 +504,7 @@ pub fn gemm(
     // Partition the output into tasks.
     let threads = ex.threads();
     let (mt, nt) = match (&a, &b) {
-        (_, BOp::Packed(_)) => (MC, n.div_ceil(NR) * NR),
+        (_, BOp::Packed(_)) => (task_rows(m, threads), n.div_ceil(NR) * NR),
         (AOp::Packed(_), _) => (m.div_ceil(MR) * MR, task_cols(n, threads)),
         _ => (MC, NC),
     };
@@ -526,6 +526,18 @@ pub fn gemm(
     };
     ex.run(tm * tn, &body);
     Ok(())
+}
+
+/// Row block per task when `B` is prepacked: several `MC` blocks (up to
+/// 8), so each `KC x NC` block of `B` is read from memory once per task and
+/// from L2 for the task's other row blocks (with one 72-row block per
+/// task, the big GEMMs streamed B from L3 and 2 threads scaled 1.5x instead
+/// of ~1.9x on 5440x2048x256). On several threads: 4 tasks a thread of
+/// equal size (a multiple of the 6-row tile), so a 900-row GEMM splits
+/// evenly.
+fn task_rows(m: usize, threads: usize) -> usize {
+    let rows = if threads <= 1 { m } else { m.div_ceil(4 * threads) };
+    rows.div_ceil(MR).saturating_mul(MR).clamp(MR, 8 * MC)
 }
 
 /// Column block per task when only `B` is packed at run time: wide
@@ -591,10 +603,9 @@ fn block(
         // Column sub-blocks of at most NC (one when B is prepacked).
         let mut jb = j0;
         while jb < j0 + cols {
-            let nb = match b {
-                BOp::Packed(_) => cols,
-                _ => NC.min(j0 + cols - jb),
-            };
+            // NC columns of a prepacked B (KC x NC = 256 KB) stay in L2
+            // while every MC-row block of the task passes over them.
+            let nb = NC.min(j0 + cols - jb);
             let npan = nb.div_ceil(NR);
             if !matches!(b, BOp::Packed(_)) {
                 pack_b(b, pc, kc, jb, nb, &mut bbuf[..npan * kc * NR]);
