@@ -767,3 +767,59 @@ fn avx512_gemm_gives_the_avx2_bits() {
     }
     assert_eq!(checked, sizes.len() * 4 * 3 * 4);
 }
+
+/// The AVX-512 sampling (16-wide corner tables, ZMM accumulators) gives
+/// the AVX2 path's bits: inside, border, outside and non-finite locations,
+/// sample counts that leave partial tables, every channel width it takes.
+#[test]
+fn avx512_sampling_gives_the_avx2_bits() {
+    let cpu = host();
+    if Path::select(KernelMode::Auto, cpu) != Path::Avx512 {
+        eprintln!("no AVX-512F here: avx512_sampling_gives_the_avx2_bits checks nothing");
+        return;
+    }
+    let levels = [
+        Level { start: 0, h: 13, w: 17 },
+        Level { start: 221, h: 7, w: 9 },
+        Level { start: 284, h: 4, w: 5 },
+        Level { start: 304, h: 1, w: 2 },
+    ];
+    let rows = 306;
+    let mut checked = 0;
+    for hd in [16usize, 32, 64] {
+        let ld = hd * 4 + 3;
+        let value = rand_vec(rows * ld, 40 + hd as u64);
+        for points in [1usize, 3, 4, 5] {
+            for nlev in [1usize, 3, 4] {
+                let n = nlev * points;
+                let mut locs = rand_vec(2 * n, 70 + (points * nlev) as u64);
+                for (i, l) in locs.iter_mut().enumerate() {
+                    *l = match i % 13 {
+                        2 => -0.3,
+                        4 => 1.2,
+                        6 => 0.0,
+                        8 => 1.0,
+                        10 if i < 13 => f32::NAN,
+                        11 if i < 13 => f32::NEG_INFINITY,
+                        _ => 0.5 + 0.55 * *l,
+                    };
+                }
+                let weights = rand_vec(n, 5 + n as u64);
+                for ch0 in [0, hd, ld - hd] {
+                    let mut out = [vec![f32::NAN; hd], vec![f32::NAN; hd]];
+                    for (mode, o) in [KernelMode::Avx2, KernelMode::Auto].into_iter().zip(out.iter_mut()) {
+                        sample_sum(Path::select(mode, cpu), &value, ld, ch0, &levels[..nlev], points, &locs, &weights, o).unwrap();
+                    }
+                    assert!(
+                        out[0].iter().zip(&out[1]).all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "hd {hd} points {points} levels {nlev} ch0 {ch0}: {:?} vs {:?}",
+                        &out[0][..4],
+                        &out[1][..4]
+                    );
+                    checked += 1;
+                }
+            }
+        }
+    }
+    assert_eq!(checked, 3 * 4 * 3 * 3);
+}

@@ -11,8 +11,10 @@
 //! `out = sum_i a_i * bilinear(map_{l(i)}, loc_i)`, samples in order, the
 //! four corners of each in the order (x0, y0), (x1, y0), (x0, y1), (x1, y1).
 //! The AVX2 path keeps the channel group in registers across all samples
-//! and gathers each corner's channels with vector loads and FMAs; the other
-//! paths add `(a * w_corner) * v` in scalar order.
+//! and gathers each corner's channels with vector loads and FMAs; the
+//! AVX-512 path does the same with 16-wide corner tables and ZMM
+//! accumulators, in the same order with the same operations (the same
+//! bits); the other paths add `(a * w_corner) * v` in scalar order.
 
 use super::exec::Path;
 use super::{exact, KernelError};
@@ -97,6 +99,20 @@ pub fn sample_sum(
     }
     let rows = value.len() / ld.max(1);
     let hd = out.len();
+    #[cfg(target_arch = "x86_64")]
+    if path == Path::Avx512 && matches!(hd, 16 | 32 | 64) && i32::try_from(rows).is_ok() {
+        // SAFETY: Path::Avx512 is only selected when the host stated
+        // AVX-512F (and AVX2 + FMA). Every row read is checked against
+        // `rows` (so `tok * ld + ch0 + hd <= value.len()`, ch0 + hd <= ld).
+        unsafe {
+            match hd {
+                32 => avx512::sample::<2>(value, ld, ch0, rows, levels, points, locs, weights, out),
+                16 => avx512::sample::<1>(value, ld, ch0, rows, levels, points, locs, weights, out),
+                _ => avx512::sample::<4>(value, ld, ch0, rows, levels, points, locs, weights, out),
+            }
+        }
+        return Ok(());
+    }
     #[cfg(target_arch = "x86_64")]
     if path.avx2() && hd.is_multiple_of(8) && hd > 0 {
         // SAFETY: the caller stated AVX2 + FMA (Path::Avx2Fma is only
@@ -368,6 +384,170 @@ mod avx2 {
                     }
                     c += 8;
                 }
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::Level;
+    use core::arch::x86_64::*;
+
+    /// Corner table of up to 16 samples: token index (-1 when the corner
+    /// is outside the map, the location is not finite, or the row is past
+    /// `rows`) and weight (0 then) of each of the four corners.
+    struct Table {
+        tok: [[i32; 16]; 4],
+        f: [[f32; 16]; 4],
+    }
+
+    /// Fill the table for samples `i0 .. i0 + cnt` (cnt <= 16): the AVX2
+    /// table's arithmetic, lane for lane.
+    ///
+    /// # Safety
+    /// AVX-512F available; `rows <= i32::MAX`.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn table(
+        levels: &[Level],
+        points: usize,
+        locs: &[f32],
+        weights: &[f32],
+        i0: usize,
+        cnt: usize,
+        rows: usize,
+        t: &mut Table,
+    ) {
+        let mut lx = [0.0f32; 16];
+        let mut ly = [0.0f32; 16];
+        let mut a = [0.0f32; 16];
+        let mut w = [1.0f32; 16];
+        let mut h = [1.0f32; 16];
+        let mut wi = [0i32; 16];
+        let mut st = [0i32; 16];
+        for k in 0..cnt.min(16) {
+            let i = i0 + k;
+            let lv = levels.get(i / points.max(1)).copied().unwrap_or_default();
+            lx[k] = locs.get(2 * i).copied().unwrap_or(f32::NAN);
+            ly[k] = locs.get(2 * i + 1).copied().unwrap_or(f32::NAN);
+            a[k] = weights.get(i).copied().unwrap_or(0.0);
+            w[k] = lv.w as f32;
+            h[k] = lv.h as f32;
+            wi[k] = lv.w as i32;
+            st[k] = lv.start as i32;
+        }
+        // SAFETY (all loads/stores below): the arrays hold 16 values.
+        let ld = |v: &[f32; 16]| unsafe { _mm512_loadu_ps(v.as_ptr()) };
+        let ldi = |v: &[i32; 16]| unsafe { _mm512_loadu_si512(v.as_ptr().cast()) };
+        let (vw, vh, va) = (ld(&w), ld(&h), ld(&a));
+        let one = _mm512_set1_ps(1.0);
+        let two = _mm512_set1_ps(2.0);
+        let zero = _mm512_setzero_ps();
+        let gx = _mm512_sub_ps(_mm512_mul_ps(two, ld(&lx)), one);
+        let gy = _mm512_sub_ps(_mm512_mul_ps(two, ld(&ly)), one);
+        let x = _mm512_div_ps(_mm512_sub_ps(_mm512_mul_ps(_mm512_add_ps(gx, one), vw), one), two);
+        let y = _mm512_div_ps(_mm512_sub_ps(_mm512_mul_ps(_mm512_add_ps(gy, one), vh), one), two);
+        let lanes: __mmask16 = if cnt >= 16 { 0xffff } else { (1u16 << cnt) - 1 };
+        let fin = _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(_mm512_sub_ps(x, x), zero)
+            & _mm512_cmp_ps_mask::<_CMP_EQ_OQ>(_mm512_sub_ps(y, y), zero)
+            & lanes;
+        const FLOOR: i32 = _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC;
+        let x0 = _mm512_roundscale_ps::<FLOOR>(x);
+        let y0 = _mm512_roundscale_ps::<FLOOR>(y);
+        let x1 = _mm512_add_ps(x0, one);
+        let y1 = _mm512_add_ps(y0, one);
+        let (wx0, wx1) = (_mm512_sub_ps(x1, x), _mm512_sub_ps(x, x0));
+        let (wy0, wy1) = (_mm512_sub_ps(y1, y), _mm512_sub_ps(y, y0));
+        let corners = [(x0, y0, wx0, wy0), (x1, y0, wx1, wy0), (x0, y1, wx0, wy1), (x1, y1, wx1, wy1)];
+        let (vwi, vst) = (ldi(&wi), ldi(&st));
+        let vrows = _mm512_set1_epi32(rows as i32);
+        let izero = _mm512_setzero_si512();
+        let minus1 = _mm512_set1_epi32(-1);
+        for (c, (cx, cy, wx, wy)) in corners.into_iter().enumerate() {
+            let inside = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(cx, zero)
+                & _mm512_cmp_ps_mask::<_CMP_GE_OQ>(cy, zero)
+                & _mm512_cmp_ps_mask::<_CMP_LT_OQ>(cx, vw)
+                & _mm512_cmp_ps_mask::<_CMP_LT_OQ>(cy, vh);
+            let ok = inside & fin;
+            // Masked-off lanes convert 0.0 (in range), as in the AVX2 table.
+            let cxi = _mm512_cvttps_epi32(_mm512_maskz_mov_ps(ok, cx));
+            let cyi = _mm512_cvttps_epi32(_mm512_maskz_mov_ps(ok, cy));
+            let tok = _mm512_add_epi32(vst, _mm512_add_epi32(_mm512_mullo_epi32(cyi, vwi), cxi));
+            // The AVX2 table's `(tok as usize) < rows`: 0 <= tok < rows.
+            let valid = ok & _mm512_cmpge_epi32_mask(tok, izero) & _mm512_cmplt_epi32_mask(tok, vrows);
+            let f = _mm512_maskz_mov_ps(valid, _mm512_mul_ps(va, _mm512_mul_ps(wx, wy)));
+            // SAFETY: the table rows hold 16 values.
+            unsafe {
+                _mm512_storeu_ps(t.f[c].as_mut_ptr(), f);
+                _mm512_storeu_si512(t.tok[c].as_mut_ptr().cast(), _mm512_mask_blend_epi32(valid, minus1, tok));
+            }
+        }
+    }
+
+    /// Channel group of `16 * NZ` floats in `NZ` ZMM accumulators; corner
+    /// tables for 16 samples at a time, their rows prefetched first.
+    ///
+    /// # Safety
+    /// AVX-512F available; `out.len() == 16 * NZ`; `ch0 + out.len() <= ld`;
+    /// `rows * ld <= value.len()`; `rows <= i32::MAX`.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn sample<const NZ: usize>(
+        value: &[f32],
+        ld: usize,
+        ch0: usize,
+        rows: usize,
+        levels: &[Level],
+        points: usize,
+        locs: &[f32],
+        weights: &[f32],
+        out: &mut [f32],
+    ) {
+        let mut acc = [_mm512_setzero_ps(); NZ];
+        let vp = value.as_ptr();
+        let n = weights.len().min(locs.len() / 2);
+        let mut t = Table { tok: [[-1; 16]; 4], f: [[0.0; 16]; 4] };
+        let mut i0 = 0;
+        while i0 < n {
+            let cnt = (n - i0).min(16);
+            // SAFETY: AVX-512F available, rows <= i32::MAX (contract).
+            unsafe { table(levels, points, locs, weights, i0, cnt, rows, &mut t) };
+            for row in &t.tok {
+                for &tok in &row[..cnt] {
+                    if tok >= 0 {
+                        let r = vp.wrapping_add(tok as usize * ld + ch0).cast::<i8>();
+                        let mut off = 0;
+                        while off < 64 * NZ {
+                            _mm_prefetch::<_MM_HINT_T0>(r.wrapping_add(off));
+                            off += 64;
+                        }
+                        _mm_prefetch::<_MM_HINT_T0>(r.wrapping_add(64 * NZ - 1));
+                    }
+                }
+            }
+            for k in 0..cnt {
+                for c in 0..4 {
+                    let tok = t.tok[c][k];
+                    if tok < 0 {
+                        continue;
+                    }
+                    let fv = _mm512_set1_ps(t.f[c][k]);
+                    let base = tok as usize * ld + ch0;
+                    for (v, a) in acc.iter_mut().enumerate() {
+                        // SAFETY: 0 <= tok < rows and ch0 + 16*NZ <= ld: the
+                        // 16 floats at base + 16v lie inside `value`.
+                        let x = unsafe { _mm512_loadu_ps(vp.add(base + 16 * v)) };
+                        *a = _mm512_fmadd_ps(fv, x, *a);
+                    }
+                }
+            }
+            i0 += cnt;
+        }
+        for (v, a) in acc.iter().enumerate() {
+            if let Some(dst) = out.get_mut(16 * v..16 * v + 16) {
+                // SAFETY: `dst` holds 16 floats.
+                unsafe { _mm512_storeu_ps(dst.as_mut_ptr(), *a) };
             }
         }
     }
