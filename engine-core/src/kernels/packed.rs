@@ -829,6 +829,16 @@ fn write_run(dst: &mut [f32], kc: usize, p: usize, col: usize, run: Run<'_>) {
         };
         match run {
             Run::Zero(_) => d.fill(0.0),
+            // A whole panel row (the common case: output rows are
+            // multiples of 16 wide): a fixed-size copy the compiler turns
+            // into vector moves instead of a `memcpy` call per 64 bytes.
+            Run::Copy(s) if take == NR => {
+                if let (Ok(dd), Some(ss)) = (<&mut [f32; NR]>::try_from(d), s.get(done..done + NR)) {
+                    if let Ok(ss) = <&[f32; NR]>::try_from(ss) {
+                        *dd = *ss;
+                    }
+                }
+            }
             Run::Copy(s) => d.copy_from_slice(&s[done..done + take]),
             Run::Strided(s, _, st) => {
                 for (t, o) in d.iter_mut().enumerate() {
