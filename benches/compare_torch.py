@@ -86,6 +86,9 @@ def main() -> int:
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--no-onnx", action="store_true")
     ap.add_argument("--json", type=Path, help="also write the results here")
+    ap.add_argument("--rounds", type=int, default=1,
+                    help="after the table, repeat ORT-then-engine pairs this many more times per thread count and "
+                         "print each pair's ratio and their median (the machine's load drifts between runs)")
     ap.add_argument("--avx2", action="store_true",
                     help="also time the engine with --kernels avx2 (the deployment CPU's kernels on an AVX-512 machine)")
     a = ap.parse_args()
@@ -170,8 +173,23 @@ def main() -> int:
     if len(rows) > 1:
         print(f"engine scaling {rows[0]['threads']} -> {rows[-1]['threads']} threads: "
               f"{rows[0]['engine_s'] / rows[-1]['engine_s']:.2f}x")
+    pairs = {}
+    if a.rounds > 1 and ort_sess_for is not None:
+        print(f"ORT/engine over {a.rounds} more back-to-back pairs (median of {a.iters} each):")
+        for n in [r["threads"] for r in rows]:
+            sess = ort_sess_for(n)
+            feed = {sess.get_inputs()[0].name: x.numpy()}
+            ratios = []
+            for _ in range(a.rounds):
+                t_ort, _ = median_time(lambda: sess.run(None, feed), a.iters)
+                t_eng = engine_time(a.gaze, a.weights, a.frame, n, a.iters)["median_ms"] / 1e3
+                ratios.append((t_ort, t_eng, t_ort / t_eng))
+                print(f"  {n} thread(s): ORT {t_ort:.3f} s, engine {t_eng:.3f} s, ORT/engine {t_ort / t_eng:.2f}x", flush=True)
+            med = statistics.median(r[2] for r in ratios)
+            print(f"  {n} thread(s): median ORT/engine {med:.2f}x (min {min(r[2] for r in ratios):.2f}x)")
+            pairs[n] = ratios
     if a.json:
-        a.json.write_text(json.dumps({"onnx": onnx_note, "rows": rows}, indent=1) + "\n")
+        a.json.write_text(json.dumps({"onnx": onnx_note, "rows": rows, "pairs": pairs}, indent=1) + "\n")
     return 0
 
 
