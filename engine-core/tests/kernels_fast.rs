@@ -823,3 +823,49 @@ fn avx512_sampling_gives_the_avx2_bits() {
     }
     assert_eq!(checked, 3 * 4 * 3 * 3);
 }
+
+/// The AVX-512 softmax (16-wide `exp`, the AVX2 path's eight-lane sum
+/// order) gives the AVX2 path's bits: every length from 0 to 70 plus the
+/// decoder's 900, ordinary and extreme values, +-0, +-inf and NaN rows.
+#[test]
+fn avx512_softmax_gives_the_avx2_bits() {
+    let cpu = host();
+    if Path::select(KernelMode::Auto, cpu) != Path::Avx512 {
+        eprintln!("no AVX-512F here: avx512_softmax_gives_the_avx2_bits checks nothing");
+        return;
+    }
+    let mut checked = 0;
+    for len in (0..=70).chain([900, 901]) {
+        for kind in 0..6 {
+            let mut row: Vec<f32> = rand_vec(len, 1000 + len as u64 * 7 + kind)
+                .iter()
+                .map(|&v| match kind {
+                    0 => v,
+                    1 => 40.0 * v,
+                    2 => 200.0 * v, // beyond exp's clamps
+                    _ => 5.0 * v,
+                })
+                .collect();
+            if len > 3 {
+                match kind {
+                    3 => {
+                        row[1] = -0.0;
+                        row[len - 1] = 0.0;
+                    }
+                    4 => row[len / 2] = f32::NEG_INFINITY,
+                    5 => row[len - 2] = if len % 2 == 0 { f32::NAN } else { f32::INFINITY },
+                    _ => {}
+                }
+            }
+            let (mut a, mut b) = (row.clone(), row);
+            softmax_with(Path::Avx2Fma, &mut a);
+            softmax_with(Path::Avx512, &mut b);
+            assert!(
+                a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+                "len {len} kind {kind}: AVX-512 softmax bits differ"
+            );
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 73 * 6);
+}

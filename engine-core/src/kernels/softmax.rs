@@ -129,7 +129,11 @@ pub fn softmax_with(path: Path, x: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: Path::Avx2Fma is only selected when the host stated
         // AVX2 + FMA.
-        Path::Avx2Fma | Path::Avx512 => unsafe { avx2::softmax(x) },
+        Path::Avx2Fma => unsafe { avx2::softmax(x) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: Path::Avx512 is only selected when the host stated
+        // AVX-512F and AVX2 + FMA.
+        Path::Avx512 => unsafe { avx512::softmax(x) },
         _ => softmax_portable(x),
     }
 }
@@ -289,6 +293,139 @@ mod avx2 {
         }
         let inv = 1.0 / sum;
         for v in &mut x[full..] {
+            *v *= inv;
+        }
+    }
+}
+
+/// The AVX2 softmax with 16-wide `exp`: every element gets the same
+/// operations as in [`avx2::exp8`], and the sum keeps the AVX2 path's eight
+/// lanes and their order (each 16-block is added as its low then its high
+/// half), so the results are the AVX2 path's bits.
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{EXP_HI, EXP_LO, LN2_HI, LN2_LO, LOG2E, P};
+    use core::arch::x86_64::*;
+
+    /// Sixteen [`super::avx2::exp8`]s.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    fn exp16(x: __m512) -> __m512 {
+        let lo = _mm512_set1_ps(EXP_LO);
+        let hi = _mm512_set1_ps(EXP_HI);
+        // Clamp (NaN passes: max/min return the second operand on NaN).
+        let xc = _mm512_min_ps(hi, _mm512_max_ps(lo, x));
+        const FLOOR: i32 = _MM_FROUND_TO_NEG_INF | _MM_FROUND_NO_EXC;
+        let n = _mm512_roundscale_ps::<FLOOR>(_mm512_fmadd_ps(xc, _mm512_set1_ps(LOG2E), _mm512_set1_ps(0.5)));
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_HI), xc);
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_LO), r);
+        let mut p = _mm512_set1_ps(P[0]);
+        for &c in &P[1..] {
+            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+        }
+        let r2 = _mm512_mul_ps(r, r);
+        let y = _mm512_add_ps(_mm512_fmadd_ps(p, r2, r), _mm512_set1_ps(1.0));
+        let e = _mm512_slli_epi32::<23>(_mm512_add_epi32(_mm512_cvtps_epi32(n), _mm512_set1_epi32(127)));
+        let y = _mm512_mul_ps(y, _mm512_castsi512_ps(e));
+        // x < lo -> 0, x > hi -> inf, NaN in -> NaN out.
+        let y = _mm512_maskz_mov_ps(!_mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, lo), y);
+        let y = _mm512_mask_mov_ps(y, _mm512_cmp_ps_mask::<_CMP_GT_OQ>(x, hi), _mm512_set1_ps(f32::INFINITY));
+        _mm512_mask_mov_ps(y, _mm512_cmp_ps_mask::<_CMP_UNORD_Q>(x, x), x)
+    }
+
+    /// The two eight-lane halves of `v`.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx2")]
+    fn halves(v: __m512) -> (__m256, __m256) {
+        let hi = _mm512_extractf64x4_pd::<1>(_mm512_castps_pd(v));
+        (_mm512_castps512_ps256(v), _mm256_castpd_ps(hi))
+    }
+
+    /// # Safety
+    /// AVX-512F and AVX2 + FMA available.
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    pub(super) unsafe fn softmax(x: &mut [f32]) {
+        if x.is_empty() {
+            return;
+        }
+        let n = x.len();
+        let full16 = n / 16 * 16;
+        let full = n / 8 * 8;
+        // Max ignoring NaN, as the AVX2 path (max is exact: the order of
+        // the comparisons only matters for +-0, whose difference x - m
+        // then rounds the same).
+        let mut mv = _mm512_set1_ps(f32::NEG_INFINITY);
+        let mut c = 0;
+        while c < full16 {
+            // SAFETY: c + 16 <= n.
+            let v = unsafe { _mm512_loadu_ps(x.as_ptr().add(c)) };
+            mv = _mm512_max_ps(v, mv);
+            c += 16;
+        }
+        let mut lanes = [0.0f32; 16];
+        // SAFETY: `lanes` holds 16 floats.
+        unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), mv) };
+        let mut m = f32::NEG_INFINITY;
+        for v in lanes.into_iter().chain(x[full16..].iter().copied()) {
+            m = m.max(v);
+        }
+        let mb = _mm512_set1_ps(m);
+        let mut sv = _mm256_setzero_ps();
+        let mut c = 0;
+        while c < full16 {
+            // SAFETY: c + 16 <= n.
+            unsafe {
+                let p = x.as_mut_ptr().add(c);
+                let e = exp16(_mm512_sub_ps(_mm512_loadu_ps(p), mb));
+                _mm512_storeu_ps(p, e);
+                let (l, h) = halves(e);
+                sv = _mm256_add_ps(sv, l);
+                sv = _mm256_add_ps(sv, h);
+            }
+            c += 16;
+        }
+        if full > full16 {
+            // One more block of 8 (masked 16-wide).
+            // SAFETY: full16 + 8 == full <= n: the 8 masked lanes are in `x`.
+            unsafe {
+                let p = x.as_mut_ptr().add(full16);
+                let e = exp16(_mm512_sub_ps(_mm512_maskz_loadu_ps(0xff, p), mb));
+                _mm512_mask_storeu_ps(p, 0xff, e);
+                sv = _mm256_add_ps(sv, halves(e).0);
+            }
+        }
+        let mut sum = 0.0f32;
+        if full < n {
+            let mut t = [f32::NEG_INFINITY; 16];
+            t[..n - full].copy_from_slice(&x[full..]);
+            // SAFETY: `t` holds 16 floats.
+            let e = unsafe { exp16(_mm512_sub_ps(_mm512_loadu_ps(t.as_ptr()), mb)) };
+            let mut eo = [0.0f32; 16];
+            // SAFETY: `eo` holds 16 floats.
+            unsafe { _mm512_storeu_ps(eo.as_mut_ptr(), e) };
+            for (o, &v) in x[full..].iter_mut().zip(&eo) {
+                *o = v;
+                sum += v;
+            }
+        }
+        let mut sl = [0.0f32; 8];
+        // SAFETY: `sl` holds 8 floats.
+        unsafe { _mm256_storeu_ps(sl.as_mut_ptr(), sv) };
+        for v in sl {
+            sum += v;
+        }
+        let inv = _mm512_set1_ps(1.0 / sum);
+        let mut c = 0;
+        while c < full16 {
+            // SAFETY: c + 16 <= n.
+            unsafe {
+                let p = x.as_mut_ptr().add(c);
+                _mm512_storeu_ps(p, _mm512_mul_ps(_mm512_loadu_ps(p), inv));
+            }
+            c += 16;
+        }
+        let inv = 1.0 / sum;
+        for v in &mut x[full16..] {
             *v *= inv;
         }
     }
