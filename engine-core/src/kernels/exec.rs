@@ -7,11 +7,13 @@
 //! The core is `no_std` and does not probe the CPU. The host states what
 //! the CPU can do: `engine-std` detects it at run time
 //! (`is_x86_feature_detected!`) and firmware knows its part. The fast
-//! kernels are compiled with `#[target_feature(enable = "avx2,fma")]` (and F16C for f16 weights), so one
-//! binary built for baseline x86-64 serves CPUs with and without AVX2; they
-//! run only when [`CpuFeatures`] says the CPU has them. Stating a feature
-//! the CPU lacks is undefined behaviour (an illegal instruction at best),
-//! which is why [`CpuFeatures::with_avx2_fma_f16c`] is `unsafe`; the safe
+//! kernels are compiled with `#[target_feature(enable = "avx2,fma")]` (and
+//! F16C for f16 weights; `avx512f` for the AVX-512 GEMM, sampling and
+//! softmax), so one binary built for baseline x86-64 serves CPUs with and
+//! without them; they run only when [`CpuFeatures`] says the CPU has them.
+//! Stating a feature the CPU lacks is undefined behaviour (an illegal
+//! instruction at best), which is why [`CpuFeatures::with_avx2_fma_f16c`]
+//! and [`CpuFeatures::with_avx512f`] are `unsafe`; the safe
 //! constructors never claim more than the compiler was told
 //! ([`CpuFeatures::compiled`]).
 //!
@@ -105,7 +107,8 @@ impl CpuFeatures {
     /// Also claim AVX-512F (x86-64; ignored on other architectures). It
     /// is used only together with AVX2 + FMA + F16C
     /// ([`with_avx2_fma_f16c`](Self::with_avx2_fma_f16c)): the GEMM then
-    /// runs 6 x 32 ZMM tiles, every other kernel stays on AVX2.
+    /// runs 6 x 32 ZMM tiles and the sampling and softmax 16 lanes, with
+    /// the AVX2 path's bits; every other kernel stays on AVX2.
     ///
     /// # Safety
     /// The CPU that runs inference with these features must support
@@ -167,10 +170,11 @@ pub enum KernelMode {
 pub enum Path {
     /// AVX2 + FMA microkernels.
     Avx2Fma,
-    /// The AVX2 + FMA path with the GEMM on 6 x 32 AVX-512F tiles. Bit for
-    /// bit the same results as [`Path::Avx2Fma`]: every output element is
-    /// the same FMA chain in the same order, only more of them per
-    /// instruction.
+    /// The AVX2 + FMA path with the GEMM on 6 x 32 AVX-512F tiles and
+    /// 16-lane sampling and softmax. Bit for bit the same results as
+    /// [`Path::Avx2Fma`]: every output element gets the same operations in
+    /// the same order (the GEMM's FMA chains, the softmax's eight-lane sum),
+    /// only more of them per instruction.
     Avx512,
     /// Plain-Rust microkernels.
     Portable,

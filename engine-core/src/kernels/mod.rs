@@ -14,8 +14,8 @@
 //! * [`packed`]: the packed, blocked, threaded GEMM ([`gemm`]) with weights
 //!   prepacked at load ([`PackedA`], [`PackedB`]), convolutions as GEMM
 //!   over an implicit patch matrix ([`Patches`]), bias / residual / ReLU
-//!   fused into the store; `micro` holds its 6 x 16 microkernels (AVX2 +
-//!   FMA, and portable Rust).
+//!   fused into the store; `micro` holds its microkernels (6 x 32
+//!   AVX-512F, 6 x 16 AVX2 + FMA, and portable Rust).
 //! * [`sample`]: multi-scale bilinear sampling with a weighted sum (the core
 //!   of deformable attention); [`softmax`]: libm-exact and fast-`exp` paths.
 //! * [`gemm`](mod@gemm), [`conv`]: the earlier stand-alone scalar/blocked
