@@ -204,8 +204,14 @@ fn gemm_strided_output_leaves_other_columns_alone() {
 
 #[test]
 fn results_are_bit_identical_for_any_thread_count() {
+    // The second shape splits a prepacked B's GEMM by rows and columns.
+    for &(m, n, k) in &[(301, 130, 700), (900, 100, 40)] {
+        bit_identical_for_any_thread_count(m, n, k);
+    }
+}
+
+fn bit_identical_for_any_thread_count(m: usize, n: usize, k: usize) {
     let cpu = host();
-    let (m, n, k) = (301, 130, 700);
     let a = rand_vec(m * k, 5);
     let w = rand_vec(n * k, 6);
     let bias = rand_vec(n, 7);

@@ -504,7 +504,7 @@ pub fn gemm(
     // Partition the output into tasks.
     let threads = ex.threads();
     let (mt, nt) = match (&a, &b) {
-        (_, BOp::Packed(_)) => (task_rows(m, threads), n.div_ceil(NR) * NR),
+        (_, BOp::Packed(_)) => packed_b_tasks(m, n, threads),
         (AOp::Packed(_), _) => (m.div_ceil(MR) * MR, task_cols(n, threads)),
         _ => (MC, NC),
     };
@@ -528,16 +528,27 @@ pub fn gemm(
     Ok(())
 }
 
-/// Row block per task when `B` is prepacked: several `MC` blocks (up to
-/// 8), so each `KC x NC` block of `B` is read from memory once per task and
-/// from L2 for the task's other row blocks (with one 72-row block per
-/// task, the big GEMMs streamed B from L3 and 2 threads scaled 1.5x instead
-/// of ~1.9x on 5440x2048x256). On several threads: 4 tasks a thread of
-/// equal size (a multiple of the 6-row tile), so a 900-row GEMM splits
-/// evenly.
-fn task_rows(m: usize, threads: usize) -> usize {
-    let rows = if threads <= 1 { m } else { m.div_ceil(4 * threads) };
-    rows.div_ceil(MR).saturating_mul(MR).clamp(MR, 8 * MC)
+/// Task shape `(rows, cols)` when `B` is prepacked (a weight): every task
+/// streams the weight columns it covers, so row tasks are made tall
+/// (several `MC` blocks, up to 8: each `KC x NC` block of `B` is then read
+/// from memory once per task and from L2 for the task's other row blocks;
+/// with one 72-row block per task the big GEMMs streamed B from L3 and 2
+/// threads scaled 1.5x instead of ~1.9x on 5440x2048x256). On several
+/// threads about 4 tasks a thread: equal row tasks of at least 288 rows,
+/// and when that leaves too few (the decoder's 900 queries), the columns
+/// are split too, so each task streams only part of the weight instead of
+/// every task all of it.
+fn packed_b_tasks(m: usize, n: usize, threads: usize) -> (usize, usize) {
+    let all_cols = n.div_ceil(NR) * NR;
+    let round = |rows: usize| rows.div_ceil(MR).saturating_mul(MR).clamp(MR, 8 * MC);
+    if threads <= 1 {
+        return (round(m), all_cols);
+    }
+    let want = 4 * threads;
+    let row_tasks = (m / 288).clamp(1, want);
+    let col_tasks = want.div_ceil(row_tasks).min(n.div_ceil(2 * NR)).max(1);
+    let cols = n.div_ceil(col_tasks).div_ceil(2 * NR) * (2 * NR);
+    (round(m.div_ceil(row_tasks)), cols.min(all_cols))
 }
 
 /// Column block per task when only `B` is packed at run time: wide
