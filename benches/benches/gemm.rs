@@ -5,19 +5,8 @@
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use engine_core::kernels::{gemm, AOp, BOp, Epilogue, Exec, KernelMode, PackedA, PackedB, Patches, Scratch, Sequential};
+use benches::rand_vec;
 use engine_std::threads::host_cpu;
-
-fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            ((s >> 40) as f32) / ((1u64 << 23) as f32) - 1.0
-        })
-        .collect()
-}
 
 /// M x N x K: (rows, columns, depth) of the linear layers (A = activations,
 /// B = prepacked weight) and one convolution as GEMM.

@@ -105,21 +105,27 @@ impl StageTimer for StageClock {
     }
 }
 
+/// Best rate of 20 short runs of `run`, which does `flops` FLOP.
+fn best_gflops(flops: u64, run: impl Fn() -> f32) -> f64 {
+    let mut best = 0.0f64;
+    for _ in 0..20 {
+        let t = Instant::now();
+        std::hint::black_box(run());
+        best = best.max(flops as f64 / t.elapsed().as_secs_f64() / 1e9);
+    }
+    best
+}
+
+/// FMA-loop iterations of one peak run.
+const PEAK_ITERS: u64 = 4_000_000;
+
 /// The machine's single-thread FMA peak in GFLOP/s: 12 independent chains
 /// of 8-wide FMAs (AVX2), best of 20 short runs; 0 without AVX2 + FMA.
 pub fn fma_peak_gflops() -> f64 {
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-        let iters = 4_000_000u64;
-        let mut best = 0.0f64;
-        for _ in 0..20 {
-            let t = Instant::now();
-            // SAFETY: AVX2 and FMA were just detected.
-            let x = unsafe { fma_loop(iters) };
-            std::hint::black_box(x);
-            best = best.max((iters * 12 * 16) as f64 / t.elapsed().as_secs_f64() / 1e9);
-        }
-        return best;
+        // SAFETY: AVX2 and FMA were just detected.
+        return best_gflops(PEAK_ITERS * 12 * 16, || unsafe { fma_loop(PEAK_ITERS) });
     }
     0.0
 }
@@ -130,18 +136,23 @@ pub fn fma_peak_gflops() -> f64 {
 pub fn fma512_peak_gflops() -> f64 {
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx512f") {
-        let iters = 4_000_000u64;
-        let mut best = 0.0f64;
-        for _ in 0..20 {
-            let t = Instant::now();
-            // SAFETY: AVX-512F was just detected.
-            let x = unsafe { fma512_loop(iters) };
-            std::hint::black_box(x);
-            best = best.max((iters * 12 * 32) as f64 / t.elapsed().as_secs_f64() / 1e9);
-        }
-        return best;
+        // SAFETY: AVX-512F was just detected.
+        return best_gflops(PEAK_ITERS * 12 * 32, || unsafe { fma512_loop(PEAK_ITERS) });
     }
     0.0
+}
+
+/// Deterministic values in [-1, 1) (xorshift), for benchmark operands.
+pub fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            ((s >> 40) as f32) / ((1u64 << 23) as f32) - 1.0
+        })
+        .collect()
 }
 
 #[cfg(target_arch = "x86_64")]

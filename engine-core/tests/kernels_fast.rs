@@ -708,6 +708,18 @@ fn half_stored_weights_match_f32_stored_bit_for_bit() {
     }
 }
 
+/// The host's features when `Auto` resolves to the AVX-512 path; `None`
+/// (and a note that `test` checks nothing) on a CPU without AVX-512F.
+fn avx512_host(test: &str) -> Option<CpuFeatures> {
+    let cpu = host();
+    if Path::select(KernelMode::Auto, cpu) == Path::Avx512 {
+        Some(cpu)
+    } else {
+        eprintln!("no AVX-512F here: {test} checks nothing");
+        None
+    }
+}
+
 /// The AVX-512 GEMM (6 x 32 tiles over pairs of 16-column panels, partial
 /// pairs on the AVX2 tile) gives exactly the AVX2 path's bits: every
 /// operand kind, epilogue, f16-stored weights, strided output, sizes that
@@ -715,11 +727,9 @@ fn half_stored_weights_match_f32_stored_bit_for_bit() {
 /// without AVX-512F.
 #[test]
 fn avx512_gemm_gives_the_avx2_bits() {
-    let cpu = host();
-    if Path::select(KernelMode::Auto, cpu) != Path::Avx512 {
-        eprintln!("no AVX-512F here: avx512_gemm_gives_the_avx2_bits checks nothing");
+    let Some(cpu) = avx512_host("avx512_gemm_gives_the_avx2_bits") else {
         return;
-    }
+    };
     let sizes: Vec<(usize, usize, usize)> = SIZES
         .iter()
         .copied()
@@ -779,11 +789,9 @@ fn avx512_gemm_gives_the_avx2_bits() {
 /// sample counts that leave partial tables, every channel width it takes.
 #[test]
 fn avx512_sampling_gives_the_avx2_bits() {
-    let cpu = host();
-    if Path::select(KernelMode::Auto, cpu) != Path::Avx512 {
-        eprintln!("no AVX-512F here: avx512_sampling_gives_the_avx2_bits checks nothing");
+    let Some(cpu) = avx512_host("avx512_sampling_gives_the_avx2_bits") else {
         return;
-    }
+    };
     let levels = [
         Level { start: 0, h: 13, w: 17 },
         Level { start: 221, h: 7, w: 9 },
@@ -835,9 +843,7 @@ fn avx512_sampling_gives_the_avx2_bits() {
 /// decoder's 900, ordinary and extreme values, +-0, +-inf and NaN rows.
 #[test]
 fn avx512_softmax_gives_the_avx2_bits() {
-    let cpu = host();
-    if Path::select(KernelMode::Auto, cpu) != Path::Avx512 {
-        eprintln!("no AVX-512F here: avx512_softmax_gives_the_avx2_bits checks nothing");
+    if avx512_host("avx512_softmax_gives_the_avx2_bits").is_none() {
         return;
     }
     let mut checked = 0;

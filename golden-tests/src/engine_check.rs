@@ -107,26 +107,13 @@ impl CheckOutcome {
     }
 }
 
-/// The kernels the checks run: the fastest this CPU has (AVX2 + FMA when
-/// detected), or `GAZE_KERNELS=portable|reference|avx2|auto` to pick one.
+/// The kernels the checks run: the fastest this CPU has (as
+/// `engine_std::threads::host_cpu` detects it), or
+/// `GAZE_KERNELS=portable|reference|avx2|auto` to pick one (an unknown name
+/// means `auto`).
 pub fn host_kernels() -> (KernelMode, CpuFeatures) {
-    let mode = match std::env::var("GAZE_KERNELS").as_deref() {
-        Ok("portable") => KernelMode::Portable,
-        Ok("reference") => KernelMode::Reference,
-        Ok("avx2") => KernelMode::Avx2,
-        _ => KernelMode::Auto,
-    };
-    let mut cpu = CpuFeatures::compiled();
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") && std::is_x86_feature_detected!("f16c") {
-        // SAFETY: the three features were just detected on this CPU.
-        cpu = unsafe { cpu.with_avx2_fma_f16c() };
-        if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: detected just now.
-            cpu = unsafe { cpu.with_avx512f() };
-        }
-    }
-    (mode, cpu)
+    let mode = engine_std::bench::parse_kernels(std::env::var("GAZE_KERNELS").ok().as_deref()).unwrap_or(KernelMode::Auto);
+    (mode, engine_std::threads::host_cpu())
 }
 
 /// Run the engine with the host's kernels (see [`host_kernels`]), every

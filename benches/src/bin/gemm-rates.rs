@@ -1,5 +1,5 @@
-//! Quick GEMM rates (no criterion): the model's main shapes on one thread,
-//! AVX2 and (where the CPU has it) AVX-512 kernels, best of `--iters`
+//! Quick GEMM rates (no criterion): the model's main shapes on one thread
+//! (or `--threads N`), AVX2 and (where the CPU has it) AVX-512 kernels, best of `--iters`
 //! (default 5) runs, next to both FMA peaks measured in the same process.
 //! `cargo run --release -p benches --bin gemm-rates [-- --iters N] [--threads N]`
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a developer tool: fail loudly
@@ -7,24 +7,26 @@
 use std::time::Instant;
 
 use engine_core::kernels::{gemm, AOp, BOp, Epilogue, Exec, KernelMode, Path, PackedA, PackedB, Patches, Scratch, Sequential};
+use benches::rand_vec;
 use engine_std::threads::host_cpu;
 
-fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
+/// Shortest of `iters` timed runs of `run`, in seconds.
+fn best_secs(iters: usize, mut run: impl FnMut()) -> f64 {
+    (0..iters.max(1))
         .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            ((s >> 40) as f32) / ((1u64 << 23) as f32) - 1.0
+            let t = Instant::now();
+            run();
+            t.elapsed().as_secs_f64()
         })
-        .collect()
+        .fold(f64::INFINITY, f64::min)
 }
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let iters: usize = args.iter().position(|a| a == "--iters").and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok()).unwrap_or(5);
-    let threads: usize = args.iter().position(|a| a == "--threads").and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok()).unwrap_or(1);
+    let arg = |name: &str, default: usize| -> usize {
+        args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok()).unwrap_or(default)
+    };
+    let (iters, threads) = (arg("--iters", 5), arg("--threads", 1));
     let pool = engine_std::threads::Pool::new(threads.max(1));
     let par: &dyn engine_core::kernels::Parallel = if threads > 1 { &pool } else { &Sequential };
     let cpu = host_cpu();
@@ -43,13 +45,10 @@ fn main() {
         let bias = rand_vec(n, 3);
         let mut out = vec![0.0f32; m * n];
         for (name, mode, peak) in &modes {
-            let mut best = f64::INFINITY;
-            for _ in 0..iters {
+            let best = best_secs(iters, || {
                 let ex = Exec::new(*mode, cpu, par, &mut scratch);
-                let t = Instant::now();
                 gemm(&ex, m, n, k, AOp::Rows { a: &a, lda: k }, BOp::Packed(&w), &mut out, n, Epilogue::cols(&bias)).unwrap();
-                best = best.min(t.elapsed().as_secs_f64());
-            }
+            });
             let g = 2.0 * (m * n * k) as f64 / best / 1e9;
             println!("linear {m:>5}x{n:>4}x{k:>4} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
         }
@@ -64,14 +63,11 @@ fn main() {
         let bias = rand_vec(co, 6);
         let mut out = vec![0.0f32; co * out_side * out_side];
         for (name, mode, peak) in &modes {
-            let mut best = f64::INFINITY;
-            for _ in 0..iters {
+            let p = Patches { input: &x, c_in: ci, h: side, w: side, kh: kk, kw: kk, stride, pad, h_out: out_side, w_out: out_side };
+            let best = best_secs(iters, || {
                 let ex = Exec::new(*mode, cpu, par, &mut scratch);
-                let p = Patches { input: &x, c_in: ci, h: side, w: side, kh: kk, kw: kk, stride, pad, h_out: out_side, w_out: out_side };
-                let t = Instant::now();
                 gemm(&ex, co, out_side * out_side, ci * kk * kk, AOp::Packed(&wt), BOp::Patches(p), &mut out, out_side * out_side, Epilogue::rows(&bias)).unwrap();
-                best = best.min(t.elapsed().as_secs_f64());
-            }
+            });
             let g = 2.0 * (co * ci * kk * kk * out_side * out_side) as f64 / best / 1e9;
             println!("conv {kk}x{kk}/{stride} {ci:>4}->{co:<4} on {side:>3}^2 {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
         }

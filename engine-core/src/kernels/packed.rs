@@ -534,7 +534,7 @@ pub fn gemm(
 /// from memory once per task and from L2 for the task's other row blocks;
 /// with one 72-row block per task the big GEMMs streamed B from L3 and 2
 /// threads scaled 1.5x instead of ~1.9x on 5440x2048x256). On several
-/// threads about 4 tasks a thread: equal row tasks of at least 288 rows,
+/// threads about 4 tasks a thread: equal row tasks of at least 4 x 72 rows,
 /// and when that leaves too few (the decoder's 900 queries), the columns
 /// are split too, so each task streams only part of the weight instead of
 /// every task all of it.
@@ -545,7 +545,7 @@ fn packed_b_tasks(m: usize, n: usize, threads: usize) -> (usize, usize) {
         return (round(m), all_cols);
     }
     let want = 4 * threads;
-    let row_tasks = (m / 288).clamp(1, want);
+    let row_tasks = (m / (4 * MC)).clamp(1, want);
     let col_tasks = want.div_ceil(row_tasks).min(n.div_ceil(2 * NR)).max(1);
     let cols = n.div_ceil(col_tasks).div_ceil(2 * NR) * (2 * NR);
     (round(m.div_ceil(row_tasks)), cols.min(all_cols))
@@ -580,6 +580,9 @@ fn block(
     slot: &mut [f32],
 ) {
     let (abuf, bbuf) = slot.split_at_mut(MC * KC);
+    // Column panels one at a time, or two at a time for the 6 x 32
+    // AVX-512 tiles (same bits either way).
+    let step = if path == Path::Avx512 { 2 } else { 1 };
     let (cptr, clen) = out.raw();
     let _ = (m, n);
     if k == 0 {
@@ -611,7 +614,7 @@ fn block(
         let kc = KC.min(k - pc);
         let first = pc == 0;
         let last = pc + kc >= k;
-        // Column sub-blocks of at most NC (one when B is prepacked).
+        // Column sub-blocks of at most NC.
         let mut jb = j0;
         while jb < j0 + cols {
             // NC columns of a prepacked B (KC x NC = 256 KB) stay in L2
@@ -642,9 +645,6 @@ fn block(
                 if let (AOp::Rows { a, lda }, true) = (a, pack) {
                     pack_a(a, *lda, ib, mb, pc, kc, &mut abuf[..mpan * kc * MR]);
                 }
-                // Column panels one at a time, or two at a time for the
-                // 6 x 32 AVX-512 tiles (same bits either way).
-                let step = if path == Path::Avx512 { 2 } else { 1 };
                 let mut q = 0;
                 while q < npan {
                     let qn = step.min(npan - q);
@@ -844,10 +844,9 @@ fn write_run(dst: &mut [f32], kc: usize, p: usize, col: usize, run: Run<'_>) {
             // multiples of 16 wide): a fixed-size copy the compiler turns
             // into vector moves instead of a `memcpy` call per 64 bytes.
             Run::Copy(s) if take == NR => {
-                if let (Ok(dd), Some(ss)) = (<&mut [f32; NR]>::try_from(d), s.get(done..done + NR)) {
-                    if let Ok(ss) = <&[f32; NR]>::try_from(ss) {
-                        *dd = *ss;
-                    }
+                let src = s.get(done..done + NR).and_then(|x| <&[f32; NR]>::try_from(x).ok());
+                if let (Ok(dd), Some(ss)) = (<&mut [f32; NR]>::try_from(d), src) {
+                    *dd = *ss;
                 }
             }
             Run::Copy(s) => d.copy_from_slice(&s[done..done + take]),

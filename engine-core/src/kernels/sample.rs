@@ -152,9 +152,58 @@ pub fn sample_sum(
     Ok(())
 }
 
+/// The per-sample inputs of `N` SIMD lanes (samples `i0 .. i0 + cnt`,
+/// `cnt <= N`): location, weight and level size / start; lanes past `cnt`
+/// keep harmless defaults (location 0, weight 0, a 1 x 1 level).
+#[cfg(target_arch = "x86_64")]
+struct Lanes<const N: usize> {
+    lx: [f32; N],
+    ly: [f32; N],
+    a: [f32; N],
+    w: [f32; N],
+    h: [f32; N],
+    wi: [i32; N],
+    st: [i32; N],
+}
+
+#[cfg(target_arch = "x86_64")]
+impl<const N: usize> Lanes<N> {
+    #[inline]
+    fn gather(levels: &[Level], points: usize, locs: &[f32], weights: &[f32], i0: usize, cnt: usize) -> Self {
+        let mut l = Self { lx: [0.0; N], ly: [0.0; N], a: [0.0; N], w: [1.0; N], h: [1.0; N], wi: [0; N], st: [0; N] };
+        for k in 0..cnt.min(N) {
+            let i = i0 + k;
+            let lv = levels.get(i / points.max(1)).copied().unwrap_or_default();
+            l.lx[k] = locs.get(2 * i).copied().unwrap_or(f32::NAN);
+            l.ly[k] = locs.get(2 * i + 1).copied().unwrap_or(f32::NAN);
+            l.a[k] = weights.get(i).copied().unwrap_or(0.0);
+            l.w[k] = lv.w as f32;
+            l.h[k] = lv.h as f32;
+            l.wi[k] = lv.w as i32;
+            l.st[k] = lv.start as i32;
+        }
+        l
+    }
+}
+
+/// Prefetch every cache line of `bytes` bytes from `row` (prefetches never
+/// fault, so the address need not be valid).
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "sse")]
+fn prefetch_group(row: *const i8, bytes: usize) {
+    use core::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+    let mut off = 0;
+    while off < bytes {
+        _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(off));
+        off += 64;
+    }
+    _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(bytes - 1));
+}
+
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{corners, Level};
+    use super::{corners, prefetch_group, Lanes, Level};
     use core::arch::x86_64::*;
 
     /// Corner table of up to 8 samples at a time: token index (or
@@ -181,24 +230,7 @@ mod avx2 {
         rows: usize,
         t: &mut Table,
     ) {
-        let mut lx = [0.0f32; 8];
-        let mut ly = [0.0f32; 8];
-        let mut a = [0.0f32; 8];
-        let mut w = [1.0f32; 8];
-        let mut h = [1.0f32; 8];
-        let mut wi = [0i32; 8];
-        let mut st = [0i32; 8];
-        for k in 0..cnt {
-            let i = i0 + k;
-            let lv = levels.get(i / points.max(1)).copied().unwrap_or_default();
-            lx[k] = locs.get(2 * i).copied().unwrap_or(f32::NAN);
-            ly[k] = locs.get(2 * i + 1).copied().unwrap_or(f32::NAN);
-            a[k] = weights.get(i).copied().unwrap_or(0.0);
-            w[k] = lv.w as f32;
-            h[k] = lv.h as f32;
-            wi[k] = lv.w as i32;
-            st[k] = lv.start as i32;
-        }
+        let Lanes { lx, ly, a, w, h, wi, st } = Lanes::<8>::gather(levels, points, locs, weights, i0, cnt);
         // SAFETY (all loads/stores below): the arrays hold 8 values.
         let ld = |v: &[f32; 8]| unsafe { _mm256_loadu_ps(v.as_ptr()) };
         let ldi = |v: &[i32; 8]| unsafe { _mm256_loadu_si256(v.as_ptr().cast()) };
@@ -304,15 +336,8 @@ mod avx2 {
             for c in 0..4 {
                 for &tok in &t.tok[c][..cnt] {
                     if tok != usize::MAX {
-                        // Every cache line of the channel group (prefetches
-                        // never fault; the address is inside `value`).
-                        let row = vp.wrapping_add(tok * ld + ch0).cast::<i8>();
-                        let mut off = 0;
-                        while off < 32 * NV {
-                            _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(off));
-                            off += 64;
-                        }
-                        _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(32 * NV - 1));
+                        // Every cache line of the channel group.
+                        prefetch_group(vp.wrapping_add(tok * ld + ch0).cast::<i8>(), 32 * NV);
                     }
                 }
             }
@@ -391,7 +416,7 @@ mod avx2 {
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::Level;
+    use super::{prefetch_group, Lanes, Level};
     use core::arch::x86_64::*;
 
     /// Corner table of up to 16 samples: token index (-1 when the corner
@@ -419,24 +444,7 @@ mod avx512 {
         rows: usize,
         t: &mut Table,
     ) {
-        let mut lx = [0.0f32; 16];
-        let mut ly = [0.0f32; 16];
-        let mut a = [0.0f32; 16];
-        let mut w = [1.0f32; 16];
-        let mut h = [1.0f32; 16];
-        let mut wi = [0i32; 16];
-        let mut st = [0i32; 16];
-        for k in 0..cnt.min(16) {
-            let i = i0 + k;
-            let lv = levels.get(i / points.max(1)).copied().unwrap_or_default();
-            lx[k] = locs.get(2 * i).copied().unwrap_or(f32::NAN);
-            ly[k] = locs.get(2 * i + 1).copied().unwrap_or(f32::NAN);
-            a[k] = weights.get(i).copied().unwrap_or(0.0);
-            w[k] = lv.w as f32;
-            h[k] = lv.h as f32;
-            wi[k] = lv.w as i32;
-            st[k] = lv.start as i32;
-        }
+        let Lanes { lx, ly, a, w, h, wi, st } = Lanes::<16>::gather(levels, points, locs, weights, i0, cnt);
         // SAFETY (all loads/stores below): the arrays hold 16 values.
         let ld = |v: &[f32; 16]| unsafe { _mm512_loadu_ps(v.as_ptr()) };
         let ldi = |v: &[i32; 16]| unsafe { _mm512_loadu_si512(v.as_ptr().cast()) };
@@ -516,13 +524,7 @@ mod avx512 {
             for row in &t.tok {
                 for &tok in &row[..cnt] {
                     if tok >= 0 {
-                        let r = vp.wrapping_add(tok as usize * ld + ch0).cast::<i8>();
-                        let mut off = 0;
-                        while off < 64 * NZ {
-                            _mm_prefetch::<_MM_HINT_T0>(r.wrapping_add(off));
-                            off += 64;
-                        }
-                        _mm_prefetch::<_MM_HINT_T0>(r.wrapping_add(64 * NZ - 1));
+                        prefetch_group(vp.wrapping_add(tok as usize * ld + ch0).cast::<i8>(), 64 * NZ);
                     }
                 }
             }
