@@ -455,6 +455,15 @@ fn activations() {
 
 // ------------------------------------------------------------------- pool --
 
+/// The max pool on one thread with the reference loop or the separable
+/// planes (`fast`).
+fn maxpool(fast: bool, x: &[f32], c: usize, h: usize, w: usize, out: &mut [f32]) -> Result<(), KernelError> {
+    let mut scratch = Scratch::new(1);
+    let mode = if fast { KernelMode::Portable } else { KernelMode::Reference };
+    let ex = Exec::new(mode, CpuFeatures::compiled(), &Sequential, &mut scratch);
+    max_pool2d_3x3_s2_p1(&ex, x, c, h, w, out)
+}
+
 #[test]
 fn max_pool_matches_torch() {
     let cases: [(Vec<f32>, usize, usize, usize); 4] = [
@@ -465,26 +474,30 @@ fn max_pool_matches_torch() {
     ];
     for (want, c, h, w) in cases {
         let x = gen(c * h * w, 0.91, 0.3, 1.0, 0.0);
-        let mut got = vec![f32::NAN; c * max_pool2d_out_dim(h) * max_pool2d_out_dim(w)];
-        max_pool2d_3x3_s2_p1(&x, c, h, w, &mut got).unwrap();
-        assert_eq!(got, want, "maxpool {c}x{h}x{w}");
+        for fast in [false, true] {
+            let mut got = vec![f32::NAN; c * max_pool2d_out_dim(h) * max_pool2d_out_dim(w)];
+            maxpool(fast, &x, c, h, w, &mut got).unwrap();
+            assert_eq!(got, want, "maxpool {c}x{h}x{w} fast {fast}");
+        }
     }
 }
 
 #[test]
 fn max_pool_nan_and_negative() {
     // All-negative input: padding (-inf) must never win.
-    let x = vec![-5.0; 2 * 4 * 4];
-    let mut out = vec![0.0; 2 * 2 * 2];
-    max_pool2d_3x3_s2_p1(&x, 2, 4, 4, &mut out).unwrap();
-    assert_eq!(out, vec![-5.0; 8]);
-    // A NaN poisons the windows that contain it (as torch).
-    let mut x = vec![1.0; 5 * 5];
-    x[0] = f32::NAN;
-    let mut out = vec![0.0; 9];
-    max_pool2d_3x3_s2_p1(&x, 1, 5, 5, &mut out).unwrap();
-    assert!(out[0].is_nan());
-    assert_eq!(&out[1..], &[1.0; 8]);
+    for fast in [false, true] {
+        let x = vec![-5.0; 2 * 4 * 4];
+        let mut out = vec![0.0; 2 * 2 * 2];
+        maxpool(fast, &x, 2, 4, 4, &mut out).unwrap();
+        assert_eq!(out, vec![-5.0; 8]);
+        // A NaN poisons the windows that contain it (as torch).
+        let mut x = vec![1.0; 5 * 5];
+        x[0] = f32::NAN;
+        let mut out = vec![0.0; 9];
+        maxpool(fast, &x, 1, 5, 5, &mut out).unwrap();
+        assert!(out[0].is_nan());
+        assert_eq!(&out[1..], &[1.0; 8]);
+    }
 }
 
 // ------------------------------------------------------------------- norm --
@@ -960,22 +973,10 @@ fn errors_not_panics() {
     assert!(is_shape(add_inplace(&mut o[..4], &v[..5])));
 
     // pool: 1x5x5 -> 1x3x3
-    assert!(max_pool2d_3x3_s2_p1(&v[..25], 1, 5, 5, &mut o[..9]).is_ok());
-    assert!(is_shape(max_pool2d_3x3_s2_p1(
-        &v[..24],
-        1,
-        5,
-        5,
-        &mut o[..9]
-    )));
-    assert!(is_shape(max_pool2d_3x3_s2_p1(
-        &v[..25],
-        1,
-        5,
-        5,
-        &mut o[..8]
-    )));
-    assert!(is_shape(max_pool2d_3x3_s2_p1(&[], 1, 0, 5, &mut [])));
+    assert!(maxpool(true, &v[..25], 1, 5, 5, &mut o[..9]).is_ok());
+    assert!(is_shape(maxpool(true, &v[..24], 1, 5, 5, &mut o[..9])));
+    assert!(is_shape(maxpool(true, &v[..25], 1, 5, 5, &mut o[..8])));
+    assert!(is_shape(maxpool(true, &[], 1, 0, 5, &mut [])));
 
     // norm
     let g = vec![1.0f32; 8];

@@ -881,3 +881,46 @@ fn avx512_softmax_gives_the_avx2_bits() {
     }
     assert_eq!(checked, 73 * 6);
 }
+
+// ------------------------------------------------------------------- pool --
+
+/// The separable max pool (per-plane tasks, 64-column chunks) gives the
+/// window loop's bits on every size from 1 x 1 to 9 x 140 (chunk edges,
+/// odd and even sides), with NaNs, infinities and both zeros in the
+/// windows (which zero wins and which NaN payload survives are part of
+/// the bits), on one thread and on two.
+#[test]
+fn separable_max_pool_gives_the_window_loop_bits() {
+    let cpu = host();
+    let mut scratch = Scratch::new(2);
+    let specials = [f32::NAN, -f32::NAN, f32::from_bits(0x7fc0_1234), f32::INFINITY, f32::NEG_INFINITY, 0.0, -0.0];
+    let mut checked = 0;
+    for h in 1..=9 {
+        for w in (1..=20).chain([63, 64, 65, 127, 128, 129, 130, 140]) {
+            let c = 3;
+            let mut x = rand_vec(c * h * w, (h * 1000 + w) as u64);
+            for (i, v) in x.iter_mut().enumerate() {
+                // Coarse values, so ties (and -0.0 / 0.0 ties) happen.
+                *v = (*v * 4.0).round() * 0.25;
+                if i % 11 == 3 {
+                    *v = specials[(i / 11) % specials.len()];
+                }
+            }
+            let n = c * max_pool2d_out_dim(h) * max_pool2d_out_dim(w);
+            let mut want = vec![1.5f32; n];
+            let ex = Exec::new(KernelMode::Reference, cpu, &Sequential, &mut scratch);
+            max_pool2d_3x3_s2_p1(&ex, &x, c, h, w, &mut want).unwrap();
+            for mode in FAST {
+                for par in [&Sequential as &dyn Parallel, &Threads(2)] {
+                    let ex = Exec::new(mode, cpu, par, &mut scratch);
+                    let mut got = vec![1.5f32; n];
+                    max_pool2d_3x3_s2_p1(&ex, &x, c, h, w, &mut got).unwrap();
+                    let (gb, wb): (Vec<u32>, Vec<u32>) = (got.iter().map(|v| v.to_bits()).collect(), want.iter().map(|v| v.to_bits()).collect());
+                    assert_eq!(gb, wb, "{c}x{h}x{w} {mode:?}");
+                    checked += 1;
+                }
+            }
+        }
+    }
+    assert_eq!(checked, 9 * 28 * 4);
+}

@@ -121,7 +121,7 @@ impl ResNet {
         let c = self.stem.c_out;
         let (mut h, mut w) = (pool_side(h1), pool_side(w1));
         let n = c * h * w;
-        pool::max_pool2d_3x3_s2_p1(a.get(..c * h1 * w1).ok_or(InferError::WorkspaceMismatch)?, c, h1, w1, b.get_mut(..n).ok_or(InferError::WorkspaceMismatch)?)?;
+        pool::max_pool2d_3x3_s2_p1(ex, a.get(..c * h1 * w1).ok_or(InferError::WorkspaceMismatch)?, c, h1, w1, b.get_mut(..n).ok_or(InferError::WorkspaceMismatch)?)?;
         let (mut x, mut y) = (b, a);
         let mut outs = outs.into_iter();
         for (si, blocks) in self.stages.iter().enumerate() {
