@@ -131,11 +131,22 @@ fn gemm_every_operand_and_epilogue_matches_reference() {
                 scale[i * n + j] = s + bias_c[j].abs() + bias_r[i].abs() + res[i * n + j].abs();
             }
         }
+        // The panel layout written by hand, panels 16 floats apart more
+        // than they need (stride k*16 + 16), padding columns NaN (never
+        // stored).
+        let stride = k * 16 + 16;
+        let mut panels = vec![f32::NAN; n.div_ceil(16) * stride];
+        for j in 0..n {
+            for p in 0..k {
+                panels[(j / 16) * stride + p * 16 + j % 16] = w[j * k + p];
+            }
+        }
         let aops = [AOp::Rows { a: &a, lda: k }, AOp::Packed(&pa)];
         let bops = [
             BOp::Packed(&pb),
             BOp::Nk { b: &w, ldb: k },
             BOp::Kn { b: &wt, ldb: n },
+            BOp::Panels { b: &panels, stride },
         ];
         let epis = [
             Epilogue::NONE,
@@ -923,4 +934,192 @@ fn separable_max_pool_gives_the_window_loop_bits() {
         }
     }
     assert_eq!(checked, 9 * 28 * 4);
+}
+
+// --------------------------------------------------------------- winograd --
+
+/// Winograd F(2x2, 3x3) against the direct seven-loop convolution (in f64
+/// for the expected values' scale): odd and even sides, channel counts
+/// that are not multiples of the 6-row or 16-column panels, every
+/// epilogue, one thread and two, portable and fast kernels. Also: the same
+/// bits for any thread count and for AVX2 vs AVX-512.
+#[test]
+fn winograd_matches_the_direct_convolution() {
+    let cpu = host();
+    let mut scratch = Scratch::new(2);
+    for (c_in, c_out, h, w) in [
+        (1, 1, 1, 1),
+        (3, 5, 2, 3),
+        (7, 13, 5, 4),
+        (16, 32, 9, 9),
+        (20, 6, 8, 17),
+        (64, 40, 12, 7),
+        (300, 70, 6, 6),
+        (4, 7, 9, 70),
+        (3, 17, 6, 64),
+        (5, 3, 40, 37),
+    ] {
+        let x = rand_vec(c_in * h * w, 11 + c_in as u64);
+        let wts = rand_vec(c_out * c_in * 9, 12 + c_out as u64);
+        let bias = rand_vec(c_out, 13);
+        let res = rand_vec(c_out * h * w, 14);
+        let wt = Winograd3x3::from_oihw(&wts, c_out, c_in).unwrap();
+        // All tile rows at once, and groups of about a third of them (the
+        // last group shorter).
+        let (vl, ml) = winograd_scratch_lens(c_in, c_out, h, w, usize::MAX).unwrap();
+        let (v1, m1) = winograd_scratch_lens(c_in, c_out, h, w, 0).unwrap();
+        let third = h.div_ceil(2).div_ceil(3);
+        let (vg, mg) = winograd_scratch_lens(c_in, c_out, h, w, third * (v1 + m1)).unwrap();
+        // Direct sums in f64: the value and the scale sum |w x| per output.
+        let (mut want, mut scale) = (vec![0.0f32; c_out * h * w], vec![0.0f32; c_out * h * w]);
+        for co in 0..c_out {
+            for y in 0..h {
+                for xx in 0..w {
+                    let (mut s, mut a) = (0.0f64, 0.0f64);
+                    for ci in 0..c_in {
+                        for dy in 0..3 {
+                            for dx in 0..3 {
+                                let (iy, ix) =
+                                    (y as isize + dy as isize - 1, xx as isize + dx as isize - 1);
+                                if iy < 0 || ix < 0 || iy >= h as isize || ix >= w as isize {
+                                    continue;
+                                }
+                                let p = f64::from(wts[(co * c_in + ci) * 9 + dy * 3 + dx])
+                                    * f64::from(x[(ci * h + iy as usize) * w + ix as usize]);
+                                s += p;
+                                a += p.abs();
+                            }
+                        }
+                    }
+                    want[(co * h + y) * w + xx] = s as f32;
+                    scale[(co * h + y) * w + xx] = (a + 1.0) as f32;
+                }
+            }
+        }
+        for (ei, relu_res) in [(false, false), (true, true), (true, false)]
+            .into_iter()
+            .enumerate()
+        {
+            let (relu, with_res) = relu_res;
+            let mut epi = Epilogue::rows(&bias).relu(relu);
+            if with_res {
+                epi = epi.residual(&res, h * w);
+            }
+            let expect: Vec<f32> = want
+                .iter()
+                .enumerate()
+                .map(|(i, &s)| {
+                    let mut o = s + bias[i / (h * w)] + if with_res { res[i] } else { 0.0 };
+                    if relu && o < 0.0 {
+                        o = 0.0;
+                    }
+                    o
+                })
+                .collect();
+            let mut first: Option<Vec<u32>> = None;
+            for mode in [KernelMode::Portable, KernelMode::Avx2, KernelMode::Auto] {
+                for (par, (vl, ml)) in [
+                    (&Sequential as &dyn Parallel, (vl, ml)),
+                    (&Threads(2), (vl, ml)),
+                    (&Sequential, (vg, mg)),
+                    (&Threads(2), (v1, m1)),
+                ] {
+                    let (mut v, mut m) = (vec![f32::NAN; vl], vec![f32::NAN; ml]);
+                    let mut got = vec![f32::NAN; c_out * h * w];
+                    let ex = Exec::new(mode, cpu, par, &mut scratch);
+                    conv3x3_winograd(&ex, &wt, &x, h, w, &mut got, epi, &mut v, &mut m).unwrap();
+                    let e = max_rel(&got, &expect, &scale);
+                    assert!(
+                        e <= 2e-6,
+                        "{c_in}->{c_out} {h}x{w} epi {ei} {mode:?}: rel err {e}"
+                    );
+                    if mode != KernelMode::Portable {
+                        let bits: Vec<u32> = got.iter().map(|v| v.to_bits()).collect();
+                        match &first {
+                            None => first = Some(bits),
+                            Some(f) => assert_eq!(
+                                f, &bits,
+                                "{c_in}->{c_out} {h}x{w} {mode:?}: bits differ"
+                            ),
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn winograd_rejects_bad_lengths() {
+    let cpu = host();
+    let mut scratch = Scratch::new(1);
+    let ex = Exec::new(KernelMode::Auto, cpu, &Sequential, &mut scratch);
+    assert!(Winograd3x3::from_oihw(&[0.0; 17], 2, 1).is_err());
+    let wt = Winograd3x3::from_oihw(&[0.5; 2 * 3 * 9], 2, 3).unwrap();
+    let (vl, ml) = winograd_scratch_lens(3, 2, 5, 5, 0).unwrap();
+    let (mut v, mut m) = (vec![0.0; vl], vec![0.0; ml]);
+    let x = vec![1.0; 3 * 25];
+    let mut out = vec![0.0; 2 * 25];
+    assert!(conv3x3_winograd(&ex, &wt, &x, 5, 5, &mut out, Epilogue::NONE, &mut v, &mut m).is_ok());
+    assert!(conv3x3_winograd(
+        &ex,
+        &wt,
+        &x[..74],
+        5,
+        5,
+        &mut out,
+        Epilogue::NONE,
+        &mut v,
+        &mut m
+    )
+    .is_err());
+    assert!(conv3x3_winograd(
+        &ex,
+        &wt,
+        &x,
+        5,
+        5,
+        &mut out[..49],
+        Epilogue::NONE,
+        &mut v,
+        &mut m
+    )
+    .is_err());
+    assert!(conv3x3_winograd(
+        &ex,
+        &wt,
+        &x,
+        5,
+        5,
+        &mut out,
+        Epilogue::NONE,
+        &mut v[..vl - 1],
+        &mut m
+    )
+    .is_err());
+    assert!(conv3x3_winograd(
+        &ex,
+        &wt,
+        &x,
+        5,
+        5,
+        &mut out,
+        Epilogue::NONE,
+        &mut v,
+        &mut m[..ml - 1]
+    )
+    .is_err());
+    assert!(conv3x3_winograd(
+        &ex,
+        &wt,
+        &x,
+        5,
+        5,
+        &mut out,
+        Epilogue::rows(&[1.0; 3]),
+        &mut v,
+        &mut m
+    )
+    .is_err());
+    assert!(winograd_scratch_lens(usize::MAX, 2, 5, 5, 0).is_err());
 }

@@ -40,6 +40,10 @@ pub fn describe(lm: &LoadedModel) -> String {
         lm.weight_bytes,
         cfg.dtype
     );
+    let wb = lm.model.winograd_bytes();
+    if wb > 0 {
+        let _ = writeln!(s, "winograd filters: {} ({wb} bytes), for the 128/256-channel 3x3 convolutions", human_bytes(wb));
+    }
     let _ = writeln!(s, "workspace: {} ({} bytes) per concurrent frame", human_bytes(ws.bytes()), ws.bytes());
     let [ih, iw] = cfg.input_size;
     let _ = writeln!(s, "input: {iw}x{ih} (W x H), mean {:?}, std {:?}", cfg.mean, cfg.std);

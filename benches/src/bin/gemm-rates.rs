@@ -1,14 +1,17 @@
 //! Quick GEMM rates (no criterion): the model's main shapes on one thread
 //! (or `--threads N`), AVX2 and (where the CPU has it) AVX-512 kernels, best of `--iters`
 //! (default 5) runs, next to both FMA peaks measured in the same process.
-//! `cargo run --release -p benches --bin gemm-rates [-- --iters N] [--threads N] [--linear]`
-//! (`--linear`: the linear shapes only)
+//! `cargo run --release -p benches --bin gemm-rates [-- --iters N] [--threads N] [--linear] [--conv C_IN,C_OUT,SIDE]`
+//! (`--linear`: the linear shapes only; `--conv`: that convolution only)
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a developer tool: fail loudly
 
 use std::time::Instant;
 
-use engine_core::kernels::{gemm, AOp, BOp, Epilogue, Exec, KernelMode, Path, PackedA, PackedB, Patches, Scratch, Sequential};
 use benches::rand_vec;
+use engine_core::kernels::{
+    conv3x3_winograd, gemm, winograd_scratch_lens, AOp, BOp, Epilogue, Exec, KernelMode, PackedA,
+    PackedB, Patches, Path, Scratch, Sequential, Winograd3x3,
+};
 use engine_std::threads::host_cpu;
 
 /// Shortest of `iters` timed runs of `run`, in seconds.
@@ -25,10 +28,20 @@ fn best_secs(iters: usize, mut run: impl FnMut()) -> f64 {
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let arg = |name: &str, default: usize| -> usize {
-        args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok()).unwrap_or(default)
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(default)
     };
     let (iters, threads) = (arg("--iters", 5), arg("--threads", 1));
     let linear_only = args.iter().any(|a| a == "--linear");
+    // `--conv C_IN,C_OUT,SIDE`: that convolution only.
+    let only: Option<Vec<usize>> = args
+        .iter()
+        .position(|a| a == "--conv")
+        .and_then(|i| args.get(i + 1))
+        .map(|v| v.split(',').filter_map(|x| x.parse().ok()).collect());
     let pool = engine_std::threads::Pool::new(threads.max(1));
     let par: &dyn engine_core::kernels::Parallel = if threads > 1 { &pool } else { &Sequential };
     let cpu = host_cpu();
@@ -40,77 +53,172 @@ fn main() {
         modes.push(("avx512", KernelMode::Auto, p5));
     }
     let mut scratch = Scratch::new(threads.max(1));
-    // In-cache upper bound: a 72 x 256 x 256 product whose operands stay in L2.
-    {
-        let (m, n, k) = (72, 256, 256);
-        let a = rand_vec(m * k, 1);
-        let w = PackedB::from_nk(&rand_vec(n * k, 2), n, k).unwrap();
-        let mut out = vec![0.0f32; m * n];
-        for (name, mode, peak) in &modes {
-            let best = best_secs(iters, || {
-                for _ in 0..200 {
-                    let ex = Exec::new(*mode, cpu, par, &mut scratch);
-                    gemm(&ex, m, n, k, AOp::Rows { a: &a, lda: k }, BOp::Packed(&w), &mut out, n, Epilogue::NONE).unwrap();
-                }
-            });
-            let g = 200.0 * 2.0 * (m * n * k) as f64 / best / 1e9;
-            println!("in-cache {m}x{n}x{k} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
+    if only.is_none() {
+        // In-cache upper bound: a 72 x 256 x 256 product whose operands stay in L2.
+        {
+            let (m, n, k) = (72, 256, 256);
+            let a = rand_vec(m * k, 1);
+            let w = PackedB::from_nk(&rand_vec(n * k, 2), n, k).unwrap();
+            let mut out = vec![0.0f32; m * n];
+            for (name, mode, peak) in &modes {
+                let best = best_secs(iters, || {
+                    for _ in 0..200 {
+                        let ex = Exec::new(*mode, cpu, par, &mut scratch);
+                        gemm(
+                            &ex,
+                            m,
+                            n,
+                            k,
+                            AOp::Rows { a: &a, lda: k },
+                            BOp::Packed(&w),
+                            &mut out,
+                            n,
+                            Epilogue::NONE,
+                        )
+                        .unwrap();
+                    }
+                });
+                let g = 200.0 * 2.0 * (m * n * k) as f64 / best / 1e9;
+                println!(
+                    "in-cache {m}x{n}x{k} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)",
+                    100.0 * g / peak
+                );
+            }
         }
-    }
-    let linear = [(5440, 2048, 256), (5440, 256, 2048), (5440, 256, 256), (900, 256, 256), (900, 2048, 256), (900, 256, 2048)];
-    for (m, n, k) in linear {
-        let a = rand_vec(m * k, 1);
-        let w = PackedB::from_nk(&rand_vec(n * k, 2), n, k).unwrap();
-        let bias = rand_vec(n, 3);
-        let mut out = vec![0.0f32; m * n];
+        let linear = [
+            (5440, 2048, 256),
+            (5440, 256, 2048),
+            (5440, 256, 256),
+            (900, 256, 256),
+            (900, 2048, 256),
+            (900, 256, 2048),
+        ];
+        for (m, n, k) in linear {
+            let a = rand_vec(m * k, 1);
+            let w = PackedB::from_nk(&rand_vec(n * k, 2), n, k).unwrap();
+            let bias = rand_vec(n, 3);
+            let mut out = vec![0.0f32; m * n];
+            for (name, mode, peak) in &modes {
+                let best = best_secs(iters, || {
+                    let ex = Exec::new(*mode, cpu, par, &mut scratch);
+                    gemm(
+                        &ex,
+                        m,
+                        n,
+                        k,
+                        AOp::Rows { a: &a, lda: k },
+                        BOp::Packed(&w),
+                        &mut out,
+                        n,
+                        Epilogue::cols(&bias),
+                    )
+                    .unwrap();
+                });
+                let g = 2.0 * (m * n * k) as f64 / best / 1e9;
+                println!(
+                    "linear {m:>5}x{n:>4}x{k:>4} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)",
+                    100.0 * g / peak
+                );
+            }
+        }
+        // The decoder's self-attention per head, operands read in place from
+        // the q | k rows (stride 2d) and the v rows (stride d): scores = q k^T
+        // (900 x 900 x 32), then scores v (900 x 32 x 900).
+        let (nq, hd, d) = (900, 32, 256);
+        let qk = rand_vec(nq * 2 * d, 7);
+        let v = rand_vec(nq * d, 8);
+        let mut scores = vec![0.0f32; nq * nq];
+        let mut attn = vec![0.0f32; nq * d];
         for (name, mode, peak) in &modes {
             let best = best_secs(iters, || {
                 let ex = Exec::new(*mode, cpu, par, &mut scratch);
-                gemm(&ex, m, n, k, AOp::Rows { a: &a, lda: k }, BOp::Packed(&w), &mut out, n, Epilogue::cols(&bias)).unwrap();
+                gemm(
+                    &ex,
+                    nq,
+                    nq,
+                    hd,
+                    AOp::Rows { a: &qk, lda: 2 * d },
+                    BOp::Nk {
+                        b: &qk[d..],
+                        ldb: 2 * d,
+                    },
+                    &mut scores,
+                    nq,
+                    Epilogue::NONE,
+                )
+                .unwrap();
             });
-            let g = 2.0 * (m * n * k) as f64 / best / 1e9;
-            println!("linear {m:>5}x{n:>4}x{k:>4} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
+            let g = 2.0 * (nq * nq * hd) as f64 / best / 1e9;
+            println!(
+                "attn q k^T {nq}x{nq}x{hd} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)",
+                100.0 * g / peak
+            );
+            let best = best_secs(iters, || {
+                let ex = Exec::new(*mode, cpu, par, &mut scratch);
+                gemm(
+                    &ex,
+                    nq,
+                    hd,
+                    nq,
+                    AOp::Rows {
+                        a: &scores,
+                        lda: nq,
+                    },
+                    BOp::Kn { b: &v, ldb: d },
+                    &mut attn,
+                    d,
+                    Epilogue::NONE,
+                )
+                .unwrap();
+            });
+            let g = 2.0 * (nq * nq * hd) as f64 / best / 1e9;
+            println!(
+                "attn p v   {nq}x{hd}x{nq} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)",
+                100.0 * g / peak
+            );
+        }
+        // The stem's max pool (64 x 256 x 256 -> 64 x 128 x 128), reference
+        // window loop against the separable planes.
+        let x = rand_vec(64 * 256 * 256, 9);
+        let mut out = vec![0.0f32; 64 * 128 * 128];
+        for (name, mode) in [
+            ("reference", KernelMode::Reference),
+            ("fast", KernelMode::Auto),
+        ] {
+            let best = best_secs(iters, || {
+                let ex = Exec::new(mode, cpu, par, &mut scratch);
+                engine_core::kernels::max_pool2d_3x3_s2_p1(&ex, &x, 64, 256, 256, &mut out)
+                    .unwrap();
+            });
+            println!("max pool 64x256x256 {name:>9}: {:6.2} ms", best * 1e3);
+        }
+        if linear_only {
+            return;
         }
     }
-    // The decoder's self-attention per head, operands read in place from
-    // the q | k rows (stride 2d) and the v rows (stride d): scores = q k^T
-    // (900 x 900 x 32), then scores v (900 x 32 x 900).
-    let (nq, hd, d) = (900, 32, 256);
-    let qk = rand_vec(nq * 2 * d, 7);
-    let v = rand_vec(nq * d, 8);
-    let mut scores = vec![0.0f32; nq * nq];
-    let mut attn = vec![0.0f32; nq * d];
-    for (name, mode, peak) in &modes {
-        let best = best_secs(iters, || {
-            let ex = Exec::new(*mode, cpu, par, &mut scratch);
-            gemm(&ex, nq, nq, hd, AOp::Rows { a: &qk, lda: 2 * d }, BOp::Nk { b: &qk[d..], ldb: 2 * d }, &mut scores, nq, Epilogue::NONE).unwrap();
-        });
-        let g = 2.0 * (nq * nq * hd) as f64 / best / 1e9;
-        println!("attn q k^T {nq}x{nq}x{hd} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
-        let best = best_secs(iters, || {
-            let ex = Exec::new(*mode, cpu, par, &mut scratch);
-            gemm(&ex, nq, hd, nq, AOp::Rows { a: &scores, lda: nq }, BOp::Kn { b: &v, ldb: d }, &mut attn, d, Epilogue::NONE).unwrap();
-        });
-        let g = 2.0 * (nq * nq * hd) as f64 / best / 1e9;
-        println!("attn p v   {nq}x{hd}x{nq} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
-    }
-    // The stem's max pool (64 x 256 x 256 -> 64 x 128 x 128), reference
-    // window loop against the separable planes.
-    let x = rand_vec(64 * 256 * 256, 9);
-    let mut out = vec![0.0f32; 64 * 128 * 128];
-    for (name, mode) in [("reference", KernelMode::Reference), ("fast", KernelMode::Auto)] {
-        let best = best_secs(iters, || {
-            let ex = Exec::new(mode, cpu, par, &mut scratch);
-            engine_core::kernels::max_pool2d_3x3_s2_p1(&ex, &x, 64, 256, 256, &mut out).unwrap();
-        });
-        println!("max pool 64x256x256 {name:>9}: {:6.2} ms", best * 1e3);
-    }
-    if linear_only {
-        return;
-    }
     // Convolutions as GEMM: (c_in, c_out, side, kernel, stride).
-    let convs = [(256, 256, 64, 3, 1), (256, 256, 63, 3, 1), (256, 256, 65, 3, 1), (256, 256, 32, 3, 1), (256, 256, 31, 3, 1), (64, 64, 128, 3, 1), (64, 64, 127, 3, 1), (64, 256, 128, 1, 1), (64, 256, 127, 1, 1), (256, 64, 128, 1, 1), (128, 128, 64, 3, 1), (512, 512, 16, 3, 1), (2048, 512, 16, 1, 1), (512, 2048, 16, 1, 1), (1024, 256, 32, 1, 1), (3, 64, 512, 7, 2)];
+    let convs = [
+        (256, 256, 64, 3, 1),
+        (256, 256, 63, 3, 1),
+        (256, 256, 65, 3, 1),
+        (256, 256, 32, 3, 1),
+        (256, 256, 31, 3, 1),
+        (64, 64, 128, 3, 1),
+        (64, 64, 127, 3, 1),
+        (64, 256, 128, 1, 1),
+        (64, 256, 127, 1, 1),
+        (256, 64, 128, 1, 1),
+        (128, 128, 64, 3, 1),
+        (512, 512, 16, 3, 1),
+        (2048, 512, 16, 1, 1),
+        (512, 2048, 16, 1, 1),
+        (1024, 256, 32, 1, 1),
+        (3, 64, 512, 7, 2),
+    ];
     for (ci, co, side, kk, stride) in convs {
+        if only.as_ref().is_some_and(|o| o[..] != [ci, co, side]) {
+            continue;
+        }
         let pad = kk / 2;
         let out_side = (side + 2 * pad - kk) / stride + 1;
         let x = rand_vec(ci * side * side, 4);
@@ -118,13 +226,57 @@ fn main() {
         let bias = rand_vec(co, 6);
         let mut out = vec![0.0f32; co * out_side * out_side];
         for (name, mode, peak) in &modes {
-            let p = Patches { input: &x, c_in: ci, h: side, w: side, kh: kk, kw: kk, stride, pad, h_out: out_side, w_out: out_side };
+            let p = Patches {
+                input: &x,
+                c_in: ci,
+                h: side,
+                w: side,
+                kh: kk,
+                kw: kk,
+                stride,
+                pad,
+                h_out: out_side,
+                w_out: out_side,
+            };
             let best = best_secs(iters, || {
                 let ex = Exec::new(*mode, cpu, par, &mut scratch);
-                gemm(&ex, co, out_side * out_side, ci * kk * kk, AOp::Packed(&wt), BOp::Patches(p), &mut out, out_side * out_side, Epilogue::rows(&bias)).unwrap();
+                gemm(
+                    &ex,
+                    co,
+                    out_side * out_side,
+                    ci * kk * kk,
+                    AOp::Packed(&wt),
+                    BOp::Patches(p),
+                    &mut out,
+                    out_side * out_side,
+                    Epilogue::rows(&bias),
+                )
+                .unwrap();
             });
             let g = 2.0 * (co * ci * kk * kk * out_side * out_side) as f64 / best / 1e9;
             println!("conv {kk}x{kk}/{stride} {ci:>4}->{co:<4} on {side:>3}^2 {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
+            if kk == 3 && stride == 1 {
+                // Winograd F(2x2, 3x3), rated by the direct convolution's FLOPs.
+                let wt = Winograd3x3::from_oihw(&rand_vec(co * ci * 9, 5), co, ci).unwrap();
+                let (vl, ml) = winograd_scratch_lens(ci, co, side, side, usize::MAX).unwrap();
+                let (mut v, mut m) = (vec![0.0f32; vl], vec![0.0f32; ml]);
+                let wbest = best_secs(iters, || {
+                    let ex = Exec::new(*mode, cpu, par, &mut scratch);
+                    conv3x3_winograd(
+                        &ex,
+                        &wt,
+                        &x,
+                        side,
+                        side,
+                        &mut out,
+                        Epilogue::rows(&bias),
+                        &mut v,
+                        &mut m,
+                    )
+                    .unwrap();
+                });
+                println!("  winograd F(2x2,3x3)              {name:>6}: {:6.1} GFLOP/s direct-equivalent, {:.2}x the direct time", g * best / wbest, wbest / best);
+            }
         }
     }
 }

@@ -40,6 +40,7 @@ pub mod pool;
 pub mod resize;
 pub mod sample;
 pub mod softmax;
+pub mod winograd;
 
 pub use activation::{add_inplace, add_relu_inplace, relu_inplace};
 pub use conv::{
@@ -54,6 +55,7 @@ pub use pool::{max_pool2d_3x3_s2_p1, max_pool2d_out_dim};
 pub use resize::{resize_bilinear, resize_bilinear_planned, ResizeAxis, ResizePlan};
 pub use sample::{sample_sum, Level};
 pub use softmax::{exp_fast, sigmoid, sigmoid_inplace, softmax_inplace, softmax_rows, softmax_rows_with, softmax_with};
+pub use winograd::{conv3x3_winograd, winograd_scratch_lens, Winograd3x3};
 
 use core::fmt;
 

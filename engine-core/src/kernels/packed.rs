@@ -341,6 +341,11 @@ pub enum BOp<'a> {
     Nk { b: &'a [f32], ldb: usize },
     /// Prepacked.
     Packed(&'a PackedB),
+    /// Already in the panel layout, written so by the caller (the Winograd
+    /// input transform): panel `q` (columns `16q .. 16q+16`, zero past
+    /// `n`) is `k` rows of 16 floats from `b[q * stride]`,
+    /// `B[p][j] = b[(j / 16) * stride + p * 16 + j % 16]`.
+    Panels { b: &'a [f32], stride: usize },
     /// A convolution's patch matrix.
     Patches(Patches<'a>),
 }
@@ -436,6 +441,16 @@ fn check(
             exact(K, "packed B columns (n)", n, p.n)?;
             exact(K, "packed B depth (k)", k, p.k)?;
         }
+        BOp::Panels { b, stride } => {
+            let panel = mul(K, k, NR)?;
+            at_least(K, "panel stride (k*16)", panel, *stride)?;
+            let need = if n == 0 {
+                0
+            } else {
+                super::add(K, mul(K, n.div_ceil(NR) - 1, *stride)?, panel)?
+            };
+            at_least(K, "b (panels of stride)", need, b.len())?;
+        }
         BOp::Patches(g) => {
             exact(
                 K,
@@ -504,7 +519,7 @@ pub fn gemm(
     // Partition the output into tasks.
     let threads = ex.threads();
     let (mt, nt) = match (&a, &b) {
-        (_, BOp::Packed(_)) => packed_b_tasks(m, n, threads),
+        (_, BOp::Packed(_) | BOp::Panels { .. }) => packed_b_tasks(m, n, threads),
         (AOp::Packed(_), _) => (m.div_ceil(MR) * MR, task_cols(n, threads)),
         _ => (MC, NC),
     };
@@ -621,7 +636,7 @@ fn block(
             // while every MC-row block of the task passes over them.
             let nb = NC.min(j0 + cols - jb);
             let npan = nb.div_ceil(NR);
-            if !matches!(b, BOp::Packed(_)) {
+            if !matches!(b, BOp::Packed(_) | BOp::Panels { .. }) {
                 pack_b(b, pc, kc, jb, nb, &mut bbuf[..npan * kc * NR]);
             }
             let mut ib = i0;
@@ -661,6 +676,13 @@ fn block(
                                 _ => &[],
                             };
                             (b0, b1)
+                        }
+                        BOp::Panels { b, stride } => {
+                            let panel = |q: usize| {
+                                b.get(q * stride + pc * NR..q * stride + (pc + kc) * NR)
+                                    .unwrap_or(&[])
+                            };
+                            (panel(j / NR), if qn == 2 { panel(j / NR + 1) } else { &[] })
                         }
                         _ => {
                             let panel = |q: usize| {
@@ -809,7 +831,7 @@ fn pack_b(b: &BOp<'_>, pc: usize, kc: usize, j0: usize, nb: usize, dst: &mut [f3
             }
         }
         BOp::Patches(g) => pack_patches(&g, pc, kc, j0, nb, dst),
-        BOp::Packed(_) => {}
+        BOp::Packed(_) | BOp::Panels { .. } => {}
     }
 }
 
@@ -927,6 +949,7 @@ fn b_at(b: &BOp<'_>, p: usize, j: usize) -> f32 {
         BOp::Kn { b, ldb } => b[p * ldb + j],
         BOp::Nk { b, ldb } => b[j * ldb + p],
         BOp::Packed(pb) => pb.at(p, j),
+        BOp::Panels { b, stride } => b[(j / NR) * stride + p * NR + j % NR],
         BOp::Patches(g) => g.at(p, j),
     }
 }

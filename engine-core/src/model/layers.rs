@@ -7,7 +7,24 @@ use core::sync::atomic::{AtomicBool, Ordering};
 
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
-use crate::kernels::{gemm, norm, AOp, BOp, Epilogue, Exec, PackedA, PackedB, Patches};
+use crate::kernels::{
+    conv3x3_winograd, gemm, norm, winograd_scratch_lens, AOp, BOp, Epilogue, Exec, PackedA, PackedB, Patches, Path, Winograd3x3,
+};
+
+/// Floats (4 MiB) of Winograd scratch planned for the convolutions that
+/// have Winograd filters (see [`Conv::forward_ws`]): their tile rows run
+/// in groups that fit, so the image size does not grow it.
+pub(crate) const WINOGRAD_SCRATCH_FLOATS: usize = 1 << 20;
+
+/// Input channels of the 3x3 stride-1 convolutions that get Winograd
+/// F(2x2, 3x3) filters (f32 weight files only). Measured on this
+/// project's machine, one thread, time against the direct convolution:
+/// 64 -> 64 on 128^2 0.9x (its transforms cost as much as the products it
+/// saves), 128 on 64^2 0.65x, 256 on 32^2 0.56x, 256 on 64^2 0.6x,
+/// 512 on 16^2 0.55x; the 512-channel layer4 convolutions stay direct all
+/// the same: their transformed filters (16/9 of 2.4 M weights each) would
+/// add 34 MB to a 190 MB model for about 1 % of a frame.
+const WINOGRAD_C_IN: core::ops::RangeInclusive<usize> = 128..=256;
 
 /// A 2-D convolution with bias (BN already folded in by the converter).
 /// The weight is packed at load as the GEMM's `A` operand; the patch
@@ -23,6 +40,10 @@ pub(crate) struct Conv {
     pub k: usize,
     pub stride: usize,
     pub pad: usize,
+    /// Winograd F(2x2, 3x3) filters (3x3 stride-1 pad-1 convolutions with
+    /// [`WINOGRAD_C_IN`] input channels, f32 weights), used by
+    /// [`Conv::forward_ws`] on the fast paths.
+    pub wino: Option<Winograd3x3>,
 }
 
 impl Conv {
@@ -37,16 +58,82 @@ impl Conv {
     ) -> Result<Self, LoadError> {
         let (w, e) = st.take_scaled(&format!("{prefix}.weight"), &[c_out, c_in, k, k])?;
         let b = st.take(&format!("{prefix}.bias"), &[c_out])?;
+        // f16 files keep the direct convolution: transformed filters are
+        // not f16 values, so they would be stored in f32 (3.6x the bytes).
+        let wino = if k == 3
+            && stride == 1
+            && pad == 1
+            && WINOGRAD_C_IN.contains(&c_in)
+            && !st.half_weights()
+        {
+            Some(Winograd3x3::from_oihw(&w, c_out, c_in)?)
+        } else {
+            None
+        };
         let mut w = PackedA::from_rows(&w, c_out, c_in * k * k)?;
         if st.half_weights() {
             w = w.into_f16(e);
         }
-        Ok(Self { w, b, c_in, c_out, k, stride, pad })
+        Ok(Self { w, b, c_in, c_out, k, stride, pad, wino })
     }
 
     /// Output side for an input side (torch's floor rule).
     pub(crate) fn out_side(&self, n: usize) -> usize {
         (n + 2 * self.pad).saturating_sub(self.k) / self.stride + 1
+    }
+
+    /// [`forward`](Self::forward), through the Winograd filters where the
+    /// convolution has them and the path is not `Reference` (the direct
+    /// convolution stays the oracle), with `scratch` for the transformed
+    /// input and the products ([`WINOGRAD_SCRATCH_FLOATS`] planned; tile
+    /// rows run in groups that fit; an image too wide for even one tile
+    /// row in `scratch` runs the direct convolution).
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn forward_ws(
+        &self,
+        ex: &Exec<'_>,
+        input: &[f32],
+        h: usize,
+        w: usize,
+        out: &mut [f32],
+        relu: bool,
+        residual: Option<&[f32]>,
+        scratch: &mut [f32],
+    ) -> Result<(usize, usize), InferError> {
+        if let (Some(wt), false) = (&self.wino, ex.path() == Path::Reference) {
+            let (vl, ml) = winograd_scratch_lens(self.c_in, self.c_out, h, w, scratch.len())?;
+            if vl + ml <= scratch.len() {
+                let npix = h * w;
+                let input = input
+                    .get(..self.c_in * npix)
+                    .ok_or(InferError::WorkspaceMismatch)?;
+                let out = out
+                    .get_mut(..self.c_out * npix)
+                    .ok_or(InferError::WorkspaceMismatch)?;
+                let mut epi = Epilogue::rows(&self.b).relu(relu);
+                if let Some(r) = residual {
+                    epi = epi.residual(
+                        r.get(..self.c_out * npix)
+                            .ok_or(InferError::WorkspaceMismatch)?,
+                        npix,
+                    );
+                }
+                let (v, m) = scratch.split_at_mut(vl);
+                conv3x3_winograd(
+                    ex,
+                    wt,
+                    input,
+                    h,
+                    w,
+                    out,
+                    epi,
+                    v,
+                    m.get_mut(..ml).ok_or(InferError::WorkspaceMismatch)?,
+                )?;
+                return Ok((h, w));
+            }
+        }
+        self.forward(ex, input, h, w, out, relu, residual)
     }
 
     /// `out` = relu?(conv(input) + residual). input [c_in, h, w], out and

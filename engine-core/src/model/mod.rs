@@ -265,6 +265,17 @@ impl Model {
         &self.cfg
     }
 
+    /// Bytes of the Winograd F(2x2, 3x3) filters that the fast paths use
+    /// for the 128- and 256-channel 3x3 convolutions of f32 weight files
+    /// (kept besides the direct filters, which the reference path uses).
+    pub fn winograd_bytes(&self) -> usize {
+        self.backbone.winograd_bytes() + self.priority.as_ref().map_or(0, |p| p.winograd_bytes())
+    }
+
+    fn has_winograd(&self) -> bool {
+        self.winograd_bytes() > 0
+    }
+
     /// (h, w) of the input of projection `l`: layer2/3/4 for the first
     /// three, layer4 for the first extra level, the previous level after.
     fn proj_input_side(&self, l: usize) -> (usize, usize) {
@@ -335,8 +346,9 @@ pub(crate) const FFN_ROWS: usize = 576;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 struct ArenaPlan {
     /// Backbone: two activation buffers, the bottleneck's two inner
-    /// buffers, the downsample branch.
-    bb: [usize; 5],
+    /// buffers, the downsample branch, the Winograd scratch (also the
+    /// priority head's, in the neck, when the arena is otherwise free).
+    bb: [usize; 6],
     /// Encoder layer: query [S, d], tmp [S, d], FFN hidden
     /// [min(S, FFN_ROWS), ffn], then the attention's value [S, d], the
     /// fused offset/weight projection [S, 3*H*L*P] and the sampled [S, d].
@@ -399,7 +411,7 @@ impl Workspace {
         let attn = [s * d, rows * hlp * 3, rows * d];
         let [av, ap, asm] = attn;
         let mut plan = ArenaPlan {
-            bb: [bp.act, bp.act, bp.t1, bp.t2, bp.ds],
+            bb: [bp.act, bp.act, bp.t1, bp.t2, bp.ds, if model.has_winograd() { layers::WINOGRAD_SCRATCH_FLOATS } else { 0 }],
             enc: [s * d, s * d, 0, av, ap, asm],
             ts: [s * d, s * d, s * d],
             dec: [
@@ -555,9 +567,9 @@ pub fn infer_with<'w>(
     // 2. Backbone.
     begin(Stage::Backbone);
     {
-        let [a, b, t1, t2, ds] = carve(&mut ws.arena, &ws.plan.bb)?;
+        let [a, b, t1, t2, ds, wino] = carve(&mut ws.arena, &ws.plan.bb)?;
         let [f2, f3, f4] = &mut ws.feats;
-        let bufs = resnet::ResNetBufs { a, b, t1, t2, ds, outs: [f2, f3, f4] };
+        let bufs = resnet::ResNetBufs { a, b, t1, t2, ds, wino, outs: [f2, f3, f4] };
         model.backbone.forward(ex, &ws.input, ih, iw, bufs)?;
     }
     end(Stage::Backbone);
@@ -588,7 +600,8 @@ pub fn infer_with<'w>(
     let [hp, wp] = cfg.priority_grid;
     if let Some(ph) = &model.priority {
         let (h0, w0) = plan.shapes[0];
-        let bufs = priority_head::PriorityBufs { hidden: &mut ws.prio_hidden, logits0: &mut ws.prio_logits0 };
+        let [wino] = carve(&mut ws.arena, &[ws.plan.bb[5]])?;
+        let bufs = priority_head::PriorityBufs { hidden: &mut ws.prio_hidden, logits0: &mut ws.prio_logits0, wino };
         ph.forward(ex, &ws.srcs[0], h0, w0, bufs, &mut ws.prio_logits, &mut ws.prio_map)?;
         put(&mut sink, "priority.logits", &[hp, wp], &ws.prio_logits);
         put(&mut sink, "priority.map", &[hp, wp], &ws.prio_map);

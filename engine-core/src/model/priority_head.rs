@@ -23,9 +23,15 @@ pub(crate) struct PriorityHead {
 pub(crate) struct PriorityBufs<'a> {
     pub hidden: &'a mut [f32],  // [C, H0*W0]
     pub logits0: &'a mut [f32], // [H0*W0]
+    pub wino: &'a mut [f32],    // Winograd scratch for the 3x3 conv
 }
 
 impl PriorityHead {
+    /// Bytes of the Winograd filters (besides the direct ones).
+    pub(crate) fn winograd_bytes(&self) -> usize {
+        self.conv0.wino.as_ref().map_or(0, |w| w.bytes())
+    }
+
     pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig, level0: (usize, usize)) -> Result<Self, LoadError> {
         let d = cfg.d_model;
         let [hp, wp] = cfg.priority_grid;
@@ -51,8 +57,13 @@ impl PriorityHead {
         logits: &mut [f32],
         p: &mut [f32],
     ) -> Result<(), InferError> {
-        let PriorityBufs { hidden, logits0 } = bufs;
-        self.conv0.forward(ex, f1, h, w, hidden, false, None)?;
+        let PriorityBufs {
+            hidden,
+            logits0,
+            wino,
+        } = bufs;
+        self.conv0
+            .forward_ws(ex, f1, h, w, hidden, false, None, wino)?;
         self.gn.group_norm(hidden, h * w, self.groups)?;
         crate::kernels::activation::relu_inplace(hidden.get_mut(..self.conv0.c_out * h * w).ok_or(InferError::WorkspaceMismatch)?);
         match &self.resize {

@@ -48,10 +48,22 @@ pub(crate) struct ResNetBufs<'a> {
     pub t1: &'a mut [f32],
     pub t2: &'a mut [f32],
     pub ds: &'a mut [f32],
+    /// Winograd scratch for the 3x3 convolutions that have the filters.
+    pub wino: &'a mut [f32],
     pub outs: [&'a mut [f32]; 3],
 }
 
 impl ResNet {
+    /// Bytes of the Winograd filters (besides the direct ones).
+    pub(crate) fn winograd_bytes(&self) -> usize {
+        self.stages
+            .iter()
+            .flatten()
+            .filter_map(|b| b.conv2.wino.as_ref())
+            .map(|w| w.bytes())
+            .sum()
+    }
+
     pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig) -> Result<Self, LoadError> {
         let w = cfg.backbone_width;
         let stem = Conv::load(st, &format!("{}.conv1", names::BODY), w, 3, 7, 2, 3)?;
@@ -116,7 +128,7 @@ impl ResNet {
     /// Run the body on input [3, h, w]; writes layer2/3/4 into `bufs.outs`.
     /// Bias, ReLU and the residual join are fused into the convolutions.
     pub(crate) fn forward(&self, ex: &Exec<'_>, input: &[f32], h: usize, w: usize, bufs: ResNetBufs<'_>) -> Result<(), InferError> {
-        let ResNetBufs { a, b, t1, t2, ds, outs } = bufs;
+        let ResNetBufs { a, b, t1, t2, ds, wino, outs } = bufs;
         let (h1, w1) = self.stem.forward(ex, input, h, w, a, true, None)?;
         let c = self.stem.c_out;
         let (mut h, mut w) = (pool_side(h1), pool_side(w1));
@@ -127,7 +139,7 @@ impl ResNet {
         for (si, blocks) in self.stages.iter().enumerate() {
             for blk in blocks {
                 let (h_, w_) = blk.conv1.forward(ex, x, h, w, t1, true, None)?;
-                let (oh, ow) = blk.conv2.forward(ex, t1, h_, w_, t2, true, None)?;
+                let (oh, ow) = blk.conv2.forward_ws(ex, t1, h_, w_, t2, true, None, wino)?;
                 // out = relu(conv3(t2) + identity or downsample(x)).
                 let identity: &[f32] = match &blk.downsample {
                     Some(dsc) => {
