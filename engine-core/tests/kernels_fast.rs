@@ -305,6 +305,10 @@ fn conv_patches_match_conv2d_reference() {
         (8, 33, 31, 16, 1, 1, 1),
         (16, 40, 40, 8, 3, 1, 1),
         (2, 1, 1, 3, 3, 1, 1),
+        // Stride-2 rows longer than a panel (pairs split at panel edges).
+        (3, 20, 70, 5, 7, 2, 3),
+        (4, 9, 64, 3, 1, 2, 0),
+        (2, 7, 67, 6, 3, 2, 1),
     ];
     for (t, &(ci, h, w, co, kk, s, p)) in cases.iter().enumerate() {
         let (oh, ow) = conv2d_out_dims(h, w, kk, kk, s, p).unwrap();

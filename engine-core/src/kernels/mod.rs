@@ -21,6 +21,9 @@
 //! * [`gemm`](mod@gemm), [`conv`]: the earlier stand-alone scalar/blocked
 //!   GEMM and im2col convolution with their naive `*_reference` versions
 //!   (public, tested against PyTorch values; the oracles).
+//! * [`winograd`]: Winograd F(2x2, 3x3) for 3x3 stride-1 convolutions
+//!   (filters transformed at load, products on the packed GEMM; safe
+//!   code).
 //! * norms, pooling, resize, activations.
 //!
 //! `unsafe` lives only in `exec` (scratch slots and disjoint output parts

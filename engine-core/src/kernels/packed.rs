@@ -873,8 +873,20 @@ fn write_run(dst: &mut [f32], kc: usize, p: usize, col: usize, run: Run<'_>) {
             }
             Run::Copy(s) => d.copy_from_slice(&s[done..done + take]),
             Run::Strided(s, _, st) => {
-                for (t, o) in d.iter_mut().enumerate() {
-                    *o = s.get((done + t) * st).copied().unwrap_or(0.0);
+                // Stride 2 (the stem and the stride-2 3x3 and downsample
+                // convolutions): the even elements of a pair run, a loop
+                // the compiler vectorizes, instead of a checked load each.
+                match s.get(2 * done..2 * (done + take)) {
+                    Some(pairs) if st == 2 => {
+                        for (o, p) in d.iter_mut().zip(pairs.chunks_exact(2)) {
+                            *o = p[0];
+                        }
+                    }
+                    _ => {
+                        for (t, o) in d.iter_mut().enumerate() {
+                            *o = s.get((done + t) * st).copied().unwrap_or(0.0);
+                        }
+                    }
                 }
             }
         }
