@@ -215,8 +215,9 @@ fn gemm_strided_output_leaves_other_columns_alone() {
 
 #[test]
 fn results_are_bit_identical_for_any_thread_count() {
-    // The second shape splits a prepacked B's GEMM by rows and columns.
-    for &(m, n, k) in &[(301, 130, 700), (900, 100, 40)] {
+    // The second shape splits a prepacked B's GEMM by rows and columns,
+    // the third (a B too narrow for column tasks) into finer row tasks.
+    for &(m, n, k) in &[(301, 130, 700), (900, 100, 40), (900, 32, 90)] {
         bit_identical_for_any_thread_count(m, n, k);
     }
 }
@@ -1126,4 +1127,62 @@ fn winograd_rejects_bad_lengths() {
     )
     .is_err());
     assert!(winograd_scratch_lens(usize::MAX, 2, 5, 5, 0).is_err());
+}
+
+// ----------------------------------------------------------------- panels --
+
+/// `panels_from_nk` / `panels_from_kn` give the layout `BOp::Panels`
+/// reads: a GEMM over them gives the bits of the same GEMM over the
+/// strided `Nk` / `Kn` operands (the attention's k^T and v, read in place
+/// with a row stride larger than the row), padding columns zero; short
+/// buffers are refused.
+#[test]
+fn panel_packers_give_the_strided_operands_bits() {
+    let cpu = host();
+    let mut scratch = Scratch::new(2);
+    for &(m, n, k, ld_extra) in &[(1, 1, 1, 0), (7, 17, 5, 3), (900, 37, 32, 224), (13, 64, 70, 1)] {
+        let a = rand_vec(m * k, 1);
+        // B^T rows (n rows of k, stride k + extra) and B rows (k rows of n).
+        let ldt = k + ld_extra;
+        let bt = rand_vec(n * ldt, 2);
+        let ldb = n + ld_extra;
+        let b = rand_vec(k * ldb, 3);
+        let len = panels_len(k, n).unwrap();
+        assert_eq!(len, n.div_ceil(16) * 16 * k);
+        for mode in FAST {
+            for par in [&Sequential as &dyn Parallel, &Threads(2)] {
+                for (transposed, src, ld) in [(true, &bt, ldt), (false, &b, ldb)] {
+                    let mut panels = vec![f32::NAN; len];
+                    let strided = if transposed {
+                        panels_from_nk(src, ld, n, k, &mut panels).unwrap();
+                        BOp::Nk { b: src, ldb: ld }
+                    } else {
+                        panels_from_kn(src, ld, k, n, &mut panels).unwrap();
+                        BOp::Kn { b: src, ldb: ld }
+                    };
+                    // Padding columns of the last panel are zero.
+                    if n % 16 != 0 {
+                        let last = &panels[(n / 16) * 16 * k..];
+                        assert!(last.chunks_exact(16).all(|r| r[n % 16..].iter().all(|&v| v == 0.0)));
+                    }
+                    let ex = Exec::new(mode, cpu, par, &mut scratch);
+                    let (mut want, mut got) = (vec![0.0f32; m * n], vec![0.0f32; m * n]);
+                    gemm(&ex, m, n, k, AOp::Rows { a: &a, lda: k }, strided, &mut want, n, Epilogue::NONE).unwrap();
+                    gemm(&ex, m, n, k, AOp::Rows { a: &a, lda: k }, BOp::Panels { b: &panels, stride: 16 * k }, &mut got, n, Epilogue::NONE).unwrap();
+                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(bits(&got), bits(&want), "{m}x{n}x{k} transposed {transposed} {mode:?}");
+                }
+            }
+        }
+        let mut short = vec![0.0f32; len - 1];
+        assert!(panels_from_nk(&bt, ldt, n, k, &mut short).is_err());
+        assert!(panels_from_kn(&b, ldb, k, n, &mut short).is_err());
+        let mut ok = vec![0.0f32; len];
+        assert!(panels_from_nk(&bt[..bt.len() - ld_extra - 1], ldt, n, k, &mut ok).is_err());
+        assert!(panels_from_kn(&b[..b.len() - ld_extra - 1], ldb, k, n, &mut ok).is_err());
+        // A panel stride shorter than a panel is refused by the GEMM.
+        let ex = Exec::new(KernelMode::Auto, cpu, &Sequential, &mut scratch);
+        let mut c = vec![0.0f32; m * n];
+        assert!(gemm(&ex, m, n, k, AOp::Rows { a: &a, lda: k }, BOp::Panels { b: &ok, stride: 16 * k - 1 }, &mut c, n, Epilogue::NONE).is_err());
+    }
 }

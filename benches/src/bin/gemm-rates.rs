@@ -8,7 +8,7 @@
 use std::time::Instant;
 
 use benches::rand_vec;
-use engine_core::kernels::{
+use engine_core::kernels::{panels_from_kn, panels_from_nk, panels_len, 
     conv3x3_winograd, gemm, winograd_scratch_lens, AOp, BOp, Epilogue, Exec, KernelMode, PackedA,
     PackedB, Patches, Path, Scratch, Sequential, Winograd3x3,
 };
@@ -129,53 +129,40 @@ fn main() {
         let v = rand_vec(nq * d, 8);
         let mut scores = vec![0.0f32; nq * nq];
         let mut attn = vec![0.0f32; nq * d];
+        // As the decoder runs them: k^T and v written into the GEMM's panel
+        // layout first (the time includes that), against the strided
+        // operands that each GEMM task packs again.
+        let mut panels = vec![0.0f32; panels_len(hd, nq).unwrap().max(panels_len(nq, hd).unwrap())];
         for (name, mode, peak) in &modes {
-            let best = best_secs(iters, || {
-                let ex = Exec::new(*mode, cpu, par, &mut scratch);
-                gemm(
-                    &ex,
-                    nq,
-                    nq,
-                    hd,
-                    AOp::Rows { a: &qk, lda: 2 * d },
-                    BOp::Nk {
-                        b: &qk[d..],
-                        ldb: 2 * d,
-                    },
-                    &mut scores,
-                    nq,
-                    Epilogue::NONE,
-                )
-                .unwrap();
-            });
-            let g = 2.0 * (nq * nq * hd) as f64 / best / 1e9;
-            println!(
-                "attn q k^T {nq}x{nq}x{hd} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)",
-                100.0 * g / peak
-            );
-            let best = best_secs(iters, || {
-                let ex = Exec::new(*mode, cpu, par, &mut scratch);
-                gemm(
-                    &ex,
-                    nq,
-                    hd,
-                    nq,
-                    AOp::Rows {
-                        a: &scores,
-                        lda: nq,
-                    },
-                    BOp::Kn { b: &v, ldb: d },
-                    &mut attn,
-                    d,
-                    Epilogue::NONE,
-                )
-                .unwrap();
-            });
-            let g = 2.0 * (nq * nq * hd) as f64 / best / 1e9;
-            println!(
-                "attn p v   {nq}x{hd}x{nq} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)",
-                100.0 * g / peak
-            );
+            for in_panels in [false, true] {
+                let how = if in_panels { "panels" } else { "strided" };
+                let best = best_secs(iters, || {
+                    let ex = Exec::new(*mode, cpu, par, &mut scratch);
+                    let a = AOp::Rows { a: &qk, lda: 2 * d };
+                    let b = if in_panels {
+                        panels_from_nk(&qk[d..], 2 * d, nq, hd, &mut panels).unwrap();
+                        BOp::Panels { b: &panels, stride: 16 * hd }
+                    } else {
+                        BOp::Nk { b: &qk[d..], ldb: 2 * d }
+                    };
+                    gemm(&ex, nq, nq, hd, a, b, &mut scores, nq, Epilogue::NONE).unwrap();
+                });
+                let g = 2.0 * (nq * nq * hd) as f64 / best / 1e9;
+                println!("attn q k^T {nq}x{nq}x{hd} {how:>7} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
+                let best = best_secs(iters, || {
+                    let ex = Exec::new(*mode, cpu, par, &mut scratch);
+                    let a = AOp::Rows { a: &scores, lda: nq };
+                    let b = if in_panels {
+                        panels_from_kn(&v, d, nq, hd, &mut panels).unwrap();
+                        BOp::Panels { b: &panels, stride: 16 * nq }
+                    } else {
+                        BOp::Kn { b: &v, ldb: d }
+                    };
+                    gemm(&ex, nq, hd, nq, a, b, &mut attn, d, Epilogue::NONE).unwrap();
+                });
+                let g = 2.0 * (nq * nq * hd) as f64 / best / 1e9;
+                println!("attn p v   {nq}x{hd}x{nq} {how:>7} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
+            }
         }
         // The stem's max pool (64 x 256 x 256 -> 64 x 128 x 128), reference
         // window loop against the separable planes.

@@ -52,7 +52,7 @@ pub use conv::{
 };
 pub use exec::{CpuFeatures, Exec, KernelMode, Parallel, Path, Scratch, Sequential, SLOT_FLOATS};
 pub use gemm::{gemm_nn, gemm_nn_reference, gemm_nt, gemm_nt_reference, linear};
-pub use packed::{gemm, AOp, BOp, Bias, Epilogue, PackedA, PackedB, Patches};
+pub use packed::{gemm, panels_from_kn, panels_from_nk, panels_len, AOp, BOp, Bias, Epilogue, PackedA, PackedB, Patches};
 pub use norm::{group_norm, layer_norm_rows, layer_norm_rows_into};
 pub use pool::{max_pool2d_3x3_s2_p1, max_pool2d_out_dim};
 pub use resize::{resize_bilinear, resize_bilinear_planned, ResizeAxis, ResizePlan};

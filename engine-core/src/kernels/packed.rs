@@ -287,6 +287,65 @@ impl PackedA {
     }
 }
 
+/// Floats of a `k x n` operand in the panel layout ([`BOp::Panels`] with
+/// stride `k * 16`): `ceil(n / 16)` panels of `k x 16`.
+pub fn panels_len(k: usize, n: usize) -> Result<usize, KernelError> {
+    const K: &str = "panels_len";
+    mul(K, mul(K, n.div_ceil(NR), k)?, NR)
+}
+
+/// Write `B[p][j] = src[j * ld + p]` (`n` rows of `k` values with row
+/// stride `ld`, i.e. `B` transposed: attention keys) into `dst` in the
+/// panel layout of [`BOp::Panels`] with stride `k * 16`; padding columns
+/// are zero. For a `B` that many GEMM tasks would each pack again.
+pub fn panels_from_nk(src: &[f32], ld: usize, n: usize, k: usize, dst: &mut [f32]) -> Result<(), KernelError> {
+    const K: &str = "panels_from_nk";
+    at_least(K, "src (n rows of ld)", span(K, n, k, ld)?, src.len())?;
+    let len = panels_len(k, n)?;
+    at_least(K, "dst (panels)", len, dst.len())?;
+    for (q, panel) in dst[..len].chunks_exact_mut(k.max(1) * NR).enumerate() {
+        let cols = NR.min(n - q * NR);
+        if cols < NR {
+            panel.fill(0.0);
+        }
+        for jj in 0..cols {
+            let j = q * NR + jj;
+            let Some(row) = src.get(j * ld..j * ld + k) else {
+                continue;
+            };
+            for (d, &v) in panel.chunks_exact_mut(NR).zip(row) {
+                d[jj] = v;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Write `B[p][j] = src[p * ld + j]` (`k` rows of `n` values with row
+/// stride `ld`: attention values) into `dst` in the panel layout of
+/// [`BOp::Panels`] with stride `k * 16`; padding columns are zero.
+pub fn panels_from_kn(src: &[f32], ld: usize, k: usize, n: usize, dst: &mut [f32]) -> Result<(), KernelError> {
+    const K: &str = "panels_from_kn";
+    at_least(K, "src (k rows of ld)", span(K, k, n, ld)?, src.len())?;
+    let len = panels_len(k, n)?;
+    at_least(K, "dst (panels)", len, dst.len())?;
+    for (q, panel) in dst[..len].chunks_exact_mut(k.max(1) * NR).enumerate() {
+        let j0 = q * NR;
+        let cols = NR.min(n - j0);
+        for (p, d) in panel.chunks_exact_mut(NR).enumerate() {
+            match src.get(p * ld + j0..p * ld + j0 + cols) {
+                Some(row) if cols == NR => d.copy_from_slice(row),
+                Some(row) => {
+                    d[..cols].copy_from_slice(row);
+                    d[cols..].fill(0.0);
+                }
+                None => d.fill(0.0),
+            }
+        }
+    }
+    Ok(())
+}
+
 /// The geometry of a convolution whose patch matrix is `B`
 /// (`k = c_in*kh*kw` rows, `n = h_out*w_out` columns).
 #[derive(Clone, Copy, Debug)]
@@ -552,7 +611,7 @@ pub fn gemm(
 /// threads about 4 tasks a thread: equal row tasks of at least 4 x 72 rows,
 /// and when that leaves too few (the decoder's 900 queries), the columns
 /// are split too, so each task streams only part of the weight instead of
-/// every task all of it.
+/// every task all of it; a B too narrow for that gets finer row tasks.
 fn packed_b_tasks(m: usize, n: usize, threads: usize) -> (usize, usize) {
     let all_cols = n.div_ceil(NR) * NR;
     let round = |rows: usize| rows.div_ceil(MR).saturating_mul(MR).clamp(MR, 8 * MC);
@@ -562,6 +621,14 @@ fn packed_b_tasks(m: usize, n: usize, threads: usize) -> (usize, usize) {
     let want = 4 * threads;
     let row_tasks = (m / (4 * MC)).clamp(1, want);
     let col_tasks = want.div_ceil(row_tasks).min(n.div_ceil(2 * NR)).max(1);
+    // A B too narrow to split its columns that far (the attention's
+    // 32-wide v, small heads): finer row tasks instead, down to MC rows
+    // (B is small, so streaming it per task costs little).
+    let row_tasks = if row_tasks * col_tasks < want {
+        want.div_ceil(col_tasks).min(m.div_ceil(MC)).max(row_tasks)
+    } else {
+        row_tasks
+    };
     let cols = n.div_ceil(col_tasks).div_ceil(2 * NR) * (2 * NR);
     (round(m.div_ceil(row_tasks)), cols.min(all_cols))
 }

@@ -18,7 +18,7 @@ use super::layers::{Linear, Mlp, Norm};
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::format::{names, ModelConfig};
-use crate::kernels::{gemm, softmax, softmax_with, AOp, BOp, Epilogue, Exec};
+use crate::kernels::{gemm, panels_from_kn, panels_from_nk, softmax, softmax_with, AOp, BOp, Epilogue, Exec};
 
 /// DINO's inverse_sigmoid: log(max(x, eps) / max(1 - x, eps)), x in [0, 1].
 pub(crate) fn inverse_sigmoid(x: f32) -> f32 {
@@ -69,6 +69,7 @@ pub(crate) struct DecoderBufs<'a> {
     pub hidden: &'a mut [f32],   // [N, max(ffn, d)]
     pub hidden2: &'a mut [f32],  // [N, d]
     pub delta: &'a mut [f32],    // [N, 4]
+    pub panels: &'a mut [f32],   // one head's k^T or v in GEMM panels
     pub attn: AttnBufs<'a>,
 }
 
@@ -136,7 +137,7 @@ impl Decoder {
         let layer = self.layers.get(i).ok_or(InferError::WorkspaceMismatch)?;
         let d = self.d;
         let nd = n * d;
-        let DecoderBufs { sine, qpos, qk_in, qk, v, scores, attn_out, tmp, hidden, hidden2, delta, attn } = bufs;
+        let DecoderBufs { sine, qpos, qk_in, qk, v, scores, attn_out, tmp, hidden, hidden2, delta, panels, attn } = bufs;
         let tgt = tgt.get_mut(..nd).ok_or(InferError::WorkspaceMismatch)?;
         let refs = refs.get(..n * 4).ok_or(InferError::WorkspaceMismatch)?;
 
@@ -173,9 +174,12 @@ impl Decoder {
         let path = ex.path();
         for h in 0..self.heads {
             let c0 = h * hd;
-            // scores = q_h k_h^T, read in place from the q | k rows.
+            // scores = q_h k_h^T, q read in place from the q | k rows; k_h^T
+            // (and v_h below) written once into the GEMM's panel layout,
+            // which every GEMM task would otherwise pack again.
             let a = AOp::Rows { a: qk.get(c0..).unwrap_or(&[]), lda: 2 * d };
-            let b = BOp::Nk { b: qk.get(d + c0..).unwrap_or(&[]), ldb: 2 * d };
+            panels_from_nk(qk.get(d + c0..).unwrap_or(&[]), 2 * d, n, hd, panels)?;
+            let b = BOp::Panels { b: panels, stride: hd * 16 };
             gemm(ex, n, n, hd, a, b, scores, n, Epilogue::NONE)?;
             ex.for_chunks(scores, 16 * n.max(1), &|_, rows| {
                 for row in rows.chunks_exact_mut(n.max(1)) {
@@ -184,7 +188,8 @@ impl Decoder {
             });
             // attn_out[:, head h] = softmax(scores) v_h.
             let a = AOp::Rows { a: scores, lda: n };
-            let b = BOp::Kn { b: v.get(c0..).unwrap_or(&[]), ldb: d };
+            panels_from_kn(v.get(c0..).unwrap_or(&[]), d, n, hd, panels)?;
+            let b = BOp::Panels { b: panels, stride: n * 16 };
             gemm(ex, n, hd, n, a, b, attn_out.get_mut(c0..).unwrap_or(&mut []), d, Epilogue::NONE)?;
         }
         layer.out_proj.forward_with(ex, attn_out, n, tmp, false, Some(tgt))?;

@@ -356,8 +356,8 @@ struct ArenaPlan {
     /// Two-stage: output memory, two MLP hidden buffers, all [S, d].
     ts: [usize; 3],
     /// Decoder layer: the attention's three buffers (sized for the S
-    /// tokens of the value), then the eleven of `decoder::DecoderBufs`.
-    dec: [usize; 14],
+    /// tokens of the value), then the twelve of `decoder::DecoderBufs`.
+    dec: [usize; 15],
 }
 
 impl ArenaPlan {
@@ -410,6 +410,9 @@ impl Workspace {
         let z = |n: usize| vec![0.0f32; n];
         let attn = [s * d, rows * hlp * 3, rows * d];
         let [av, ap, asm] = attn;
+        // One head's k^T (hd x nq) or v (nq x hd) in GEMM panels.
+        let hd = d / cfg.nheads.max(1);
+        let attn_panels = crate::kernels::panels_len(hd, nq).unwrap_or(0).max(crate::kernels::panels_len(nq, hd).unwrap_or(0));
         let mut plan = ArenaPlan {
             bb: [bp.act, bp.act, bp.t1, bp.t2, bp.ds, if model.has_winograd() { layers::WINOGRAD_SCRATCH_FLOATS } else { 0 }],
             enc: [s * d, s * d, 0, av, ap, asm],
@@ -429,6 +432,7 @@ impl Workspace {
                 nq * cfg.dim_feedforward.max(d), // hidden
                 nq * d,                          // hidden2
                 nq * 4,                          // delta
+                attn_panels,                     // panels
             ],
         };
         let ffn = cfg.dim_feedforward.max(1);
@@ -707,7 +711,7 @@ pub fn infer_with<'w>(
         let (before, after) = ws.refs.split_at_mut((i + 1) * nq4);
         let refs = &before[i * nq4..];
         let new_refs = &mut after[..nq4];
-        let [value, proj, sampled, sine, qpos, qk_in, qk, v, scores, attn_out, tmp, hidden, hidden2, delta] =
+        let [value, proj, sampled, sine, qpos, qk_in, qk, v, scores, attn_out, tmp, hidden, hidden2, delta, panels] =
             carve(&mut ws.arena, &ws.plan.dec)?;
         let bufs = decoder::DecoderBufs {
             sine,
@@ -721,6 +725,7 @@ pub fn infer_with<'w>(
             hidden,
             hidden2,
             delta,
+            panels,
             attn: AttnBufs { value, proj, sampled, timer },
         };
         let hs = &mut ws.hs[i * nqd..(i + 1) * nqd];
@@ -748,7 +753,7 @@ pub fn infer_with<'w>(
     model.decoder.class_head.forward(ex, hs_last, nq, &mut ws.pred_logits)?;
     {
         let head = model.decoder.bbox_head(last).ok_or(InferError::WorkspaceMismatch)?;
-        let [_, _, _, _, _, _, _, _, _, _, _, hidden, hidden2, delta] = carve(&mut ws.arena, &ws.plan.dec)?;
+        let [_, _, _, _, _, _, _, _, _, _, _, hidden, hidden2, delta, _] = carve(&mut ws.arena, &ws.plan.dec)?;
         head.forward(ex, hs_last, nq, hidden, hidden2, delta)?;
         let ref_last = &ws.refs[last * nq4..(last + 1) * nq4];
         for ((o, &dl), &r) in ws.pred_boxes[..nq4].iter_mut().zip(delta.iter()).zip(ref_last) {
