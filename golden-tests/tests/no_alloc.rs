@@ -1,14 +1,16 @@
 //! Inference allocates nothing (issue 4 / 8): a counting global allocator
 //! wraps the system one; after loading and planning, `infer` must perform
 //! zero allocations, for M0 (no extensions), M4 with the PAQI gate
-//! accepting, and M4 with it rejecting.
+//! accepting, and M4 with it rejecting, and for the full-size M4 (its
+//! 128- and 256-channel 3x3 convolutions run Winograd F(2x2, 3x3), which
+//! the tiny configurations' narrow layers do not).
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a failure should stop with its message
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 
 use engine_core::{infer, Model, Workspace};
-use golden_tests::engine_check::{convert_case, FramePixels};
+use golden_tests::engine_check::{convert_case, write_full_source, FramePixels};
 use golden_tests::fixtures::{list_cases, Case, Suite};
 
 struct Counting;
@@ -45,22 +47,34 @@ fn case(name: &str) -> Case {
     list_cases(Suite::Tiny).unwrap().into_iter().find(|c| c.name == name).unwrap()
 }
 
+/// The converted weight file of a case: tiny ones are committed, the
+/// full-size one is regenerated.
+fn weights(c: &Case) -> Vec<u8> {
+    if c.name.starts_with("full") {
+        let path = std::env::temp_dir().join(format!("gaze-noalloc-{}", std::process::id())).join(format!("{}.safetensors", c.name));
+        write_full_source(c, &path).unwrap();
+        let bytes = convert_case(c, &path).unwrap();
+        std::fs::remove_file(&path).ok();
+        bytes
+    } else {
+        convert_case(c, &c.model_safetensors_path()).unwrap()
+    }
+}
+
 /// Allocations during one `infer` (the test binary runs this test alone
 /// in its process, so no other thread allocates meanwhile).
-fn allocations_of_infer(name: &str, frame: &str) -> (usize, Option<bool>) {
-    let c = case(name);
-    let model = Model::from_bytes(&convert_case(&c, &c.model_safetensors_path()).unwrap()).unwrap();
-    let mut ws = Workspace::new(&model);
+fn allocations_of_infer(model: &Model, frame: &str) -> (usize, Option<bool>) {
+    let mut ws = Workspace::new(model);
     let png = Case::frame_png_path(frame, None).unwrap();
     let pixels = FramePixels::load(&png).unwrap();
     let f = pixels.frame();
     // Warm-up run outside the counted window (nothing is lazily allocated,
     // but this keeps the measurement about steady state too).
-    infer(&model, &mut ws, &f).unwrap();
+    infer(model, &mut ws, &f).unwrap();
     ALLOCS.store(0, Ordering::SeqCst);
     COUNTING.store(true, Ordering::SeqCst);
     let gate = {
-        let out = infer(&model, &mut ws, &f).unwrap();
+        let out = infer(model, &mut ws, &f).unwrap();
         out.gate.map(|g| g.accepted)
     };
     COUNTING.store(false, Ordering::SeqCst);
@@ -76,10 +90,17 @@ fn inference_performs_no_heap_allocation() {
     drop(v);
     assert!(ALLOCS.load(Ordering::SeqCst) >= 1, "the counting allocator does not count");
 
-    let (n, gate) = allocations_of_infer("tiny_m0", "thermal8");
+    let load = |c: &Case| Model::from_bytes(&weights(c)).unwrap();
+    let (n, gate) = allocations_of_infer(&load(&case("tiny_m0")), "thermal8");
     assert_eq!((n, gate), (0, None), "M0: allocations during infer");
-    let (n, gate) = allocations_of_infer("tiny_m4", "thermal8");
+    let (n, gate) = allocations_of_infer(&load(&case("tiny_m4")), "thermal8");
     assert_eq!((n, gate), (0, Some(true)), "M4, gate accepting: allocations during infer");
-    let (n, gate) = allocations_of_infer("tiny_m4_reject", "thermal8");
+    let (n, gate) = allocations_of_infer(&load(&case("tiny_m4_reject")), "thermal8");
     assert_eq!((n, gate), (0, Some(false)), "M4, gate rejecting: allocations during infer");
+    let full = list_cases(Suite::Full).unwrap();
+    let full = full.first().expect("the full-size case is missing");
+    let model = load(full);
+    assert!(model.winograd_bytes() > 0, "the full-size model should have Winograd filters");
+    let (n, _) = allocations_of_infer(&model, "thermal8");
+    assert_eq!(n, 0, "full-size M4 (Winograd convolutions): allocations during infer");
 }
