@@ -8,7 +8,7 @@
 //!   its PR curve.
 //! * [`dump`]: every stage of a frame into a safetensors file.
 //! * [`info`]: what a weight file holds.
-//! * [`bench`]: latency per frame and per stage; [`threads`]: CPU feature
+//! * [`bench`](mod@bench): latency per frame and per stage; [`threads`]: CPU feature
 //!   detection and the thread pool behind `--threads` within a frame.
 //! * [`cli`]: the argument parsing behind `src/bin/gaze-detr.rs`.
 

@@ -11,7 +11,7 @@
 //! * [`exec`]: how kernels run: [`KernelMode`] (`Auto`, `Portable`,
 //!   `Reference`), the host-stated [`CpuFeatures`], the [`Parallel`] hook
 //!   and per-thread [`Scratch`], bundled as an [`Exec`].
-//! * [`packed`]: the packed, blocked, threaded GEMM ([`gemm`]) with weights
+//! * [`packed`]: the packed, blocked, threaded GEMM ([`gemm()`]) with weights
 //!   prepacked at load ([`PackedA`], [`PackedB`]), convolutions as GEMM
 //!   over an implicit patch matrix ([`Patches`]), bias / residual / ReLU
 //!   fused into the store; `micro` holds its microkernels (6 x 32

@@ -4,7 +4,7 @@
 //! Blocking (BLIS order): for each `KC`-deep slab of `k`, a block of `B`
 //! (`KC x NC`, as 16-wide panels) and a block of `A` (`MC x KC`, as 6-row
 //! panels) are packed, and every 6 x 16 tile of the block product is one
-//! microkernel call ([`super::micro`]) with the `B` micro-panel in L1 and
+//! microkernel call (the private `micro` module) with the `B` micro-panel in L1 and
 //! the `A` block in L2. Weights are packed once at load ([`PackedA`] for
 //! convolution weights, [`PackedB`] for linear weights); activations are
 //! packed per call into the [`Scratch`](super::Scratch) slot of the thread

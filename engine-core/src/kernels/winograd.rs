@@ -17,7 +17,7 @@
 //! by element). The filters are transformed once at load (in f64, rounded
 //! once) into 16 `c_out x c_in` matrices `U_xi`; per call the input becomes
 //! 16 `c_in x tiles` matrices `V_xi` (`xi = 4i + j`), the 16 products
-//! `M_xi = U_xi V_xi` run on the packed GEMM ([`super::gemm`]), and the
+//! `M_xi = U_xi V_xi` run on the packed GEMM ([`gemm()`](super::gemm())), and the
 //! output transform adds the bias and the residual and applies ReLU.
 //!
 //! Results differ from the direct convolution by rounding only (the
