@@ -20,7 +20,7 @@ pub mod model;
 pub use error::{InferError, LoadError};
 pub use kernels::{CpuFeatures, KernelMode, Parallel, Sequential};
 pub use model::{
-    infer, infer_with, Detection, Frame, GateStats, InferOptions, Model, Output, Peak, Pixels, Stage, StageSink, StageTimer, Workspace,
+    infer, infer_with, Detection, Frame, GateStats, InferOptions, LoadOptions, Model, Output, Peak, Pixels, Stage, StageSink, StageTimer, Workspace,
 };
 
 /// Spec version of the inference contract this crate implements.

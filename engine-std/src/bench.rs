@@ -12,13 +12,13 @@ use serde_json::{json, Map, Value};
 use crate::error::{Error, Result};
 use crate::frames::FramePixels;
 use crate::json::f64_value;
-use crate::model_file::load_model;
+use crate::model_file::load_model_with;
 use crate::threads::{host_options, kernels_name, Pool};
 
 /// Usage of `gaze-detr bench`.
 pub const USAGE: &str = "\
 gaze-detr bench --weights W [--threads N] [--iters N] [--kernels auto|avx2|portable|reference]
-                [--image IMAGE] [--json]
+                [--image IMAGE] [--no-winograd] [--json]
 
 Times inference of one frame: one warm-up run, then N runs (default 5),
 reporting the median, min and max milliseconds per frame and the median per
@@ -27,6 +27,8 @@ stage (preprocess, backbone, neck, encoder, two_stage, decoder, post, and
 --kernels avx2 runs the AVX2 kernels on an AVX-512 CPU (same results).
 --threads N splits each frame over N threads (0: one per core; default 1).
 Without --image the frame is a synthetic 16-bit 640x512 thermal pattern.
+--no-winograd loads the model without Winograd filters (every convolution
+direct: less memory, slower 3x3 convolutions; see `gaze-detr info`).
 --json prints one JSON object (keys median_ms, min_ms, max_ms, stages, ...).";
 
 /// What `bench` was asked to do.
@@ -38,6 +40,8 @@ pub struct BenchArgs {
     pub kernels: KernelMode,
     pub image: Option<PathBuf>,
     pub json: bool,
+    /// Load with Winograd filters (`--no-winograd`: false).
+    pub winograd: bool,
 }
 
 /// Parse `--kernels`.
@@ -101,7 +105,7 @@ fn median(v: &mut [f64]) -> f64 {
 
 /// Run the benchmark; prints the report on stdout.
 pub fn bench(args: &BenchArgs) -> Result<Value> {
-    let lm = load_model(&args.weights)?;
+    let lm = load_model_with(&args.weights, &engine_core::LoadOptions { winograd: args.winograd })?;
     let model = &lm.model;
     let pool = Pool::new(args.threads.max(1));
     let mut ws = Workspace::with_threads(model, pool.threads());

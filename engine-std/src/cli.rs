@@ -171,7 +171,7 @@ fn dispatch(args: &[String]) -> Result<u8> {
             let p = parse(
                 rest,
                 &["--weights", "--out-dir", "--threshold", "--threads", "--json", "--window", "--annotations"],
-                &["--draw", "--priority-map"],
+                &["--draw", "--priority-map", "--no-winograd"],
                 "detect",
             )?;
             let args = DetectArgs {
@@ -185,6 +185,7 @@ fn dispatch(args: &[String]) -> Result<u8> {
                 json: p.path("--json"),
                 window: window(&p)?,
                 annotations: p.path("--annotations"),
+                winograd: !p.has("--no-winograd"),
             };
             if args.inputs.is_empty() {
                 return Err(Error::usage("`detect` needs at least one IMAGE or DIR (see `gaze-detr detect --help`)"));
@@ -192,7 +193,7 @@ fn dispatch(args: &[String]) -> Result<u8> {
             Ok(crate::detect::detect(&args)?.exit_code())
         }
         "bench" => {
-            let p = parse(rest, &["--weights", "--threads", "--iters", "--kernels", "--image"], &["--json"], "bench")?;
+            let p = parse(rest, &["--weights", "--threads", "--iters", "--kernels", "--image"], &["--json", "--no-winograd"], "bench")?;
             let iters = match p.value("--iters") {
                 None => 5,
                 Some(v) => v.trim().parse().map_err(|_| Error::usage(format!("--iters: `{v}` is not a whole number")))?,
@@ -204,6 +205,7 @@ fn dispatch(args: &[String]) -> Result<u8> {
                 kernels: crate::bench::parse_kernels(p.value("--kernels"))?,
                 image: p.path("--image"),
                 json: p.has("--json"),
+                winograd: !p.has("--no-winograd"),
             };
             crate::bench::bench(&args)?;
             Ok(0)

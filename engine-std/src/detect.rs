@@ -12,7 +12,7 @@ use crate::draw::Canvas;
 use crate::error::{Error, Result, EXIT_PARTIAL};
 use crate::frames::{collect_inputs, FramePixels, Window};
 use crate::json::{f32_value, write_pretty};
-use crate::model_file::{human_bytes, load_model};
+use crate::model_file::{human_bytes, load_model_with};
 use crate::progress::Progress;
 use crate::runner::run_indexed;
 use crate::visual::{render_detections, render_priority};
@@ -36,6 +36,8 @@ pub struct DetectArgs {
     pub window: Option<Window>,
     /// COCO annotations whose `images[].file_name` give the `image_id`s.
     pub annotations: Option<PathBuf>,
+    /// Load with Winograd filters (`--no-winograd`: false).
+    pub winograd: bool,
 }
 
 /// Per-frame settings.
@@ -187,7 +189,7 @@ pub fn detect(args: &DetectArgs) -> Result<DetectSummary> {
         return Err(Error::usage(format!("--threshold must be within 0..1, got {}", args.threshold)));
     }
     let paths = collect_inputs(&args.inputs)?;
-    let lm = load_model(&args.weights)?;
+    let lm = load_model_with(&args.weights, &engine_core::LoadOptions { winograd: args.winograd })?;
     let model = &lm.model;
     let cfg = model.config();
     let ids: Option<HashMap<String, Value>> = match &args.annotations {
@@ -377,6 +379,8 @@ options:
   --threads N        frames in parallel, one workspace per thread (1)
   --annotations GT   take image_id from GT's images[].file_name (default:
                      the file stem, as a string)
+  --no-winograd      every convolution direct: no Winograd filters (27 MiB
+                     less for the paper model, slower 3x3 convolutions)
 
 D/frames.json records every frame (size, format, gate, peaks, timing) and
 every skipped input. Exit status: 0 ok, 1 failed, 2 usage, 3 some inputs

@@ -3,7 +3,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use engine_core::Model;
+use engine_core::{LoadOptions, Model};
 
 use crate::error::{Error, Result};
 
@@ -24,14 +24,19 @@ pub struct LoadedModel {
     pub metadata: HashMap<String, String>,
 }
 
-/// Read and validate a converted weight file.
+/// Read and validate a converted weight file (default load options).
 pub fn load_model(path: &Path) -> Result<LoadedModel> {
+    load_model_with(path, &LoadOptions::default())
+}
+
+/// [`load_model`] with the given load options (`--no-winograd`).
+pub fn load_model_with(path: &Path, opts: &LoadOptions) -> Result<LoadedModel> {
     let shown = path.display();
     if path.is_dir() {
         return Err(Error::failed(format!("weights {shown}: is a folder, expected a converted .safetensors file")));
     }
     let bytes = std::fs::read(path).map_err(|e| Error::failed(format!("cannot read weights {shown}: {e}")))?;
-    let model = Model::from_bytes(&bytes).map_err(|e| {
+    let model = Model::from_bytes_with(&bytes, opts).map_err(|e| {
         let hint = match e {
             engine_core::LoadError::Metadata { .. } | engine_core::LoadError::Safetensors { .. } => {
                 " (expected a file written by `gaze-detr-convert convert CHECKPOINT OUT`; a PyTorch \

@@ -307,3 +307,24 @@ fn annotations_give_integer_image_ids() {
     let ids: std::collections::BTreeSet<i64> = r.as_array().unwrap().iter().map(|e| e["image_id"].as_i64().unwrap()).collect();
     assert_eq!(ids.into_iter().collect::<Vec<_>>(), [7, 9]);
 }
+
+/// `--no-winograd` (load every convolution direct) is accepted by `detect`
+/// and `bench` and gives the same detections as the default on a model
+/// without Winograd-sized layers.
+#[test]
+fn no_winograd_flag_runs_detect_and_bench() {
+    let w = weights("tiny_m4");
+    let mut results = Vec::new();
+    for extra in [None, Some("--no-winograd")] {
+        let out = tmp(&format!("detect_no_winograd_{}", extra.is_some()));
+        let mut args = vec!["detect".to_string(), "--weights".into(), s(&w), s(&frame(THERMAL8)), "--out-dir".into(), s(&out)];
+        args.extend(extra.map(String::from));
+        let run = gaze_detr(&args).ok();
+        assert!(run.stdout.contains("1 frame(s) done, 0 skipped"), "{}", run.stdout);
+        results.push(read_json(&out.join("detections.json")));
+    }
+    assert_eq!(results[0], results[1]);
+    let run = gaze_detr(&["bench", "--weights", &s(&w), "--iters", "1", "--no-winograd", "--json"]).ok();
+    let v: serde_json::Value = serde_json::from_str(run.stdout.trim()).unwrap();
+    assert!(v["median_ms"].as_f64().is_some_and(|m| m > 0.0), "{}", run.stdout);
+}

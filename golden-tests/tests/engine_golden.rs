@@ -4,7 +4,7 @@
 //! full-size case with its weights regenerated from the manifest.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a failure should stop with its message
 
-use engine_core::{Model, Workspace};
+use engine_core::{LoadOptions, Model, Workspace};
 use golden_tests::engine_check::{check_case, convert_case, write_full_source};
 use golden_tests::fixtures::{list_cases, Suite};
 
@@ -58,6 +58,15 @@ fn full_size_case_matches_reference_stage_by_stage() {
         );
         drop(ws);
         failures += check_all_frames(&model, case, &case.name);
+        // The same file loaded without Winograd filters (every convolution
+        // direct, `LoadOptions::winograd = false`): the same goldens hold,
+        // and the filters and their scratch are gone.
+        let direct = Model::from_bytes_with(&bytes, &LoadOptions { winograd: false }).unwrap();
+        assert!(model.winograd_bytes() > 0, "the full-size model should have Winograd filters");
+        assert_eq!(direct.winograd_bytes(), 0);
+        assert_eq!(Workspace::new(&model).bytes() - Workspace::new(&direct).bytes(), 4 << 20, "the Winograd scratch is 4 MiB");
+        drop(model);
+        failures += check_all_frames(&direct, case, &format!("{} (no Winograd)", case.name));
     }
     assert_eq!(failures, 0, "stage comparisons failed (see the report above)");
 }

@@ -65,6 +65,7 @@ impl Conv {
             && pad == 1
             && WINOGRAD_C_IN.contains(&c_in)
             && !st.half_weights()
+            && st.winograd
         {
             Some(Winograd3x3::from_oihw(&w, c_out, c_in)?)
         } else {

@@ -200,10 +200,35 @@ const SRCS: [&str; 6] = ["srcs.0", "srcs.1", "srcs.2", "srcs.3", "srcs.4", "srcs
 const RPFM: [&str; 6] = ["rpfm.0", "rpfm.1", "rpfm.2", "rpfm.3", "rpfm.4", "rpfm.5"];
 const LAYERS: [&str; 3] = ["backbone.layer2", "backbone.layer3", "backbone.layer4"];
 
+/// Choices made when a model is loaded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LoadOptions {
+    /// Winograd F(2x2, 3x3) filters for the 128- and 256-channel 3x3
+    /// stride-1 convolutions of f32 files (default: on). They take 16/9 of
+    /// those filters' bytes on top of the direct ones (27.3 MiB for the
+    /// paper model) and 4 MiB of workspace, and run those convolutions in
+    /// 0.56-0.65x the time; off, every convolution is direct (the memory
+    /// of a board that cannot spare it).
+    pub winograd: bool,
+}
+
+impl Default for LoadOptions {
+    fn default() -> Self {
+        Self { winograd: true }
+    }
+}
+
 impl Model {
-    /// Parse and validate a converted weight file (see `format`).
+    /// Parse and validate a converted weight file (see `format`), with
+    /// the default [`LoadOptions`].
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, LoadError> {
+        Self::from_bytes_with(bytes, &LoadOptions::default())
+    }
+
+    /// [`from_bytes`](Self::from_bytes) with the given options.
+    pub fn from_bytes_with(bytes: &[u8], opts: &LoadOptions) -> Result<Self, LoadError> {
         let (cfg, mut st) = weights::read(bytes)?;
+        st.winograd = opts.winograd;
         let shapes = cfg.level_shapes();
         let d = cfg.d_model;
         let [ih, iw] = cfg.input_size;

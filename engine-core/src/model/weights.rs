@@ -24,6 +24,9 @@ pub(crate) struct TensorStore<'a> {
     /// Shape, bytes and (f16 files) the exponent `e` of each tensor.
     tensors: BTreeMap<String, (Vec<usize>, &'a [u8], i32)>,
     dtype: WeightDtype,
+    /// Build Winograd filters where a convolution qualifies
+    /// ([`crate::model::LoadOptions::winograd`]).
+    pub(crate) winograd: bool,
 }
 
 impl TensorStore<'_> {
@@ -146,7 +149,7 @@ pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore<'_>), LoadE
         tensors.insert(spec.name.clone(), (spec.shape.clone(), data, e));
     }
     let dtype = cfg.dtype;
-    Ok((cfg, TensorStore { tensors, dtype }))
+    Ok((cfg, TensorStore { tensors, dtype, winograd: true }))
 }
 
 /// Whether every little-endian value is finite (no NaN, no infinity): an
