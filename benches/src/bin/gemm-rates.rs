@@ -2,15 +2,16 @@
 //! (or `--threads N`), AVX2 and (where the CPU has it) AVX-512 kernels, best of `--iters`
 //! (default 5) runs, next to both FMA peaks measured in the same process.
 //! `cargo run --release -p benches --bin gemm-rates [-- --iters N] [--threads N] [--linear] [--conv C_IN,C_OUT,SIDE]`
-//! (`--linear`: the linear shapes only; `--conv`: that convolution only)
+//! (`--linear`: the linear shapes, attention and pool only; `--conv`: that convolution only)
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a developer tool: fail loudly
 
 use std::time::Instant;
 
 use benches::rand_vec;
-use engine_core::kernels::{panels_from_kn, panels_from_nk, panels_len, 
-    conv3x3_winograd, gemm, winograd_scratch_lens, AOp, BOp, Epilogue, Exec, KernelMode, PackedA,
-    PackedB, Patches, Path, Scratch, Sequential, Winograd3x3,
+use engine_core::kernels::{
+    conv3x3_winograd, gemm, max_pool2d_3x3_s2_p1, panels_from_kn, panels_from_nk, panels_len, winograd_scratch_lens, AOp,
+    BOp, CpuFeatures, Epilogue, Exec, KernelMode, PackedA, PackedB, Parallel, Patches, Path, Scratch, Sequential,
+    Winograd3x3,
 };
 use engine_std::threads::host_cpu;
 
@@ -25,14 +26,28 @@ fn best_secs(iters: usize, mut run: impl FnMut()) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
+/// What every measurement needs.
+struct Ctx<'a> {
+    iters: usize,
+    cpu: CpuFeatures,
+    par: &'a dyn Parallel,
+    scratch: Scratch,
+    /// (name, kernels, FMA peak of all threads in GFLOP/s).
+    modes: Vec<(&'static str, KernelMode, f64)>,
+}
+
+impl Ctx<'_> {
+    /// Best time of `body` run with a fresh `Exec` of `mode`.
+    fn time(&mut self, mode: KernelMode, mut body: impl FnMut(&Exec<'_>)) -> f64 {
+        let (cpu, par, scratch) = (self.cpu, self.par, &mut self.scratch);
+        best_secs(self.iters, || body(&Exec::new(mode, cpu, par, scratch)))
+    }
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let arg = |name: &str, default: usize| -> usize {
-        args.iter()
-            .position(|a| a == name)
-            .and_then(|i| args.get(i + 1))
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(default)
+        args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok()).unwrap_or(default)
     };
     let (iters, threads) = (arg("--iters", 5), arg("--threads", 1));
     let linear_only = args.iter().any(|a| a == "--linear");
@@ -43,147 +58,114 @@ fn main() {
         .and_then(|i| args.get(i + 1))
         .map(|v| v.split(',').filter_map(|x| x.parse().ok()).collect());
     let pool = engine_std::threads::Pool::new(threads.max(1));
-    let par: &dyn engine_core::kernels::Parallel = if threads > 1 { &pool } else { &Sequential };
+    let par: &dyn Parallel = if threads > 1 { &pool } else { &Sequential };
     let cpu = host_cpu();
     let (p2, p5) = (benches::fma_peak_gflops(), benches::fma512_peak_gflops());
     println!("FMA peak, one thread: AVX2 {p2:.1} GFLOP/s, AVX-512 {p5:.1} GFLOP/s; GEMMs on {threads} thread(s), % of threads x peak");
-    let (p2, p5) = (p2 * threads as f64, p5 * threads as f64);
-    let mut modes = vec![("avx2", KernelMode::Avx2, p2)];
+    let mut modes = vec![("avx2", KernelMode::Avx2, p2 * threads as f64)];
     if Path::select(KernelMode::Auto, cpu) == Path::Avx512 {
-        modes.push(("avx512", KernelMode::Auto, p5));
+        modes.push(("avx512", KernelMode::Auto, p5 * threads as f64));
     }
-    let mut scratch = Scratch::new(threads.max(1));
+    let mut cx = Ctx { iters, cpu, par, scratch: Scratch::new(threads.max(1)), modes };
     if only.is_none() {
-        // In-cache upper bound: a 72 x 256 x 256 product whose operands stay in L2.
-        {
-            let (m, n, k) = (72, 256, 256);
-            let a = rand_vec(m * k, 1);
-            let w = PackedB::from_nk(&rand_vec(n * k, 2), n, k).unwrap();
-            let mut out = vec![0.0f32; m * n];
-            for (name, mode, peak) in &modes {
-                let best = best_secs(iters, || {
-                    for _ in 0..200 {
-                        let ex = Exec::new(*mode, cpu, par, &mut scratch);
-                        gemm(
-                            &ex,
-                            m,
-                            n,
-                            k,
-                            AOp::Rows { a: &a, lda: k },
-                            BOp::Packed(&w),
-                            &mut out,
-                            n,
-                            Epilogue::NONE,
-                        )
-                        .unwrap();
-                    }
-                });
-                let g = 200.0 * 2.0 * (m * n * k) as f64 / best / 1e9;
-                println!(
-                    "in-cache {m}x{n}x{k} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)",
-                    100.0 * g / peak
-                );
-            }
-        }
-        let linear = [
-            (5440, 2048, 256),
-            (5440, 256, 2048),
-            (5440, 256, 256),
-            (900, 256, 256),
-            (900, 2048, 256),
-            (900, 256, 2048),
-        ];
-        for (m, n, k) in linear {
-            let a = rand_vec(m * k, 1);
-            let w = PackedB::from_nk(&rand_vec(n * k, 2), n, k).unwrap();
-            let bias = rand_vec(n, 3);
-            let mut out = vec![0.0f32; m * n];
-            for (name, mode, peak) in &modes {
-                let best = best_secs(iters, || {
-                    let ex = Exec::new(*mode, cpu, par, &mut scratch);
-                    gemm(
-                        &ex,
-                        m,
-                        n,
-                        k,
-                        AOp::Rows { a: &a, lda: k },
-                        BOp::Packed(&w),
-                        &mut out,
-                        n,
-                        Epilogue::cols(&bias),
-                    )
-                    .unwrap();
-                });
-                let g = 2.0 * (m * n * k) as f64 / best / 1e9;
-                println!(
-                    "linear {m:>5}x{n:>4}x{k:>4} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)",
-                    100.0 * g / peak
-                );
-            }
-        }
-        // The decoder's self-attention per head, operands read in place from
-        // the q | k rows (stride 2d) and the v rows (stride d): scores = q k^T
-        // (900 x 900 x 32), then scores v (900 x 32 x 900).
-        let (nq, hd, d) = (900, 32, 256);
-        let qk = rand_vec(nq * 2 * d, 7);
-        let v = rand_vec(nq * d, 8);
-        let mut scores = vec![0.0f32; nq * nq];
-        let mut attn = vec![0.0f32; nq * d];
-        // As the decoder runs them: k^T and v written into the GEMM's panel
-        // layout first (the time includes that), against the strided
-        // operands that each GEMM task packs again.
-        let mut panels = vec![0.0f32; panels_len(hd, nq).unwrap().max(panels_len(nq, hd).unwrap())];
-        for (name, mode, peak) in &modes {
-            for in_panels in [false, true] {
-                let how = if in_panels { "panels" } else { "strided" };
-                let best = best_secs(iters, || {
-                    let ex = Exec::new(*mode, cpu, par, &mut scratch);
-                    let a = AOp::Rows { a: &qk, lda: 2 * d };
-                    let b = if in_panels {
-                        panels_from_nk(&qk[d..], 2 * d, nq, hd, &mut panels).unwrap();
-                        BOp::Panels { b: &panels, stride: 16 * hd }
-                    } else {
-                        BOp::Nk { b: &qk[d..], ldb: 2 * d }
-                    };
-                    gemm(&ex, nq, nq, hd, a, b, &mut scores, nq, Epilogue::NONE).unwrap();
-                });
-                let g = 2.0 * (nq * nq * hd) as f64 / best / 1e9;
-                println!("attn q k^T {nq}x{nq}x{hd} {how:>7} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
-                let best = best_secs(iters, || {
-                    let ex = Exec::new(*mode, cpu, par, &mut scratch);
-                    let a = AOp::Rows { a: &scores, lda: nq };
-                    let b = if in_panels {
-                        panels_from_kn(&v, d, nq, hd, &mut panels).unwrap();
-                        BOp::Panels { b: &panels, stride: 16 * nq }
-                    } else {
-                        BOp::Kn { b: &v, ldb: d }
-                    };
-                    gemm(&ex, nq, hd, nq, a, b, &mut attn, d, Epilogue::NONE).unwrap();
-                });
-                let g = 2.0 * (nq * nq * hd) as f64 / best / 1e9;
-                println!("attn p v   {nq}x{hd}x{nq} {how:>7} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
-            }
-        }
-        // The stem's max pool (64 x 256 x 256 -> 64 x 128 x 128), reference
-        // window loop against the separable planes.
-        let x = rand_vec(64 * 256 * 256, 9);
-        let mut out = vec![0.0f32; 64 * 128 * 128];
-        for (name, mode) in [
-            ("reference", KernelMode::Reference),
-            ("fast", KernelMode::Auto),
-        ] {
-            let best = best_secs(iters, || {
-                let ex = Exec::new(mode, cpu, par, &mut scratch);
-                engine_core::kernels::max_pool2d_3x3_s2_p1(&ex, &x, 64, 256, 256, &mut out)
-                    .unwrap();
+        linear(&mut cx);
+        attention(&mut cx);
+        max_pool(&mut cx);
+    }
+    if !linear_only || only.is_some() {
+        convs(&mut cx, only.as_deref());
+    }
+}
+
+/// Linear layers (`x W^T + b`, W prepacked), the model's shapes, after an
+/// in-cache upper bound: a 72 x 256 x 256 product run 200 times, whose
+/// operands stay in L2.
+fn linear(cx: &mut Ctx<'_>) {
+    let shapes = [
+        ("in-cache", 72, 256, 256, 200),
+        ("linear", 5440, 2048, 256, 1),
+        ("linear", 5440, 256, 2048, 1),
+        ("linear", 5440, 256, 256, 1),
+        ("linear", 900, 256, 256, 1),
+        ("linear", 900, 2048, 256, 1),
+        ("linear", 900, 256, 2048, 1),
+    ];
+    for (what, m, n, k, reps) in shapes {
+        let a = rand_vec(m * k, 1);
+        let w = PackedB::from_nk(&rand_vec(n * k, 2), n, k).unwrap();
+        let bias = rand_vec(n, 3);
+        let mut out = vec![0.0f32; m * n];
+        for (name, mode, peak) in cx.modes.clone() {
+            let best = cx.time(mode, |ex| {
+                for _ in 0..reps {
+                    let (a, b) = (AOp::Rows { a: &a, lda: k }, BOp::Packed(&w));
+                    gemm(ex, m, n, k, a, b, &mut out, n, Epilogue::cols(&bias)).unwrap();
+                }
             });
-            println!("max pool 64x256x256 {name:>9}: {:6.2} ms", best * 1e3);
-        }
-        if linear_only {
-            return;
+            let g = reps as f64 * 2.0 * (m * n * k) as f64 / best / 1e9;
+            println!("{what} {m:>5}x{n:>4}x{k:>4} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
         }
     }
-    // Convolutions as GEMM: (c_in, c_out, side, kernel, stride).
+}
+
+/// The decoder's self-attention per head, q read in place from the q | k
+/// rows (stride 2d): scores = q k^T (900 x 900 x 32), then scores v
+/// (900 x 32 x 900). As the decoder runs them (k^T and v written into the
+/// GEMM's panel layout first, the time includes that) and, against that,
+/// with the strided operands that each GEMM task packs again.
+fn attention(cx: &mut Ctx<'_>) {
+    let (nq, hd, d) = (900, 32, 256);
+    let qk = rand_vec(nq * 2 * d, 7);
+    let v = rand_vec(nq * d, 8);
+    let mut scores = vec![0.0f32; nq * nq];
+    let mut attn = vec![0.0f32; nq * d];
+    let mut panels = vec![0.0f32; panels_len(hd, nq).unwrap().max(panels_len(nq, hd).unwrap())];
+    let gflop = 2.0 * (nq * nq * hd) as f64 / 1e9;
+    for (name, mode, peak) in cx.modes.clone() {
+        for in_panels in [false, true] {
+            let how = if in_panels { "panels" } else { "strided" };
+            let best = cx.time(mode, |ex| {
+                let b = if in_panels {
+                    panels_from_nk(&qk[d..], 2 * d, nq, hd, &mut panels).unwrap();
+                    BOp::Panels { b: &panels, stride: 16 * hd }
+                } else {
+                    BOp::Nk { b: &qk[d..], ldb: 2 * d }
+                };
+                gemm(ex, nq, nq, hd, AOp::Rows { a: &qk, lda: 2 * d }, b, &mut scores, nq, Epilogue::NONE).unwrap();
+            });
+            let g = gflop / best;
+            println!("attn q k^T {nq}x{nq}x{hd} {how:>7} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
+            let best = cx.time(mode, |ex| {
+                let b = if in_panels {
+                    panels_from_kn(&v, d, nq, hd, &mut panels).unwrap();
+                    BOp::Panels { b: &panels, stride: 16 * nq }
+                } else {
+                    BOp::Kn { b: &v, ldb: d }
+                };
+                gemm(ex, nq, hd, nq, AOp::Rows { a: &scores, lda: nq }, b, &mut attn, d, Epilogue::NONE).unwrap();
+            });
+            let g = gflop / best;
+            println!("attn p v   {nq}x{hd}x{nq} {how:>7} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
+        }
+    }
+}
+
+/// The stem's max pool (64 x 256 x 256 -> 64 x 128 x 128): the reference
+/// window loop against the separable planes.
+fn max_pool(cx: &mut Ctx<'_>) {
+    let x = rand_vec(64 * 256 * 256, 9);
+    let mut out = vec![0.0f32; 64 * 128 * 128];
+    for (name, mode) in [("reference", KernelMode::Reference), ("fast", KernelMode::Auto)] {
+        let best = cx.time(mode, |ex| max_pool2d_3x3_s2_p1(ex, &x, 64, 256, 256, &mut out).unwrap());
+        println!("max pool 64x256x256 {name:>9}: {:6.2} ms", best * 1e3);
+    }
+}
+
+/// Convolutions as GEMM over the implicit patch matrix (`only`: one
+/// `[c_in, c_out, side]`), each 3x3 stride-1 one also as Winograd
+/// F(2x2, 3x3), rated by the direct convolution's FLOPs.
+fn convs(cx: &mut Ctx<'_>, only: Option<&[usize]>) {
+    // (c_in, c_out, side, kernel, stride).
     let convs = [
         (256, 256, 64, 3, 1),
         (256, 256, 63, 3, 1),
@@ -203,64 +185,32 @@ fn main() {
         (3, 64, 512, 7, 2),
     ];
     for (ci, co, side, kk, stride) in convs {
-        if only.as_ref().is_some_and(|o| o[..] != [ci, co, side]) {
+        if only.is_some_and(|o| o != [ci, co, side]) {
             continue;
         }
         let pad = kk / 2;
         let out_side = (side + 2 * pad - kk) / stride + 1;
+        let npix = out_side * out_side;
         let x = rand_vec(ci * side * side, 4);
-        let wt = PackedA::from_rows(&rand_vec(co * ci * kk * kk, 5), co, ci * kk * kk).unwrap();
+        let w = rand_vec(co * ci * kk * kk, 5);
+        let wt = PackedA::from_rows(&w, co, ci * kk * kk).unwrap();
+        let mut wino = (kk == 3 && stride == 1).then(|| {
+            let (vl, ml) = winograd_scratch_lens(ci, co, side, side, usize::MAX).unwrap();
+            (Winograd3x3::from_oihw(&w, co, ci).unwrap(), vec![0.0f32; vl], vec![0.0f32; ml])
+        });
         let bias = rand_vec(co, 6);
-        let mut out = vec![0.0f32; co * out_side * out_side];
-        for (name, mode, peak) in &modes {
-            let p = Patches {
-                input: &x,
-                c_in: ci,
-                h: side,
-                w: side,
-                kh: kk,
-                kw: kk,
-                stride,
-                pad,
-                h_out: out_side,
-                w_out: out_side,
-            };
-            let best = best_secs(iters, || {
-                let ex = Exec::new(*mode, cpu, par, &mut scratch);
-                gemm(
-                    &ex,
-                    co,
-                    out_side * out_side,
-                    ci * kk * kk,
-                    AOp::Packed(&wt),
-                    BOp::Patches(p),
-                    &mut out,
-                    out_side * out_side,
-                    Epilogue::rows(&bias),
-                )
-                .unwrap();
+        let mut out = vec![0.0f32; co * npix];
+        let p = Patches { input: &x, c_in: ci, h: side, w: side, kh: kk, kw: kk, stride, pad, h_out: out_side, w_out: out_side };
+        for (name, mode, peak) in cx.modes.clone() {
+            let best = cx.time(mode, |ex| {
+                let (a, b) = (AOp::Packed(&wt), BOp::Patches(p));
+                gemm(ex, co, npix, ci * kk * kk, a, b, &mut out, npix, Epilogue::rows(&bias)).unwrap();
             });
-            let g = 2.0 * (co * ci * kk * kk * out_side * out_side) as f64 / best / 1e9;
+            let g = 2.0 * (co * ci * kk * kk * npix) as f64 / best / 1e9;
             println!("conv {kk}x{kk}/{stride} {ci:>4}->{co:<4} on {side:>3}^2 {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
-            if kk == 3 && stride == 1 {
-                // Winograd F(2x2, 3x3), rated by the direct convolution's FLOPs.
-                let wt = Winograd3x3::from_oihw(&rand_vec(co * ci * 9, 5), co, ci).unwrap();
-                let (vl, ml) = winograd_scratch_lens(ci, co, side, side, usize::MAX).unwrap();
-                let (mut v, mut m) = (vec![0.0f32; vl], vec![0.0f32; ml]);
-                let wbest = best_secs(iters, || {
-                    let ex = Exec::new(*mode, cpu, par, &mut scratch);
-                    conv3x3_winograd(
-                        &ex,
-                        &wt,
-                        &x,
-                        side,
-                        side,
-                        &mut out,
-                        Epilogue::rows(&bias),
-                        &mut v,
-                        &mut m,
-                    )
-                    .unwrap();
+            if let Some((u, v, m)) = wino.as_mut() {
+                let wbest = cx.time(mode, |ex| {
+                    conv3x3_winograd(ex, u, &x, side, side, &mut out, Epilogue::rows(&bias), v, m).unwrap();
                 });
                 println!("  winograd F(2x2,3x3)              {name:>6}: {:6.1} GFLOP/s direct-equivalent, {:.2}x the direct time", g * best / wbest, wbest / best);
             }
