@@ -83,12 +83,29 @@ impl Conv {
         (n + 2 * self.pad).saturating_sub(self.k) / self.stride + 1
     }
 
+    /// `out` = relu?(conv(input) + residual). input [c_in, h, w], out and
+    /// residual [c_out, h', w']. Always the direct convolution (see
+    /// [`forward_ws`](Self::forward_ws)).
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn forward(
+        &self,
+        ex: &Exec<'_>,
+        input: &[f32],
+        h: usize,
+        w: usize,
+        out: &mut [f32],
+        relu: bool,
+        residual: Option<&[f32]>,
+    ) -> Result<(usize, usize), InferError> {
+        self.forward_ws(ex, input, h, w, out, relu, residual, &mut [])
+    }
+
     /// [`forward`](Self::forward), through the Winograd filters where the
     /// convolution has them and the path is not `Reference` (the direct
     /// convolution stays the oracle), with `scratch` for the transformed
     /// input and the products ([`WINOGRAD_SCRATCH_FLOATS`] planned; tile
     /// rows run in groups that fit; an image too wide for even one tile
-    /// row in `scratch` runs the direct convolution).
+    /// row in `scratch`, or no scratch, runs the direct convolution).
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn forward_ws(
         &self,
@@ -101,59 +118,23 @@ impl Conv {
         residual: Option<&[f32]>,
         scratch: &mut [f32],
     ) -> Result<(usize, usize), InferError> {
-        if let (Some(wt), false) = (&self.wino, ex.path() == Path::Reference) {
-            let (vl, ml) = winograd_scratch_lens(self.c_in, self.c_out, h, w, scratch.len())?;
-            if vl + ml <= scratch.len() {
-                let npix = h * w;
-                let input = input
-                    .get(..self.c_in * npix)
-                    .ok_or(InferError::WorkspaceMismatch)?;
-                let out = out
-                    .get_mut(..self.c_out * npix)
-                    .ok_or(InferError::WorkspaceMismatch)?;
-                let mut epi = Epilogue::rows(&self.b).relu(relu);
-                if let Some(r) = residual {
-                    epi = epi.residual(
-                        r.get(..self.c_out * npix)
-                            .ok_or(InferError::WorkspaceMismatch)?,
-                        npix,
-                    );
-                }
-                let (v, m) = scratch.split_at_mut(vl);
-                conv3x3_winograd(
-                    ex,
-                    wt,
-                    input,
-                    h,
-                    w,
-                    out,
-                    epi,
-                    v,
-                    m.get_mut(..ml).ok_or(InferError::WorkspaceMismatch)?,
-                )?;
-                return Ok((h, w));
-            }
-        }
-        self.forward(ex, input, h, w, out, relu, residual)
-    }
-
-    /// `out` = relu?(conv(input) + residual). input [c_in, h, w], out and
-    /// residual [c_out, h', w'].
-    #[allow(clippy::too_many_arguments)]
-    pub(crate) fn forward(
-        &self,
-        ex: &Exec<'_>,
-        input: &[f32],
-        h: usize,
-        w: usize,
-        out: &mut [f32],
-        relu: bool,
-        residual: Option<&[f32]>,
-    ) -> Result<(usize, usize), InferError> {
         let (oh, ow) = (self.out_side(h), self.out_side(w));
         let npix = oh * ow;
         let input = input.get(..self.c_in * h * w).ok_or(InferError::WorkspaceMismatch)?;
         let out = out.get_mut(..self.c_out * npix).ok_or(InferError::WorkspaceMismatch)?;
+        let mut epi = Epilogue::rows(&self.b).relu(relu);
+        if let Some(r) = residual {
+            epi = epi.residual(r.get(..self.c_out * npix).ok_or(InferError::WorkspaceMismatch)?, npix);
+        }
+        if let (Some(wt), false) = (&self.wino, ex.path() == Path::Reference) {
+            let (vl, ml) = winograd_scratch_lens(self.c_in, self.c_out, h, w, scratch.len())?;
+            if vl + ml <= scratch.len() {
+                let (v, m) = scratch.split_at_mut(vl);
+                let m = m.get_mut(..ml).ok_or(InferError::WorkspaceMismatch)?;
+                conv3x3_winograd(ex, wt, input, h, w, out, epi, v, m)?;
+                return Ok((oh, ow));
+            }
+        }
         let kdim = self.c_in * self.k * self.k;
         let b = if self.k == 1 && self.stride == 1 && self.pad == 0 {
             // The input already is the [c_in, h*w] patch matrix.
@@ -172,10 +153,6 @@ impl Conv {
                 w_out: ow,
             })
         };
-        let mut epi = Epilogue::rows(&self.b).relu(relu);
-        if let Some(r) = residual {
-            epi = epi.residual(r.get(..self.c_out * npix).ok_or(InferError::WorkspaceMismatch)?, npix);
-        }
         gemm(ex, self.c_out, npix, kdim, AOp::Packed(&self.w), b, out, npix, epi)?;
         Ok((oh, ow))
     }
