@@ -90,6 +90,12 @@ impl Parallel for Eager {
     }
 }
 
+/// The bit patterns of `v` (to compare results exactly, NaN payloads and
+/// the sign of zero included).
+fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
 fn max_rel(got: &[f32], want: &[f32], scale: &[f32]) -> f32 {
     got.iter()
         .zip(want)
@@ -931,8 +937,7 @@ fn separable_max_pool_gives_the_window_loop_bits() {
                     let ex = Exec::new(mode, cpu, par, &mut scratch);
                     let mut got = vec![1.5f32; n];
                     max_pool2d_3x3_s2_p1(&ex, &x, c, h, w, &mut got).unwrap();
-                    let (gb, wb): (Vec<u32>, Vec<u32>) = (got.iter().map(|v| v.to_bits()).collect(), want.iter().map(|v| v.to_bits()).collect());
-                    assert_eq!(gb, wb, "{c}x{h}x{w} {mode:?}");
+                    assert_eq!(bits(&got), bits(&want), "{c}x{h}x{w} {mode:?}");
                     checked += 1;
                 }
             }
@@ -1039,11 +1044,11 @@ fn winograd_matches_the_direct_convolution() {
                         "{c_in}->{c_out} {h}x{w} epi {ei} {mode:?}: rel err {e}"
                     );
                     if mode != KernelMode::Portable {
-                        let bits: Vec<u32> = got.iter().map(|v| v.to_bits()).collect();
+                        let b = bits(&got);
                         match &first {
-                            None => first = Some(bits),
+                            None => first = Some(b),
                             Some(f) => assert_eq!(
-                                f, &bits,
+                                f, &b,
                                 "{c_in}->{c_out} {h}x{w} {mode:?}: bits differ"
                             ),
                         }
@@ -1169,7 +1174,6 @@ fn panel_packers_give_the_strided_operands_bits() {
                     let (mut want, mut got) = (vec![0.0f32; m * n], vec![0.0f32; m * n]);
                     gemm(&ex, m, n, k, AOp::Rows { a: &a, lda: k }, strided, &mut want, n, Epilogue::NONE).unwrap();
                     gemm(&ex, m, n, k, AOp::Rows { a: &a, lda: k }, BOp::Panels { b: &panels, stride: 16 * k }, &mut got, n, Epilogue::NONE).unwrap();
-                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                     assert_eq!(bits(&got), bits(&want), "{m}x{n}x{k} transposed {transposed} {mode:?}");
                 }
             }
@@ -1180,6 +1184,8 @@ fn panel_packers_give_the_strided_operands_bits() {
         let mut ok = vec![0.0f32; len];
         assert!(panels_from_nk(&bt[..bt.len() - ld_extra - 1], ldt, n, k, &mut ok).is_err());
         assert!(panels_from_kn(&b[..b.len() - ld_extra - 1], ldb, k, n, &mut ok).is_err());
+        // Empty operands write nothing and do not fail.
+        assert!(panels_from_nk(&[], 1, 0, k, &mut []).is_ok() && panels_from_kn(&[], 1, 0, n, &mut []).is_ok());
         // A panel stride shorter than a panel is refused by the GEMM.
         let ex = Exec::new(KernelMode::Auto, cpu, &Sequential, &mut scratch);
         let mut c = vec![0.0f32; m * n];

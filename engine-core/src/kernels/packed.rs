@@ -303,20 +303,9 @@ pub fn panels_from_nk(src: &[f32], ld: usize, n: usize, k: usize, dst: &mut [f32
     at_least(K, "src (n rows of ld)", span(K, n, k, ld)?, src.len())?;
     let len = panels_len(k, n)?;
     at_least(K, "dst (panels)", len, dst.len())?;
-    for (q, panel) in dst[..len].chunks_exact_mut(k.max(1) * NR).enumerate() {
-        let cols = NR.min(n - q * NR);
-        if cols < NR {
-            panel.fill(0.0);
-        }
-        for jj in 0..cols {
-            let j = q * NR + jj;
-            let Some(row) = src.get(j * ld..j * ld + k) else {
-                continue;
-            };
-            for (d, &v) in panel.chunks_exact_mut(NR).zip(row) {
-                d[jj] = v;
-            }
-        }
+    // The driver's own packing of one `k x n` block (it needs k > 0).
+    if k > 0 && n > 0 {
+        pack_b(&BOp::Nk { b: src, ldb: ld }, 0, k, 0, n, &mut dst[..len]);
     }
     Ok(())
 }
@@ -329,19 +318,8 @@ pub fn panels_from_kn(src: &[f32], ld: usize, k: usize, n: usize, dst: &mut [f32
     at_least(K, "src (k rows of ld)", span(K, k, n, ld)?, src.len())?;
     let len = panels_len(k, n)?;
     at_least(K, "dst (panels)", len, dst.len())?;
-    for (q, panel) in dst[..len].chunks_exact_mut(k.max(1) * NR).enumerate() {
-        let j0 = q * NR;
-        let cols = NR.min(n - j0);
-        for (p, d) in panel.chunks_exact_mut(NR).enumerate() {
-            match src.get(p * ld + j0..p * ld + j0 + cols) {
-                Some(row) if cols == NR => d.copy_from_slice(row),
-                Some(row) => {
-                    d[..cols].copy_from_slice(row);
-                    d[cols..].fill(0.0);
-                }
-                None => d.fill(0.0),
-            }
-        }
+    if k > 0 && n > 0 {
+        pack_b(&BOp::Kn { b: src, ldb: ld }, 0, k, 0, n, &mut dst[..len]);
     }
     Ok(())
 }
