@@ -269,6 +269,31 @@ struct Geom {
 /// Lanes: the 16 tiles of one panel.
 type L = [f32; NR];
 
+/// `B^T x` for four lanes of 4-vectors: `x0 - x2, x1 + x2, x2 - x1, x1 - x3`.
+#[inline(always)]
+fn b_t([x0, x1, x2, x3]: [&L; 4]) -> [L; 4] {
+    let mut o = [[0.0f32; NR]; 4];
+    for l in 0..NR {
+        let (a, b, e, f) = (x0[l], x1[l], x2[l], x3[l]);
+        o[0][l] = a - e;
+        o[1][l] = b + e;
+        o[2][l] = e - b;
+        o[3][l] = b - f;
+    }
+    o
+}
+
+/// `A^T x` for four lanes of 4-vectors: `x0 + x1 + x2, x1 - x2 - x3`.
+#[inline(always)]
+fn a_t([x0, x1, x2, x3]: [&L; 4]) -> [L; 2] {
+    let mut o = [[0.0f32; NR]; 2];
+    for l in 0..NR {
+        o[0][l] = x0[l] + x1[l] + x2[l];
+        o[1][l] = x1[l] - x2[l] - x3[l];
+    }
+    o
+}
+
 /// `V` for tile panel `q` (tiles `16q .. 16q+16`; lanes past the last
 /// tile zero) of every input channel into `dst` `[16 xi][c_in][16]`.
 fn input_panel(input: &[f32], g: &Geom, q: usize, dst: &mut [f32]) {
@@ -359,27 +384,17 @@ fn input_panel(input: &[f32], g: &Geom, q: usize, dst: &mut [f32]) {
             }
             l0 = l1;
         }
-        // B^T d: rows d0 - d2, d1 + d2, d2 - d1, d1 - d3 (per column).
+        // B^T d, per column c: t[i][c] = (B^T applied to column c)[i].
         let mut t = [[[0.0f32; NR]; 4]; 4];
         for c in 0..4 {
-            for l in 0..NR {
-                let (a, b, e, f) = (d[0][c][l], d[1][c][l], d[2][c][l], d[3][c][l]);
-                t[0][c][l] = a - e;
-                t[1][c][l] = b + e;
-                t[2][c][l] = e - b;
-                t[3][c][l] = b - f;
+            let col = b_t([&d[0][c], &d[1][c], &d[2][c], &d[3][c]]);
+            for (ti, v) in t.iter_mut().zip(col) {
+                ti[c] = v;
             }
         }
         // (B^T d) B: the same along each row; xi = 4i + j.
         for (i, ti) in t.iter().enumerate() {
-            let mut o: [L; 4] = [[0.0; NR]; 4];
-            for l in 0..NR {
-                let (a, b, e, f) = (ti[0][l], ti[1][l], ti[2][l], ti[3][l]);
-                o[0][l] = a - e;
-                o[1][l] = b + e;
-                o[2][l] = e - b;
-                o[3][l] = b - f;
-            }
+            let o = b_t([&ti[0], &ti[1], &ti[2], &ti[3]]);
             for (j, oj) in o.iter().enumerate() {
                 let at = ((4 * i + j) * g.c_in + ci) * NR;
                 if let Some(dd) = dst.get_mut(at..at + NR) {
@@ -420,24 +435,16 @@ fn output_transform(
                     row[..n].copy_from_slice(s);
                 }
             }
-            // A^T M: rows 0 + 1 + 2 and 1 - 2 - 3, per column j.
+            // A^T M, per column j: s[a][j] = (A^T applied to column j)[a].
             let mut s = [[[0.0f32; NR]; 4]; 2];
             for j in 0..4 {
-                for l in 0..NR {
-                    let (m0, m1, m2, m3) = (mm[j][l], mm[4 + j][l], mm[8 + j][l], mm[12 + j][l]);
-                    s[0][j][l] = m0 + m1 + m2;
-                    s[1][j][l] = m1 - m2 - m3;
+                let col = a_t([&mm[j], &mm[4 + j], &mm[8 + j], &mm[12 + j]]);
+                for (sa, v) in s.iter_mut().zip(col) {
+                    sa[j] = v;
                 }
             }
             // (A^T M) A along each row.
-            let mut y = [[[0.0f32; NR]; 2]; 2];
-            for a in 0..2 {
-                for l in 0..NR {
-                    let (s0, s1, s2, s3) = (s[a][0][l], s[a][1][l], s[a][2][l], s[a][3][l]);
-                    y[a][0][l] = s0 + s1 + s2;
-                    y[a][1][l] = s1 - s2 - s3;
-                }
-            }
+            let y = s.map(|sa| a_t([&sa[0], &sa[1], &sa[2], &sa[3]]));
             for (a, ya) in y.iter().enumerate() {
                 let oy = 2 * (ty0 + ty) + a;
                 if oy >= h {
