@@ -1,8 +1,9 @@
 //! Quick GEMM rates (no criterion): the model's main shapes on one thread
 //! (or `--threads N`), AVX2 and (where the CPU has it) AVX-512 kernels, best of `--iters`
 //! (default 5) runs, next to both FMA peaks measured in the same process.
-//! `cargo run --release -p benches --bin gemm-rates [-- --iters N] [--threads N] [--linear] [--conv C_IN,C_OUT,SIDE]`
-//! (`--linear`: the linear shapes, attention and pool only; `--conv`: that convolution only)
+//! `cargo run --release -p benches --bin gemm-rates [-- --iters N] [--threads N] [--linear] [--conv C_IN,C_OUT,SIDE] [--gemm M,N,K]`
+//! (`--linear`: the linear shapes, attention and pool only; `--conv`: that convolution only;
+//! `--gemm`: that linear shape only, `x W^T + b` with `x` `M x K`, `W` `N x K`)
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a developer tool: fail loudly
 
 use std::time::Instant;
@@ -51,12 +52,14 @@ fn main() {
     };
     let (iters, threads) = (arg("--iters", 5), arg("--threads", 1));
     let linear_only = args.iter().any(|a| a == "--linear");
+    let list = |name: &str| -> Option<Vec<usize>> {
+        let i = args.iter().position(|a| a == name)?;
+        Some(args.get(i + 1)?.split(',').filter_map(|x| x.parse().ok()).collect())
+    };
+    // `--gemm M,N,K`: that linear shape only.
+    let gemm_only = list("--gemm");
     // `--conv C_IN,C_OUT,SIDE`: that convolution only.
-    let only: Option<Vec<usize>> = args
-        .iter()
-        .position(|a| a == "--conv")
-        .and_then(|i| args.get(i + 1))
-        .map(|v| v.split(',').filter_map(|x| x.parse().ok()).collect());
+    let only = list("--conv");
     let pool = engine_std::threads::Pool::new(threads.max(1));
     let par: &dyn Parallel = if threads > 1 { &pool } else { &Sequential };
     let cpu = host_cpu();
@@ -67,8 +70,12 @@ fn main() {
         modes.push(("avx512", KernelMode::Auto, p5 * threads as f64));
     }
     let mut cx = Ctx { iters, cpu, par, scratch: Scratch::new(threads.max(1)), modes };
+    if let Some(&[m, n, k]) = gemm_only.as_deref() {
+        linear(&mut cx, &[("linear", m, n, k, 1)]);
+        return;
+    }
     if only.is_none() {
-        linear(&mut cx);
+        linear(&mut cx, &LINEAR);
         attention(&mut cx);
         max_pool(&mut cx);
     }
@@ -80,17 +87,19 @@ fn main() {
 /// Linear layers (`x W^T + b`, W prepacked), the model's shapes, after an
 /// in-cache upper bound: a 72 x 256 x 256 product run 200 times, whose
 /// operands stay in L2.
-fn linear(cx: &mut Ctx<'_>) {
-    let shapes = [
-        ("in-cache", 72, 256, 256, 200),
-        ("linear", 5440, 2048, 256, 1),
-        ("linear", 5440, 256, 2048, 1),
-        ("linear", 5440, 256, 256, 1),
-        ("linear", 900, 256, 256, 1),
-        ("linear", 900, 2048, 256, 1),
-        ("linear", 900, 256, 2048, 1),
-    ];
-    for (what, m, n, k, reps) in shapes {
+const LINEAR: [(&str, usize, usize, usize, usize); 7] = [
+    ("in-cache", 72, 256, 256, 200),
+    ("linear", 5440, 2048, 256, 1),
+    ("linear", 5440, 256, 2048, 1),
+    ("linear", 5440, 256, 256, 1),
+    ("linear", 900, 256, 256, 1),
+    ("linear", 900, 2048, 256, 1),
+    ("linear", 900, 256, 2048, 1),
+];
+
+/// Rates of `(label, m, n, k, repetitions)` linear products.
+fn linear(cx: &mut Ctx<'_>, shapes: &[(&str, usize, usize, usize, usize)]) {
+    for &(what, m, n, k, reps) in shapes {
         let a = rand_vec(m * k, 1);
         let w = PackedB::from_nk(&rand_vec(n * k, 2), n, k).unwrap();
         let bias = rand_vec(n, 3);

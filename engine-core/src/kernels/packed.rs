@@ -608,7 +608,15 @@ fn packed_b_tasks(m: usize, n: usize, threads: usize) -> (usize, usize) {
         row_tasks
     };
     let cols = n.div_ceil(col_tasks).div_ceil(2 * NR) * (2 * NR);
-    (round(m.div_ceil(row_tasks)), cols.min(all_cols))
+    let col_tasks = n.div_ceil(cols.min(all_cols));
+    // Equal tasks, a whole number per thread: the row cap (8 MC blocks)
+    // would otherwise leave e.g. 9 full tasks and a short one for 2
+    // threads, one thread idling for most of a task at the end.
+    let mut tasks_r = m.div_ceil(round(m.div_ceil(row_tasks)));
+    while !(tasks_r * col_tasks).is_multiple_of(threads) && tasks_r < m.div_ceil(MR) {
+        tasks_r += 1;
+    }
+    (round(m.div_ceil(tasks_r)), cols.min(all_cols))
 }
 
 /// Column block per task when only `B` is packed at run time: wide
@@ -1041,5 +1049,32 @@ fn reference(
             }
             c[i * ldc + j] = s;
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The prepacked-B split covers the output with tasks of at most
+    /// 8 MC rows, and on several threads a whole number of tasks each
+    /// (the model's shapes: encoder tokens, decoder queries, attention).
+    #[test]
+    fn packed_b_tasks_cover_the_output_evenly() {
+        for &(m, n) in &[(5440, 256), (5440, 2048), (5440, 384), (900, 256), (900, 2048), (900, 32), (4096, 256), (7, 5), (301, 130)] {
+            for threads in 1..=4 {
+                let (rows, cols) = packed_b_tasks(m, n, threads);
+                assert!(rows.is_multiple_of(MR) && rows <= 8 * MC && rows > 0, "{m}x{n}/{threads}: rows {rows}");
+                assert!(cols.is_multiple_of(NR) && cols > 0, "{m}x{n}/{threads}: cols {cols}");
+                let (tm, tn) = (m.div_ceil(rows), n.div_ceil(cols));
+                // No empty task: the last row and column blocks start inside C.
+                assert!((tm - 1) * rows < m && (tn - 1) * cols < n, "{m}x{n}/{threads}: empty task");
+                if threads > 1 && m >= 4 * MC * threads {
+                    assert!((tm * tn).is_multiple_of(threads), "{m}x{n}/{threads}: {tm} x {tn} tasks");
+                }
+            }
+        }
+        // 5440 tokens on 2 threads: 10 tasks of 546 rows, not 9 x 576 + 256.
+        assert_eq!(packed_b_tasks(5440, 256, 2), (546, 256));
     }
 }
