@@ -222,8 +222,10 @@ fn gemm_strided_output_leaves_other_columns_alone() {
 #[test]
 fn results_are_bit_identical_for_any_thread_count() {
     // The second shape splits a prepacked B's GEMM by rows and columns,
-    // the third (a B too narrow for column tasks) into finer row tasks.
-    for &(m, n, k) in &[(301, 130, 700), (900, 100, 40), (900, 32, 90), (2000, 48, 20)] {
+    // the third (a B too narrow for column tasks) into finer row tasks,
+    // the fourth into equal row tasks, a whole number per thread; the last
+    // gives the prepacked-A product (c2: 40 columns) 16-column tasks.
+    for &(m, n, k) in &[(301, 130, 700), (900, 100, 40), (900, 32, 90), (2000, 48, 20), (40, 300, 50)] {
         bit_identical_for_any_thread_count(m, n, k);
     }
 }

@@ -620,13 +620,24 @@ fn packed_b_tasks(m: usize, n: usize, threads: usize) -> (usize, usize) {
 }
 
 /// Column block per task when only `B` is packed at run time: wide
-/// (`NC`) on one thread; on several, narrow enough for ~4 tasks a thread.
+/// (`NC`) on one thread; on several, narrow enough for ~4 tasks a thread,
+/// but at least 64 columns (every task streams all of the weights `A`),
+/// unless that leaves a thread without a task: the neck's 3x3 stride-2
+/// projection to the 8 x 8 level (64 pixels, 302 M multiply-adds) ran as
+/// one task.
 fn task_cols(n: usize, threads: usize) -> usize {
     if threads <= 1 {
         return NC;
     }
     let want = n.div_ceil(4 * threads).div_ceil(NR) * NR;
-    want.clamp(4 * NR, NC)
+    let cols = want.clamp(4 * NR, NC);
+    if n.div_ceil(cols) < threads {
+        // At least one 16-column panel a thread, in whole 32-column tile
+        // pairs where there are two or more.
+        let per = (n.div_ceil(NR) / threads).max(1);
+        return if per >= 2 { per / 2 * 2 * NR } else { NR };
+    }
+    cols
 }
 
 /// One task: rows `i0..i0+rows`, columns `j0..j0+cols` of C.
@@ -1076,5 +1087,26 @@ mod tests {
         }
         // 5440 tokens on 2 threads: 10 tasks of 546 rows, not 9 x 576 + 256.
         assert_eq!(packed_b_tasks(5440, 256, 2), (546, 256));
+    }
+
+    /// Column tasks of a prepacked-A product (convolutions): 64 columns
+    /// or more while there are enough of them for the threads, narrower
+    /// (32-column tile pairs, else 16-column panels) when there are not.
+    #[test]
+    fn packed_a_column_tasks() {
+        assert_eq!(task_cols(64, 1), NC);
+        assert_eq!(task_cols(16384, 2), NC);
+        assert_eq!(task_cols(256, 2), 64);
+        // The 8 x 8 projection: two tasks, not one.
+        assert_eq!(task_cols(64, 2), 32);
+        assert_eq!(task_cols(64, 3), 16);
+        assert_eq!(task_cols(20, 2), 16);
+        for n in 1..300 {
+            for threads in 2..5 {
+                let c = task_cols(n, threads);
+                assert!(c.is_multiple_of(NR) && c > 0 && c <= NC, "{n}/{threads}: {c}");
+                assert!(n.div_ceil(c) >= threads.min(n.div_ceil(NR)), "{n}/{threads}: {c}");
+            }
+        }
     }
 }

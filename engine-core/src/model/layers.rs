@@ -283,11 +283,31 @@ impl Norm {
         Ok(())
     }
 
-    /// GroupNorm of x [c, hw] in place.
-    pub(crate) fn group_norm(&self, x: &mut [f32], hw: usize, groups: usize) -> Result<(), InferError> {
+    /// GroupNorm of x [c, hw] in place, one task per group (a group's
+    /// arithmetic is the same whichever thread runs it).
+    pub(crate) fn group_norm(&self, ex: &Exec<'_>, x: &mut [f32], hw: usize, groups: usize) -> Result<(), InferError> {
         let c = self.g.len();
         let x = x.get_mut(..c * hw).ok_or(InferError::WorkspaceMismatch)?;
-        norm::group_norm(x, c, hw, groups, &self.g, &self.b, NORM_EPS)?;
+        if groups == 0 || !c.is_multiple_of(groups) || hw == 0 {
+            // The kernel names what is wrong (or, for hw = 0, does nothing).
+            norm::group_norm(x, c, hw, groups, &self.g, &self.b, NORM_EPS)?;
+            return Ok(());
+        }
+        let cpg = c / groups;
+        let failed = AtomicBool::new(false);
+        ex.for_chunks(x, cpg * hw, &|i, part| {
+            let (g, b) = (self.g.get(i * cpg..(i + 1) * cpg), self.b.get(i * cpg..(i + 1) * cpg));
+            let ok = match (g, b) {
+                (Some(g), Some(b)) => norm::group_norm(part, cpg, hw, 1, g, b, NORM_EPS).is_ok(),
+                _ => false,
+            };
+            if !ok {
+                failed.store(true, Ordering::Relaxed);
+            }
+        });
+        if failed.load(Ordering::Relaxed) {
+            return Err(InferError::WorkspaceMismatch);
+        }
         Ok(())
     }
 }

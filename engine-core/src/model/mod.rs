@@ -26,6 +26,7 @@ pub(crate) mod weights;
 
 use alloc::vec;
 use alloc::vec::Vec;
+use core::sync::atomic::{AtomicBool, Ordering};
 
 pub use paqi::{GateStats, Peak};
 pub use postprocess::Detection;
@@ -355,6 +356,46 @@ pub struct Workspace {
     post_i64: Vec<i64>,
 }
 
+/// Tokens per task of [`flatten_tokens`]: a 64 x 256 block of the output
+/// (64 KB) stays in L1/L2 while each channel's 64 values are read in one run.
+const FLATTEN_TOKENS: usize = 64;
+
+/// `memory[starts[l] + t][c] = srcs[l][c][t]`: the levels' `[d, h*w]` maps
+/// as one `[S, d]` token matrix, in blocks of tokens on the host's threads
+/// (a pure copy: the split changes nothing).
+fn flatten_tokens(ex: &Exec<'_>, srcs: &[Vec<f32>], shapes: &[(usize, usize)], starts: &[usize], d: usize, memory: &mut [f32]) -> Result<(), InferError> {
+    let s: usize = shapes.iter().map(|&(h, w)| h * w).sum();
+    let memory = memory.get_mut(..s * d).ok_or(InferError::WorkspaceMismatch)?;
+    if d == 0 || srcs.len() < shapes.len() || starts.len() < shapes.len() {
+        return Err(InferError::WorkspaceMismatch);
+    }
+    let failed = AtomicBool::new(false);
+    ex.for_chunks(memory, FLATTEN_TOKENS * d, &|i, part| {
+        let (t0, t1) = (i * FLATTEN_TOKENS, i * FLATTEN_TOKENS + part.len() / d);
+        for (l, &(h, w)) in shapes.iter().enumerate() {
+            let (hw, start) = (h * w, starts[l]);
+            // The part of this level inside the block.
+            let (a, b) = (t0.max(start), t1.min(start + hw));
+            if a >= b {
+                continue;
+            }
+            let Some(src) = srcs[l].get(..d * hw) else {
+                failed.store(true, Ordering::Relaxed);
+                return;
+            };
+            for (c, plane) in src.chunks_exact(hw).enumerate() {
+                for (t, &v) in (a..b).zip(&plane[a - start..b - start]) {
+                    part[(t - t0) * d + c] = v;
+                }
+            }
+        }
+    });
+    if failed.load(Ordering::Relaxed) {
+        return Err(InferError::WorkspaceMismatch);
+    }
+    Ok(())
+}
+
 /// Fewest rows of the encoder FFN computed at once. Its hidden activations
 /// (`rows x dim_feedforward`) are the largest encoder buffer; the planner
 /// gives it as many rows (a multiple of the GEMM's 72-row block) as fit
@@ -619,7 +660,7 @@ pub fn infer_with<'w>(
             None => done.last().ok_or(InferError::WorkspaceMismatch)?,
         };
         let (oh, ow) = ip.conv.forward(ex, input, h, w, dst, false, None)?;
-        ip.gn.group_norm(dst, oh * ow, cfg.gn_groups)?;
+        ip.gn.group_norm(ex, dst, oh * ow, cfg.gn_groups)?;
     }
     for (l, &(h, w)) in plan.shapes.iter().enumerate() {
         put(&mut sink, SRCS[l], &[d, h, w], &ws.srcs[l]);
@@ -637,23 +678,13 @@ pub fn infer_with<'w>(
     }
     if let Some(rp) = &model.rpfm {
         for (l, &(h, w)) in plan.shapes.iter().enumerate() {
-            rp.apply(l, &ws.prio_map, &mut ws.srcs[l], h * w, &mut ws.rpfm_pl)?;
+            rp.apply(ex, l, &ws.prio_map, &mut ws.srcs[l], h * w, &mut ws.rpfm_pl)?;
             put(&mut sink, RPFM[l], &[d, h, w], &ws.srcs[l]);
         }
     }
 
     // 5. Flatten to tokens [S, d] (level by level, row-major) and encode.
-    for (l, &(h, w)) in plan.shapes.iter().enumerate() {
-        let hw = h * w;
-        let start = plan.starts[l];
-        let src = &ws.srcs[l];
-        for t in 0..hw {
-            let row = &mut ws.memory[(start + t) * d..(start + t + 1) * d];
-            for (c, o) in row.iter_mut().enumerate() {
-                *o = src[c * hw + t];
-            }
-        }
-    }
+    flatten_tokens(ex, &ws.srcs, &plan.shapes, &plan.starts, d, &mut ws.memory)?;
     end(Stage::Neck);
     begin(Stage::Encoder);
     for layer in &model.encoder {

@@ -64,7 +64,7 @@ impl PriorityHead {
         } = bufs;
         self.conv0
             .forward_ws(ex, f1, h, w, hidden, false, None, wino)?;
-        self.gn.group_norm(hidden, h * w, self.groups)?;
+        self.gn.group_norm(ex, hidden, h * w, self.groups)?;
         crate::kernels::activation::relu_inplace(hidden.get_mut(..self.conv0.c_out * h * w).ok_or(InferError::WorkspaceMismatch)?);
         match &self.resize {
             Some(plan) => {

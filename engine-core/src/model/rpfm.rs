@@ -7,7 +7,7 @@ use alloc::vec::Vec;
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::format::ModelConfig;
-use crate::kernels::resize;
+use crate::kernels::{resize, Exec};
 
 #[derive(Debug)]
 pub(crate) struct Rpfm {
@@ -28,18 +28,22 @@ impl Rpfm {
     }
 
     /// Modulate level l (src [C, h*w]) in place; `pl` is [h*w] scratch.
-    pub(crate) fn apply(&self, l: usize, p: &[f32], src: &mut [f32], hw: usize, pl: &mut [f32]) -> Result<(), InferError> {
+    pub(crate) fn apply(&self, ex: &Exec<'_>, l: usize, p: &[f32], src: &mut [f32], hw: usize, pl: &mut [f32]) -> Result<(), InferError> {
         let g = *self.gamma.get(l).ok_or(InferError::WorkspaceMismatch)?;
         let pl = pl.get_mut(..hw).ok_or(InferError::WorkspaceMismatch)?;
         match self.plans.get(l).ok_or(InferError::WorkspaceMismatch)? {
             Some(plan) => resize::resize_bilinear_planned(plan, p, 1, pl)?,
             None => pl.copy_from_slice(p.get(..hw).ok_or(InferError::WorkspaceMismatch)?),
         }
-        for ch in src.chunks_exact_mut(hw) {
-            for (f, &pv) in ch.iter_mut().zip(pl.iter()) {
-                *f += g * (pv * *f);
+        let pl: &[f32] = pl;
+        // Channels in tasks of 16 (elementwise: the split changes nothing).
+        ex.for_chunks(src, 16 * hw, &|_, part| {
+            for ch in part.chunks_exact_mut(hw) {
+                for (f, &pv) in ch.iter_mut().zip(pl) {
+                    *f += g * (pv * *f);
+                }
             }
-        }
+        });
         Ok(())
     }
 }
