@@ -1194,3 +1194,106 @@ fn panel_packers_give_the_strided_operands_bits() {
         assert!(gemm(&ex, m, n, k, AOp::Rows { a: &a, lda: k }, BOp::Panels { b: &ok, stride: 16 * k - 1 }, &mut c, n, Epilogue::NONE).is_err());
     }
 }
+
+/// Multi-head attention for `n` tokens with `q | k` rows (stride `2 d`),
+/// `v` rows (stride `d`): the fused kernel against (1) an f64 evaluation
+/// of softmax(q k^T) v per head, (2) the same path's unfused sequence
+/// built from the public kernels (two GEMMs and a softmax per head), bit
+/// for bit, (3) itself on other thread counts and, on AVX-512, the AVX2
+/// path; and its length checks.
+#[test]
+fn attention_matches_unfused_and_f64() {
+    let cpu = host();
+    for &(n, heads, hd) in &[(1, 1, 4), (37, 3, 8), (100, 2, 32), (161, 8, 16)] {
+        let d = heads * hd;
+        let qk = rand_vec(n * 2 * d, 31);
+        let v = rand_vec(n * d, 32);
+        let plen = attention_panels_len(n, heads, hd).unwrap();
+        let run = |mode: KernelMode, threads: usize| {
+            let mut scratch = Scratch::new(threads);
+            let par = Threads(threads);
+            let ex = Exec::new(mode, cpu, &par, &mut scratch);
+            let (mut panels, mut scores) = (vec![0.0f32; plen], vec![0.0f32; n * n]);
+            // Padding columns of out (stride d + 3) must stay untouched.
+            let mut out = vec![7.0f32; n * (d + 3)];
+            let q = Strided { data: &qk, ld: 2 * d };
+            let k = Strided { data: &qk[d..], ld: 2 * d };
+            attention(&ex, n, heads, hd, q, k, Strided { data: &v, ld: d }, &mut panels, &mut scores, &mut out, d + 3).unwrap();
+            out
+        };
+        // (1) f64 per head.
+        let mut want = vec![0.0f64; n * d];
+        for h in 0..heads {
+            for i in 0..n {
+                let s: Vec<f64> = (0..n)
+                    .map(|j| (0..hd).map(|c| f64::from(qk[i * 2 * d + h * hd + c]) * f64::from(qk[j * 2 * d + d + h * hd + c])).sum())
+                    .collect();
+                let mx = s.iter().cloned().fold(f64::MIN, f64::max);
+                let e: Vec<f64> = s.iter().map(|x| (x - mx).exp()).collect();
+                let z: f64 = e.iter().sum();
+                for c in 0..hd {
+                    want[i * d + h * hd + c] = (0..n).map(|j| e[j] / z * f64::from(v[j * d + h * hd + c])).sum();
+                }
+            }
+        }
+        for mode in [KernelMode::Reference, KernelMode::Portable, KernelMode::Auto] {
+            let got = run(mode, 1);
+            for i in 0..n {
+                assert!(got[i * (d + 3) + d..(i + 1) * (d + 3)].iter().all(|&x| x == 7.0), "{mode:?}: padding written");
+                for c in 0..d {
+                    let (g, w) = (f64::from(got[i * (d + 3) + c]), want[i * d + c]);
+                    assert!((g - w).abs() <= 2e-5 * (1.0 + w.abs()), "{mode:?} n {n} heads {heads} hd {hd} ({i},{c}): {g} vs {w}");
+                }
+            }
+        }
+        for mode in FAST {
+            let one = run(mode, 1);
+            // (2) The unfused sequence on the same path.
+            let mut scratch = Scratch::new(1);
+            let ex = Exec::new(mode, cpu, &Sequential, &mut scratch);
+            let mut unf = vec![7.0f32; n * (d + 3)];
+            let mut scores = vec![0.0f32; n * n];
+            let mut panels = vec![0.0f32; panels_len(hd, n).unwrap().max(panels_len(n, hd).unwrap())];
+            for h in 0..heads {
+                let c0 = h * hd;
+                panels_from_nk(&qk[d + c0..], 2 * d, n, hd, &mut panels).unwrap();
+                let (a, b) = (AOp::Rows { a: &qk[c0..], lda: 2 * d }, BOp::Panels { b: &panels, stride: hd * 16 });
+                gemm(&ex, n, n, hd, a, b, &mut scores, n, Epilogue::NONE).unwrap();
+                softmax_rows_with(ex.path(), &mut scores, n, n).unwrap();
+                panels_from_kn(&v[c0..], d, n, hd, &mut panels).unwrap();
+                let (a, b) = (AOp::Rows { a: &scores, lda: n }, BOp::Panels { b: &panels, stride: n * 16 });
+                gemm(&ex, n, hd, n, a, b, &mut unf[c0..], d + 3, Epilogue::NONE).unwrap();
+            }
+            assert!(bits(&one) == bits(&unf), "{mode:?} n {n}: fused differs from the unfused sequence");
+            // (3) Threads.
+            for threads in [2, 3] {
+                assert!(bits(&run(mode, threads)) == bits(&one), "{mode:?} n {n}: {threads} threads differ");
+            }
+        }
+        if Path::select(KernelMode::Auto, cpu) == Path::Avx512 {
+            assert!(bits(&run(KernelMode::Avx2, 2)) == bits(&run(KernelMode::Auto, 2)), "n {n}: AVX-512 bits differ from AVX2");
+        }
+    }
+    // Lengths: short panels, scores, output, operands: errors, not panics.
+    let (n, heads, hd) = (10, 2, 4);
+    let d = heads * hd;
+    let (qk, v) = (rand_vec(n * 2 * d, 1), rand_vec(n * d, 2));
+    let plen = attention_panels_len(n, heads, hd).unwrap();
+    let mut scratch = Scratch::new(2);
+    let par = Threads(2);
+    let ex = Exec::new(KernelMode::Auto, cpu, &par, &mut scratch);
+    let q = Strided { data: &qk, ld: 2 * d };
+    let k = Strided { data: &qk[d..], ld: 2 * d };
+    let vv = Strided { data: &v, ld: d };
+    let cases: [(usize, usize, usize, Strided<'_>); 5] = [
+        (plen - 1, n * n, n * d, vv),
+        (plen, n * n - 1, n * d, vv),
+        (plen, n * n, n * d - 1, vv),
+        (plen, n * n, n * d, Strided { data: &v[..n * d - 1], ld: d }),
+        (plen, n * n, n * d, Strided { data: &v, ld: hd - 1 }),
+    ];
+    for (i, &(pl, sl, ol, vop)) in cases.iter().enumerate() {
+        let (mut p, mut s, mut o) = (vec![0.0f32; pl], vec![0.0f32; sl], vec![0.0f32; ol]);
+        assert!(attention(&ex, n, heads, hd, q, k, vop, &mut p, &mut s, &mut o, d).is_err(), "case {i} accepted");
+    }
+}

@@ -443,6 +443,18 @@ impl<'a> SharedMut<'a> {
         (self.ptr, self.len)
     }
 
+    /// The same slice from element `start` on (clamped to its end): for a
+    /// kernel whose tile offsets count from a block's origin. Creates no
+    /// reference; the disjointness contract of the writes carries over.
+    pub(crate) fn offset(&self, start: usize) -> SharedMut<'a> {
+        let start = start.min(self.len);
+        SharedMut {
+            ptr: self.ptr.wrapping_add(start),
+            len: self.len - start,
+            _m: PhantomData,
+        }
+    }
+
     /// `start..start+len` of the slice (clamped to its end).
     ///
     /// # Safety

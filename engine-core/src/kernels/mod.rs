@@ -21,6 +21,9 @@
 //! * [`gemm`](mod@gemm), [`conv`]: the earlier stand-alone scalar/blocked
 //!   GEMM and im2col convolution with their naive `*_reference` versions
 //!   (public, tested against PyTorch values; the oracles).
+//! * [`attention`]: unmasked multi-head attention (the decoder's self-
+//!   attention), both products on the packed GEMM, each task's block of
+//!   score rows kept in L2 through every head.
 //! * [`winograd`]: Winograd F(2x2, 3x3) for 3x3 stride-1 convolutions
 //!   (filters transformed at load, products on the packed GEMM; safe
 //!   code).
@@ -32,6 +35,7 @@
 //! argument.
 
 pub mod activation;
+pub mod attention;
 pub mod conv;
 pub mod exec;
 pub(crate) mod f16;
@@ -46,6 +50,7 @@ pub mod softmax;
 pub mod winograd;
 
 pub use activation::{add_inplace, add_relu_inplace, relu_inplace};
+pub use attention::{attention, attention_panels_len, Strided};
 pub use conv::{
     conv2d, conv2d_out_dims, conv2d_reference, conv2d_scratch_len, conv2d_scratch_len_for_tile,
     CONV_TILE_PIXELS,

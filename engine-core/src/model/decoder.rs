@@ -18,7 +18,7 @@ use super::layers::{Linear, Mlp, Norm};
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::format::{names, ModelConfig};
-use crate::kernels::{gemm, panels_from_kn, panels_from_nk, softmax, softmax_with, AOp, BOp, Epilogue, Exec};
+use crate::kernels::{attention, softmax, Exec, Strided};
 
 /// DINO's inverse_sigmoid: log(max(x, eps) / max(1 - x, eps)), x in [0, 1].
 pub(crate) fn inverse_sigmoid(x: f32) -> f32 {
@@ -69,7 +69,7 @@ pub(crate) struct DecoderBufs<'a> {
     pub hidden: &'a mut [f32],   // [N, max(ffn, d)]
     pub hidden2: &'a mut [f32],  // [N, d]
     pub delta: &'a mut [f32],    // [N, 4]
-    pub panels: &'a mut [f32],   // one head's k^T or v in GEMM panels
+    pub panels: &'a mut [f32],   // every head's k^T and v in GEMM panels
     pub attn: AttnBufs<'a>,
 }
 
@@ -171,27 +171,10 @@ impl Decoder {
         }
         let scores = scores.get_mut(..n * n).ok_or(InferError::WorkspaceMismatch)?;
         let attn_out = attn_out.get_mut(..nd).ok_or(InferError::WorkspaceMismatch)?;
-        let path = ex.path();
-        for h in 0..self.heads {
-            let c0 = h * hd;
-            // scores = q_h k_h^T, q read in place from the q | k rows; k_h^T
-            // (and v_h below) written once into the GEMM's panel layout,
-            // which every GEMM task would otherwise pack again.
-            let a = AOp::Rows { a: qk.get(c0..).unwrap_or(&[]), lda: 2 * d };
-            panels_from_nk(qk.get(d + c0..).unwrap_or(&[]), 2 * d, n, hd, panels)?;
-            let b = BOp::Panels { b: panels, stride: hd * 16 };
-            gemm(ex, n, n, hd, a, b, scores, n, Epilogue::NONE)?;
-            ex.for_chunks(scores, 16 * n.max(1), &|_, rows| {
-                for row in rows.chunks_exact_mut(n.max(1)) {
-                    softmax_with(path, row);
-                }
-            });
-            // attn_out[:, head h] = softmax(scores) v_h.
-            let a = AOp::Rows { a: scores, lda: n };
-            panels_from_kn(v.get(c0..).unwrap_or(&[]), d, n, hd, panels)?;
-            let b = BOp::Panels { b: panels, stride: n * 16 };
-            gemm(ex, n, hd, n, a, b, attn_out.get_mut(c0..).unwrap_or(&mut []), d, Epilogue::NONE)?;
-        }
+        // attn_out[:, head h] = softmax(q_h k_h^T) v_h for every head, q and
+        // k read in place from the q | k rows (see `kernels::attention`).
+        let (q, k) = (Strided { data: qk, ld: 2 * d }, Strided { data: qk.get(d..).unwrap_or(&[]), ld: 2 * d });
+        attention(ex, n, self.heads, hd, q, k, Strided { data: v, ld: d }, panels, scores, attn_out, d)?;
         layer.out_proj.forward_with(ex, attn_out, n, tmp, false, Some(tgt))?;
         layer.norm2.layer_norm_into(ex, tmp, tgt, n)?;
 

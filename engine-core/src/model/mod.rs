@@ -476,9 +476,9 @@ impl Workspace {
         let z = |n: usize| vec![0.0f32; n];
         let attn = [s * d, rows * hlp * 3, rows * d];
         let [av, ap, asm] = attn;
-        // One head's k^T (hd x nq) or v (nq x hd) in GEMM panels.
+        // Every head's k^T (hd x nq) and v (nq x hd) in GEMM panels.
         let hd = d / cfg.nheads.max(1);
-        let attn_panels = crate::kernels::panels_len(hd, nq).unwrap_or(0).max(crate::kernels::panels_len(nq, hd).unwrap_or(0));
+        let attn_panels = crate::kernels::attention_panels_len(nq, cfg.nheads, hd).unwrap_or(0);
         let mut plan = ArenaPlan {
             bb: [bp.act, bp.act, bp.t1, bp.t2, bp.ds, if model.has_winograd() { layers::WINOGRAD_SCRATCH_FLOATS } else { 0 }],
             enc: [s * d, s * d, 0, av, ap, asm],
