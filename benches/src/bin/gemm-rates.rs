@@ -2,7 +2,7 @@
 //! (or `--threads N`), AVX2 and (where the CPU has it) AVX-512 kernels, best of `--iters`
 //! (default 5) runs, next to both FMA peaks measured in the same process.
 //! `cargo run --release -p benches --bin gemm-rates [-- --iters N] [--threads N] [--linear] [--conv C_IN,C_OUT,SIDE] [--gemm M,N,K]`
-//! (`--linear`: the linear shapes, attention and pool only; `--conv`: that convolution only;
+//! (`--linear`: the linear shapes, attention (per head and fused) and pool only; `--conv`: that convolution only;
 //! `--gemm`: that linear shape only, `x W^T + b` with `x` `M x K`, `W` `N x K`)
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a developer tool: fail loudly
 
@@ -10,9 +10,9 @@ use std::time::Instant;
 
 use benches::rand_vec;
 use engine_core::kernels::{
-    conv3x3_winograd, gemm, max_pool2d_3x3_s2_p1, panels_from_kn, panels_from_nk, panels_len, winograd_scratch_lens, AOp,
-    BOp, CpuFeatures, Epilogue, Exec, KernelMode, PackedA, PackedB, Parallel, Patches, Path, Scratch, Sequential,
-    Winograd3x3,
+    attention, attention_panels_len, conv3x3_winograd, gemm, max_pool2d_3x3_s2_p1, panels_from_kn, panels_from_nk,
+    panels_len, softmax_rows_with, winograd_scratch_lens, AOp, BOp, CpuFeatures, Epilogue, Exec, KernelMode, PackedA,
+    PackedB, Parallel, Patches, Path, Scratch, Sequential, Strided, Winograd3x3,
 };
 use engine_std::threads::host_cpu;
 
@@ -76,7 +76,8 @@ fn main() {
     }
     if only.is_none() {
         linear(&mut cx, &LINEAR);
-        attention(&mut cx);
+        attention_heads(&mut cx);
+        attention_fused(&mut cx);
         max_pool(&mut cx);
     }
     if !linear_only || only.is_some() {
@@ -122,7 +123,7 @@ fn linear(cx: &mut Ctx<'_>, shapes: &[(&str, usize, usize, usize, usize)]) {
 /// (900 x 32 x 900). As the decoder runs them (k^T and v written into the
 /// GEMM's panel layout first, the time includes that) and, against that,
 /// with the strided operands that each GEMM task packs again.
-fn attention(cx: &mut Ctx<'_>) {
+fn attention_heads(cx: &mut Ctx<'_>) {
     let (nq, hd, d) = (900, 32, 256);
     let qk = rand_vec(nq * 2 * d, 7);
     let v = rand_vec(nq * d, 8);
@@ -155,6 +156,43 @@ fn attention(cx: &mut Ctx<'_>) {
             });
             let g = gflop / best;
             println!("attn p v   {nq}x{hd}x{nq} {how:>7} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
+        }
+    }
+}
+
+/// The decoder's whole self-attention (8 heads of 32 over 900 queries:
+/// both products, the softmax, the panel packing) as the fused kernel runs
+/// it, against the same work as the per-head sequence (two GEMMs on
+/// panels and a row softmax per head).
+fn attention_fused(cx: &mut Ctx<'_>) {
+    let (nq, heads, hd) = (900, 8, 32);
+    let d = heads * hd;
+    let qk = rand_vec(nq * 2 * d, 7);
+    let v = rand_vec(nq * d, 8);
+    let mut scores = vec![0.0f32; nq * nq];
+    let mut out = vec![0.0f32; nq * d];
+    let mut panels = vec![0.0f32; attention_panels_len(nq, heads, hd).unwrap()];
+    let gflop = heads as f64 * 4.0 * (nq * nq * hd) as f64 / 1e9;
+    for (name, mode, peak) in cx.modes.clone() {
+        let fused = cx.time(mode, |ex| {
+            let (q, k) = (Strided { data: &qk, ld: 2 * d }, Strided { data: &qk[d..], ld: 2 * d });
+            attention(ex, nq, heads, hd, q, k, Strided { data: &v, ld: d }, &mut panels, &mut scores, &mut out, d).unwrap();
+        });
+        let per_head = cx.time(mode, |ex| {
+            for h in 0..heads {
+                let c0 = h * hd;
+                panels_from_nk(&qk[d + c0..], 2 * d, nq, hd, &mut panels).unwrap();
+                let b = BOp::Panels { b: &panels, stride: 16 * hd };
+                gemm(ex, nq, nq, hd, AOp::Rows { a: &qk[c0..], lda: 2 * d }, b, &mut scores, nq, Epilogue::NONE).unwrap();
+                softmax_rows_with(ex.path(), &mut scores, nq, nq).unwrap();
+                panels_from_kn(&v[c0..], d, nq, hd, &mut panels).unwrap();
+                let b = BOp::Panels { b: &panels, stride: 16 * nq };
+                gemm(ex, nq, hd, nq, AOp::Rows { a: &scores, lda: nq }, b, &mut out[c0..], d, Epilogue::NONE).unwrap();
+            }
+        });
+        for (how, t) in [("per head", per_head), ("fused", fused)] {
+            let g = gflop / t;
+            println!("attention {nq}x{heads}x{hd} {how:>8} {name:>6}: {:6.2} ms, {g:6.1} GFLOP/s ({:3.0}% of its peak)", t * 1e3, 100.0 * g / peak);
         }
     }
 }
