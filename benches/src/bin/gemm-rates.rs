@@ -1,9 +1,10 @@
 //! Quick GEMM rates (no criterion): the model's main shapes on one thread
 //! (or `--threads N`), AVX2 and (where the CPU has it) AVX-512 kernels, best of `--iters`
 //! (default 5) runs, next to both FMA peaks measured in the same process.
-//! `cargo run --release -p benches --bin gemm-rates [-- --iters N] [--threads N] [--linear] [--conv C_IN,C_OUT,SIDE] [--gemm M,N,K]`
+//! `cargo run --release -p benches --bin gemm-rates [-- --iters N] [--threads N] [--linear] [--conv C_IN,C_OUT,SIDE] [--gemm M,N,K] [--pad P]`
 //! (`--linear`: the linear shapes, attention (per head and fused) and pool only; `--conv`: that convolution only;
-//! `--gemm`: that linear shape only, `x W^T + b` with `x` `M x K`, `W` `N x K`)
+//! `--gemm`: that linear shape only, `x W^T + b` with `x` `M x K`, `W` `N x K`;
+//! `--pad P`: the linear shapes' input and output row strides P floats longer)
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a developer tool: fail loudly
 
 use std::time::Instant;
@@ -35,6 +36,8 @@ struct Ctx<'a> {
     scratch: Scratch,
     /// (name, kernels, FMA peak of all threads in GFLOP/s).
     modes: Vec<(&'static str, KernelMode, f64)>,
+    /// Extra floats on the linear shapes' row strides (`--pad`).
+    pad: usize,
 }
 
 impl Ctx<'_> {
@@ -69,7 +72,7 @@ fn main() {
     if Path::select(KernelMode::Auto, cpu) == Path::Avx512 {
         modes.push(("avx512", KernelMode::Auto, p5 * threads as f64));
     }
-    let mut cx = Ctx { iters, cpu, par, scratch: Scratch::new(threads.max(1)), modes };
+    let mut cx = Ctx { iters, cpu, par, scratch: Scratch::new(threads.max(1)), modes, pad: arg("--pad", 0) };
     if let Some(&[m, n, k]) = gemm_only.as_deref() {
         linear(&mut cx, &[("linear", m, n, k, 1)]);
         return;
@@ -101,19 +104,22 @@ const LINEAR: [(&str, usize, usize, usize, usize); 7] = [
 /// Rates of `(label, m, n, k, repetitions)` linear products.
 fn linear(cx: &mut Ctx<'_>, shapes: &[(&str, usize, usize, usize, usize)]) {
     for &(what, m, n, k, reps) in shapes {
-        let a = rand_vec(m * k, 1);
+        // Row strides of x and of the output, `--pad P` floats longer.
+        let (lda, ldc) = (k + cx.pad, n + cx.pad);
+        let a = rand_vec(m * lda, 1);
         let w = PackedB::from_nk(&rand_vec(n * k, 2), n, k).unwrap();
         let bias = rand_vec(n, 3);
-        let mut out = vec![0.0f32; m * n];
+        let mut out = vec![0.0f32; m * ldc];
         for (name, mode, peak) in cx.modes.clone() {
             let best = cx.time(mode, |ex| {
                 for _ in 0..reps {
-                    let (a, b) = (AOp::Rows { a: &a, lda: k }, BOp::Packed(&w));
-                    gemm(ex, m, n, k, a, b, &mut out, n, Epilogue::cols(&bias)).unwrap();
+                    let (a, b) = (AOp::Rows { a: &a, lda }, BOp::Packed(&w));
+                    gemm(ex, m, n, k, a, b, &mut out, ldc, Epilogue::cols(&bias)).unwrap();
                 }
             });
             let g = reps as f64 * 2.0 * (m * n * k) as f64 / best / 1e9;
-            println!("{what} {m:>5}x{n:>4}x{k:>4} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
+            let padded = if cx.pad > 0 { format!(" pad {}", cx.pad) } else { String::new() };
+            println!("{what} {m:>5}x{n:>4}x{k:>4}{padded} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
         }
     }
 }
