@@ -1297,3 +1297,21 @@ fn attention_matches_unfused_and_f64() {
         assert!(attention(&ex, n, heads, hd, q, k, vop, &mut p, &mut s, &mut o, d).is_err(), "case {i} accepted");
     }
 }
+
+/// `add_into` on 1 and 3 threads over a length that is not a whole number
+/// of its chunks: every element `a + b`, mismatched lengths rejected.
+#[test]
+fn add_into_is_elementwise_on_any_threads() {
+    let n = 40_000;
+    let (a, b) = (rand_vec(n, 41), rand_vec(n, 42));
+    for threads in [1, 3] {
+        let mut scratch = Scratch::new(threads);
+        let par = Threads(threads);
+        let ex = Exec::new(KernelMode::Auto, host(), &par, &mut scratch);
+        let mut out = vec![0.0f32; n];
+        add_into(&ex, &a, &b, &mut out).unwrap();
+        assert!(out.iter().zip(a.iter().zip(&b)).all(|(o, (x, y))| o.to_bits() == (x + y).to_bits()), "{threads} threads");
+        assert!(add_into(&ex, &a[1..], &b, &mut out).is_err());
+        assert!(add_into(&ex, &a, &b[1..], &mut out).is_err());
+    }
+}

@@ -1,6 +1,6 @@
 //! Element-wise activations and the ResNet residual join.
 
-use super::{exact, KernelError};
+use super::{exact, Exec, KernelError};
 
 /// `x = max(x, 0)` in place. NaN stays NaN (as `torch.relu`).
 pub fn relu_inplace(x: &mut [f32]) {
@@ -10,6 +10,23 @@ pub fn relu_inplace(x: &mut [f32]) {
             *v = 0.0;
         }
     }
+}
+
+/// Elements per task of [`add_into`].
+const ADD_CHUNK: usize = 1 << 14;
+
+/// `out = a + b` elementwise (lengths must match), in chunks on the host's
+/// threads (the split changes nothing: one addition per element).
+pub fn add_into(ex: &Exec<'_>, a: &[f32], b: &[f32], out: &mut [f32]) -> Result<(), KernelError> {
+    exact("add_into", "a (len of out)", out.len(), a.len())?;
+    exact("add_into", "b (len of out)", out.len(), b.len())?;
+    ex.for_chunks(out, ADD_CHUNK, &|i, part| {
+        let o = i * ADD_CHUNK;
+        for ((v, x), y) in part.iter_mut().zip(a.get(o..).unwrap_or(&[])).zip(b.get(o..).unwrap_or(&[])) {
+            *v = x + y;
+        }
+    });
+    Ok(())
 }
 
 /// `x = x + residual` in place (lengths must match).

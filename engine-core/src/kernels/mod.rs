@@ -49,7 +49,7 @@ pub mod sample;
 pub mod softmax;
 pub mod winograd;
 
-pub use activation::{add_inplace, add_relu_inplace, relu_inplace};
+pub use activation::{add_inplace, add_into, add_relu_inplace, relu_inplace};
 pub use attention::{attention, attention_panels_len, Strided};
 pub use conv::{
     conv2d, conv2d_out_dims, conv2d_reference, conv2d_scratch_len, conv2d_scratch_len_for_tile,

@@ -18,7 +18,7 @@ use super::layers::{Linear, Mlp, Norm};
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::format::{names, ModelConfig};
-use crate::kernels::{attention, softmax, Exec, Strided};
+use crate::kernels::{add_into, attention, softmax, Exec, Strided};
 
 /// DINO's inverse_sigmoid: log(max(x, eps) / max(1 - x, eps)), x in [0, 1].
 pub(crate) fn inverse_sigmoid(x: f32) -> f32 {
@@ -155,9 +155,7 @@ impl Decoder {
 
         // Self-attention: q = k = tgt + query_pos, v = tgt.
         let qk_in = qk_in.get_mut(..nd).ok_or(InferError::WorkspaceMismatch)?;
-        for ((o, t), p) in qk_in.iter_mut().zip(tgt.iter()).zip(qpos) {
-            *o = t + p;
-        }
+        add_into(ex, tgt, qpos, qk_in)?;
         let qk = qk.get_mut(..2 * nd).ok_or(InferError::WorkspaceMismatch)?;
         let v = v.get_mut(..nd).ok_or(InferError::WorkspaceMismatch)?;
         layer.qk_proj.forward(ex, qk_in, n, qk)?;
@@ -179,9 +177,7 @@ impl Decoder {
         layer.norm2.layer_norm_into(ex, tmp, tgt, n)?;
 
         // Deformable cross-attention over the memory, reference boxes.
-        for ((o, t), p) in qk_in.iter_mut().zip(tgt.iter()).zip(qpos) {
-            *o = t + p;
-        }
+        add_into(ex, tgt, qpos, qk_in)?;
         let s: usize = shapes.iter().map(|(h, w)| h * w).sum();
         let memory = memory.get(..s * d).ok_or(InferError::WorkspaceMismatch)?;
         layer.cross_attn.forward(ex, qk_in, n, Refs::Boxes(refs), memory, shapes, starts, attn, Some(tgt), tmp)?;

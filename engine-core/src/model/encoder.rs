@@ -9,7 +9,7 @@ use super::position::PositionPlan;
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::format::{names, ModelConfig};
-use crate::kernels::Exec;
+use crate::kernels::{add_into, Exec};
 
 #[derive(Debug)]
 pub(crate) struct EncoderLayer {
@@ -51,9 +51,7 @@ impl EncoderLayer {
         let EncoderBufs { query, tmp, hidden, attn } = bufs;
         let n = src.len();
         let query = query.get_mut(..n).ok_or(InferError::WorkspaceMismatch)?;
-        for ((q, x), p) in query.iter_mut().zip(src.iter()).zip(&plan.pos) {
-            *q = x + p;
-        }
+        add_into(ex, src, plan.pos.get(..n).ok_or(InferError::WorkspaceMismatch)?, query)?;
         // tmp = src + attn(src + pos); src = LN1(tmp).
         self.attn.forward(ex, query, s, Refs::Points(&plan.enc_ref), src, &plan.shapes, &plan.starts, attn, Some(src), tmp)?;
         self.norm1.layer_norm_into(ex, tmp, src, s)?;
