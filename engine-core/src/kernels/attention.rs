@@ -20,7 +20,7 @@
 
 use core::sync::atomic::{AtomicBool, Ordering};
 
-use super::exec::{Exec, Path, SharedMut};
+use super::exec::{Exec, Path, SharedMut, SLOT_FLOATS};
 use super::micro::MR;
 use super::packed::{self, check, gemm, panels_from_kn, panels_from_nk, panels_len, AOp, BOp, Epilogue, MC};
 use super::softmax::softmax_with;
@@ -131,7 +131,13 @@ pub fn attention(
     let tasks = n.div_ceil(rows_per);
     let sc = SharedMut::new(scores);
     let dst = SharedMut::new(out);
+    let none = Epilogue::NONE;
     ex.run(tasks, &|t, slot| {
+        if slot.len() < SLOT_FLOATS {
+            // Every Scratch slot has SLOT_FLOATS; reported, not assumed.
+            failed.store(true, Ordering::Relaxed);
+            return;
+        }
         let i0 = t * rows_per;
         let rows = rows_per.min(n - i0);
         for h in 0..heads {
@@ -142,7 +148,7 @@ pub fn attention(
             // product; this task's rows of `scores`).
             let a = AOp::Rows { a: q.col(c0), lda: q.ld };
             let b = BOp::Panels { b: kp, stride: hd * 16 };
-            packed::block_rows_task(path, n, n, hd, &a, &b, &sc, n, i0, rows, slot);
+            packed::block(path, n, n, hd, &a, &b, &sc, n, &none, i0, rows, 0, n, slot);
             // SAFETY: rows i0..i0+rows of `scores` belong to this task only
             // (tasks partition the rows and each runs once); the GEMM above
             // has finished writing them.
@@ -155,9 +161,12 @@ pub fn attention(
             let a = AOp::Rows { a: part, lda: n };
             let b = BOp::Panels { b: vp, stride: n * 16 };
             let o = dst.offset(i0 * ldo + c0);
-            packed::block_rows_task(path, rows, hd, n, &a, &b, &o, ldo, 0, rows, slot);
+            packed::block(path, rows, hd, n, &a, &b, &o, ldo, &none, 0, rows, 0, hd, slot);
         }
     });
+    if failed.load(Ordering::Relaxed) {
+        return Err(KernelError::Shape { kernel: K, what: "scratch slot", expected: SLOT_FLOATS, got: 0 });
+    }
     Ok(())
 }
 

@@ -640,34 +640,13 @@ fn task_cols(n: usize, threads: usize) -> usize {
     cols
 }
 
-/// Rows `i0..i0+rows` of `C = A B` (all `n` columns, no bias, residual
-/// or ReLU) on the calling thread, for a kernel that runs its own tasks
-/// ([`super::attention`]). The caller has validated the operands with
-/// [`check`] for the whole `m x n` product, owns those rows of `out`, and
-/// hands a slot of at least `SLOT_FLOATS`; not for [`Path::Reference`].
+/// One task: rows `i0..i0+rows`, columns `j0..j0+cols` of C, on the
+/// calling thread. Also the entry of kernels that run their own tasks
+/// ([`super::attention`]): the caller has validated the operands with
+/// [`check`] for the whole `m x n` product, owns that region of `out`, and
+/// hands a slot of [`SLOT_FLOATS`]; not for [`Path::Reference`].
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn block_rows_task(
-    path: Path,
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &AOp<'_>,
-    b: &BOp<'_>,
-    out: &SharedMut<'_>,
-    ldc: usize,
-    i0: usize,
-    rows: usize,
-    slot: &mut [f32],
-) {
-    if rows == 0 || n == 0 || slot.len() < SLOT_FLOATS {
-        return;
-    }
-    block(path, m, n, k, a, b, out, ldc, &Epilogue::NONE, i0, rows, 0, n, slot);
-}
-
-/// One task: rows `i0..i0+rows`, columns `j0..j0+cols` of C.
-#[allow(clippy::too_many_arguments)]
-fn block(
+pub(crate) fn block(
     path: Path,
     m: usize,
     n: usize,
