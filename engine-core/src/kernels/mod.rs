@@ -21,7 +21,7 @@
 //! * [`gemm`](mod@gemm), [`conv`]: the earlier stand-alone scalar/blocked
 //!   GEMM and im2col convolution with their naive `*_reference` versions
 //!   (public, tested against PyTorch values; the oracles).
-//! * [`attention`]: unmasked multi-head attention (the decoder's self-
+//! * [`attention`](mod@attention): unmasked multi-head attention (the decoder's self-
 //!   attention), both products on the packed GEMM, each task's block of
 //!   score rows kept in L2 through every head.
 //! * [`winograd`]: Winograd F(2x2, 3x3) for 3x3 stride-1 convolutions

@@ -642,7 +642,7 @@ fn task_cols(n: usize, threads: usize) -> usize {
 
 /// One task: rows `i0..i0+rows`, columns `j0..j0+cols` of C, on the
 /// calling thread. Also the entry of kernels that run their own tasks
-/// ([`super::attention`]): the caller has validated the operands with
+/// ([`attention`](mod@super::attention)): the caller has validated the operands with
 /// [`check`] for the whole `m x n` product, owns that region of `out`, and
 /// hands a slot of [`SLOT_FLOATS`]; not for [`Path::Reference`].
 #[allow(clippy::too_many_arguments)]
