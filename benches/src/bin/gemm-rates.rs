@@ -81,6 +81,7 @@ fn main() {
         linear(&mut cx, &LINEAR);
         attention_heads(&mut cx);
         attention_fused(&mut cx);
+        ffn_blocks(&mut cx);
         max_pool(&mut cx);
     }
     if !linear_only || only.is_some() {
@@ -162,6 +163,39 @@ fn attention_heads(cx: &mut Ctx<'_>) {
             });
             let g = gflop / best;
             println!("attn p v   {nq}x{hd}x{nq} {how:>7} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
+        }
+    }
+}
+
+/// The encoder's FFN (5440 tokens, 256 -> 2048 -> 256, ReLU between, the
+/// residual added) over all tokens at once, as the encoder runs it, and in
+/// blocks of 576 or 1152 tokens that reuse one hidden block (4.7 / 9.4 MB)
+/// instead of writing the whole 44.6 MB hidden matrix.
+fn ffn_blocks(cx: &mut Ctx<'_>) {
+    let (s, d, f) = (5440, 256, 2048);
+    let x = rand_vec(s * d, 11);
+    let w1 = PackedB::from_nk(&rand_vec(f * d, 12), f, d).unwrap();
+    let w2 = PackedB::from_nk(&rand_vec(d * f, 13), d, f).unwrap();
+    let (b1, b2) = (rand_vec(f, 14), rand_vec(d, 15));
+    let mut hidden = vec![0.0f32; s * f];
+    let mut y = vec![0.0f32; s * d];
+    let gflop = 4.0 * (s * d * f) as f64 / 1e9;
+    for (name, mode, peak) in cx.modes.clone() {
+        for block in [576, 1152, s] {
+            let best = cx.time(mode, |ex| {
+                let mut r0 = 0;
+                while r0 < s {
+                    let rows = block.min(s - r0);
+                    let (xr, yr) = (&x[r0 * d..(r0 + rows) * d], &mut y[r0 * d..(r0 + rows) * d]);
+                    let h = &mut hidden[..rows * f];
+                    gemm(ex, rows, f, d, AOp::Rows { a: xr, lda: d }, BOp::Packed(&w1), h, f, Epilogue::cols(&b1).relu(true)).unwrap();
+                    let epi = Epilogue::cols(&b2).residual(xr, d);
+                    gemm(ex, rows, d, f, AOp::Rows { a: h, lda: f }, BOp::Packed(&w2), yr, d, epi).unwrap();
+                    r0 += rows;
+                }
+            });
+            let g = gflop / best;
+            println!("encoder FFN 5440 tokens, blocks of {block:>4} {name:>6}: {:6.1} ms, {g:6.1} GFLOP/s ({:3.0}% of its peak)", best * 1e3, 100.0 * g / peak);
         }
     }
 }
