@@ -580,6 +580,67 @@ pub fn gemm(
     Ok(())
 }
 
+/// `count` independent products of one shape in one parallel region:
+/// product `x` is `C_x = A_x B_x` with `A_x = a(x)`, `B_x = b(x)` and
+/// `C_x` at `c[x * c_step ..]` (row stride `ldc`), no epilogue; `B_x` is
+/// prepacked or in panels (the Winograd products, 16 per tile group, each
+/// too small to keep two threads busy alone: one region instead of 16
+/// halves the synchronisation and lets the threads balance across
+/// products). Same bits as `count` calls of [`gemm()`]. Validates every
+/// product first; never panics.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_batch<'o>(
+    ex: &Exec<'_>,
+    count: usize,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &(dyn Fn(usize) -> AOp<'o> + Sync),
+    b: &(dyn Fn(usize) -> BOp<'o> + Sync),
+    c: &mut [f32],
+    c_step: usize,
+    ldc: usize,
+) -> Result<(), KernelError> {
+    const K: &str = "gemm_batch";
+    for x in 0..count {
+        let bx = b(x);
+        if !matches!(bx, BOp::Packed(_) | BOp::Panels { .. }) {
+            return Err(KernelError::Shape { kernel: K, what: "B (prepacked or panels)", expected: 0, got: 1 });
+        }
+        let cx = c.get(mul(K, x, c_step)?..).unwrap_or(&[]);
+        check(m, n, k, &a(x), &bx, cx, ldc, &Epilogue::NONE)?;
+    }
+    if count == 0 || m == 0 || n == 0 {
+        return Ok(());
+    }
+    let threads = ex.threads();
+    if ex.path() == Path::Reference || k == 0 {
+        for x in 0..count {
+            let cx = c.get_mut(x * c_step..).unwrap_or(&mut []);
+            gemm(ex, m, n, k, a(x), b(x), cx, ldc, Epilogue::NONE)?;
+        }
+        return Ok(());
+    }
+    // Each product split as for the threads that would be left to it.
+    let (mt, nt) = packed_b_tasks(m, n, threads.div_ceil(count));
+    let (tm, tn) = (m.div_ceil(mt), n.div_ceil(nt));
+    let per = tm * tn;
+    let out = SharedMut::new(c);
+    let path = ex.path();
+    ex.run(count * per, &|task, slot| {
+        let (x, t) = (task / per, task % per);
+        let (ti, tj) = (t / tn, t % tn);
+        let (i0, j0) = (ti * mt, tj * nt);
+        let (ax, bx) = (a(x), b(x));
+        // SAFETY (of the tiles `block` writes): product x's region of C
+        // starts at x * c_step (validated above); this task writes rows
+        // i0.. and columns j0.. of it only, which no other task touches.
+        let cx = out.offset(x * c_step);
+        block(path, m, n, k, &ax, &bx, &cx, ldc, &Epilogue::NONE, i0, mt.min(m - i0), j0, nt.min(n - j0), slot);
+    });
+    Ok(())
+}
+
 /// Task shape `(rows, cols)` when `B` is prepacked (a weight): every task
 /// streams the weight columns it covers, so row tasks are made tall
 /// (several `MC` blocks, up to 8: each `KC x NC` block of `B` is then read
@@ -1068,6 +1129,7 @@ fn reference(
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
 mod tests {
     use super::*;
 
@@ -1091,6 +1153,35 @@ mod tests {
         }
         // 5440 tokens on 2 threads: 10 tasks of 546 rows, not 9 x 576 + 256.
         assert_eq!(packed_b_tasks(5440, 256, 2), (546, 256));
+    }
+
+    /// `gemm_batch`: the same bits as one `gemm` per product (every
+    /// path), a B that is neither prepacked nor in panels rejected, a
+    /// short C rejected.
+    #[test]
+    fn gemm_batch_matches_separate_products() {
+        use super::super::exec::{CpuFeatures, KernelMode, Scratch, Sequential};
+        let (count, m, n, k) = (5, 13, 40, 19);
+        let val = |i: usize| ((i * 37 % 101) as f32 - 50.0) / 32.0;
+        let us: Vec<PackedA> = (0..count).map(|x| PackedA::from_rows(&(0..m * k).map(|i| val(i + x)).collect::<Vec<_>>(), m, k).unwrap()).collect();
+        let vs: Vec<PackedB> = (0..count).map(|x| PackedB::from_nk(&(0..n * k).map(|i| val(3 * i + x)).collect::<Vec<_>>(), n, k).unwrap()).collect();
+        let step = m * n + 3;
+        for mode in [KernelMode::Reference, KernelMode::Portable, KernelMode::Auto] {
+            let mut scratch = Scratch::new(1);
+            let ex = Exec::new(mode, CpuFeatures::compiled(), &Sequential, &mut scratch);
+            let mut one = vec![9.0f32; count * step];
+            for x in 0..count {
+                gemm(&ex, m, n, k, AOp::Packed(&us[x]), BOp::Packed(&vs[x]), &mut one[x * step..], n, Epilogue::NONE).unwrap();
+            }
+            let mut all = vec![9.0f32; count * step];
+            let (a, b) = (|x: usize| AOp::Packed(&us[x]), |x: usize| BOp::Packed(&vs[x]));
+            gemm_batch(&ex, count, m, n, k, &a, &b, &mut all, step, n).unwrap();
+            assert!(one.iter().zip(&all).all(|(p, q)| p.to_bits() == q.to_bits()), "{mode:?}");
+            let rows = vec![0.0f32; k * n];
+            let kn = |_: usize| BOp::Kn { b: &rows, ldb: n };
+            assert!(gemm_batch(&ex, count, m, n, k, &a, &kn, &mut all, step, n).is_err());
+            assert!(gemm_batch(&ex, count, m, n, k, &a, &b, &mut all[..count * step - 4], step, n).is_err());
+        }
     }
 
     /// Column tasks of a prepacked-A product (convolutions): 64 columns

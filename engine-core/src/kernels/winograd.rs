@@ -37,7 +37,7 @@ use alloc::vec::Vec;
 
 use super::exec::Exec;
 use super::micro::NR;
-use super::packed::{gemm, AOp, BOp, Bias, Epilogue, PackedA};
+use super::packed::{gemm_batch, AOp, BOp, Bias, Epilogue, PackedA};
 use super::{exact, mul, KernelError};
 
 /// Transformed 3x3 filters: `U_xi` `[c_out, c_in]` for `xi < 16`, packed
@@ -226,23 +226,16 @@ pub fn conv3x3_winograd(
             };
             ex.for_chunks(v, 16 * NR * c_in, &|q, dst| input_panel(input, &g, q, dst));
             let v = &*v;
-            for (xi, u) in wt.u.iter().enumerate() {
-                let b = BOp::Panels {
-                    b: v.get(xi * NR * c_in..).unwrap_or(&[]),
-                    stride: 16 * NR * c_in,
-                };
-                gemm(
-                    ex,
-                    c_out,
-                    nt,
-                    c_in,
-                    AOp::Packed(u),
-                    b,
-                    m.get_mut(xi * c_out * nt..).unwrap_or(&mut []),
-                    nt,
-                    Epilogue::NONE,
-                )?;
-            }
+            // The 16 products M_xi = U_xi V_xi in one parallel region.
+            let a = |xi: usize| match wt.u.get(xi) {
+                Some(u) => AOp::Packed(u),
+                None => AOp::Rows { a: &[], lda: c_in },
+            };
+            let b = |xi: usize| BOp::Panels {
+                b: v.get(xi * NR * c_in..).unwrap_or(&[]),
+                stride: 16 * NR * c_in,
+            };
+            gemm_batch(ex, wt.u.len(), c_out, nt, c_in, &a, &b, m, c_out * nt, nt)?;
         }
         let m = &*m;
         ex.for_chunks(out, plane, &|co, dst| {
