@@ -22,7 +22,7 @@ use core::sync::atomic::{AtomicBool, Ordering};
 
 use super::exec::{Exec, Path, SharedMut, SLOT_FLOATS};
 use super::micro::MR;
-use super::packed::{self, check, gemm, panels_from_kn, panels_from_nk, panels_len, AOp, BOp, Epilogue, MC};
+use super::packed::{self, check, gemm, panels_from_kn, panels_from_nk, panels_len, span, AOp, BOp, Epilogue, MC};
 use super::softmax::softmax_with;
 use super::{at_least, mul, KernelError};
 
@@ -77,8 +77,6 @@ pub fn attention(
     }
     // Every head's operands, validated as the two GEMMs of the unfused
     // sequence would validate them.
-    at_least(K, "k row stride (at least hd)", hd, k.ld)?;
-    at_least(K, "v row stride (at least hd)", hd, v.ld)?;
     let scores = &mut scores[..nn];
     for h in 0..heads {
         let c0 = mul(K, h, hd)?;
@@ -88,8 +86,8 @@ pub fn attention(
         let vp = &panels[kl..per_head];
         check(n, hd, n, &AOp::Rows { a: scores, lda: n }, &BOp::Panels { b: vp, stride: n * 16 }, oh, ldo, &Epilogue::NONE)?;
         // The packers check that k and v span n rows of hd at this column.
-        at_least(K, "k (n rows of ld at the head's column)", span(n, hd, k.ld), k.col(c0).len())?;
-        at_least(K, "v (n rows of ld at the head's column)", span(n, hd, v.ld), v.col(c0).len())?;
+        at_least(K, "k (n rows of ld at the head's column)", span(K, n, hd, k.ld)?, k.col(c0).len())?;
+        at_least(K, "v (n rows of ld at the head's column)", span(K, n, hd, v.ld)?, v.col(c0).len())?;
     }
     let path = ex.path();
     if path == Path::Reference {
@@ -170,25 +168,11 @@ pub fn attention(
     Ok(())
 }
 
-/// Elements a strided `rows x cols` matrix spans (0 when empty).
-fn span(rows: usize, cols: usize, ld: usize) -> usize {
-    if rows == 0 || cols == 0 {
-        0
-    } else {
-        (rows - 1).saturating_mul(ld).saturating_add(cols)
-    }
-}
-
 /// Query rows per task: at most one 72-row GEMM block (a block's scores,
 /// 72 x 900 floats for the decoder, stay in L2), equal blocks, and on
 /// several threads a whole number of tasks per thread.
 fn block_rows(n: usize, threads: usize) -> usize {
-    let mut tasks = n.div_ceil(MC).max(1);
-    if threads > 1 {
-        while !tasks.is_multiple_of(threads) && tasks < n.div_ceil(MR) {
-            tasks += 1;
-        }
-    }
+    let tasks = packed::whole_per_thread(n.div_ceil(MC).max(1), 1, threads, n.div_ceil(MR));
     n.div_ceil(tasks).div_ceil(MR).max(1) * MR
 }
 

@@ -301,13 +301,7 @@ pub fn panels_len(k: usize, n: usize) -> Result<usize, KernelError> {
 pub fn panels_from_nk(src: &[f32], ld: usize, n: usize, k: usize, dst: &mut [f32]) -> Result<(), KernelError> {
     const K: &str = "panels_from_nk";
     at_least(K, "src (n rows of ld)", span(K, n, k, ld)?, src.len())?;
-    let len = panels_len(k, n)?;
-    at_least(K, "dst (panels)", len, dst.len())?;
-    // The driver's own packing of one `k x n` block (it needs k > 0).
-    if k > 0 && n > 0 {
-        pack_b(&BOp::Nk { b: src, ldb: ld }, 0, k, 0, n, &mut dst[..len]);
-    }
-    Ok(())
+    pack_panels(K, &BOp::Nk { b: src, ldb: ld }, k, n, dst)
 }
 
 /// Write `B[p][j] = src[p * ld + j]` (`k` rows of `n` values with row
@@ -316,10 +310,17 @@ pub fn panels_from_nk(src: &[f32], ld: usize, n: usize, k: usize, dst: &mut [f32
 pub fn panels_from_kn(src: &[f32], ld: usize, k: usize, n: usize, dst: &mut [f32]) -> Result<(), KernelError> {
     const K: &str = "panels_from_kn";
     at_least(K, "src (k rows of ld)", span(K, k, n, ld)?, src.len())?;
+    pack_panels(K, &BOp::Kn { b: src, ldb: ld }, k, n, dst)
+}
+
+/// The whole `k x n` operand `b` (its span checked by the caller) into
+/// `dst` in the panel layout: the driver's own packing of one block (it
+/// needs `k > 0`).
+fn pack_panels(kernel: &'static str, b: &BOp<'_>, k: usize, n: usize, dst: &mut [f32]) -> Result<(), KernelError> {
     let len = panels_len(k, n)?;
-    at_least(K, "dst (panels)", len, dst.len())?;
+    at_least(kernel, "dst (panels)", len, dst.len())?;
     if k > 0 && n > 0 {
-        pack_b(&BOp::Kn { b: src, ldb: ld }, 0, k, 0, n, &mut dst[..len]);
+        pack_b(b, 0, k, 0, n, &mut dst[..len]);
     }
     Ok(())
 }
@@ -444,7 +445,7 @@ impl<'a> Epilogue<'a> {
 }
 
 /// Elements a strided `rows x cols` matrix with row stride `ld` spans.
-fn span(kernel: &'static str, rows: usize, cols: usize, ld: usize) -> Result<usize, KernelError> {
+pub(crate) fn span(kernel: &'static str, rows: usize, cols: usize, ld: usize) -> Result<usize, KernelError> {
     if rows == 0 || cols == 0 {
         return Ok(0);
     }
@@ -673,11 +674,18 @@ fn packed_b_tasks(m: usize, n: usize, threads: usize) -> (usize, usize) {
     // Equal tasks, a whole number per thread: the row cap (8 MC blocks)
     // would otherwise leave e.g. 9 full tasks and a short one for 2
     // threads, one thread idling for most of a task at the end.
-    let mut tasks_r = m.div_ceil(round(m.div_ceil(row_tasks)));
-    while !(tasks_r * col_tasks).is_multiple_of(threads) && tasks_r < m.div_ceil(MR) {
-        tasks_r += 1;
-    }
+    let tasks_r = whole_per_thread(m.div_ceil(round(m.div_ceil(row_tasks))), col_tasks, threads, m.div_ceil(MR));
     (round(m.div_ceil(tasks_r)), cols.min(all_cols))
+}
+
+/// The fewest row tasks from `rows` on (at most `max`, one 6-row panel
+/// each) that, times `cols` column tasks, give every thread the same
+/// number of tasks.
+pub(crate) fn whole_per_thread(mut rows: usize, cols: usize, threads: usize, max: usize) -> usize {
+    while !(rows * cols).is_multiple_of(threads.max(1)) && rows < max {
+        rows += 1;
+    }
+    rows
 }
 
 /// Column block per task when only `B` is packed at run time: wide
