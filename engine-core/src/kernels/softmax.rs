@@ -129,11 +129,21 @@ pub fn softmax_with(path: Path, x: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: Path::Avx2Fma is only selected when the host stated
         // AVX2 + FMA.
-        Path::Avx2Fma => unsafe { avx2::softmax(x) },
+        Path::Avx2Fma => unsafe {
+            match <&mut [f32; 16]>::try_from(&mut *x) {
+                Ok(x16) => avx2::softmax16(x16),
+                Err(_) => avx2::softmax(x),
+            }
+        },
         #[cfg(target_arch = "x86_64")]
         // SAFETY: Path::Avx512 is only selected when the host stated
         // AVX-512F and AVX2 + FMA.
-        Path::Avx512 => unsafe { avx512::softmax(x) },
+        Path::Avx512 => unsafe {
+            match <&mut [f32; 16]>::try_from(&mut *x) {
+                Ok(x16) => avx512::softmax16(x16),
+                Err(_) => avx512::softmax(x),
+            }
+        },
         _ => softmax_portable(x),
     }
 }
@@ -281,6 +291,13 @@ mod avx2 {
         for v in hmax(sv) {
             sum += v;
         }
+        if sum.is_nan() {
+            // A NaN sum (a NaN or +inf in the row, or -inf everywhere)
+            // makes every output 1 / sum, one NaN: a multiply's choice
+            // between two NaN operands is the compiler's, not left to it.
+            x.fill(1.0 / sum);
+            return;
+        }
         let inv = _mm256_set1_ps(1.0 / sum);
         let mut c = 0;
         while c < full {
@@ -295,6 +312,56 @@ mod avx2 {
         for v in &mut x[full..] {
             *v *= inv;
         }
+    }
+
+    /// [`softmax`] of exactly 16 values (a deformable-attention head's
+    /// weights over 4 levels x 4 points, once per head and query: about
+    /// 300 000 rows a frame), the same operations on every element in the
+    /// same order, so the same bits; only the maximum is taken as a tree
+    /// over the lanes instead of a scalar fold (the maximum of values
+    /// without NaN does not depend on the order, up to the sign of a zero,
+    /// and `x - (+0)` and `x - (-0)` give the same `exp`).
+    ///
+    /// # Safety
+    /// AVX2 + FMA available.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn softmax16(x: &mut [f32; 16]) {
+        let p = x.as_mut_ptr();
+        // SAFETY: 16 floats.
+        let (v0, v1) = unsafe { (_mm256_loadu_ps(p), _mm256_loadu_ps(p.add(8))) };
+        // As in `softmax`: NaN lanes fall to -inf (second operand).
+        let mv = _mm256_max_ps(v1, _mm256_max_ps(v0, _mm256_set1_ps(f32::NEG_INFINITY)));
+        let mb = _mm256_set1_ps(hmax8(mv));
+        let e0 = exp8(_mm256_sub_ps(v0, mb));
+        let e1 = exp8(_mm256_sub_ps(v1, mb));
+        let sv = _mm256_add_ps(_mm256_add_ps(_mm256_setzero_ps(), e0), e1);
+        let mut sum = 0.0f32;
+        for v in hmax(sv) {
+            sum += v;
+        }
+        if sum.is_nan() {
+            // A NaN sum (a NaN or +inf in the row, or -inf everywhere)
+            // makes every output 1 / sum, one NaN: a multiply's choice
+            // between two NaN operands is the compiler's, not left to it.
+            x.fill(1.0 / sum);
+            return;
+        }
+        let inv = _mm256_set1_ps(1.0 / sum);
+        // SAFETY: 16 floats.
+        unsafe {
+            _mm256_storeu_ps(p, _mm256_mul_ps(e0, inv));
+            _mm256_storeu_ps(p.add(8), _mm256_mul_ps(e1, inv));
+        }
+    }
+
+    /// The largest of eight lanes without NaN, as a tree.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    fn hmax8(v: __m256) -> f32 {
+        let m = _mm_max_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps::<1>(v));
+        let m = _mm_max_ps(m, _mm_movehl_ps(m, m));
+        let m = _mm_max_ss(m, _mm_shuffle_ps::<0b01>(m, m));
+        _mm_cvtss_f32(m)
     }
 }
 
@@ -414,6 +481,13 @@ mod avx512 {
         for v in sl {
             sum += v;
         }
+        if sum.is_nan() {
+            // A NaN sum (a NaN or +inf in the row, or -inf everywhere)
+            // makes every output 1 / sum, one NaN: a multiply's choice
+            // between two NaN operands is the compiler's, not left to it.
+            x.fill(1.0 / sum);
+            return;
+        }
         let inv = _mm512_set1_ps(1.0 / sum);
         let mut c = 0;
         while c < full16 {
@@ -428,5 +502,107 @@ mod avx512 {
         for v in &mut x[full16..] {
             *v *= inv;
         }
+    }
+
+    /// [`softmax`] of exactly 16 values: the same operations on every
+    /// element in the same order (so the same bits as it, and as the AVX2
+    /// path), the maximum as a tree (see `avx2::softmax16`).
+    ///
+    /// # Safety
+    /// AVX-512F and AVX2 + FMA available.
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    pub(super) unsafe fn softmax16(x: &mut [f32; 16]) {
+        let p = x.as_mut_ptr();
+        // SAFETY: 16 floats.
+        let v = unsafe { _mm512_loadu_ps(p) };
+        // As in `softmax`: NaN lanes fall to -inf (second operand).
+        let mv = _mm512_max_ps(v, _mm512_set1_ps(f32::NEG_INFINITY));
+        let mb = _mm512_set1_ps(_mm512_reduce_max_ps(mv));
+        let e = exp16(_mm512_sub_ps(v, mb));
+        let (l, h) = halves(e);
+        let sv = _mm256_add_ps(_mm256_add_ps(_mm256_setzero_ps(), l), h);
+        let mut sl = [0.0f32; 8];
+        // SAFETY: `sl` holds 8 floats.
+        unsafe { _mm256_storeu_ps(sl.as_mut_ptr(), sv) };
+        let mut sum = 0.0f32;
+        for v in sl {
+            sum += v;
+        }
+        if sum.is_nan() {
+            // A NaN sum (a NaN or +inf in the row, or -inf everywhere)
+            // makes every output 1 / sum, one NaN: a multiply's choice
+            // between two NaN operands is the compiler's, not left to it.
+            x.fill(1.0 / sum);
+            return;
+        }
+        // SAFETY: 16 floats.
+        unsafe { _mm512_storeu_ps(p, _mm512_mul_ps(e, _mm512_set1_ps(1.0 / sum))) };
+    }
+}
+
+#[cfg(all(test, target_arch = "x86_64"))]
+mod tests {
+    use super::*;
+
+    /// Rows of 16 with the values that make softmax's special cases: both
+    /// zeros, infinities, NaN (with a payload), beyond exp's clamps, ties.
+    fn rows16() -> impl Iterator<Item = [f32; 16]> {
+        let specials = [0.0, -0.0, f32::INFINITY, f32::NEG_INFINITY, f32::NAN, f32::from_bits(0xffc0_1234), 100.0, -100.0];
+        (0..4000u32).map(move |r| {
+            let mut s = r.wrapping_mul(0x9E37_79B9) | 1;
+            core::array::from_fn(|i| {
+                s ^= s << 13;
+                s ^= s >> 17;
+                s ^= s << 5;
+                let v = (s >> 8) as f32 / (1u32 << 24) as f32 * 2.0 - 1.0;
+                match r % 8 {
+                    // Ordinary rows at a few scales, coarse ones for ties.
+                    0 => v,
+                    1 => 30.0 * v,
+                    2 => (v * 4.0).round() * 0.25,
+                    3 if (s >> 3) % 2 == 0 => -0.0,
+                    3 => 0.0,
+                    // One or two special values in an ordinary row, or a
+                    // row made of them.
+                    4 if i == (r as usize / 8) % 16 => specials[(r as usize / 128) % specials.len()],
+                    5 if i % 5 == (r as usize / 8) % 5 => specials[(r as usize / 40) % specials.len()],
+                    6 => specials[(s as usize >> 4) % specials.len()],
+                    _ => 200.0 * v,
+                }
+            })
+        })
+    }
+
+    /// The 16-value paths give the general paths' bits, NaN payloads
+    /// included, on 4000 rows of every kind.
+    #[test]
+    fn softmax16_gives_the_general_bits() {
+        let avx2 = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+        let avx512 = avx2 && std::is_x86_feature_detected!("avx512f");
+        if !avx2 {
+            std::eprintln!("softmax16_gives_the_general_bits: no AVX2 + FMA here, skipped");
+            return;
+        }
+        let mut checked = 0;
+        for row in rows16() {
+            let (mut a, mut b) = (row, row);
+            // SAFETY: AVX2 + FMA detected above.
+            unsafe {
+                avx2::softmax(&mut a);
+                avx2::softmax16(&mut b);
+            }
+            assert_eq!(a.map(f32::to_bits), b.map(f32::to_bits), "AVX2, row {row:?}");
+            if avx512 {
+                let (mut c, mut d) = (row, row);
+                // SAFETY: AVX-512F (and AVX2 + FMA) detected above.
+                unsafe {
+                    avx512::softmax(&mut c);
+                    avx512::softmax16(&mut d);
+                }
+                assert_eq!(c.map(f32::to_bits), d.map(f32::to_bits), "AVX-512, row {row:?}");
+            }
+            checked += 1;
+        }
+        assert_eq!(checked, 4000);
     }
 }

@@ -137,15 +137,33 @@ impl DeformableAttention {
         if let Some(t) = timer {
             t.begin(Stage::Sampling);
         }
+        // Encoder offsets are in pixels of their level: the divisor of
+        // each (x, y) offset of a head, `(w_l, h_l)` per (level, point).
+        let mut div = [1.0f32; 2 * MAX_LEVELS * MAX_POINTS];
+        for (pair, j) in div.chunks_exact_mut(2).zip(0..lp) {
+            let (lh, lw) = shapes[j / np];
+            pair[0] = lw as f32;
+            pair[1] = lh as f32;
+        }
+        let div = &div[..2 * lp];
         ex.for_chunks(sampled, QUERY_CHUNK * d, &|chunk, out_rows| {
             let mut locs = [0.0f32; 2 * MAX_LEVELS * MAX_POINTS];
             let mut wts = [0.0f32; MAX_LEVELS * MAX_POINTS];
+            // The reference (x, y) and, for boxes, (w, h), once per
+            // (level, point), so a head's locations are one elementwise
+            // loop over its 2 * levels * points offsets (vectorised).
+            let mut base = [0.0f32; 2 * MAX_LEVELS * MAX_POINTS];
+            let mut size = [0.0f32; 2 * MAX_LEVELS * MAX_POINTS];
             for (qi, out_q) in out_rows.chunks_exact_mut(d).enumerate() {
                 let q = chunk * QUERY_CHUNK + qi;
                 let (rx, ry, rw, rh, boxes) = match refs {
                     Refs::Points(r) => (r[q * 2], r[q * 2 + 1], 0.0, 0.0, false),
                     Refs::Boxes(r) => (r[q * 4], r[q * 4 + 1], r[q * 4 + 2], r[q * 4 + 3], true),
                 };
+                let (base, size) = (&mut base[..2 * lp], &mut size[..2 * lp]);
+                for (b, s) in base.chunks_exact_mut(2).zip(size.chunks_exact_mut(2)) {
+                    (b[0], b[1], s[0], s[1]) = (rx, ry, rw, rh);
+                }
                 let row = &proj[q * pq..(q + 1) * pq];
                 let (off_q, logit_q) = row.split_at(2 * hlp);
                 for h in 0..self.heads {
@@ -153,18 +171,18 @@ impl DeformableAttention {
                     w.copy_from_slice(&logit_q[h * lp..(h + 1) * lp]);
                     softmax_with(path, w);
                     let loc = &mut locs[..2 * lp];
-                    for (l, &(lh, lw)) in shapes.iter().enumerate() {
-                        for p in 0..np {
-                            let j = l * np + p;
-                            let i = h * lp + j;
-                            let (ox, oy) = (off_q[2 * i], off_q[2 * i + 1]);
-                            let (lx, ly) = if boxes {
-                                (rx + ox / npts * rw * 0.5, ry + oy / npts * rh * 0.5)
-                            } else {
-                                (rx + ox / lw as f32, ry + oy / lh as f32)
-                            };
-                            loc[2 * j] = lx;
-                            loc[2 * j + 1] = ly;
+                    let off = &off_q[2 * h * lp..2 * (h + 1) * lp];
+                    // Element by element what DINO computes: encoder
+                    // `ref + off / (w_l, h_l)`, decoder `ref_xy + off /
+                    // n_points * ref_wh * 0.5` (same operations, same
+                    // order, so the same bits as one at a time).
+                    if boxes {
+                        for (((l, &o), &b), &s) in loc.iter_mut().zip(off).zip(&*base).zip(&*size) {
+                            *l = b + o / npts * s * 0.5;
+                        }
+                    } else {
+                        for (((l, &o), &b), &v) in loc.iter_mut().zip(off).zip(&*base).zip(div) {
+                            *l = b + o / v;
                         }
                     }
                     let acc = &mut out_q[h * hd..(h + 1) * hd];
