@@ -219,8 +219,10 @@ pub(crate) unsafe fn tile(
 
 /// Compute a 6 x 32 tile of `C` from one `A` micro-panel and two adjacent
 /// `B` micro-panels (`b0`: columns `0..16`, `b1`: `16..32`), on
-/// [`Path::Avx512`]: one AVX-512 call for a full tile, otherwise (and on
-/// every other path) two [`tile`] calls. `cols` counts both panels (at
+/// [`Path::Avx512`]: one AVX-512 call for a tile of 32 columns and 1 to 6
+/// rows (the last row panel of a convolution's 64, 128, 256... output
+/// channels has 4 or 2; on the 6 x 16 local tile of [`tile`] those ran at
+/// half the rate), otherwise (and on every other path) two [`tile`] calls. `cols` counts both panels (at
 /// most 32); the bias and residual are given as for one 32-wide tile.
 ///
 /// # Safety
@@ -242,7 +244,7 @@ pub(crate) unsafe fn tile_pair(
 ) {
     #[cfg(target_arch = "x86_64")]
     if path == Path::Avx512
-        && rows == MR
+        && (1..=MR).contains(&rows)
         && cols == 2 * NR
         && ldc >= 2 * NR
         && b0.len() >= kc * NR
@@ -253,9 +255,10 @@ pub(crate) unsafe fn tile_pair(
     {
         // SAFETY: Path::Avx512 is only selected when the host stated
         // AVX-512F and AVX2 + FMA; panel lengths, bias and residual are
-        // checked just above; `c` covers the full 6 x 32 tile (contract).
+        // checked just above; `c` covers the rows x 32 tile (contract);
+        // A rows past `rows` repeat the last one (`pointers`).
         let (ap, step) = a.pointers(rows);
-        unsafe { avx512::kernel(kc, &ap, step, b0.as_ptr(), b1.as_ptr(), c, ldc, init, fin) };
+        unsafe { avx512::kernel(kc, &ap, step, b0.as_ptr(), b1.as_ptr(), c, ldc, rows, init, fin) };
         return;
     }
     let c1 = cols.saturating_sub(NR).min(NR);
@@ -435,17 +438,21 @@ pub(crate) mod avx512 {
     use super::{Fin, Init, MR, NR};
     use core::arch::x86_64::*;
 
-    /// The 6 x 32 AVX-512F tile over two `B` panels, stored to `c` (row
-    /// stride `ldc`). Row `r` of `A` at depth `p` is `*a[r].add(p * step)`.
-    /// Per element: the initial value, `fma(a, b, acc)` for `p` in order,
-    /// `+ residual`, ReLU: the AVX2 tile's sequence.
+    /// The 6 x 32 AVX-512F tile over two `B` panels, its first `rows`
+    /// rows (1 to 6) stored to `c` (row stride `ldc`; the other rows are
+    /// computed from whatever `A` rows `a` points them at, and dropped).
+    /// Row `r` of `A` at depth `p` is `*a[r].add(p * step)`. Per element:
+    /// the initial value, `fma(a, b, acc)` for `p` in order, `+ residual`,
+    /// ReLU: the AVX2 tile's sequence (also its local-tile sequence for
+    /// partial tiles, so a 4-row tile gives the bits of those rows of a
+    /// 6-row one).
     ///
     /// # Safety
     /// The CPU supports AVX-512F; `a[r].add(p * step)` is readable for
     /// `r < 6`, `p < kc`; `b0` and `b1` hold `kc * 16` floats each; `c` is
-    /// valid for reads (when `init` is `Load`) and writes of a full 6 x 32
+    /// valid for reads (when `init` is `Load`) and writes of a `rows x 32`
     /// tile with stride `ldc`; a `Cols` bias holds 32 floats, a `Rows`
-    /// bias 6; a residual covers a full 6 x 32 tile with its stride.
+    /// bias `rows`; a residual covers a `rows x 32` tile with its stride.
     #[allow(clippy::too_many_arguments)]
     #[target_feature(enable = "avx512f")]
     pub(crate) unsafe fn kernel(
@@ -456,12 +463,14 @@ pub(crate) mod avx512 {
         b1: *const f32,
         c: *mut f32,
         ldc: usize,
+        rows: usize,
         init: Init<'_>,
         fin: Fin<'_>,
     ) {
         let z = _mm512_setzero_ps();
         let mut acc = [[z; 2]; MR];
-        for r in 0..MR {
+        let rows = rows.min(MR);
+        for r in 0..rows {
             let row = c.wrapping_add(r * ldc).cast::<i8>();
             _mm_prefetch::<_MM_HINT_T0>(row);
             _mm_prefetch::<_MM_HINT_T0>(row.wrapping_add(64));
@@ -469,8 +478,8 @@ pub(crate) mod avx512 {
         match init {
             Init::Zero => {}
             Init::Load => {
-                for (r, row) in acc.iter_mut().enumerate() {
-                    // SAFETY: full tile readable (contract).
+                for (r, row) in acc.iter_mut().enumerate().take(rows) {
+                    // SAFETY: the tile's rows are readable (contract).
                     unsafe {
                         row[0] = _mm512_loadu_ps(c.add(r * ldc));
                         row[1] = _mm512_loadu_ps(c.add(r * ldc + NR));
@@ -516,8 +525,8 @@ pub(crate) mod avx512 {
         }
         if let Some((res, ldr)) = fin.residual {
             let rp = res.as_ptr();
-            for (r, row) in acc.iter_mut().enumerate() {
-                // SAFETY: the residual covers a full tile (contract).
+            for (r, row) in acc.iter_mut().enumerate().take(rows) {
+                // SAFETY: the residual covers the tile's rows (contract).
                 unsafe {
                     row[0] = _mm512_add_ps(row[0], _mm512_loadu_ps(rp.add(r * ldr)));
                     row[1] = _mm512_add_ps(row[1], _mm512_loadu_ps(rp.add(r * ldr + NR)));
@@ -532,8 +541,8 @@ pub(crate) mod avx512 {
                 row[1] = _mm512_max_ps(z, row[1]);
             }
         }
-        for (r, row) in acc.iter().enumerate() {
-            // SAFETY: full tile writable (contract).
+        for (r, row) in acc.iter().enumerate().take(rows) {
+            // SAFETY: the tile's rows are writable (contract).
             unsafe {
                 _mm512_storeu_ps(c.add(r * ldc), row[0]);
                 _mm512_storeu_ps(c.add(r * ldc + NR), row[1]);
