@@ -166,6 +166,18 @@ pub fn softmax_rows_with(
     Ok(())
 }
 
+/// A NaN sum (a NaN or +inf in the row, or -inf everywhere) makes every
+/// output `1 / sum`, one NaN, on the x86 paths: which of two NaN operands
+/// a multiply returns is the compiler's choice, so it is not left to it.
+/// Whether it did.
+#[cfg(target_arch = "x86_64")]
+fn nan_sum(x: &mut [f32], sum: f32) -> bool {
+    if sum.is_nan() {
+        x.fill(1.0 / sum);
+    }
+    sum.is_nan()
+}
+
 fn softmax_portable(x: &mut [f32]) {
     if x.is_empty() {
         return;
@@ -194,7 +206,7 @@ fn softmax_portable(x: &mut [f32]) {
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
-    use super::{EXP_HI, EXP_LO, LN2_HI, LN2_LO, LOG2E, P};
+    use super::{nan_sum, EXP_HI, EXP_LO, LN2_HI, LN2_LO, LOG2E, P};
     use core::arch::x86_64::*;
 
     /// Eight [`super::exp_fast`]s (with FMA in the polynomial).
@@ -291,11 +303,7 @@ mod avx2 {
         for v in hmax(sv) {
             sum += v;
         }
-        if sum.is_nan() {
-            // A NaN sum (a NaN or +inf in the row, or -inf everywhere)
-            // makes every output 1 / sum, one NaN: a multiply's choice
-            // between two NaN operands is the compiler's, not left to it.
-            x.fill(1.0 / sum);
+        if nan_sum(x, sum) {
             return;
         }
         let inv = _mm256_set1_ps(1.0 / sum);
@@ -339,14 +347,11 @@ mod avx2 {
         for v in hmax(sv) {
             sum += v;
         }
-        if sum.is_nan() {
-            // A NaN sum (a NaN or +inf in the row, or -inf everywhere)
-            // makes every output 1 / sum, one NaN: a multiply's choice
-            // between two NaN operands is the compiler's, not left to it.
-            x.fill(1.0 / sum);
+        if nan_sum(x, sum) {
             return;
         }
         let inv = _mm256_set1_ps(1.0 / sum);
+        let p = x.as_mut_ptr();
         // SAFETY: 16 floats.
         unsafe {
             _mm256_storeu_ps(p, _mm256_mul_ps(e0, inv));
@@ -371,7 +376,7 @@ mod avx2 {
 /// half), so the results are the AVX2 path's bits.
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{EXP_HI, EXP_LO, LN2_HI, LN2_LO, LOG2E, P};
+    use super::{nan_sum, EXP_HI, EXP_LO, LN2_HI, LN2_LO, LOG2E, P};
     use core::arch::x86_64::*;
 
     /// Sixteen [`super::avx2::exp8`]s.
@@ -481,11 +486,7 @@ mod avx512 {
         for v in sl {
             sum += v;
         }
-        if sum.is_nan() {
-            // A NaN sum (a NaN or +inf in the row, or -inf everywhere)
-            // makes every output 1 / sum, one NaN: a multiply's choice
-            // between two NaN operands is the compiler's, not left to it.
-            x.fill(1.0 / sum);
+        if nan_sum(x, sum) {
             return;
         }
         let inv = _mm512_set1_ps(1.0 / sum);
@@ -528,15 +529,11 @@ mod avx512 {
         for v in sl {
             sum += v;
         }
-        if sum.is_nan() {
-            // A NaN sum (a NaN or +inf in the row, or -inf everywhere)
-            // makes every output 1 / sum, one NaN: a multiply's choice
-            // between two NaN operands is the compiler's, not left to it.
-            x.fill(1.0 / sum);
+        if nan_sum(x, sum) {
             return;
         }
         // SAFETY: 16 floats.
-        unsafe { _mm512_storeu_ps(p, _mm512_mul_ps(e, _mm512_set1_ps(1.0 / sum))) };
+        unsafe { _mm512_storeu_ps(x.as_mut_ptr(), _mm512_mul_ps(e, _mm512_set1_ps(1.0 / sum))) };
     }
 }
 
