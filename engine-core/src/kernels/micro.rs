@@ -222,8 +222,9 @@ pub(crate) unsafe fn tile(
 /// [`Path::Avx512`]: one AVX-512 call for a tile of 32 columns and 1 to 6
 /// rows (the last row panel of a convolution's 64, 128, 256... output
 /// channels has 4 or 2; on the 6 x 16 local tile of [`tile`] those ran at
-/// half the rate), otherwise (and on every other path) two [`tile`] calls. `cols` counts both panels (at
-/// most 32); the bias and residual are given as for one 32-wide tile.
+/// half the rate), otherwise (and on every other path) two [`tile`]
+/// calls. `cols` counts both panels (at most 32); the bias and residual
+/// are given as for one 32-wide tile.
 ///
 /// # Safety
 /// As [`tile`], for the `rows x cols` tile.
