@@ -19,6 +19,8 @@ pub mod model;
 
 pub use error::{InferError, LoadError};
 pub use kernels::{CpuFeatures, KernelMode, Parallel, Sequential};
+#[cfg(feature = "test-hooks")]
+pub use model::infer_ranked;
 pub use model::{
     infer, infer_with, Detection, Frame, GateStats, InferOptions, LoadOptions, Model, Output, Peak, Pixels, Stage, StageSink, StageTimer, Workspace,
 };

@@ -78,7 +78,7 @@ pub fn process_frame(model: &Model, ws: &mut Workspace, path: &Path, name: &str,
         pixels.apply_window(w, model.config().u16_window);
     }
     let frame = pixels.frame();
-    let iopts = InferOptions { score_threshold: opts.threshold, forced_topk: None, ..crate::threads::host_options(None) };
+    let iopts = InferOptions { score_threshold: opts.threshold, ..crate::threads::host_options(None) };
     let t0 = Instant::now();
     let out = infer_with(model, ws, &frame, &iopts, None).map_err(|e| Error::failed(format!("{}: inference failed: {e}", path.display())))?;
     let infer_s = t0.elapsed().as_secs_f64();

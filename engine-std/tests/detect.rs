@@ -72,7 +72,7 @@ fn json_matches_the_engine_and_pictures_have_the_frame_size() {
         for name in [THERMAL16, THERMAL8] {
             let px = decode(&frame(name));
             let f = as_frame(&px);
-            let opts = InferOptions { score_threshold: 0.2, forced_topk: None, ..InferOptions::default() };
+            let opts = InferOptions { score_threshold: 0.2, ..InferOptions::default() };
             let o = infer_with(&model, &mut ws, &f, &opts, None).unwrap();
             let stem = name.trim_end_matches(".png");
             let mine: Vec<&serde_json::Value> = results.iter().filter(|r| r["image_id"] == stem).collect();
@@ -198,7 +198,7 @@ fn every_input_format_decodes() {
     let results = read_json(&out.join("detections.json"));
     for (name, src) in [("b_gray8", THERMAL8), ("c_gray16", THERMAL16), ("e_gray16", THERMAL16), ("i_gray16a", THERMAL16)] {
         let px = decode(&frame(src));
-        let o = infer_with(&model, &mut ws, &as_frame(&px), &InferOptions { score_threshold: 0.3, forced_topk: None, ..InferOptions::default() }, None).unwrap();
+        let o = infer_with(&model, &mut ws, &as_frame(&px), &InferOptions { score_threshold: 0.3, ..InferOptions::default() }, None).unwrap();
         let mine: Vec<f64> =
             results.as_array().unwrap().iter().filter(|r| r["image_id"] == name).map(|r| r["score"].as_f64().unwrap()).collect();
         let engine: Vec<f64> = o.detections.iter().map(|d| f64::from(d.score)).collect();

@@ -121,8 +121,12 @@ pub fn host_kernels() -> (KernelMode, CpuFeatures) {
 pub fn run(model: &Model, ws: &mut Workspace, frame: &Frame<'_>, forced: Option<&[u32]>) -> Result<Collect> {
     let mut sink = Collect::default();
     let (kernels, cpu) = host_kernels();
-    let opts = InferOptions { forced_topk: forced, kernels, cpu, ..InferOptions::default() };
-    infer_with(model, ws, frame, &opts, Some(&mut sink)).map_err(|e| Error::invalid(format!("inference failed: {e}")))?;
+    let opts = InferOptions { kernels, cpu, ..InferOptions::default() };
+    let out = match forced {
+        Some(r) => engine_core::infer_ranked(model, ws, frame, &opts, Some(&mut sink), r),
+        None => infer_with(model, ws, frame, &opts, Some(&mut sink)),
+    };
+    out.map_err(|e| Error::invalid(format!("inference failed: {e}")))?;
     Ok(sink)
 }
 

@@ -802,8 +802,12 @@ fn fast_kernels_match_reference_on_random_models() {
         let frame = frame_of(&px, w, h);
         let run = |ws: &mut Workspace, kernels, cpu, forced: Option<&[u32]>| -> Result<Collect, TestCaseError> {
             let mut s = Collect::default();
-            let opts = InferOptions { kernels, cpu, forced_topk: forced, ..InferOptions::default() };
-            infer_with(&model, ws, &frame, &opts, Some(&mut s)).map_err(|e| TestCaseError::fail(format!("{e}")))?;
+            let opts = InferOptions { kernels, cpu, ..InferOptions::default() };
+            let out = match forced {
+                Some(r) => engine_core::infer_ranked(&model, ws, &frame, &opts, Some(&mut s), r),
+                None => infer_with(&model, ws, &frame, &opts, Some(&mut s)),
+            };
+            out.map_err(|e| TestCaseError::fail(format!("{e}")))?;
             Ok(s)
         };
         if avx512 {

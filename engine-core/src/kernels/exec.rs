@@ -46,6 +46,7 @@
 //! what balances load: a worker that is descheduled (a busy core) simply
 //! claims fewer tasks.
 
+use super::KernelError;
 use alloc::vec;
 use alloc::vec::Vec;
 use core::fmt;
@@ -418,6 +419,37 @@ impl Exec<'_> {
     }
 }
 
+/// The body of [`Exec::try_for_chunks`]: chunk index and chunk in, the
+/// kernel's error out.
+pub type ChunkBody<'b> = dyn Fn(usize, &mut [f32]) -> Result<(), KernelError> + Sync + 'b;
+
+impl Exec<'_> {
+    /// [`for_chunks`](Self::for_chunks) for a body that can fail: returns
+    /// the error of the failing chunk with the lowest index. Parallel tasks
+    /// only record which chunks failed; that chunk's body is then run once
+    /// more on the calling thread to obtain its error (kernels check their
+    /// shapes before they write, so the second run fails the same way
+    /// without touching the output).
+    pub fn try_for_chunks(
+        &self,
+        out: &mut [f32],
+        chunk: usize,
+        body: &ChunkBody<'_>,
+    ) -> Result<(), KernelError> {
+        let first = core::sync::atomic::AtomicUsize::new(usize::MAX);
+        self.for_chunks(out, chunk, &|i, part| {
+            if body(i, part).is_err() {
+                first.fetch_min(i, core::sync::atomic::Ordering::Relaxed);
+            }
+        });
+        let i = first.into_inner();
+        match out.chunks_mut(chunk.max(1)).nth(i) {
+            Some(part) => body(i, part),
+            None => Ok(()),
+        }
+    }
+}
+
 /// Disjoint mutable access to parts of one slice from parallel tasks.
 pub(crate) struct SharedMut<'a> {
     ptr: *mut f32,
@@ -466,5 +498,43 @@ impl<'a> SharedMut<'a> {
         // SAFETY: start + len <= self.len, inside the borrowed slice;
         // disjointness is the caller's contract.
         unsafe { core::slice::from_raw_parts_mut(self.ptr.add(start), len) }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Runs tasks in reverse order, so "first failing" cannot mean "first
+    /// run".
+    struct Backwards;
+    impl Parallel for Backwards {
+        fn threads(&self) -> usize {
+            2
+        }
+        fn for_each(&self, n: usize, f: &(dyn Fn(usize) + Sync)) {
+            for i in (0..n).rev() {
+                f(i);
+            }
+        }
+    }
+
+    #[test]
+    fn try_for_chunks_returns_the_lowest_failing_chunks_error() {
+        let mut slots = Scratch::new(2);
+        let ex = Exec::new(KernelMode::Portable, CpuFeatures::compiled(), &Backwards, &mut slots);
+        let mut data = [0.0f32; 10];
+        // Chunks 1 and 3 fail with errors that name them; chunk 0, 2, 4 write.
+        let body = |i: usize, part: &mut [f32]| -> Result<(), KernelError> {
+            if i % 2 == 1 {
+                return Err(KernelError::Shape { kernel: "test", what: "odd chunk", expected: i, got: part.len() });
+            }
+            part.fill(i as f32 + 1.0);
+            Ok(())
+        };
+        let e = ex.try_for_chunks(&mut data, 2, &body);
+        assert_eq!(e, Err(KernelError::Shape { kernel: "test", what: "odd chunk", expected: 1, got: 2 }));
+        assert_eq!(data, [1.0, 1.0, 0.0, 0.0, 3.0, 3.0, 0.0, 0.0, 5.0, 5.0]);
+        assert_eq!(ex.try_for_chunks(&mut data, 2, &|_, _| Ok(())), Ok(()));
     }
 }

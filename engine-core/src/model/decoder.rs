@@ -14,11 +14,16 @@ use alloc::format;
 use alloc::vec::Vec;
 
 use super::deformable_attention::{AttnBufs, DeformableAttention, Refs};
+use super::encoder::attention_plan;
 use super::layers::{Linear, Mlp, Norm};
+use super::scratch::scratch;
+use super::StageTimer;
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::format::{names, ModelConfig};
-use crate::kernels::{add_into, attention, softmax, Exec, Strided};
+use super::position::PositionPlan;
+use super::{fit, Buffers, Taps};
+use crate::kernels::{add_into, attention, softmax, Exec, KernelError, Strided};
 
 /// DINO's inverse_sigmoid: log(max(x, eps) / max(1 - x, eps)), x in [0, 1].
 pub(crate) fn inverse_sigmoid(x: f32) -> f32 {
@@ -56,21 +61,41 @@ pub(crate) struct Decoder {
     d: usize,
 }
 
-/// Scratch for the decoder (N = max queries, S = tokens).
-pub(crate) struct DecoderBufs<'a> {
-    pub sine: &'a mut [f32],     // [N, 2d]
-    pub qpos: &'a mut [f32],     // [N, d]
-    pub qk_in: &'a mut [f32],    // [N, d]
-    pub qk: &'a mut [f32],       // [N, 2d]: q | k
-    pub v: &'a mut [f32],        // [N, d]
-    pub scores: &'a mut [f32],   // [N, N]
-    pub attn_out: &'a mut [f32], // [N, d]
-    pub tmp: &'a mut [f32],      // [N, d]
-    pub hidden: &'a mut [f32],   // [N, max(ffn, d)]
-    pub hidden2: &'a mut [f32],  // [N, d]
-    pub delta: &'a mut [f32],    // [N, 4]
-    pub panels: &'a mut [f32],   // every head's k^T and v in GEMM panels
-    pub attn: AttnBufs<'a>,
+scratch! {
+    /// Scratch of one decoder layer (N = N_q queries, S = tokens): the
+    /// cross-attention's value, projection and sampled buffers (sized as
+    /// the encoder's, see [`attention_plan`]), then sine [N, 2d], qpos,
+    /// qk_in [N, d], qk [N, 2d] (q | k), v [N, d], scores [N, N], attn_out,
+    /// tmp [N, d], hidden [N, max(ffn, d)], hidden2 [N, d], delta [N, 4]
+    /// and every head's k^T and v in GEMM panels.
+    pub(crate) struct DecoderScratch {
+        value, proj, sampled, sine, qpos, qk_in, qk, v, scores, attn_out, tmp, hidden, hidden2, delta, panels,
+    }
+}
+
+impl DecoderScratch<usize> {
+    pub(crate) fn plan(cfg: &ModelConfig, s: usize, nq: usize) -> Self {
+        let d = cfg.d_model;
+        let [value, proj, sampled] = attention_plan(cfg, s, nq);
+        let hd = d / cfg.nheads.max(1);
+        Self {
+            value,
+            proj,
+            sampled,
+            sine: nq * 2 * d,
+            qpos: nq * d,
+            qk_in: nq * d,
+            qk: nq * 2 * d,
+            v: nq * d,
+            scores: nq * nq,
+            attn_out: nq * d,
+            tmp: nq * d,
+            hidden: nq * cfg.dim_feedforward.max(d),
+            hidden2: nq * d,
+            delta: nq * 4,
+            panels: crate::kernels::attention_panels_len(nq, cfg.nheads, hd).unwrap_or(0),
+        }
+    }
 }
 
 impl Decoder {
@@ -106,13 +131,16 @@ impl Decoder {
         Ok(Self { layers, norm, ref_point_head, bbox_heads, class_head, heads: cfg.nheads, d })
     }
 
-    /// Box head of layer `i`.
-    pub(crate) fn bbox_head(&self, i: usize) -> Option<&Mlp> {
-        if self.bbox_heads.len() == 1 {
-            self.bbox_heads.first()
-        } else {
-            self.bbox_heads.get(i)
-        }
+    /// Box head of layer `i` (the shared one, or layer i's: the loader
+    /// builds one or `dec_layers`).
+    pub(crate) fn bbox_head(&self, i: usize) -> Result<&Mlp, KernelError> {
+        let at = if self.bbox_heads.len() == 1 { 0 } else { i };
+        self.bbox_heads.get(at).ok_or(KernelError::Shape {
+            kernel: module_path!(),
+            what: "box heads (one shared, or one per layer)",
+            expected: i + 1,
+            got: self.bbox_heads.len(),
+        })
     }
 
     /// One decoder layer. `tgt` [N, d] in place; `refs` [N, 4] sigmoid-space
@@ -130,19 +158,21 @@ impl Decoder {
         shapes: &[(usize, usize)],
         starts: &[usize],
         dim_t: &[f32],
-        bufs: DecoderBufs<'_>,
+        scratch: DecoderScratch<&mut [f32]>,
+        timer: Option<&dyn StageTimer>,
         new_refs: &mut [f32],
         hs: &mut [f32],
     ) -> Result<(), InferError> {
-        let layer = self.layers.get(i).ok_or(InferError::WorkspaceMismatch)?;
+        let layer = self.layers.get(i).ok_or(KernelError::Shape { kernel: module_path!(), what: "decoder layers", expected: i + 1, got: self.layers.len() })?;
         let d = self.d;
         let nd = n * d;
-        let DecoderBufs { sine, qpos, qk_in, qk, v, scores, attn_out, tmp, hidden, hidden2, delta, panels, attn } = bufs;
-        let tgt = tgt.get_mut(..nd).ok_or(InferError::WorkspaceMismatch)?;
-        let refs = refs.get(..n * 4).ok_or(InferError::WorkspaceMismatch)?;
+        let DecoderScratch { value, proj, sampled, sine, qpos, qk_in, qk, v, scores, attn_out, tmp, hidden, hidden2, delta, panels } = scratch;
+        let attn = AttnBufs { value, proj, sampled, timer };
+        let tgt = fit!(mut tgt, ..nd)?;
+        let refs = fit!(refs, ..n * 4)?;
 
         // Conditional query position from the 4-d sine embedding.
-        let sine = sine.get_mut(..n * 2 * d).ok_or(InferError::WorkspaceMismatch)?;
+        let sine = fit!(mut sine, ..n * 2 * d)?;
         // Per-row sines and cosines, rows split over threads.
         const ROWS: usize = 32;
         ex.for_chunks(sine, ROWS * 2 * d, &|i, part| {
@@ -151,13 +181,13 @@ impl Decoder {
             super::position::sine_embed_boxes(refs.get(r0 * 4..(r0 + rows) * 4).unwrap_or(&[]), dim_t, part);
         });
         self.ref_point_head.forward(ex, sine, n, hidden, hidden2, qpos)?;
-        let qpos = qpos.get(..nd).ok_or(InferError::WorkspaceMismatch)?;
+        let qpos = fit!(qpos, ..nd)?;
 
         // Self-attention: q = k = tgt + query_pos, v = tgt.
-        let qk_in = qk_in.get_mut(..nd).ok_or(InferError::WorkspaceMismatch)?;
+        let qk_in = fit!(mut qk_in, ..nd)?;
         add_into(ex, tgt, qpos, qk_in)?;
-        let qk = qk.get_mut(..2 * nd).ok_or(InferError::WorkspaceMismatch)?;
-        let v = v.get_mut(..nd).ok_or(InferError::WorkspaceMismatch)?;
+        let qk = fit!(mut qk, ..2 * nd)?;
+        let v = fit!(mut v, ..nd)?;
         layer.qk_proj.forward(ex, qk_in, n, qk)?;
         layer.v_proj.forward(ex, tgt, n, v)?;
         let hd = d / self.heads;
@@ -167,8 +197,8 @@ impl Decoder {
                 *x *= scale; // torch scales q before q k^T
             }
         }
-        let scores = scores.get_mut(..n * n).ok_or(InferError::WorkspaceMismatch)?;
-        let attn_out = attn_out.get_mut(..nd).ok_or(InferError::WorkspaceMismatch)?;
+        let scores = fit!(mut scores, ..n * n)?;
+        let attn_out = fit!(mut attn_out, ..nd)?;
         // attn_out[:, head h] = softmax(q_h k_h^T) v_h for every head, q and
         // k read in place from the q | k rows (see `kernels::attention`).
         let (q, k) = (Strided { data: qk, ld: 2 * d }, Strided { data: qk.get(d..).unwrap_or(&[]), ld: 2 * d });
@@ -179,7 +209,7 @@ impl Decoder {
         // Deformable cross-attention over the memory, reference boxes.
         add_into(ex, tgt, qpos, qk_in)?;
         let s: usize = shapes.iter().map(|(h, w)| h * w).sum();
-        let memory = memory.get(..s * d).ok_or(InferError::WorkspaceMismatch)?;
+        let memory = fit!(memory, ..s * d)?;
         layer.cross_attn.forward(ex, qk_in, n, Refs::Boxes(refs), memory, shapes, starts, attn, Some(tgt), tmp)?;
         layer.norm1.layer_norm_into(ex, tmp, tgt, n)?;
 
@@ -189,14 +219,61 @@ impl Decoder {
         layer.norm3.layer_norm_into(ex, tmp, tgt, n)?;
 
         // Iterative refinement from the un-normed output.
-        let head = self.bbox_head(i).ok_or(InferError::WorkspaceMismatch)?;
+        let head = self.bbox_head(i)?;
         head.forward(ex, tgt, n, hidden, hidden2, delta)?;
-        let new_refs = new_refs.get_mut(..n * 4).ok_or(InferError::WorkspaceMismatch)?;
+        let new_refs = fit!(mut new_refs, ..n * 4)?;
         for ((o, &dl), &r) in new_refs.iter_mut().zip(delta.iter()).zip(refs) {
             *o = softmax::sigmoid(dl + inverse_sigmoid(r));
         }
-        let hs = hs.get_mut(..nd).ok_or(InferError::WorkspaceMismatch)?;
+        let hs = fit!(mut hs, ..nd)?;
         hs.copy_from_slice(tgt);
         self.norm.layer_norm(ex, hs, n)
+    }
+}
+
+impl Decoder {
+    /// Every layer over the `nq` queries in `ws.tgt` with the initial
+    /// references `ws.ref_unsig`, then the final heads (spec section 8:
+    /// `dec.hs`, `dec.references`, `pred_logits`, `pred_boxes`).
+    pub(crate) fn forward(
+        &self,
+        ex: &Exec<'_>,
+        ws: &mut Buffers,
+        plan: &PositionPlan,
+        nq: usize,
+        timer: Option<&dyn StageTimer>,
+        taps: &mut Taps<'_>,
+    ) -> Result<(), InferError> {
+        let (d, layers, classes) = (self.d, self.layers.len(), self.class_head.out);
+        let (nq4, nqd) = (nq * 4, nq * d);
+        let refs = fit!(mut ws.refs, ..(layers + 1) * nq4)?;
+        for (o, &u) in refs.iter_mut().zip(fit!(ws.ref_unsig, ..nq4)?) {
+            *o = softmax::sigmoid(u);
+        }
+        for i in 0..layers {
+            let (before, after) = refs.split_at_mut((i + 1) * nq4);
+            let (refs_i, new_refs) = (&before[i * nq4..], &mut after[..nq4]);
+            let scratch = ws.plan.decoder.carve(&mut ws.arena);
+            let hs = fit!(mut ws.hs, i * nqd..(i + 1) * nqd)?;
+            let (shapes, starts) = (&plan.shapes, &plan.starts);
+            self.layer(ex, i, &mut ws.tgt, nq, refs_i, &ws.memory, shapes, starts, &plan.dec_dim_t, scratch, timer, new_refs, hs)?;
+        }
+        taps.f32("dec.hs", &[layers, nq, d], fit!(ws.hs, ..layers * nqd)?);
+        taps.f32("dec.references", &[layers + 1, nq, 4], refs);
+
+        // Heads on the last normed hs, with the reference before the last
+        // layer (DINO's `outputs_coord_list`).
+        let last = layers - 1;
+        let hs_last = fit!(ws.hs, last * nqd..layers * nqd)?;
+        self.class_head.forward(ex, hs_last, nq, &mut ws.pred_logits)?;
+        let DecoderScratch { hidden, hidden2, delta, .. } = ws.plan.decoder.carve(&mut ws.arena);
+        self.bbox_head(last)?.forward(ex, hs_last, nq, hidden, hidden2, delta)?;
+        let ref_last = fit!(refs, last * nq4..layers * nq4)?;
+        for ((o, &dl), &r) in fit!(mut ws.pred_boxes, ..nq4)?.iter_mut().zip(delta.iter()).zip(ref_last) {
+            *o = softmax::sigmoid(dl + inverse_sigmoid(r));
+        }
+        taps.f32("pred_logits", &[nq, classes], fit!(ws.pred_logits, ..nq * classes)?);
+        taps.f32("pred_boxes", &[nq, 4], fit!(ws.pred_boxes, ..nq4)?);
+        Ok(())
     }
 }

@@ -11,6 +11,7 @@
 use alloc::format;
 
 use super::layers::Linear;
+use super::{fit, shape_err};
 use super::weights::TensorStore;
 use super::{Stage, StageTimer};
 use crate::error::{InferError, LoadError};
@@ -106,23 +107,27 @@ impl DeformableAttention {
         let d = self.d;
         let s: usize = shapes.iter().map(|(h, w)| h * w).sum();
         let (nl, np) = (self.levels, self.points);
-        if shapes.len() != nl || starts.len() != nl || nl > MAX_LEVELS || np > MAX_POINTS || self.heads == 0 {
-            return Err(InferError::WorkspaceMismatch);
+        // Levels and points are capped by the validated configuration.
+        if shapes.len() != nl || starts.len() != nl {
+            return Err(shape_err!("level shapes and starts", nl, shapes.len().min(starts.len())).into());
+        }
+        if nl > MAX_LEVELS || np > MAX_POINTS || self.heads == 0 {
+            return Err(shape_err!("levels x points (capped), heads (>= 1)", MAX_LEVELS * MAX_POINTS, nl * np).into());
         }
         let AttnBufs { value, proj, sampled, timer } = bufs;
         self.value_proj.forward(ex, value_in, s, value)?;
         self.query_proj.forward(ex, query, nq, proj)?;
         let pq = self.proj_per_query();
         let hlp = self.heads * nl * np;
-        let proj = proj.get(..nq * pq).ok_or(InferError::WorkspaceMismatch)?;
-        let sampled = sampled.get_mut(..nq * d).ok_or(InferError::WorkspaceMismatch)?;
-        let value = value.get(..s * d).ok_or(InferError::WorkspaceMismatch)?;
-        let refs_ok = match refs {
-            Refs::Points(r) => r.len() >= nq * 2,
-            Refs::Boxes(r) => r.len() >= nq * 4,
+        let proj = fit!(proj, ..nq * pq)?;
+        let sampled = fit!(mut sampled, ..nq * d)?;
+        let value = fit!(value, ..s * d)?;
+        let (refs_len, per_query) = match refs {
+            Refs::Points(r) => (r.len(), 2),
+            Refs::Boxes(r) => (r.len(), 4),
         };
-        if !refs_ok {
-            return Err(InferError::WorkspaceMismatch);
+        if refs_len < nq * per_query {
+            return Err(shape_err!("reference points / boxes", nq * per_query, refs_len).into());
         }
         let mut levels = [Level::default(); MAX_LEVELS];
         for (lv, (&(h, w), &start)) in levels.iter_mut().zip(shapes.iter().zip(starts)) {
@@ -133,7 +138,6 @@ impl DeformableAttention {
         let lp = nl * np;
         let npts = np as f32;
         let path = ex.path();
-        let failed = core::sync::atomic::AtomicBool::new(false);
         if let Some(t) = timer {
             t.begin(Stage::Sampling);
         }
@@ -146,7 +150,7 @@ impl DeformableAttention {
             pair[1] = lh as f32;
         }
         let div = &div[..2 * lp];
-        ex.for_chunks(sampled, QUERY_CHUNK * d, &|chunk, out_rows| {
+        let sampling = ex.try_for_chunks(sampled, QUERY_CHUNK * d, &|chunk, out_rows| {
             let mut locs = [0.0f32; 2 * MAX_LEVELS * MAX_POINTS];
             let mut wts = [0.0f32; MAX_LEVELS * MAX_POINTS];
             // The reference (x, y) and, for boxes, (w, h), once per
@@ -186,18 +190,15 @@ impl DeformableAttention {
                         }
                     }
                     let acc = &mut out_q[h * hd..(h + 1) * hd];
-                    if sample_sum(path, value, d, h * hd, levels, np, loc, w, acc).is_err() {
-                        failed.store(true, core::sync::atomic::Ordering::Relaxed);
-                    }
+                    sample_sum(path, value, d, h * hd, levels, np, loc, w, acc)?;
                 }
             }
+            Ok(())
         });
         if let Some(t) = timer {
             t.end(Stage::Sampling);
         }
-        if failed.load(core::sync::atomic::Ordering::Relaxed) {
-            return Err(InferError::WorkspaceMismatch);
-        }
+        sampling?;
         self.output_proj.forward_with(ex, sampled, nq, out, false, residual)
     }
 }

@@ -3,9 +3,12 @@
 
 use alloc::format;
 
+use super::fit;
 use super::deformable_attention::{AttnBufs, DeformableAttention, Refs};
 use super::layers::{Linear, Norm};
 use super::position::PositionPlan;
+use super::scratch::scratch;
+use super::StageTimer;
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::format::{names, ModelConfig};
@@ -20,15 +23,34 @@ pub(crate) struct EncoderLayer {
     norm2: Norm,
 }
 
-/// Scratch of one encoder layer (S tokens).
-pub(crate) struct EncoderBufs<'a> {
-    /// [S, d]
-    pub query: &'a mut [f32],
-    /// [S, d]
-    pub tmp: &'a mut [f32],
-    /// [rows, ffn]: a block of tokens (at least min(S, FFN_ROWS) rows)
-    pub hidden: &'a mut [f32],
-    pub attn: AttnBufs<'a>,
+scratch! {
+    /// Scratch of one encoder layer (S tokens): query = src + pos [S, d],
+    /// tmp [S, d], the FFN hidden of a block of tokens [rows, ffn], then
+    /// the attention's value [S, d], fused offset/weight projection
+    /// [Q, 3 * heads * levels * points] and sampled values [Q, d] (sized
+    /// for Q = max(S, N_q): the decoder's cross-attention has the same
+    /// three at the start of its scratch).
+    pub(crate) struct EncoderScratch { query, tmp, hidden, value, proj, sampled }
+}
+
+impl EncoderScratch<usize> {
+    /// The plan for S tokens, N_q decoder queries and an FFN block of
+    /// `ffn_rows` tokens.
+    pub(crate) fn plan(cfg: &ModelConfig, s: usize, nq: usize, ffn_rows: usize) -> Self {
+        let d = cfg.d_model;
+        let [value, proj, sampled] = attention_plan(cfg, s, nq);
+        Self { query: s * d, tmp: s * d, hidden: ffn_rows * cfg.dim_feedforward.max(1), value, proj, sampled }
+    }
+}
+
+/// The deformable attention's three buffers, shared in size by the encoder
+/// and the decoder: value [S, d], projection [Q, 3 * heads * levels *
+/// points], sampled [Q, d], Q = max(S, N_q), points the larger of the two.
+pub(crate) fn attention_plan(cfg: &ModelConfig, s: usize, nq: usize) -> [usize; 3] {
+    let d = cfg.d_model;
+    let hlp = cfg.nheads * cfg.num_levels * cfg.enc_points.max(cfg.dec_points);
+    let rows = s.max(nq);
+    [s * d, rows * hlp * 3, rows * d]
 }
 
 impl EncoderLayer {
@@ -46,12 +68,20 @@ impl EncoderLayer {
 
     /// One layer over src [S, d], in place. The residual adds are fused
     /// into the output projection and linear2, ReLU into linear1.
-    pub(crate) fn forward(&self, ex: &Exec<'_>, src: &mut [f32], plan: &PositionPlan, bufs: EncoderBufs<'_>) -> Result<(), InferError> {
+    pub(crate) fn forward(
+        &self,
+        ex: &Exec<'_>,
+        src: &mut [f32],
+        plan: &PositionPlan,
+        scratch: EncoderScratch<&mut [f32]>,
+        timer: Option<&dyn StageTimer>,
+    ) -> Result<(), InferError> {
         let s = plan.valid.len();
-        let EncoderBufs { query, tmp, hidden, attn } = bufs;
+        let EncoderScratch { query, tmp, hidden, value, proj, sampled } = scratch;
+        let attn = AttnBufs { value, proj, sampled, timer };
         let n = src.len();
-        let query = query.get_mut(..n).ok_or(InferError::WorkspaceMismatch)?;
-        add_into(ex, src, plan.pos.get(..n).ok_or(InferError::WorkspaceMismatch)?, query)?;
+        let query = fit!(mut query, ..n)?;
+        add_into(ex, src, fit!(plan.pos, ..n)?, query)?;
         // tmp = src + attn(src + pos); src = LN1(tmp).
         self.attn.forward(ex, query, s, Refs::Points(&plan.enc_ref), src, &plan.shapes, &plan.starts, attn, Some(src), tmp)?;
         self.norm1.layer_norm_into(ex, tmp, src, s)?;
@@ -62,8 +92,8 @@ impl EncoderLayer {
         let mut r0 = 0;
         while r0 < s {
             let rows = block.min(s - r0);
-            let x = src.get(r0 * d..(r0 + rows) * d).ok_or(InferError::WorkspaceMismatch)?;
-            let y = tmp.get_mut(r0 * d..(r0 + rows) * d).ok_or(InferError::WorkspaceMismatch)?;
+            let x = fit!(src, r0 * d..(r0 + rows) * d)?;
+            let y = fit!(mut tmp, r0 * d..(r0 + rows) * d)?;
             self.linear1.forward_with(ex, x, rows, hidden, true, None)?;
             self.linear2.forward_with(ex, hidden, rows, y, false, Some(x))?;
             r0 += rows;

@@ -3,8 +3,8 @@
 
 use alloc::format;
 use alloc::vec::Vec;
-use core::sync::atomic::{AtomicBool, Ordering};
 
+use super::fit;
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::kernels::{
@@ -120,17 +120,17 @@ impl Conv {
     ) -> Result<(usize, usize), InferError> {
         let (oh, ow) = (self.out_side(h), self.out_side(w));
         let npix = oh * ow;
-        let input = input.get(..self.c_in * h * w).ok_or(InferError::WorkspaceMismatch)?;
-        let out = out.get_mut(..self.c_out * npix).ok_or(InferError::WorkspaceMismatch)?;
+        let input = fit!(input, ..self.c_in * h * w)?;
+        let out = fit!(mut out, ..self.c_out * npix)?;
         let mut epi = Epilogue::rows(&self.b).relu(relu);
         if let Some(r) = residual {
-            epi = epi.residual(r.get(..self.c_out * npix).ok_or(InferError::WorkspaceMismatch)?, npix);
+            epi = epi.residual(fit!(r, ..self.c_out * npix)?, npix);
         }
         if let (Some(wt), false) = (&self.wino, ex.path() == Path::Reference) {
             let (vl, ml) = winograd_scratch_lens(self.c_in, self.c_out, h, w, scratch.len())?;
             if vl + ml <= scratch.len() {
                 let (v, m) = scratch.split_at_mut(vl);
-                let m = m.get_mut(..ml).ok_or(InferError::WorkspaceMismatch)?;
+                let m = fit!(mut m, ..ml)?;
                 conv3x3_winograd(ex, wt, input, h, w, out, epi, v, m)?;
                 return Ok((oh, ow));
             }
@@ -210,11 +210,11 @@ impl Linear {
         relu: bool,
         residual: Option<&[f32]>,
     ) -> Result<(), InferError> {
-        let x = x.get(..rows * self.inp).ok_or(InferError::WorkspaceMismatch)?;
-        let y = y.get_mut(..rows * self.out).ok_or(InferError::WorkspaceMismatch)?;
+        let x = fit!(x, ..rows * self.inp)?;
+        let y = fit!(mut y, ..rows * self.out)?;
         let mut epi = Epilogue::cols(&self.b).relu(relu);
         if let Some(r) = residual {
-            epi = epi.residual(r.get(..rows * self.out).ok_or(InferError::WorkspaceMismatch)?, self.out);
+            epi = epi.residual(fit!(r, ..rows * self.out)?, self.out);
         }
         gemm(ex, rows, self.out, self.inp, AOp::Rows { a: x, lda: self.inp }, BOp::Packed(&self.w), y, self.out, epi)?;
         Ok(())
@@ -245,41 +245,27 @@ impl Norm {
     /// split over threads; each row's arithmetic is the same either way).
     pub(crate) fn layer_norm(&self, ex: &Exec<'_>, x: &mut [f32], rows: usize) -> Result<(), InferError> {
         let d = self.g.len();
-        let x = x.get_mut(..rows * d).ok_or(InferError::WorkspaceMismatch)?;
+        let x = fit!(mut x, ..rows * d)?;
         if d == 0 {
             return Ok(());
         }
-        let failed = AtomicBool::new(false);
-        ex.for_chunks(x, LN_ROWS * d, &|_, part| {
-            if norm::layer_norm_rows(part, part.len() / d, d, &self.g, &self.b, NORM_EPS).is_err() {
-                failed.store(true, Ordering::Relaxed);
-            }
-        });
-        if failed.load(Ordering::Relaxed) {
-            return Err(InferError::WorkspaceMismatch);
-        }
+        ex.try_for_chunks(x, LN_ROWS * d, &|_, part| norm::layer_norm_rows(part, part.len() / d, d, &self.g, &self.b, NORM_EPS))?;
         Ok(())
     }
 
     /// y = LayerNorm(x), both [rows, d] (rows split over threads).
     pub(crate) fn layer_norm_into(&self, ex: &Exec<'_>, x: &[f32], y: &mut [f32], rows: usize) -> Result<(), InferError> {
         let d = self.g.len();
-        let x = x.get(..rows * d).ok_or(InferError::WorkspaceMismatch)?;
-        let y = y.get_mut(..rows * d).ok_or(InferError::WorkspaceMismatch)?;
+        let x = fit!(x, ..rows * d)?;
+        let y = fit!(mut y, ..rows * d)?;
         if d == 0 {
             return Ok(());
         }
-        let failed = AtomicBool::new(false);
-        ex.for_chunks(y, LN_ROWS * d, &|i, part| {
+        ex.try_for_chunks(y, LN_ROWS * d, &|i, part| {
             let r0 = i * LN_ROWS * d;
             let src = x.get(r0..r0 + part.len()).unwrap_or(&[]);
-            if norm::layer_norm_rows_into(src, part, part.len() / d, d, &self.g, &self.b, NORM_EPS).is_err() {
-                failed.store(true, Ordering::Relaxed);
-            }
-        });
-        if failed.load(Ordering::Relaxed) {
-            return Err(InferError::WorkspaceMismatch);
-        }
+            norm::layer_norm_rows_into(src, part, part.len() / d, d, &self.g, &self.b, NORM_EPS)
+        })?;
         Ok(())
     }
 
@@ -287,27 +273,19 @@ impl Norm {
     /// arithmetic is the same whichever thread runs it).
     pub(crate) fn group_norm(&self, ex: &Exec<'_>, x: &mut [f32], hw: usize, groups: usize) -> Result<(), InferError> {
         let c = self.g.len();
-        let x = x.get_mut(..c * hw).ok_or(InferError::WorkspaceMismatch)?;
+        let x = fit!(mut x, ..c * hw)?;
         if groups == 0 || !c.is_multiple_of(groups) || hw == 0 {
             // The kernel names what is wrong (or, for hw = 0, does nothing).
             norm::group_norm(x, c, hw, groups, &self.g, &self.b, NORM_EPS)?;
             return Ok(());
         }
         let cpg = c / groups;
-        let failed = AtomicBool::new(false);
-        ex.for_chunks(x, cpg * hw, &|i, part| {
-            let (g, b) = (self.g.get(i * cpg..(i + 1) * cpg), self.b.get(i * cpg..(i + 1) * cpg));
-            let ok = match (g, b) {
-                (Some(g), Some(b)) => norm::group_norm(part, cpg, hw, 1, g, b, NORM_EPS).is_ok(),
-                _ => false,
-            };
-            if !ok {
-                failed.store(true, Ordering::Relaxed);
-            }
-        });
-        if failed.load(Ordering::Relaxed) {
-            return Err(InferError::WorkspaceMismatch);
-        }
+        // Task i normalizes group i with its channels' affine parameters
+        // (a short gamma or beta is the kernel's own length error).
+        ex.try_for_chunks(x, cpg * hw, &|i, part| {
+            let (g, b) = (self.g.get(i * cpg..).unwrap_or(&[]), self.b.get(i * cpg..).unwrap_or(&[]));
+            norm::group_norm(part, cpg, hw, 1, g.get(..cpg).unwrap_or(g), b.get(..cpg).unwrap_or(b), NORM_EPS)
+        })?;
         Ok(())
     }
 }

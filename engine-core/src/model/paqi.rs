@@ -12,6 +12,7 @@ use alloc::vec::Vec;
 
 use super::decoder::inverse_sigmoid;
 use super::weights::TensorStore;
+use super::{fit, shape_err, Buffers, Taps};
 use crate::error::{InferError, LoadError};
 use crate::format::{ModelConfig, PaqiConfig};
 
@@ -65,10 +66,10 @@ impl Paqi {
     pub(crate) fn peaks(&self, p: &[f32], suppressed: &mut [bool], peaks: &mut [Peak]) -> Result<GateStats, InferError> {
         let [hp, wp] = self.grid;
         let n = hp * wp;
-        let p = p.get(..n).ok_or(InferError::WorkspaceMismatch)?;
-        let suppressed = suppressed.get_mut(..n).ok_or(InferError::WorkspaceMismatch)?;
+        let p = fit!(p, ..n)?;
+        let suppressed = fit!(mut suppressed, ..n)?;
         if peaks.len() != self.cfg.k {
-            return Err(InferError::WorkspaceMismatch);
+            return Err(shape_err!("peaks (K)", self.cfg.k, peaks.len()).into());
         }
         suppressed.fill(false);
         let r = self.cfg.radius;
@@ -113,8 +114,8 @@ impl Paqi {
     pub(crate) fn anchors(&self, peaks: &[Peak], refs_unsig: &mut [f32], contents: &mut [f32]) -> Result<(), InferError> {
         let (rr, d) = (self.cfg.r, self.d);
         let n = peaks.len() * rr;
-        let refs_unsig = refs_unsig.get_mut(..n * 4).ok_or(InferError::WorkspaceMismatch)?;
-        let contents = contents.get_mut(..n * d).ok_or(InferError::WorkspaceMismatch)?;
+        let refs_unsig = fit!(mut refs_unsig, ..n * 4)?;
+        let contents = fit!(mut contents, ..n * d)?;
         for (m, pk) in peaks.iter().enumerate() {
             for r in 0..rr {
                 let a = m * rr + r;
@@ -130,5 +131,31 @@ impl Paqi {
             }
         }
         Ok(())
+    }
+}
+
+impl Paqi {
+    /// Peaks and gate on `ws.prio_map`; when the gate accepts, the K*R
+    /// anchor queries are appended after the `nd` two-stage queries (spec
+    /// section 4). Returns the decoder's query count N_q.
+    pub(crate) fn inject(&self, ws: &mut Buffers, nd: usize, taps: &mut Taps<'_>) -> Result<usize, InferError> {
+        let g = self.peaks(&ws.prio_map, &mut ws.suppressed, &mut ws.peaks)?;
+        ws.gate = g;
+        let (n_inj, d) = (if g.accepted { ws.peaks.len() * self.cfg.r } else { 0 }, self.d);
+        if g.accepted {
+            self.anchors(&ws.peaks, fit!(mut ws.ref_unsig, nd * 4..)?, fit!(mut ws.tgt, nd * d..)?)?;
+        }
+        if taps.on() {
+            let k = ws.peaks.len();
+            let mut pk = [0.0f32; 3 * crate::format::limits::MAX_PAQI];
+            for (i, p) in ws.peaks.iter().enumerate() {
+                pk[3 * i..3 * i + 3].copy_from_slice(&[p.x, p.y, p.value]);
+            }
+            taps.i64("paqi.accepted", &[], &[i64::from(g.accepted)]);
+            taps.f32("paqi.peaks", &[k, 3], &pk[..3 * k]);
+            taps.f32("paqi.gate_stats", &[3], &[g.max, g.entropy, g.ratio]);
+            taps.f32("paqi.refpoints_unsig", &[n_inj, 4], fit!(ws.ref_unsig, nd * 4..(nd + n_inj) * 4)?);
+        }
+        Ok(nd + n_inj)
     }
 }

@@ -2,6 +2,7 @@
 //! queries x classes (label = index mod classes), cxcywh -> xyxy scaled to
 //! the original frame; no NMS.
 
+use super::{fit, Buffers, Taps};
 use crate::error::InferError;
 use crate::kernels::softmax::sigmoid;
 
@@ -33,10 +34,10 @@ pub(crate) fn postprocess(
     dets: &mut [Detection],
 ) -> Result<(), InferError> {
     let total = n * classes;
-    let prob = prob.get_mut(..total).ok_or(InferError::WorkspaceMismatch)?;
-    let order = order.get_mut(..total).ok_or(InferError::WorkspaceMismatch)?;
-    let logits = logits.get(..total).ok_or(InferError::WorkspaceMismatch)?;
-    let boxes = boxes.get(..n * 4).ok_or(InferError::WorkspaceMismatch)?;
+    let prob = fit!(mut prob, ..total)?;
+    let order = fit!(mut order, ..total)?;
+    let logits = fit!(logits, ..total)?;
+    let boxes = fit!(boxes, ..n * 4)?;
     for (p, &l) in prob.iter_mut().zip(logits) {
         *p = sigmoid(l);
     }
@@ -63,4 +64,29 @@ pub(crate) fn postprocess(
         };
     }
     Ok(())
+}
+
+/// Post-process the `nq` queries' heads into `ws.dets` (for a frame of
+/// `frame_w` x `frame_h` pixels) and report them (spec section 8:
+/// `post.*`). Returns how many detections were kept.
+pub(crate) fn run(ws: &mut Buffers, nq: usize, frame_w: usize, frame_h: usize, taps: &mut Taps<'_>) -> Result<usize, InferError> {
+    let classes = ws.cfg.num_classes;
+    let keep = ws.cfg.num_select.min(nq * classes);
+    let dets = fit!(mut ws.dets, ..keep)?;
+    postprocess(&ws.pred_logits, &ws.pred_boxes, nq, classes, frame_w, frame_h, &mut ws.post_prob, &mut ws.post_order, dets)?;
+    if taps.on() {
+        let (sc, bx) = fit!(mut ws.post_f32, ..keep * 5)?.split_at_mut(keep);
+        let (lb, qi) = fit!(mut ws.post_i64, ..keep * 2)?.split_at_mut(keep);
+        for (i, det) in dets.iter().enumerate() {
+            sc[i] = det.score;
+            bx[i * 4..i * 4 + 4].copy_from_slice(&det.bbox);
+            lb[i] = i64::from(det.label);
+            qi[i] = i64::from(det.query);
+        }
+        taps.f32("post.scores", &[keep], sc);
+        taps.i64("post.labels", &[keep], lb);
+        taps.f32("post.boxes", &[keep, 4], bx);
+        taps.i64("post.query_index", &[keep], qi);
+    }
+    Ok(keep)
 }

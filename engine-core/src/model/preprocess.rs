@@ -7,6 +7,7 @@
 //! the frame's integers directly, so no frame-sized float copy is ever made
 //! and the memory used does not depend on the frame size.
 
+use super::shape_err;
 use super::{Frame, Pixels};
 use crate::error::InferError;
 use crate::format::{limits, ModelConfig};
@@ -72,8 +73,11 @@ pub(crate) fn preprocess(
     check_frame(frame)?;
     let [oh, ow] = cfg.input_size;
     let plane = oh * ow;
-    if ty.len() != oh || tx.len() != ow || out.len() != 3 * plane {
-        return Err(InferError::WorkspaceMismatch);
+    if ty.len() != oh || tx.len() != ow {
+        return Err(shape_err!("resize taps (H + W)", oh + ow, ty.len() + tx.len()).into());
+    }
+    if out.len() != 3 * plane {
+        return Err(shape_err!("input (3 * H * W)", 3 * plane, out.len()).into());
     }
     axis_taps(frame.height, ty);
     axis_taps(frame.width, tx);

@@ -4,6 +4,7 @@
 //! level 0 already has that size) and a softmax over all cells gives P.
 
 use super::layers::{Conv, Norm};
+use super::{fit, shape_err};
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::format::ModelConfig;
@@ -65,10 +66,10 @@ impl PriorityHead {
         self.conv0
             .forward_ws(ex, f1, h, w, hidden, false, None, wino)?;
         self.gn.group_norm(ex, hidden, h * w, self.groups)?;
-        crate::kernels::activation::relu_inplace(hidden.get_mut(..self.conv0.c_out * h * w).ok_or(InferError::WorkspaceMismatch)?);
+        crate::kernels::activation::relu_inplace(fit!(mut hidden, ..self.conv0.c_out * h * w)?);
         match &self.resize {
             Some(plan) => {
-                let l0 = logits0.get_mut(..h * w).ok_or(InferError::WorkspaceMismatch)?;
+                let l0 = fit!(mut logits0, ..h * w)?;
                 self.conv3.forward(ex, hidden, h, w, l0, false, None)?;
                 resize::resize_bilinear_planned(plan, l0, 1, logits)?;
             }
@@ -77,7 +78,7 @@ impl PriorityHead {
             }
         }
         if p.len() != logits.len() {
-            return Err(InferError::WorkspaceMismatch);
+            return Err(shape_err!("priority map (Hp * Wp)", logits.len(), p.len()).into());
         }
         p.copy_from_slice(logits);
         softmax::softmax_inplace(p);

@@ -7,10 +7,13 @@ use alloc::format;
 use alloc::vec::Vec;
 
 use super::layers::Conv;
+use super::scratch::scratch;
+use super::Taps;
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::format::{names, ModelConfig};
-use crate::kernels::{pool, Exec};
+use super::fit;
+use crate::kernels::{pool, Exec, KernelError};
 
 #[derive(Debug)]
 struct Bottleneck {
@@ -41,16 +44,29 @@ pub(crate) struct ResNetPlan {
     pub outs: [(usize, usize, usize); 3],
 }
 
-/// Backbone buffers, borrowed from the workspace.
-pub(crate) struct ResNetBufs<'a> {
-    pub a: &'a mut [f32],
-    pub b: &'a mut [f32],
-    pub t1: &'a mut [f32],
-    pub t2: &'a mut [f32],
-    pub ds: &'a mut [f32],
-    /// Winograd scratch for the 3x3 convolutions that have the filters.
-    pub wino: &'a mut [f32],
-    pub outs: [&'a mut [f32]; 3],
+scratch! {
+    /// Backbone scratch: two ping-pong activation buffers, the
+    /// bottleneck's two inner buffers (after conv1, after conv2), the
+    /// downsample branch, and the Winograd scratch of the 3x3 convolutions
+    /// that have the filters (also the priority head's, in the neck, when
+    /// the arena is otherwise free).
+    pub(crate) struct ResNetScratch { a, b, t1, t2, ds, wino }
+}
+
+const LAYERS: [&str; 3] = ["backbone.layer2", "backbone.layer3", "backbone.layer4"];
+
+impl ResNetPlan {
+    /// Report the layer2/3/4 outputs (spec section 8 `backbone.*`).
+    pub(crate) fn report(&self, feats: &[Vec<f32>; 3], taps: &mut Taps<'_>) {
+        for ((name, &(c, h, w)), f) in LAYERS.iter().zip(&self.outs).zip(feats) {
+            taps.f32(name, &[c, h, w], f);
+        }
+    }
+
+    /// The scratch plan, with `wino` floats of Winograd scratch.
+    pub(crate) fn scratch(&self, wino: usize) -> ResNetScratch<usize> {
+        ResNetScratch { a: self.act, b: self.act, t1: self.t1, t2: self.t2, ds: self.ds, wino }
+    }
 }
 
 impl ResNet {
@@ -125,17 +141,25 @@ impl ResNet {
         p
     }
 
-    /// Run the body on input [3, h, w]; writes layer2/3/4 into `bufs.outs`.
+    /// Run the body on input [3, h, w]; writes layer2/3/4 into `outs`.
     /// Bias, ReLU and the residual join are fused into the convolutions.
-    pub(crate) fn forward(&self, ex: &Exec<'_>, input: &[f32], h: usize, w: usize, bufs: ResNetBufs<'_>) -> Result<(), InferError> {
-        let ResNetBufs { a, b, t1, t2, ds, wino, outs } = bufs;
+    pub(crate) fn forward(
+        &self,
+        ex: &Exec<'_>,
+        input: &[f32],
+        h: usize,
+        w: usize,
+        scratch: ResNetScratch<&mut [f32]>,
+        outs: &mut [Vec<f32>; 3],
+    ) -> Result<(), InferError> {
+        let ResNetScratch { a, b, t1, t2, ds, wino } = scratch;
         let (h1, w1) = self.stem.forward(ex, input, h, w, a, true, None)?;
         let c = self.stem.c_out;
         let (mut h, mut w) = (pool_side(h1), pool_side(w1));
         let n = c * h * w;
-        pool::max_pool2d_3x3_s2_p1(ex, a.get(..c * h1 * w1).ok_or(InferError::WorkspaceMismatch)?, c, h1, w1, b.get_mut(..n).ok_or(InferError::WorkspaceMismatch)?)?;
+        pool::max_pool2d_3x3_s2_p1(ex, fit!(a, ..c * h1 * w1)?, c, h1, w1, fit!(mut b, ..n)?)?;
         let (mut x, mut y) = (b, a);
-        let mut outs = outs.into_iter();
+        let mut outs = outs.iter_mut();
         for (si, blocks) in self.stages.iter().enumerate() {
             for blk in blocks {
                 let (h_, w_) = blk.conv1.forward(ex, x, h, w, t1, true, None)?;
@@ -156,10 +180,8 @@ impl ResNet {
             if si >= 1 {
                 let c = blocks.last().map_or(0, |b| b.conv3.c_out);
                 let m = c * h * w;
-                let dst = outs.next().ok_or(InferError::WorkspaceMismatch)?;
-                dst.get_mut(..m)
-                    .ok_or(InferError::WorkspaceMismatch)?
-                    .copy_from_slice(x.get(..m).ok_or(InferError::WorkspaceMismatch)?);
+                let dst = outs.next().ok_or(KernelError::Shape { kernel: module_path!(), what: "outs", expected: 3, got: si - 1 })?;
+                fit!(mut dst, ..m)?.copy_from_slice(fit!(x, ..m)?);
             }
         }
         Ok(())

@@ -4,6 +4,7 @@
 
 use alloc::vec::Vec;
 
+use super::fit;
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::format::ModelConfig;
@@ -29,11 +30,11 @@ impl Rpfm {
 
     /// Modulate level l (src [C, h*w]) in place; `pl` is [h*w] scratch.
     pub(crate) fn apply(&self, ex: &Exec<'_>, l: usize, p: &[f32], src: &mut [f32], hw: usize, pl: &mut [f32]) -> Result<(), InferError> {
-        let g = *self.gamma.get(l).ok_or(InferError::WorkspaceMismatch)?;
-        let pl = pl.get_mut(..hw).ok_or(InferError::WorkspaceMismatch)?;
-        match self.plans.get(l).ok_or(InferError::WorkspaceMismatch)? {
+        let g = *fit!(self.gamma, l)?;
+        let pl = fit!(mut pl, ..hw)?;
+        match fit!(self.plans, l)? {
             Some(plan) => resize::resize_bilinear_planned(plan, p, 1, pl)?,
-            None => pl.copy_from_slice(p.get(..hw).ok_or(InferError::WorkspaceMismatch)?),
+            None => pl.copy_from_slice(fit!(p, ..hw)?),
         }
         let pl: &[f32] = pl;
         // Channels in tasks of 16 (elementwise: the split changes nothing).

@@ -6,9 +6,11 @@
 
 use super::layers::{Linear, Mlp, Norm};
 use super::position::PositionPlan;
+use super::scratch::scratch;
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::format::ModelConfig;
+use super::{fit, shape_err, Buffers, Taps};
 use crate::kernels::Exec;
 
 #[derive(Debug)]
@@ -19,15 +21,25 @@ pub(crate) struct TwoStage {
     bbox_embed: Mlp,
 }
 
-/// Outputs and scratch of the selection (S tokens).
+scratch! {
+    /// Scratch of the selection (S tokens): the masked output memory and
+    /// the two MLP hidden buffers, all [S, d].
+    pub(crate) struct TwoStageScratch { out_mem, h1, h2 }
+}
+
+impl TwoStageScratch<usize> {
+    pub(crate) fn plan(cfg: &ModelConfig, s: usize) -> Self {
+        let n = s * cfg.d_model;
+        Self { out_mem: n, h1: n, h2: n }
+    }
+}
+
+/// The selection's outputs (S tokens), which outlive it.
 pub(crate) struct TwoStageBufs<'a> {
-    pub out_mem: &'a mut [f32], // [S, d]
-    pub class: &'a mut [f32],   // [S, classes]
-    pub coord: &'a mut [f32],   // [S, 4]
-    pub h1: &'a mut [f32],      // [S, d]
-    pub h2: &'a mut [f32],      // [S, d]
-    pub order: &'a mut [u32],   // [S] token ranking scratch
-    pub scores: &'a mut [f32],  // [S] max-class logit per token
+    pub class: &'a mut [f32],  // [S, classes]
+    pub coord: &'a mut [f32],  // [S, 4]
+    pub order: &'a mut [u32],  // [S] token ranking scratch
+    pub scores: &'a mut [f32], // [S] max-class logit per token
 }
 
 impl TwoStage {
@@ -45,20 +57,23 @@ impl TwoStage {
     /// order, ties broken by the smaller token index) unless `forced` gives
     /// the order (for comparisons with a reference whose near-ties resolved
     /// differently). Returns nothing; results live in `bufs` and `topk`.
+    #[allow(clippy::too_many_arguments)] // scratch and outputs are separate borrows of the workspace
     pub(crate) fn forward(
         &self,
         ex: &Exec<'_>,
         memory: &[f32],
         plan: &PositionPlan,
+        scratch: TwoStageScratch<&mut [f32]>,
         bufs: TwoStageBufs<'_>,
         topk: &mut [u32],
         forced: Option<&[u32]>,
     ) -> Result<(), InferError> {
         let s = plan.valid.len();
         let d = self.enc_output.inp;
-        let TwoStageBufs { out_mem, class, coord, h1, h2, order, scores } = bufs;
-        let out_mem = out_mem.get_mut(..s * d).ok_or(InferError::WorkspaceMismatch)?;
-        let memory = memory.get(..s * d).ok_or(InferError::WorkspaceMismatch)?;
+        let TwoStageScratch { out_mem, h1, h2 } = scratch;
+        let TwoStageBufs { class, coord, order, scores } = bufs;
+        let out_mem = fit!(mut out_mem, ..s * d)?;
+        let memory = fit!(memory, ..s * d)?;
         for ((o, m), ok) in out_mem.chunks_exact_mut(d).zip(memory.chunks_exact(d)).zip(&plan.valid) {
             if *ok {
                 o.copy_from_slice(m);
@@ -67,29 +82,32 @@ impl TwoStage {
             }
         }
         self.enc_output.forward(ex, out_mem, s, h1)?;
-        let h1 = h1.get_mut(..s * d).ok_or(InferError::WorkspaceMismatch)?;
+        let h1 = fit!(mut h1, ..s * d)?;
         self.enc_output_norm.layer_norm(ex, h1, s)?;
         self.class_embed.forward(ex, h1, s, class)?;
         self.bbox_embed.forward(ex, h1, s, out_mem, h2, coord)?;
-        let coord = coord.get_mut(..s * 4).ok_or(InferError::WorkspaceMismatch)?;
+        let coord = fit!(mut coord, ..s * 4)?;
         for (c, p) in coord.iter_mut().zip(&plan.proposals) {
             *c += p;
         }
         let nc = self.class_embed.out;
-        let class = class.get(..s * nc).ok_or(InferError::WorkspaceMismatch)?;
-        let scores = scores.get_mut(..s).ok_or(InferError::WorkspaceMismatch)?;
+        let class = fit!(class, ..s * nc)?;
+        let scores = fit!(mut scores, ..s)?;
         for (sc, row) in scores.iter_mut().zip(class.chunks_exact(nc)) {
             *sc = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         }
         let k = topk.len();
         if let Some(f) = forced {
-            if f.len() != k || f.iter().any(|&t| t as usize >= s) {
-                return Err(InferError::WorkspaceMismatch);
+            if f.len() != k {
+                return Err(shape_err!("forced ranking (N_d indices)", k, f.len()).into());
+            }
+            if let Some(&t) = f.iter().find(|&&t| t as usize >= s) {
+                return Err(shape_err!("forced ranking index (below S)", s, t as usize).into());
             }
             topk.copy_from_slice(f);
             return Ok(());
         }
-        let order = order.get_mut(..s).ok_or(InferError::WorkspaceMismatch)?;
+        let order = fit!(mut order, ..s)?;
         for (i, o) in order.iter_mut().enumerate() {
             *o = i as u32;
         }
@@ -100,9 +118,46 @@ impl TwoStage {
         if k < s {
             order.select_nth_unstable_by(k, cmp);
         }
-        let head = order.get_mut(..k).ok_or(InferError::WorkspaceMismatch)?;
+        let head = fit!(mut order, ..k)?;
         head.sort_unstable_by(cmp);
         topk.copy_from_slice(head);
+        Ok(())
+    }
+}
+
+impl TwoStage {
+    /// Select the N_d queries from `ws.memory` (into `ws.topk`) and set up
+    /// the decoder's first N_d queries: references from the selected
+    /// tokens' boxes, contents from `tgt_embed` (spec section 8:
+    /// `enc.output_proposals` .. `enc.refpoints_unsig`).
+    pub(crate) fn select(
+        &self,
+        ex: &Exec<'_>,
+        ws: &mut Buffers,
+        plan: &PositionPlan,
+        tgt_embed: &[f32],
+        forced: Option<&[u32]>,
+        taps: &mut Taps<'_>,
+    ) -> Result<(), InferError> {
+        let (s, nd, d, classes) = (plan.valid.len(), ws.topk.len(), self.enc_output.inp, self.class_embed.out);
+        let scratch = ws.plan.two_stage.carve(&mut ws.arena);
+        let bufs = TwoStageBufs { class: &mut ws.ts_class, coord: &mut ws.ts_coord, order: &mut ws.ts_order, scores: &mut ws.ts_scores };
+        self.forward(ex, &ws.memory, plan, scratch, bufs, &mut ws.topk, forced)?;
+        let ref_unsig = fit!(mut ws.ref_unsig, ..nd * 4)?;
+        let (coord, scores) = (fit!(ws.ts_coord, ..s * 4)?, fit!(ws.ts_scores, ..s)?);
+        for (i, &t) in ws.topk.iter().enumerate() {
+            let t = t as usize;
+            ws.topk_i64[i] = t as i64;
+            ws.topk_scores[i] = scores[t];
+            ref_unsig[i * 4..i * 4 + 4].copy_from_slice(&coord[t * 4..t * 4 + 4]);
+        }
+        fit!(mut ws.tgt, ..nd * d)?.copy_from_slice(fit!(tgt_embed, ..nd * d)?);
+        taps.f32("enc.output_proposals", &[s, 4], &plan.proposals);
+        taps.f32("enc.outputs_class", &[s, classes], &ws.ts_class);
+        taps.f32("enc.outputs_coord_unsig", &[s, 4], &ws.ts_coord);
+        taps.i64("enc.topk_indices", &[nd], &ws.topk_i64);
+        taps.f32("enc.topk_scores", &[nd], &ws.topk_scores);
+        taps.f32("enc.refpoints_unsig", &[nd, 4], ref_unsig);
         Ok(())
     }
 }
