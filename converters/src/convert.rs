@@ -8,9 +8,10 @@ use std::fmt;
 use std::io::Write;
 
 use engine_core::format::{
-    self, names, tensor_specs, ModelConfig, Modules, PaqiConfig, Source, TensorSpec, WeightDtype, BN_EPS, FORMAT_NAME, META_CONFIG,
-    META_FORMAT,
+    self, names, tensor_specs, ModelConfig, Modules, PaqiConfig, TensorSpec, WeightDtype, FORMAT_NAME, META_CONFIG, META_FORMAT,
 };
+
+use crate::origin::{origin, Origin, BN_EPS};
 use sha2::{Digest, Sha256};
 
 use crate::error::ConvertError;
@@ -469,7 +470,7 @@ pub fn derive_config(sd: &StateDict<'_>, opts: &ConvertOptions) -> Result<ModelC
 /// A frozen BatchNorm's four tensors.
 #[derive(Debug)]
 struct Bn<'s, 'a> {
-    prefix: &'s str,
+    prefix: String,
     weight: &'s SrcTensor<'a>,
     bias: &'s SrcTensor<'a>,
     mean: &'s SrcTensor<'a>,
@@ -489,7 +490,7 @@ impl Bn<'_, '_> {
                     Ok(g / d.sqrt())
                 } else {
                     Err(ConvertError::BadBatchNorm {
-                        name: self.prefix.to_owned(),
+                        name: self.prefix.clone(),
                         reason: format!("running_var[{c}] + eps = {d} is not positive"),
                     })
                 }
@@ -517,7 +518,7 @@ fn check_shape(t: &SrcTensor<'_>, expected: &[usize]) -> Result<(), ConvertError
 /// added to `missing` (and `None` returned).
 fn lookup_bn<'s, 'a>(
     sd: &'s StateDict<'a>,
-    bn: &'s str,
+    bn: &str,
     c: usize,
     missing: &mut Vec<String>,
     used: &mut HashSet<&'s str>,
@@ -536,7 +537,7 @@ fn lookup_bn<'s, 'a>(
         check_shape(t, &[c])?;
         used.insert(&t.name);
     }
-    Ok(Some(Bn { prefix: bn, weight: w, bias: b, mean: m, var: v }))
+    Ok(Some(Bn { prefix: bn.to_string(), weight: w, bias: b, mean: m, var: v }))
 }
 
 /// Checks names and shapes of everything before any value is touched.
@@ -550,13 +551,13 @@ fn plan<'s, 'a>(
     let mut used: HashSet<&str> = HashSet::new();
     let mut missing: Vec<String> = Vec::new();
     let mut steps = Vec::with_capacity(specs.len());
-    let mut folded_bns: Vec<&str> = Vec::new();
+    let mut folded_bns: Vec<String> = Vec::new();
 
     let out_channels = |spec: &TensorSpec| spec.shape.first().copied().unwrap_or(0);
 
     for spec in specs {
-        match &spec.source {
-            Source::Copy { name, aliases } => {
+        match &origin(spec, cfg) {
+            Origin::Copy { name, aliases } => {
                 let mut present = std::iter::once(name).chain(aliases).filter_map(|n| sd.get(n));
                 let Some(src) = present.next() else {
                     missing.push(name.clone());
@@ -573,7 +574,7 @@ fn plan<'s, 'a>(
                 }
                 steps.push(Step::Copy { src, aliases });
             }
-            Source::FoldedConvWeight { conv, bn } => {
+            Origin::FoldedConvWeight { conv, bn } => {
                 let name = format!("{conv}.weight");
                 let ct = sd.get(&name);
                 if ct.is_none() {
@@ -583,10 +584,10 @@ fn plan<'s, 'a>(
                 let (Some(ct), Some(bn_)) = (ct, bn_) else { continue };
                 check_shape(ct, &spec.shape)?;
                 used.insert(&ct.name);
-                folded_bns.push(bn);
+                folded_bns.push(bn.clone());
                 steps.push(Step::FoldWeight { conv: ct, bn: bn_ });
             }
-            Source::FoldedConvBias { bn } => {
+            Origin::FoldedConvBias { bn } => {
                 if let Some(bn_) = lookup_bn(sd, bn, out_channels(spec), &mut missing, &mut used)? {
                     steps.push(Step::FoldBias { bn: bn_ });
                 }
@@ -615,7 +616,7 @@ fn plan<'s, 'a>(
             continue;
         }
         let n = &t.name;
-        let reason = if names::TRAINING_ONLY_PREFIXES.iter().any(|p| n.starts_with(p)) {
+        let reason = if crate::origin::TRAINING_ONLY_PREFIXES.iter().any(|p| n.starts_with(p)) {
             Some("training only (denoising label embedding)")
         } else if bn_counters.contains(n) {
             Some("BatchNorm batch counter (unused by frozen BN)")

@@ -23,6 +23,7 @@ pub mod convert;
 pub mod error;
 pub mod inspect;
 pub mod keymap;
+pub mod origin;
 pub mod pth;
 pub mod source;
 pub mod validate;

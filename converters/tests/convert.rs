@@ -14,7 +14,10 @@ use std::time::Instant;
 use converters::{
     check_converted, convert, inspect, ConvertError, ConvertOptions, Converted, FileKind, InputKind, KeyMap, SourceSelect,
 };
-use engine_core::format::{self, tensor_specs, ModelConfig, WeightDtype, BN_EPS, FORMAT_NAME, META_CONFIG, META_FORMAT};
+use engine_core::format::{self, tensor_specs, ModelConfig, WeightDtype, FORMAT_NAME, META_CONFIG, META_FORMAT};
+
+/// DINO's FrozenBatchNorm2d epsilon (spec section 1), for the independent fold.
+const BN_EPS: f64 = 1e-5;
 use golden_tests::fixtures::{list_cases, Case, Suite};
 use safetensors::tensor::View;
 use safetensors::{Dtype, SafeTensors};
@@ -252,9 +255,9 @@ fn outputs_are_the_f64_folded_source_values() {
         let mut folded = 0;
         for spec in tensor_specs(&out.config) {
             let g = got[&spec.name].f32s();
-            let want: Vec<f64> = match &spec.source {
-                format::Source::Copy { name, .. } => src[name].f64s(),
-                format::Source::FoldedConvWeight { conv, bn } => {
+            let want: Vec<f64> = match &converters::origin::origin(&spec, &out.config) {
+                converters::origin::Origin::Copy { name, .. } => src[name].f64s(),
+                converters::origin::Origin::FoldedConvWeight { conv, bn } => {
                     folded += 1;
                     let w = src[&format!("{conv}.weight")].f64s();
                     let gam = src[&format!("{bn}.weight")].f64s();
@@ -262,7 +265,7 @@ fn outputs_are_the_f64_folded_source_values() {
                     let per = w.len() / gam.len();
                     w.iter().enumerate().map(|(i, x)| x * gam[i / per] / (var[i / per] + BN_EPS).sqrt()).collect()
                 }
-                format::Source::FoldedConvBias { bn } => {
+                converters::origin::Origin::FoldedConvBias { bn } => {
                     let gam = src[&format!("{bn}.weight")].f64s();
                     let beta = src[&format!("{bn}.bias")].f64s();
                     let mean = src[&format!("{bn}.running_mean")].f64s();

@@ -13,11 +13,13 @@
 //! * Training-only tensors (`label_enc.*`) are dropped.
 //!
 //! Layouts are PyTorch's: convolutions OIHW, linears `[out, in]`, row-major.
-//! [`tensor_specs`] lists, for a configuration, every tensor a file must hold
-//! (name, shape) and where it comes from in a PyTorch checkpoint ([`Source`]);
-//! the loader checks a file against it (nothing missing, nothing extra, every
-//! shape and dtype right) and the converter builds files from it, so no name
-//! is spelled twice.
+//! [`tensor_specs`] is the one table of the file: for a configuration, every
+//! tensor (name, shape) in file order. The loader checks a file against it
+//! (nothing missing, nothing extra, every shape and dtype right) and the
+//! model's stage loaders walk it in that order, taking their sizes from its
+//! shapes; the converter builds files from it (where each tensor comes from
+//! in a PyTorch checkpoint is the converter's business: `converters::origin`).
+//! No name or shape is spelled anywhere else.
 
 // Validation of untrusted metadata: no unchecked indexing. Size arithmetic
 // in the helpers saturates; `tensor_specs` runs on validated configurations
@@ -26,7 +28,6 @@
 
 use alloc::format;
 use alloc::string::String;
-use alloc::vec;
 use alloc::vec::Vec;
 use serde::{Deserialize, Serialize};
 
@@ -402,21 +403,6 @@ impl ModelConfig {
     }
 }
 
-/// Where a converted tensor comes from in a PyTorch (DINO) state dict.
-#[derive(Clone, Debug, PartialEq)]
-pub enum Source {
-    /// The tensor under this name, unchanged (aliases listed after it must be
-    /// identical copies).
-    Copy { name: String, aliases: Vec<String> },
-    /// `conv.weight * bn.weight / sqrt(bn.running_var + 1e-5)` per output channel.
-    FoldedConvWeight { conv: String, bn: String },
-    /// `bn.bias - bn.running_mean * bn.weight / sqrt(bn.running_var + 1e-5)`.
-    FoldedConvBias { bn: String },
-}
-
-/// FrozenBatchNorm2d epsilon (DINO), used when folding.
-pub const BN_EPS: f64 = 1e-5;
-
 /// One tensor of a converted file.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TensorSpec {
@@ -424,8 +410,6 @@ pub struct TensorSpec {
     pub name: String,
     /// Shape, row-major.
     pub shape: Vec<usize>,
-    /// Origin in a PyTorch checkpoint.
-    pub source: Source,
 }
 
 impl TensorSpec {
@@ -439,10 +423,7 @@ struct Specs(Vec<TensorSpec>);
 
 impl Specs {
     fn copy(&mut self, name: String, shape: &[usize]) {
-        self.0.push(TensorSpec { source: Source::Copy { name: name.clone(), aliases: vec![] }, name, shape: shape.to_vec() });
-    }
-    fn copy_aliased(&mut self, name: String, shape: &[usize], aliases: Vec<String>) {
-        self.0.push(TensorSpec { source: Source::Copy { name: name.clone(), aliases }, name, shape: shape.to_vec() });
+        self.0.push(TensorSpec { name, shape: shape.to_vec() });
     }
     fn linear(&mut self, prefix: &str, out: usize, inp: usize) {
         self.copy(format!("{prefix}.weight"), &[out, inp]);
@@ -456,26 +437,15 @@ impl Specs {
         self.copy(format!("{prefix}.weight"), &[out, inp, k, k]);
         self.copy(format!("{prefix}.bias"), &[out]);
     }
-    /// Convolution (no bias in PyTorch) with its frozen BN folded in.
-    fn conv_bn(&mut self, conv: &str, bn: &str, out: usize, inp: usize, k: usize) {
-        self.0.push(TensorSpec {
-            name: format!("{conv}.weight"),
-            shape: vec![out, inp, k, k],
-            source: Source::FoldedConvWeight { conv: String::from(conv), bn: String::from(bn) },
-        });
-        self.0.push(TensorSpec {
-            name: format!("{conv}.bias"),
-            shape: vec![out],
-            source: Source::FoldedConvBias { bn: String::from(bn) },
-        });
+    /// Convolution (no bias in PyTorch) with its frozen BN folded in by
+    /// the converter: the weight, and the bias the folding creates.
+    fn conv_bn(&mut self, conv: &str, out: usize, inp: usize, k: usize) {
+        self.conv_bias(conv, out, inp, k);
     }
-    fn mlp(&mut self, prefix: &str, dims: &[usize], aliases: &dyn Fn(usize, &str) -> Vec<String>) {
+    fn mlp(&mut self, prefix: &str, dims: &[usize]) {
         for (j, w) in dims.windows(2).enumerate() {
             if let [i, o] = *w {
-                let wn = format!("{prefix}.layers.{j}.weight");
-                let bn = format!("{prefix}.layers.{j}.bias");
-                self.copy_aliased(wn, &[o, i], aliases(j, "weight"));
-                self.copy_aliased(bn, &[o], aliases(j, "bias"));
+                self.linear(&format!("{prefix}.layers.{j}"), o, i);
             }
         }
     }
@@ -519,9 +489,6 @@ pub mod names {
     pub fn input_proj(l: usize) -> String {
         format!("input_proj.{l}")
     }
-
-    /// Checkpoint keys that feed training only; converters drop them.
-    pub const TRAINING_ONLY_PREFIXES: &[&str] = &["label_enc."];
 }
 
 /// Every tensor a converted file with this configuration holds, in file
@@ -531,17 +498,17 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
     let d = cfg.d_model;
     let w = cfg.backbone_width;
     // ResNet-50 body with folded BN.
-    s.conv_bn(&format!("{}.conv1", names::BODY), &format!("{}.bn1", names::BODY), w, 3, 7);
+    s.conv_bn(&format!("{}.conv1", names::BODY), w, 3, 7);
     let mut inplanes = w;
     for (si, &nb) in cfg.backbone_blocks.iter().enumerate() {
         let planes = w << si;
         for b in 0..nb {
             let p = names::block(si + 1, b);
-            s.conv_bn(&format!("{p}.conv1"), &format!("{p}.bn1"), planes, inplanes, 1);
-            s.conv_bn(&format!("{p}.conv2"), &format!("{p}.bn2"), planes, planes, 3);
-            s.conv_bn(&format!("{p}.conv3"), &format!("{p}.bn3"), planes * 4, planes, 1);
+            s.conv_bn(&format!("{p}.conv1"), planes, inplanes, 1);
+            s.conv_bn(&format!("{p}.conv2"), planes, planes, 3);
+            s.conv_bn(&format!("{p}.conv3"), planes * 4, planes, 1);
             if b == 0 {
-                s.conv_bn(&format!("{p}.downsample.0"), &format!("{p}.downsample.1"), planes * 4, inplanes, 1);
+                s.conv_bn(&format!("{p}.downsample.0"), planes * 4, inplanes, 1);
             }
             inplanes = planes * 4;
         }
@@ -579,7 +546,7 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
     s.linear("transformer.enc_output", d, d);
     s.norm("transformer.enc_output_norm", d);
     s.linear("transformer.enc_out_class_embed", cfg.num_classes, d);
-    s.mlp("transformer.enc_out_bbox_embed", &[d, d, d, 4], &|_, _| vec![]);
+    s.mlp("transformer.enc_out_bbox_embed", &[d, d, d, 4]);
     s.copy(String::from("transformer.tgt_embed.weight"), &[cfg.num_queries, d]);
     if cfg.modules.paqi {
         s.copy(String::from("paqi.anchor_embed.weight"), &[cfg.paqi.k * cfg.paqi.r, d]);
@@ -599,39 +566,14 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
         s.norm(&format!("{p}.norm3"), d);
     }
     s.norm("transformer.decoder.norm", d);
-    s.mlp("transformer.decoder.ref_point_head", &[2 * d, d, d], &|_, _| vec![]);
-    // Decoder heads. DINO registers layer i's heads as `bbox_embed.{i}` and
-    // `transformer.decoder.bbox_embed.{i}` (and shares one module across all
-    // i by default): the first name is the source, the others must match.
+    s.mlp("transformer.decoder.ref_point_head", &[2 * d, d, d]);
+    // Decoder heads: the shared box head (or one per layer) and the class
+    // head of the last layer (the converter merges DINO's alias names).
     let n = cfg.dec_layers;
-    let head_layers: Vec<usize> = if cfg.shared_heads { vec![0] } else { (0..n).collect() };
-    for &i in &head_layers {
-        let all: Vec<usize> = if cfg.shared_heads { (0..n).collect() } else { vec![i] };
-        let aliases = move |j: usize, wb: &str| -> Vec<String> {
-            let mut v = Vec::new();
-            for &k in &all {
-                if k != i {
-                    v.push(format!("bbox_embed.{k}.layers.{j}.{wb}"));
-                }
-                v.push(format!("transformer.decoder.bbox_embed.{k}.layers.{j}.{wb}"));
-            }
-            v
-        };
-        s.mlp(&names::bbox_head(i, cfg.shared_heads), &[d, d, d, 4], &aliases);
+    for i in 0..if cfg.shared_heads { 1 } else { n } {
+        s.mlp(&names::bbox_head(i, cfg.shared_heads), &[d, d, d, 4]);
     }
-    let ci = if cfg.shared_heads { 0 } else { n.saturating_sub(1) };
-    let all: Vec<usize> = if cfg.shared_heads { (0..n).collect() } else { vec![ci] };
-    for wb in ["weight", "bias"] {
-        let mut aliases = Vec::new();
-        for &k in &all {
-            if k != ci {
-                aliases.push(format!("class_embed.{k}.{wb}"));
-            }
-            aliases.push(format!("transformer.decoder.class_embed.{k}.{wb}"));
-        }
-        let shape = if wb == "weight" { vec![cfg.num_classes, d] } else { vec![cfg.num_classes] };
-        s.copy_aliased(format!("{}.{wb}", names::class_head(n, cfg.shared_heads)), &shape, aliases);
-    }
+    s.linear(&names::class_head(n, cfg.shared_heads), cfg.num_classes, d);
     s.0
 }
 

@@ -10,7 +10,6 @@
 //! The final heads read the normed hs with the reference *before* the last
 //! layer (DINO's `outputs_coord_list`), which differs from ref' above.
 
-use alloc::format;
 use alloc::vec::Vec;
 
 use super::deformable_attention::{AttnBufs, DeformableAttention, Refs};
@@ -20,7 +19,7 @@ use super::scratch::scratch;
 use super::StageTimer;
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
-use crate::format::{names, ModelConfig};
+use crate::format::ModelConfig;
 use super::position::PositionPlan;
 use super::{fit, Buffers, Taps};
 use crate::kernels::{add_into, attention, softmax, Exec, KernelError, Strided};
@@ -102,32 +101,32 @@ impl Decoder {
     pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig) -> Result<Self, LoadError> {
         let d = cfg.d_model;
         let mut layers = Vec::new();
-        for i in 0..cfg.dec_layers {
-            let p = names::dec_layer(i);
-            let (in_w, e) = st.take_scaled(&format!("{p}.self_attn.in_proj_weight"), &[3 * d, d])?;
-            let half = st.half_weights().then_some([e, e]);
-            let in_b = st.take(&format!("{p}.self_attn.in_proj_bias"), &[3 * d])?;
-            let dd = d * d;
+        for _ in 0..cfg.dec_layers {
+            let cross_attn = DeformableAttention::load(st, cfg.nheads, cfg.num_levels, cfg.dec_points)?;
+            let norm1 = Norm::load(st)?;
+            // in_proj [3d, d] (q | k | v rows): q and k as one linear (both
+            // read tgt + query_pos), v apart (reads tgt).
+            let in_w = st.next_shaped(&[3 * d, d])?;
+            let in_b = st.next_shaped(&[3 * d])?;
+            let half = st.half_weights().then_some([in_w.e, in_w.e]);
+            let (in_w, in_b, dd) = (&in_w.data, &in_b.data, d * d);
             layers.push(DecoderLayer {
-                cross_attn: DeformableAttention::load(st, &format!("{p}.cross_attn"), d, cfg.nheads, cfg.num_levels, cfg.dec_points)?,
-                norm1: Norm::load(st, &format!("{p}.norm1"), d)?,
+                cross_attn,
+                norm1,
                 qk_proj: Linear::stacked(&[(&in_w[..dd], &in_b[..d], d), (&in_w[dd..2 * dd], &in_b[d..2 * d], d)], d, half.as_ref().map(|h| &h[..]))?,
                 v_proj: Linear::stacked(&[(&in_w[2 * dd..], &in_b[2 * d..], d)], d, half.as_ref().map(|h| &h[..1]))?,
-                out_proj: Linear::load(st, &format!("{p}.self_attn.out_proj"), d, d)?,
-                norm2: Norm::load(st, &format!("{p}.norm2"), d)?,
-                linear1: Linear::load(st, &format!("{p}.linear1"), cfg.dim_feedforward, d)?,
-                linear2: Linear::load(st, &format!("{p}.linear2"), d, cfg.dim_feedforward)?,
-                norm3: Norm::load(st, &format!("{p}.norm3"), d)?,
+                out_proj: Linear::load(st)?,
+                norm2: Norm::load(st)?,
+                linear1: Linear::load(st)?,
+                linear2: Linear::load(st)?,
+                norm3: Norm::load(st)?,
             });
         }
-        let norm = Norm::load(st, "transformer.decoder.norm", d)?;
-        let ref_point_head = Mlp::load(st, "transformer.decoder.ref_point_head", &[2 * d, d, d])?;
+        let norm = Norm::load(st)?;
+        let ref_point_head = Mlp::load(st, 2)?;
         let n_heads = if cfg.shared_heads { 1 } else { cfg.dec_layers };
-        let mut bbox_heads = Vec::new();
-        for i in 0..n_heads {
-            bbox_heads.push(Mlp::load(st, &names::bbox_head(i, cfg.shared_heads), &[d, d, d, 4])?);
-        }
-        let class_head = Linear::load(st, &names::class_head(cfg.dec_layers, cfg.shared_heads), cfg.num_classes, d)?;
+        let bbox_heads = (0..n_heads).map(|_| Mlp::load(st, 3)).collect::<Result<Vec<_>, _>>()?;
+        let class_head = Linear::load(st)?;
         Ok(Self { layers, norm, ref_point_head, bbox_heads, class_head, heads: cfg.nheads, d })
     }
 

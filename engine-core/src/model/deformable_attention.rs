@@ -8,7 +8,6 @@
 //! (i, j) has its centre at ((j + 0.5) / W, (i + 0.5) / H)), and the samples
 //! are summed with softmax weights over (level, point).
 
-use alloc::format;
 
 use super::layers::Linear;
 use super::{fit, shape_err};
@@ -58,24 +57,25 @@ pub(crate) struct AttnBufs<'a> {
 const QUERY_CHUNK: usize = 32;
 
 impl DeformableAttention {
-    pub(crate) fn load(
-        st: &mut TensorStore,
-        prefix: &str,
-        d: usize,
-        heads: usize,
-        levels: usize,
-        points: usize,
-    ) -> Result<Self, LoadError> {
+    /// The next four linears of the table: `sampling_offsets` [2 * hlp,
+    /// d], `attention_weights` [hlp, d] (hlp = heads * levels * points),
+    /// `value_proj` and `output_proj` [d, d].
+    pub(crate) fn load(st: &mut TensorStore, heads: usize, levels: usize, points: usize) -> Result<Self, LoadError> {
         let hlp = heads * levels * points;
-        let (off_w, e_off) = st.take_scaled(&format!("{prefix}.sampling_offsets.weight"), &[hlp * 2, d])?;
-        let off_b = st.take(&format!("{prefix}.sampling_offsets.bias"), &[hlp * 2])?;
-        let (att_w, e_att) = st.take_scaled(&format!("{prefix}.attention_weights.weight"), &[hlp, d])?;
-        let half = st.half_weights().then_some([e_off, e_att]);
-        let att_b = st.take(&format!("{prefix}.attention_weights.bias"), &[hlp])?;
+        let (off_w, off_b) = Linear::take(st)?;
+        let [_, d] = off_w.dims()?;
+        let off_w = off_w.expect(&[hlp * 2, d])?;
+        let (att_w, att_b) = Linear::take(st)?;
+        let att_w = att_w.expect(&[hlp, d])?;
+        let half = st.half_weights().then_some([off_w.e, att_w.e]);
         Ok(Self {
-            query_proj: Linear::stacked(&[(&off_w, &off_b, hlp * 2), (&att_w, &att_b, hlp)], d, half.as_ref().map(|h| &h[..]))?,
-            value_proj: Linear::load(st, &format!("{prefix}.value_proj"), d, d)?,
-            output_proj: Linear::load(st, &format!("{prefix}.output_proj"), d, d)?,
+            query_proj: Linear::stacked(
+                &[(&off_w.data, &off_b.data, hlp * 2), (&att_w.data, &att_b.data, hlp)],
+                d,
+                half.as_ref().map(|h| &h[..]),
+            )?,
+            value_proj: Linear::load(st)?,
+            output_proj: Linear::load(st)?,
             heads,
             levels,
             points,

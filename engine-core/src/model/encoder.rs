@@ -1,7 +1,6 @@
 //! Deformable transformer encoder layer (DINO, post-norm):
 //! src = LN1(src + MSDeformAttn(src + pos, ref, src)); src = LN2(src + FFN(src)).
 
-use alloc::format;
 
 use super::fit;
 use super::deformable_attention::{AttnBufs, DeformableAttention, Refs};
@@ -11,7 +10,7 @@ use super::scratch::scratch;
 use super::StageTimer;
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
-use crate::format::{names, ModelConfig};
+use crate::format::ModelConfig;
 use crate::kernels::{add_into, Exec};
 
 #[derive(Debug)]
@@ -54,15 +53,13 @@ pub(crate) fn attention_plan(cfg: &ModelConfig, s: usize, nq: usize) -> [usize; 
 }
 
 impl EncoderLayer {
-    pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig, i: usize) -> Result<Self, LoadError> {
-        let p = names::enc_layer(i);
-        let d = cfg.d_model;
+    pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig) -> Result<Self, LoadError> {
         Ok(Self {
-            attn: DeformableAttention::load(st, &format!("{p}.self_attn"), d, cfg.nheads, cfg.num_levels, cfg.enc_points)?,
-            norm1: Norm::load(st, &format!("{p}.norm1"), d)?,
-            linear1: Linear::load(st, &format!("{p}.linear1"), cfg.dim_feedforward, d)?,
-            linear2: Linear::load(st, &format!("{p}.linear2"), d, cfg.dim_feedforward)?,
-            norm2: Norm::load(st, &format!("{p}.norm2"), d)?,
+            attn: DeformableAttention::load(st, cfg.nheads, cfg.num_levels, cfg.enc_points)?,
+            norm1: Norm::load(st)?,
+            linear1: Linear::load(st)?,
+            linear2: Linear::load(st)?,
+            norm2: Norm::load(st)?,
         })
     }
 

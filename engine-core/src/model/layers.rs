@@ -1,11 +1,10 @@
 //! Weight-holding building blocks (convolution, linear, norm, MLP) and their
 //! loading from the tensor store under the format's names.
 
-use alloc::format;
 use alloc::vec::Vec;
 
 use super::fit;
-use super::weights::TensorStore;
+use super::weights::{Tensor, TensorStore};
 use crate::error::{InferError, LoadError};
 use crate::kernels::{
     conv3x3_winograd, gemm, norm, winograd_scratch_lens, AOp, BOp, Epilogue, Exec, PackedA, PackedB, Patches, Path, Winograd3x3,
@@ -47,17 +46,16 @@ pub(crate) struct Conv {
 }
 
 impl Conv {
-    pub(crate) fn load(
-        st: &mut TensorStore,
-        prefix: &str,
-        c_out: usize,
-        c_in: usize,
-        k: usize,
-        stride: usize,
-        pad: usize,
-    ) -> Result<Self, LoadError> {
-        let (w, e) = st.take_scaled(&format!("{prefix}.weight"), &[c_out, c_in, k, k])?;
-        let b = st.take(&format!("{prefix}.bias"), &[c_out])?;
+    /// The next two tensors of the table: weight [c_out, c_in, k, k] (its
+    /// sizes are the convolution's) and bias [c_out].
+    pub(crate) fn load(st: &mut TensorStore, stride: usize, pad: usize) -> Result<Self, LoadError> {
+        let wt = st.next()?;
+        let [c_out, c_in, k, kw] = wt.dims()?;
+        if k != kw || k == 0 || stride == 0 {
+            return Err(wt.shape_error(&[c_out, c_in, k, k]));
+        }
+        let b = st.next_shaped(&[c_out])?.data;
+        let (w, e) = (wt.data, wt.e);
         // f16 files keep the direct convolution: transformed filters are
         // not f16 values, so they would be stored in f32 (3.6x the bytes).
         let wino = if k == 3
@@ -169,14 +167,25 @@ pub(crate) struct Linear {
 }
 
 impl Linear {
-    pub(crate) fn load(st: &mut TensorStore, prefix: &str, out: usize, inp: usize) -> Result<Self, LoadError> {
-        let (w, e) = st.take_scaled(&format!("{prefix}.weight"), &[out, inp])?;
-        let b = st.take(&format!("{prefix}.bias"), &[out])?;
+    /// The next two tensors of the table: weight [out, in] and bias [out].
+    pub(crate) fn load(st: &mut TensorStore) -> Result<Self, LoadError> {
+        let (w, b) = Self::take(st)?;
+        let [out, inp] = w.dims()?;
+        let (e, w, b) = (w.e, w.data, b.data);
         let mut w = PackedB::from_nk(&w, out, inp)?;
         if st.half_weights() {
             w = w.into_f16(e);
         }
         Ok(Self { w, b, inp, out })
+    }
+
+    /// A linear layer's weight [out, in] and bias [out], unpacked (for
+    /// [`stacked`](Self::stacked)).
+    pub(crate) fn take(st: &mut TensorStore) -> Result<(Tensor, Tensor), LoadError> {
+        let w = st.next()?;
+        let [out, _] = w.dims()?;
+        let b = st.next_shaped(&[out])?;
+        Ok((w, b))
     }
 
     /// Several linear layers over the same input as one (outputs side by
@@ -235,10 +244,12 @@ pub(crate) const NORM_EPS: f32 = 1e-5;
 const LN_ROWS: usize = 64;
 
 impl Norm {
-    pub(crate) fn load(st: &mut TensorStore, prefix: &str, d: usize) -> Result<Self, LoadError> {
-        let g = st.take(&format!("{prefix}.weight"), &[d])?;
-        let b = st.take(&format!("{prefix}.bias"), &[d])?;
-        Ok(Self { g, b })
+    /// The next two tensors of the table: weight [d] and bias [d].
+    pub(crate) fn load(st: &mut TensorStore) -> Result<Self, LoadError> {
+        let g = st.next()?;
+        let [d] = g.dims()?;
+        let b = st.next_shaped(&[d])?;
+        Ok(Self { g: g.data, b: b.data })
     }
 
     /// LayerNorm over the last dimension of x [rows, d], in place (rows
@@ -297,13 +308,18 @@ pub(crate) struct Mlp {
 }
 
 impl Mlp {
-    /// dims = [in, hidden..., out].
-    pub(crate) fn load(st: &mut TensorStore, prefix: &str, dims: &[usize]) -> Result<Self, LoadError> {
-        let mut layers = Vec::new();
-        for (j, pair) in dims.windows(2).enumerate() {
-            if let [i, o] = *pair {
-                layers.push(Linear::load(st, &format!("{prefix}.layers.{j}"), o, i)?);
+    /// The next `n` linear layers of the table, each reading the one
+    /// before's output.
+    pub(crate) fn load(st: &mut TensorStore, n: usize) -> Result<Self, LoadError> {
+        let mut layers: Vec<Linear> = Vec::with_capacity(n);
+        for _ in 0..n {
+            let l = Linear::load(st)?;
+            if let Some(prev) = layers.last() {
+                if l.inp != prev.out {
+                    return Err(LoadError::Config { what: "an MLP layer's input width differs from the previous layer's output" });
+                }
             }
+            layers.push(l);
         }
         Ok(Self { layers })
     }

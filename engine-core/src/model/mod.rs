@@ -217,10 +217,10 @@ impl Model {
         let backbone = resnet::ResNet::load(&mut st, &cfg)?;
         let backbone_plan = backbone.plan(ih, iw);
         let neck = neck::Neck::load(&mut st, &cfg, &shapes)?;
-        let level_embed = st.take("transformer.level_embed", &[cfg.num_levels, cfg.d_model])?;
-        let encoder = (0..cfg.enc_layers).map(|i| encoder::EncoderLayer::load(&mut st, &cfg, i)).collect::<Result<_, _>>()?;
-        let two_stage = two_stage::TwoStage::load(&mut st, &cfg)?;
-        let tgt_embed = st.take("transformer.tgt_embed.weight", &[cfg.num_queries, cfg.d_model])?;
+        let level_embed = st.next_shaped(&[cfg.num_levels, cfg.d_model])?.data;
+        let encoder = (0..cfg.enc_layers).map(|_| encoder::EncoderLayer::load(&mut st, &cfg)).collect::<Result<_, _>>()?;
+        let two_stage = two_stage::TwoStage::load(&mut st)?;
+        let tgt_embed = st.next_shaped(&[cfg.num_queries, cfg.d_model])?.data;
         let paqi = if cfg.modules.paqi { Some(paqi::Paqi::load(&mut st, &cfg)?) } else { None };
         let decoder = decoder::Decoder::load(&mut st, &cfg)?;
         // Every tensor of the file must have been used.

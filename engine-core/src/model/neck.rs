@@ -14,7 +14,7 @@ use super::rpfm::Rpfm;
 use super::weights::TensorStore;
 use super::{fit, Buffers, Taps};
 use crate::error::{InferError, LoadError};
-use crate::format::{names, ModelConfig};
+use crate::format::ModelConfig;
 use crate::kernels::{Exec, KernelError};
 
 const SRCS: [&str; 6] = ["srcs.0", "srcs.1", "srcs.2", "srcs.3", "srcs.4", "srcs.5"];
@@ -42,22 +42,11 @@ pub(crate) struct Neck {
 
 impl Neck {
     pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig, shapes: &[(usize, usize)]) -> Result<Self, LoadError> {
-        let d = cfg.d_model;
-        let chans = cfg.backbone_channels();
+        // 1x1 for the backbone levels, 3x3 stride 2 for the extra ones.
         let mut input_proj = Vec::new();
-        let mut inc = chans[2];
         for l in 0..cfg.num_levels {
-            let p = names::input_proj(l);
-            let conv = match chans.get(l) {
-                Some(&c) => Conv::load(st, &alloc::format!("{p}.0"), d, c, 1, 1, 0)?,
-                None => {
-                    let c = Conv::load(st, &alloc::format!("{p}.0"), d, inc, 3, 2, 1)?;
-                    inc = d;
-                    c
-                }
-            };
-            let gn = Norm::load(st, &alloc::format!("{p}.1"), d)?;
-            input_proj.push(InputProj { conv, gn });
+            let conv = if l < 3 { Conv::load(st, 1, 0)? } else { Conv::load(st, 2, 1)? };
+            input_proj.push(InputProj { conv, gn: Norm::load(st)? });
         }
         let level0 = shapes.first().copied().unwrap_or((0, 0));
         let priority = if cfg.modules.priority_head { Some(PriorityHead::load(st, cfg, level0)?) } else { None };

@@ -53,9 +53,9 @@ impl Paqi {
     pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig) -> Result<Self, LoadError> {
         let (k, r, d) = (cfg.paqi.k, cfg.paqi.r, cfg.d_model);
         Ok(Self {
-            anchor_embed: st.take("paqi.anchor_embed.weight", &[k * r, d])?,
-            type_embed: st.take("paqi.type_embed.weight", &[1, d])?,
-            size_priors: st.take("paqi.size_priors", &[r, 2])?,
+            anchor_embed: st.next_shaped(&[k * r, d])?.data,
+            type_embed: st.next_shaped(&[1, d])?.data,
+            size_priors: st.next_shaped(&[r, 2])?.data,
             cfg: cfg.paqi,
             grid: cfg.priority_grid,
             d,

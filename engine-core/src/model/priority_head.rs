@@ -34,13 +34,12 @@ impl PriorityHead {
     }
 
     pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig, level0: (usize, usize)) -> Result<Self, LoadError> {
-        let d = cfg.d_model;
         let [hp, wp] = cfg.priority_grid;
         let resize = if level0 == (hp, wp) { None } else { Some(resize::ResizePlan::new(level0.0, level0.1, hp, wp)?) };
         Ok(Self {
-            conv0: Conv::load(st, "priority_head.0", d, d, 3, 1, 1)?,
-            gn: Norm::load(st, "priority_head.1", d)?,
-            conv3: Conv::load(st, "priority_head.3", 1, d, 1, 1, 0)?,
+            conv0: Conv::load(st, 1, 1)?,
+            gn: Norm::load(st)?,
+            conv3: Conv::load(st, 1, 0)?,
             groups: cfg.gn_groups,
             resize,
         })

@@ -3,7 +3,6 @@
 //! the layer2/3/4 outputs (strides 8, 16, 32), DINO's
 //! `return_interm_indices = [1, 2, 3]`.
 
-use alloc::format;
 use alloc::vec::Vec;
 
 use super::layers::Conv;
@@ -11,7 +10,7 @@ use super::scratch::scratch;
 use super::Taps;
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
-use crate::format::{names, ModelConfig};
+use crate::format::ModelConfig;
 use super::fit;
 use crate::kernels::{pool, Exec, KernelError};
 
@@ -80,29 +79,22 @@ impl ResNet {
             .sum()
     }
 
+    /// The stem (7x7 stride 2) and the four stages' bottlenecks, from the
+    /// table (`backbone.0.body.*`): the first block of every stage has the
+    /// downsample branch and, from layer2 on, stride 2 on its 3x3.
     pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig) -> Result<Self, LoadError> {
-        let w = cfg.backbone_width;
-        let stem = Conv::load(st, &format!("{}.conv1", names::BODY), w, 3, 7, 2, 3)?;
+        let stem = Conv::load(st, 2, 3)?;
         let mut stages = Vec::new();
-        let mut inplanes = w;
         for (si, &nb) in cfg.backbone_blocks.iter().enumerate() {
-            let planes = w << si;
-            let stride = if si == 0 { 1 } else { 2 };
             let mut blocks = Vec::new();
             for b in 0..nb {
-                let p = names::block(si + 1, b);
-                let s = if b == 0 { stride } else { 1 };
+                let s = if b == 0 && si > 0 { 2 } else { 1 };
                 blocks.push(Bottleneck {
-                    conv1: Conv::load(st, &format!("{p}.conv1"), planes, inplanes, 1, 1, 0)?,
-                    conv2: Conv::load(st, &format!("{p}.conv2"), planes, planes, 3, s, 1)?,
-                    conv3: Conv::load(st, &format!("{p}.conv3"), planes * 4, planes, 1, 1, 0)?,
-                    downsample: if b == 0 {
-                        Some(Conv::load(st, &format!("{p}.downsample.0"), planes * 4, inplanes, 1, s, 0)?)
-                    } else {
-                        None
-                    },
+                    conv1: Conv::load(st, 1, 0)?,
+                    conv2: Conv::load(st, s, 1)?,
+                    conv3: Conv::load(st, 1, 0)?,
+                    downsample: if b == 0 { Some(Conv::load(st, s, 0)?) } else { None },
                 });
-                inplanes = planes * 4;
             }
             stages.push(blocks);
         }

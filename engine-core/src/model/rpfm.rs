@@ -19,7 +19,7 @@ pub(crate) struct Rpfm {
 
 impl Rpfm {
     pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig, shapes: &[(usize, usize)]) -> Result<Self, LoadError> {
-        let gamma = st.take("rpfm.gamma", &[cfg.num_levels])?;
+        let gamma = st.next_shaped(&[shapes.len()])?.data;
         let [hp, wp] = cfg.priority_grid;
         let mut plans = Vec::new();
         for &(h, w) in shapes {

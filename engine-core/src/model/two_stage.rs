@@ -43,13 +43,12 @@ pub(crate) struct TwoStageBufs<'a> {
 }
 
 impl TwoStage {
-    pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig) -> Result<Self, LoadError> {
-        let d = cfg.d_model;
+    pub(crate) fn load(st: &mut TensorStore) -> Result<Self, LoadError> {
         Ok(Self {
-            enc_output: Linear::load(st, "transformer.enc_output", d, d)?,
-            enc_output_norm: Norm::load(st, "transformer.enc_output_norm", d)?,
-            class_embed: Linear::load(st, "transformer.enc_out_class_embed", cfg.num_classes, d)?,
-            bbox_embed: Mlp::load(st, "transformer.enc_out_bbox_embed", &[d, d, d, 4])?,
+            enc_output: Linear::load(st)?,
+            enc_output_norm: Norm::load(st)?,
+            class_embed: Linear::load(st)?,
+            bbox_embed: Mlp::load(st, 3)?,
         })
     }
 

@@ -5,7 +5,6 @@
 // Parsing code: every index and every size read from a file is checked.
 #![deny(clippy::indexing_slicing, clippy::arithmetic_side_effects)]
 
-use alloc::collections::BTreeMap;
 use alloc::string::{String, ToString};
 use alloc::vec::Vec;
 
@@ -14,41 +13,72 @@ use safetensors::tensor::{Dtype, SafeTensors};
 use crate::error::LoadError;
 use crate::format::{self, limits, ModelConfig, WeightDtype};
 
-/// Tensors of a validated file (borrowed from the caller's bytes), taken
-/// out one by one while the model is assembled and only then decoded to
-/// f32, so loading holds at most one decoded tensor beside the model being
-/// built. Whatever is left at the end is a bug in the model assembly (the
-/// spec table and the model disagree), reported as an error.
+/// The tensors of a validated file (borrowed from the caller's bytes) in
+/// the order of [`format::tensor_specs`], the one table of names and
+/// shapes: the model's loaders walk it in that order and take their sizes
+/// from the shapes it gives, so no loader spells a name or a shape. Each
+/// tensor is decoded to f32 only when taken, so loading holds at most one
+/// decoded tensor beside the model being built. Whatever is left at the end
+/// means the loaders and the table disagree, reported as an error.
 #[derive(Debug)]
 pub(crate) struct TensorStore<'a> {
-    /// Shape, bytes and (f16 files) the exponent `e` of each tensor.
-    tensors: BTreeMap<String, (Vec<usize>, &'a [u8], i32)>,
+    /// Table order: name, shape, bytes and (f16 files) the exponent `e`.
+    tensors: Vec<(String, Vec<usize>, &'a [u8], i32)>,
+    /// The next tensor to take.
+    next: usize,
     dtype: WeightDtype,
     /// Build Winograd filters where a convolution qualifies
     /// ([`crate::model::LoadOptions::winograd`]).
     pub(crate) winograd: bool,
 }
 
-impl TensorStore<'_> {
-    /// Take a tensor as f32 (f16 widened exactly), checking its shape once
-    /// more.
-    pub(crate) fn take(&mut self, name: &str, shape: &[usize]) -> Result<Vec<f32>, LoadError> {
-        self.take_scaled(name, shape).map(|(v, _)| v)
+/// One tensor taken from the store, decoded to f32.
+#[derive(Debug)]
+pub(crate) struct Tensor {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+    /// f16 files: `data * 2^e` are exactly the stored halves (0 for f32),
+    /// for keeping them half in memory (`PackedA::into_f16`).
+    pub e: i32,
+}
+
+impl Tensor {
+    /// The shape as `N` dimensions, or a shape error naming the tensor.
+    pub(crate) fn dims<const N: usize>(&self) -> Result<[usize; N], LoadError> {
+        <[usize; N]>::try_from(self.shape.as_slice()).map_err(|_| self.shape_error(&[0; N]))
     }
 
-    /// [`take`](Self::take), also returning the tensor's f16 exponent `e`
-    /// (0 for f32 files): `values * 2^e` are exactly the stored halves, for
-    /// keeping them half in memory (`PackedA::into_f16`).
-    pub(crate) fn take_scaled(&mut self, name: &str, shape: &[usize]) -> Result<(Vec<f32>, i32), LoadError> {
-        let (s, bytes, e) = self.tensors.remove(name).ok_or_else(|| LoadError::MissingTensor { name: name.to_string() })?;
-        if s.as_slice() != shape {
-            return Err(LoadError::Shape { name: name.to_string(), expected: shape.to_vec(), found: s });
+    /// Check the shape, or a shape error naming the tensor.
+    pub(crate) fn expect(self, shape: &[usize]) -> Result<Self, LoadError> {
+        if self.shape == shape {
+            Ok(self)
+        } else {
+            Err(self.shape_error(shape))
         }
-        let n = s.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
-        let v = n
-            .and_then(|n| decode(bytes, self.dtype, n, e))
-            .ok_or_else(|| LoadError::Shape { name: name.to_string(), expected: shape.to_vec(), found: s.clone() })?;
-        Ok((v, e))
+    }
+
+    pub(crate) fn shape_error(&self, expected: &[usize]) -> LoadError {
+        LoadError::Shape { name: self.name.clone(), expected: expected.to_vec(), found: self.shape.clone() }
+    }
+}
+
+impl TensorStore<'_> {
+    /// The next tensor of the table, decoded to f32 (f16 widened exactly,
+    /// then scaled by `2^-e`).
+    pub(crate) fn next(&mut self) -> Result<Tensor, LoadError> {
+        let (name, shape, bytes, e) = self.tensors.get(self.next).ok_or(LoadError::Config { what: "the model reads past the end of its tensor table" })?;
+        self.next = self.next.saturating_add(1);
+        let n = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+        let data = n.and_then(|n| decode(bytes, self.dtype, n, *e));
+        let data = data.ok_or_else(|| LoadError::Shape { name: name.clone(), expected: shape.clone(), found: shape.clone() })?;
+        Ok(Tensor { name: name.clone(), shape: shape.clone(), data, e: *e })
+    }
+
+    /// The next tensor, which must have `shape` (a size the model derived
+    /// from an earlier tensor of the table).
+    pub(crate) fn next_shaped(&mut self, shape: &[usize]) -> Result<Tensor, LoadError> {
+        self.next()?.expect(shape)
     }
 
     /// Whether the file stores half-precision weights (the GEMM weights
@@ -59,8 +89,8 @@ impl TensorStore<'_> {
 
     /// Error if anything was not taken.
     pub(crate) fn finish(self) -> Result<(), LoadError> {
-        match self.tensors.into_keys().next() {
-            Some(name) => Err(LoadError::UnexpectedTensor { name }),
+        match self.tensors.into_iter().nth(self.next) {
+            Some((name, ..)) => Err(LoadError::UnexpectedTensor { name }),
             None => Ok(()),
         }
     }
@@ -122,7 +152,7 @@ pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore<'_>), LoadE
         (WeightDtype::F32, Some(_)) => return Err(LoadError::Metadata { what: "gaze_detr.f16_exponents in an f32 file" }),
         (_, None) => alloc::vec![0; specs.len()],
     };
-    let mut tensors = BTreeMap::new();
+    let mut tensors = Vec::with_capacity(specs.len());
     for (spec, &e) in specs.iter().zip(&exponents) {
         let view = st.tensor(&spec.name).map_err(|_| LoadError::MissingTensor { name: spec.name.clone() })?;
         if view.shape() != spec.shape.as_slice() {
@@ -146,10 +176,10 @@ pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore<'_>), LoadE
         if !all_finite(data, cfg.dtype) {
             return Err(LoadError::NonFinite { name: spec.name.clone() });
         }
-        tensors.insert(spec.name.clone(), (spec.shape.clone(), data, e));
+        tensors.push((spec.name.clone(), spec.shape.clone(), data, e));
     }
     let dtype = cfg.dtype;
-    Ok((cfg, TensorStore { tensors, dtype, winograd: true }))
+    Ok((cfg, TensorStore { tensors, next: 0, dtype, winograd: true }))
 }
 
 /// Whether every little-endian value is finite (no NaN, no infinity): an
