@@ -46,10 +46,10 @@ pub const META_CONFIG: &str = "gaze_detr.config";
 /// a tensor's values are its stored halves times `2^-e` (an absent key:
 /// every `e = 0`, plain IEEE half). The converter picks `e` per tensor with
 /// [`f16_exponent`], which scales tensors of small (or huge) magnitude so
-/// that their largest value lands in `[2^14, 2^15)`: BatchNorm folding leaves convolution weights of 1e-3 and below (a quarter
-/// of some trained ResNet-50 layers' weights fall under half's smallest
-/// normal, 6.1e-5, where half keeps fewer than 11 significant bits). The
-/// scale is a power of two, so undoing it in f32 is exact.
+/// that their largest value lands in `[2^14, 2^15)`: BatchNorm folding
+/// leaves many convolution weights below half's smallest normal (2^-14),
+/// where half keeps fewer than 11 significant bits. The scale is a power
+/// of two, so undoing it in f32 is exact.
 pub const META_F16_EXPONENTS: &str = "gaze_detr.f16_exponents";
 /// Largest |exponent| in [`META_F16_EXPONENTS`].
 pub const F16_EXP_MAX: i32 = 40;

@@ -14,11 +14,18 @@ extern crate std;
 
 pub mod error;
 pub mod format;
+/// The compute kernels (GEMM, convolution, norms, softmax, sampling,
+/// resize), public with the `internals` feature only: for the engine's own
+/// tests, benchmarks and reference oracles. A firmware uses the model API
+/// re-exported below; the kernels are not a stable interface.
+#[cfg(feature = "internals")]
 pub mod kernels;
+#[cfg(not(feature = "internals"))]
+mod kernels;
 pub mod model;
 
 pub use error::{InferError, LoadError};
-pub use kernels::{CpuFeatures, KernelMode, Parallel, Sequential};
+pub use kernels::{CpuFeatures, KernelError, KernelMode, Parallel, Path, Sequential, SLOT_FLOATS};
 #[cfg(feature = "test-hooks")]
 pub use model::infer_ranked;
 pub use model::{

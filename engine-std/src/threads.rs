@@ -40,11 +40,11 @@ pub fn host_cpu() -> CpuFeatures {
 
 /// A words description of the kernels `mode` runs on this CPU.
 pub fn kernels_name(mode: KernelMode) -> &'static str {
-    match engine_core::kernels::Path::select(mode, host_cpu()) {
-        engine_core::kernels::Path::Avx2Fma => "avx2+fma",
-        engine_core::kernels::Path::Avx512 => "avx512f+avx2+fma",
-        engine_core::kernels::Path::Portable => "portable",
-        engine_core::kernels::Path::Reference => "reference",
+    match engine_core::Path::select(mode, host_cpu()) {
+        engine_core::Path::Avx2Fma => "avx2+fma",
+        engine_core::Path::Avx512 => "avx512f+avx2+fma",
+        engine_core::Path::Portable => "portable",
+        engine_core::Path::Reference => "reference",
     }
 }
 

@@ -790,7 +790,7 @@ fn fast_kernels_match_reference_on_random_models() {
         ("avx2", engine_core::KernelMode::Avx2, host_cpu),
         ("auto", engine_core::KernelMode::Auto, host_cpu),
     ];
-    let avx512 = engine_core::kernels::Path::select(engine_core::KernelMode::Auto, host_cpu) == engine_core::kernels::Path::Avx512;
+    let avx512 = engine_core::Path::select(engine_core::KernelMode::Auto, host_cpu) == engine_core::Path::Avx512;
     static BIT_EQUAL: AtomicUsize = AtomicUsize::new(0);
     proptest!(config(CASES), |(c in choices(), seed in any::<u64>(), frames in frames())| {
         let cfg = build_config(&c);

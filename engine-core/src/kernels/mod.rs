@@ -19,8 +19,11 @@
 //! * [`sample`]: multi-scale bilinear sampling with a weighted sum (the core
 //!   of deformable attention); [`softmax`]: libm-exact and fast-`exp` paths.
 //! * [`gemm`](mod@gemm), [`conv`]: the earlier stand-alone scalar/blocked
-//!   GEMM and im2col convolution with their naive `*_reference` versions
-//!   (public, tested against PyTorch values; the oracles).
+//!   GEMM and im2col convolution with their naive `*_reference` versions:
+//!   the model never runs them; they are the named test oracles the fast
+//!   kernels are checked against (tested against PyTorch values).
+//!
+//! The module is public only with the crate's `internals` feature.
 //! * [`attention`](mod@attention): unmasked multi-head attention (the decoder's self-
 //!   attention), both products on the packed GEMM, each task's block of
 //!   score rows kept in L2 through every head.
@@ -33,6 +36,10 @@
 //! shared across threads), `micro`, `packed` (tile stores from parallel
 //! tasks), `sample` and `softmax` (SIMD), each block with its `SAFETY`
 //! argument.
+
+// Without `internals` the module is private and the model uses a subset of
+// it: the oracles and the benchmarks' entry points are then unused.
+#![cfg_attr(not(feature = "internals"), allow(dead_code, unused_imports))]
 
 pub mod activation;
 pub mod attention;

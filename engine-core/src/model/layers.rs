@@ -16,13 +16,12 @@ use crate::kernels::{
 pub(crate) const WINOGRAD_SCRATCH_FLOATS: usize = 1 << 20;
 
 /// Input channels of the 3x3 stride-1 convolutions that get Winograd
-/// F(2x2, 3x3) filters (f32 weight files only). Measured on this
-/// project's machine, one thread, time against the direct convolution:
-/// 64 -> 64 on 128^2 0.9x (its transforms cost as much as the products it
-/// saves), 128 on 64^2 0.65x, 256 on 32^2 0.56x, 256 on 64^2 0.6x,
-/// 512 on 16^2 0.55x; the 512-channel layer4 convolutions stay direct all
-/// the same: their transformed filters (16/9 of 2.4 M weights each) would
-/// add 34 MB to a 190 MB model for about 1 % of a frame.
+/// F(2x2, 3x3) filters (f32 weight files only). With 64 channels the
+/// transforms cost about what the saved products do; the 512-channel
+/// layer4 convolutions would gain as much per convolution as the others,
+/// but their transformed filters (16/9 of their weights) cost more memory
+/// than the small share of a frame they take is worth. The measurements
+/// behind both: benches/README.md ("Design decisions").
 const WINOGRAD_C_IN: core::ops::RangeInclusive<usize> = 128..=256;
 
 /// A 2-D convolution with bias (BN already folded in by the converter).
