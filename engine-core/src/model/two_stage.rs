@@ -106,21 +106,7 @@ impl TwoStage {
             topk.copy_from_slice(f);
             return Ok(());
         }
-        let order = fit!(mut order, ..s)?;
-        for (i, o) in order.iter_mut().enumerate() {
-            *o = i as u32;
-        }
-        let cmp = |a: &u32, b: &u32| {
-            let (sa, sb) = (scores[*a as usize], scores[*b as usize]);
-            sb.total_cmp(&sa).then(a.cmp(b))
-        };
-        if k < s {
-            order.select_nth_unstable_by(k, cmp);
-        }
-        let head = fit!(mut order, ..k)?;
-        head.sort_unstable_by(cmp);
-        topk.copy_from_slice(head);
-        Ok(())
+        rank(scores, fit!(mut order, ..s)?, topk)
     }
 }
 
@@ -158,5 +144,42 @@ impl TwoStage {
         taps.f32("enc.topk_scores", &[nd], &ws.topk_scores);
         taps.f32("enc.refpoints_unsig", &[nd, 4], ref_unsig);
         Ok(())
+    }
+}
+
+/// The `topk.len()` best tokens by score into `topk`, best first, ties to
+/// the smaller token index (`order` is [S] scratch, S = `scores.len()`).
+fn rank(scores: &[f32], order: &mut [u32], topk: &mut [u32]) -> Result<(), InferError> {
+    let (s, k) = (scores.len(), topk.len());
+    for (i, o) in order.iter_mut().enumerate() {
+        *o = i as u32;
+    }
+    let cmp = |a: &u32, b: &u32| {
+        let (sa, sb) = (scores[*a as usize], scores[*b as usize]);
+        sb.total_cmp(&sa).then(a.cmp(b))
+    };
+    if k < s {
+        order.select_nth_unstable_by(k, cmp);
+    }
+    let head = fit!(mut order, ..k)?;
+    head.sort_unstable_by(cmp);
+    topk.copy_from_slice(head);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn ranking_is_torchs_stable_descending_sort() {
+        // torch.sort(scores, descending=True, stable=True).indices[:6]
+        // (golden-tests/reference/model_unit_values.py): equal scores keep
+        // the smaller token first, -inf ranks last.
+        let scores = [0.5, 2.0, -1.0, 2.0, 0.5, 3.0, f32::NEG_INFINITY, 2.0, 0.0, 0.5];
+        let (mut order, mut top) = ([0u32; 10], [0u32; 6]);
+        super::rank(&scores, &mut order, &mut top).unwrap_or_else(|e| unreachable!("{e}"));
+        assert_eq!(top, [5, 1, 3, 7, 0, 4]);
+        let mut all = [0u32; 10];
+        super::rank(&scores, &mut order, &mut all).unwrap_or_else(|e| unreachable!("{e}"));
+        assert_eq!(all, [5, 1, 3, 7, 0, 4, 9, 8, 2, 6]);
     }
 }
