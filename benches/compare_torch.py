@@ -8,7 +8,8 @@ torch) and, optionally, `pip install onnxruntime onnx`.
 
     cargo build --release -p engine-std --bin gaze-detr
     cargo run --release -p benches --bin full-weights      # writes target/gaze-bench/*
-    /work/venv/bin/python benches/compare_torch.py [--threads 1,2] [--iters 5] [--no-onnx]
+    python3 -m venv golden-tests/.venv && golden-tests/.venv/bin/pip install -r golden-tests/reference/requirements.txt
+    golden-tests/.venv/bin/python benches/compare_torch.py [--threads 1,2] [--iters 5] [--no-onnx]
 
 The checkpoint is the golden generator's full-size M4 state dict
 (`full_m4.source.safetensors`); the engine runs its conversion

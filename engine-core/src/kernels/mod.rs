@@ -33,9 +33,9 @@
 //! * norms, pooling, resize, activations.
 //!
 //! `unsafe` lives only in `exec` (scratch slots and disjoint output parts
-//! shared across threads), `micro`, `packed` (tile stores from parallel
-//! tasks), `sample` and `softmax` (SIMD), each block with its `SAFETY`
-//! argument.
+//! shared across threads), `micro`, `packed` and `attention` (tile stores
+//! from parallel tasks), `sample`, `softmax` and `f16` (SIMD), each block
+//! with its `SAFETY` argument.
 
 // Without `internals` the module is private and the model uses a subset of
 // it: the oracles and the benchmarks' entry points are then unused.

@@ -646,8 +646,8 @@ pub(crate) fn gemm_batch<'o>(
 /// streams the weight columns it covers, so row tasks are made tall
 /// (several `MC` blocks, up to 8: each `KC x NC` block of `B` is then read
 /// from memory once per task and from L2 for the task's other row blocks;
-/// with one 72-row block per task the big GEMMs streamed B from L3 and 2
-/// threads scaled 1.5x instead of ~1.9x on 5440x2048x256). On several
+/// with one 72-row block per task the big GEMMs streamed B from L3 and
+/// scaled poorly on 2 threads: benches/README.md). On several
 /// threads about 4 tasks a thread: equal row tasks of at least 4 x 72 rows,
 /// and when that leaves too few (the decoder's 900 queries), the columns
 /// are split too, so each task streams only part of the weight instead of
