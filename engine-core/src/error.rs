@@ -28,6 +28,9 @@ pub enum LoadError {
     NonFinite { name: alloc::string::String },
     /// A kernel rejected a planned shape (an internal inconsistency).
     Kernel(crate::kernels::KernelError),
+    /// The caller's workspace memory is smaller than the plan
+    /// (`Workspace::required_bytes`).
+    BufferTooSmall { needed: usize, found: usize },
 }
 
 impl fmt::Display for LoadError {
@@ -48,6 +51,9 @@ impl fmt::Display for LoadError {
             Self::DType { name, expected, found } => write!(f, "tensor `{name}` has dtype {found}, expected {expected}"),
             Self::NonFinite { name } => write!(f, "tensor `{name}` holds NaN or infinite values"),
             Self::Kernel(e) => write!(f, "internal shape error while planning: {e}"),
+            Self::BufferTooSmall { needed, found } => {
+                write!(f, "workspace memory holds {found} bytes, the model needs {needed} (Workspace::required_bytes)")
+            }
         }
     }
 }

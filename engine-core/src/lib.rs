@@ -22,10 +22,12 @@ pub mod format;
 pub mod kernels;
 #[cfg(not(feature = "internals"))]
 mod kernels;
+mod mem;
 pub mod model;
 
 pub use error::{InferError, LoadError};
 pub use kernels::{CpuFeatures, KernelError, KernelMode, Parallel, Path, Sequential, SLOT_FLOATS};
+pub use mem::ALIGN;
 #[cfg(feature = "test-hooks")]
 pub use model::infer_ranked;
 pub use model::{

@@ -237,7 +237,7 @@ pub fn stored_zip(entries: &[(&str, &[u8])]) -> Vec<u8> {
 
 struct Loaded {
     model: Model,
-    ws: Workspace,
+    ws: Workspace<'static>,
 }
 
 fn tiny(which: usize) -> &'static Mutex<Loaded> {

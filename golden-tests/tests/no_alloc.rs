@@ -103,4 +103,34 @@ fn inference_performs_no_heap_allocation() {
     assert!(model.winograd_bytes() > 0, "the full-size model should have Winograd filters");
     let (n, _) = allocations_of_infer(&model, "thermal8");
     assert_eq!(n, 0, "full-size M4 (Winograd convolutions): allocations during infer");
+
+    caller_memory_workspace_allocates_nothing(&load(&case("tiny_m4")));
+}
+
+/// A workspace in caller memory (issue 17): planning it in the caller's
+/// bytes and running a frame allocate nothing, a buffer that starts off
+/// the alignment works the same, a short one is a typed error, and the
+/// outputs are bit-identical to an allocated workspace's.
+fn caller_memory_workspace_allocates_nothing(model: &Model) {
+    let pixels = FramePixels::load(&Case::frame_png_path("thermal8", None).unwrap()).unwrap();
+    let f = pixels.frame();
+    let mut owned = Workspace::with_threads(model, 2);
+    let want = infer(model, &mut owned, &f).unwrap();
+    let want: Vec<(u32, [u32; 4], u32)> = want.detections.iter().map(|d| (d.score.to_bits(), d.bbox.map(f32::to_bits), d.label)).collect();
+    let need = Workspace::required_bytes(model, 2);
+    // One spare byte, used to start the workspace off the 64-byte grid.
+    let mut buf = vec![0xa5u8; need + 1];
+    ALLOCS.store(0, Ordering::SeqCst);
+    COUNTING.store(true, Ordering::SeqCst);
+    let got = {
+        let mut ws = Workspace::in_buffer(model, 2, &mut buf[1..]).unwrap();
+        let out = infer(model, &mut ws, &f).unwrap();
+        // Stop counting before the test's own Vec.
+        COUNTING.store(false, Ordering::SeqCst);
+        out.detections.iter().map(|d| (d.score.to_bits(), d.bbox.map(f32::to_bits), d.label)).collect::<Vec<_>>()
+    };
+    assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "Workspace::in_buffer + infer allocated");
+    assert_eq!(got, want, "caller-memory workspace: detections differ from an allocated workspace's");
+    let e = Workspace::in_buffer(model, 2, &mut buf[..need - 64]).unwrap_err();
+    assert_eq!(e, engine_core::LoadError::BufferTooSmall { needed: need, found: need - 64 });
 }

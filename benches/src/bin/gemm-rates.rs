@@ -33,7 +33,7 @@ struct Ctx<'a> {
     iters: usize,
     cpu: CpuFeatures,
     par: &'a dyn Parallel,
-    scratch: Scratch,
+    scratch: Scratch<'static>,
     /// (name, kernels, FMA peak of all threads in GFLOP/s).
     modes: Vec<(&'static str, KernelMode, f64)>,
     /// Extra floats on the linear shapes' row strides (`--pad`).

@@ -47,8 +47,8 @@
 //! claims fewer tasks.
 
 use super::KernelError;
+use crate::mem::Mem;
 use alloc::vec;
-use alloc::vec::Vec;
 use core::fmt;
 use core::marker::PhantomData;
 use core::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -238,40 +238,61 @@ impl Parallel for Sequential {
 /// packed `B` block (`KC x NC`) of the GEMM driver, 64-byte aligned.
 pub const SLOT_FLOATS: usize = super::packed::SLOT_FLOATS;
 
+/// Most threads one [`Scratch`] serves (its busy flags are a fixed array,
+/// so scratch in caller memory needs no allocation).
+pub const MAX_SLOTS: usize = 256;
+
 /// Per-thread scratch for the packed kernels: `slots` regions of
-/// [`SLOT_FLOATS`] floats, planned once (the only allocation).
-pub struct Scratch {
-    buf: Vec<f32>,
+/// [`SLOT_FLOATS`] floats, planned once (allocated, or in caller memory).
+pub struct Scratch<'m> {
+    buf: Mem<'m, f32>,
     /// First 64-byte-aligned float of `buf`.
     base: usize,
-    busy: Vec<AtomicBool>,
+    busy: [AtomicBool; MAX_SLOTS],
+    slots: usize,
 }
 
-impl Scratch {
-    /// Scratch for up to `threads` concurrent tasks (at least one slot).
+impl Scratch<'static> {
+    /// Scratch for up to `threads` concurrent tasks (at least one slot, at
+    /// most [`MAX_SLOTS`]).
     pub fn new(threads: usize) -> Self {
-        let slots = threads.max(1);
-        let buf = vec![0.0f32; slots * SLOT_FLOATS + 16];
+        let slots = threads.clamp(1, MAX_SLOTS);
+        Self::over(Mem::Owned(vec![0.0f32; Self::floats(slots)]), slots)
+    }
+}
+
+impl<'m> Scratch<'m> {
+    /// Floats the scratch of `threads` threads takes (slots plus 16 floats
+    /// of alignment slack).
+    pub fn floats(threads: usize) -> usize {
+        threads.clamp(1, MAX_SLOTS) * SLOT_FLOATS + 16
+    }
+
+    /// Scratch for up to `threads` tasks in `buf` (at least
+    /// [`floats`](Self::floats)`(threads)` long).
+    pub fn in_slice(threads: usize, buf: &'m mut [f32]) -> Result<Self, KernelError> {
+        let slots = threads.clamp(1, MAX_SLOTS);
+        super::at_least("scratch", "buffer (slots * SLOT_FLOATS + 16)", Self::floats(slots), buf.len())?;
+        Ok(Self::over(Mem::Borrowed(buf), slots))
+    }
+
+    pub(crate) fn over(buf: Mem<'m, f32>, slots: usize) -> Self {
         let base = buf.as_ptr().align_offset(64).min(15);
-        Self {
-            buf,
-            base,
-            busy: (0..slots).map(|_| AtomicBool::new(false)).collect(),
-        }
+        Self { buf, base, busy: [const { AtomicBool::new(false) }; MAX_SLOTS], slots }
     }
 
     /// Number of slots (the most threads that can work at once).
     pub fn slots(&self) -> usize {
-        self.busy.len()
+        self.slots
     }
 
     /// Bytes held.
     pub fn bytes(&self) -> usize {
-        self.buf.len() * 4 + self.busy.len()
+        self.buf.len() * 4 + MAX_SLOTS
     }
 }
 
-impl fmt::Debug for Scratch {
+impl fmt::Debug for Scratch<'_> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.debug_struct("Scratch")
             .field("slots", &self.slots())
@@ -341,9 +362,9 @@ impl<'a> Exec<'a> {
         mode: KernelMode,
         cpu: CpuFeatures,
         par: &'a dyn Parallel,
-        scratch: &'a mut Scratch,
+        scratch: &'a mut Scratch<'_>,
     ) -> Self {
-        let busy = &scratch.busy[..];
+        let busy = &scratch.busy[..scratch.slots.min(MAX_SLOTS)];
         // SAFETY: `base` <= 15 < buf.len() (the buffer has 16 spare floats).
         let ptr = unsafe { scratch.buf.as_mut_ptr().add(scratch.base) };
         for f in busy {

@@ -62,7 +62,7 @@ pub use conv::{
     conv2d, conv2d_out_dims, conv2d_reference, conv2d_scratch_len, conv2d_scratch_len_for_tile,
     CONV_TILE_PIXELS,
 };
-pub use exec::{CpuFeatures, Exec, KernelMode, Parallel, Path, Scratch, Sequential, SLOT_FLOATS};
+pub use exec::{CpuFeatures, Exec, KernelMode, Parallel, Path, Scratch, Sequential, MAX_SLOTS, SLOT_FLOATS};
 pub use gemm::{gemm_nn, gemm_nn_reference, gemm_nt, gemm_nt_reference, linear};
 pub use packed::{gemm, panels_from_kn, panels_from_nk, panels_len, AOp, BOp, Bias, Epilogue, PackedA, PackedB, Patches};
 pub use norm::{group_norm, layer_norm_rows, layer_norm_rows_into};

@@ -181,6 +181,8 @@ pub struct Model {
     paqi: Option<paqi::Paqi>,
     decoder: decoder::Decoder,
     plan: position::PositionPlan,
+    /// The workspace plan (every buffer's length), fixed at load.
+    lens: workspace::Lens,
 }
 
 /// Choices made when a model is loaded.
@@ -226,7 +228,10 @@ impl Model {
         // Every tensor of the file must have been used.
         st.finish()?;
         let plan = position::PositionPlan::new(&shapes, cfg.d_model, cfg.pe_temperature, &level_embed);
-        Ok(Self { cfg, backbone, backbone_plan, neck, encoder, two_stage, tgt_embed, paqi, decoder, plan })
+        let lens = workspace::Lens::default();
+        let mut model = Self { cfg, backbone, backbone_plan, neck, encoder, two_stage, tgt_embed, paqi, decoder, plan, lens };
+        model.lens = workspace::Lens::new(&model);
+        Ok(model)
     }
 
     /// The model's configuration.
@@ -339,14 +344,14 @@ impl RangeNeed for core::ops::RangeFrom<usize> {
 }
 
 /// Run one frame.
-pub fn infer<'w>(model: &Model, ws: &'w mut Workspace, frame: &Frame<'_>) -> Result<Output<'w>, InferError> {
+pub fn infer<'w>(model: &Model, ws: &'w mut Workspace<'_>, frame: &Frame<'_>) -> Result<Output<'w>, InferError> {
     infer_with(model, ws, frame, &InferOptions::default(), None)
 }
 
 /// Run one frame, reporting every stage to `sink` when given.
 pub fn infer_with<'w>(
     model: &Model,
-    ws: &'w mut Workspace,
+    ws: &'w mut Workspace<'_>,
     frame: &Frame<'_>,
     opts: &InferOptions<'_>,
     sink: Option<&mut dyn StageSink>,
@@ -362,7 +367,7 @@ pub fn infer_with<'w>(
 #[cfg(feature = "test-hooks")]
 pub fn infer_ranked<'w>(
     model: &Model,
-    ws: &'w mut Workspace,
+    ws: &'w mut Workspace<'_>,
     frame: &Frame<'_>,
     opts: &InferOptions<'_>,
     sink: Option<&mut dyn StageSink>,
@@ -375,16 +380,16 @@ pub fn infer_ranked<'w>(
 /// taps.
 fn forward<'w>(
     model: &Model,
-    ws: &'w mut Workspace,
+    ws: &'w mut Workspace<'_>,
     frame: &Frame<'_>,
     opts: &InferOptions<'_>,
     sink: Option<&mut dyn StageSink>,
     forced_topk: Option<&[u32]>,
 ) -> Result<Output<'w>, InferError> {
-    let Workspace { slots, bufs: ws } = ws;
-    if ws.cfg != model.cfg {
+    if ws.lens != model.lens {
         return Err(InferError::WorkspaceMismatch);
     }
+    let Workspace { slots, bufs: ws, .. } = ws;
     let par: &dyn Parallel = opts.parallel.unwrap_or(&Sequential);
     let ex = &Exec::new(opts.kernels, opts.cpu, par, slots);
     let (clock, timer, mut taps) = (Clock(opts.timer), opts.timer, Taps(sink));
@@ -402,7 +407,7 @@ fn forward<'w>(
     })?;
     model.backbone_plan.report(&ws.feats, taps);
     // 3. Projections (-> priority head -> RPFM) -> tokens.
-    clock.time(Stage::Neck, || model.neck.forward(ex, ws, &model.backbone_plan, plan, taps))?;
+    clock.time(Stage::Neck, || model.neck.forward(ex, ws, cfg, &model.backbone_plan, plan, taps))?;
     // 4. Deformable encoder.
     clock.time(Stage::Encoder, || {
         for layer in &model.encoder {
@@ -422,7 +427,7 @@ fn forward<'w>(
     // 6. Decoder with iterative refinement, then the heads.
     clock.time(Stage::Decoder, || model.decoder.forward(ex, ws, plan, nq, timer, taps))?;
     // 7. Detections in frame pixels.
-    let keep = clock.time(Stage::Post, || postprocess::run(ws, nq, frame.width, frame.height, taps))?;
+    let keep = clock.time(Stage::Post, || postprocess::run(ws, cfg, nq, frame.width, frame.height, taps))?;
     let dets = &ws.dets[..keep];
     let shown = if opts.score_threshold > 0.0 { dets.iter().take_while(|d| d.score >= opts.score_threshold).count() } else { keep };
     Ok(Output {

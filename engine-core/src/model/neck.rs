@@ -12,6 +12,7 @@ use super::priority_head::{PriorityBufs, PriorityHead};
 use super::resnet::ResNetPlan;
 use super::rpfm::Rpfm;
 use super::weights::TensorStore;
+use crate::mem::Mem;
 use super::{fit, Buffers, Taps};
 use crate::error::{InferError, LoadError};
 use crate::format::ModelConfig;
@@ -65,11 +66,12 @@ impl Neck {
         &self,
         ex: &Exec<'_>,
         ws: &mut Buffers,
+        cfg: &ModelConfig,
         backbone: &ResNetPlan,
         plan: &PositionPlan,
         taps: &mut Taps<'_>,
     ) -> Result<(), InferError> {
-        let d = ws.cfg.d_model;
+        let d = cfg.d_model;
         // Projection l reads layer2/3/4 for the first three levels, layer4
         // for the first extra level and the previous level after it.
         let outs = backbone.outs;
@@ -92,7 +94,7 @@ impl Neck {
 
         // The priority head reads the unmodulated level 0; RPFM then
         // modulates every level with P (whatever the PAQI gate decides).
-        let [hp, wp] = ws.cfg.priority_grid;
+        let [hp, wp] = cfg.priority_grid;
         if let Some(ph) = &self.priority {
             let (h0, w0) = plan.shapes[0];
             let wino = ws.plan.backbone.carve(&mut ws.arena).wino;
@@ -120,7 +122,7 @@ fn levels_error(l: usize, got: usize) -> KernelError {
 /// (a pure copy: the split changes nothing).
 fn flatten_tokens(
     ex: &Exec<'_>,
-    srcs: &[Vec<f32>],
+    srcs: &[Mem<'_, f32>],
     shapes: &[(usize, usize)],
     starts: &[usize],
     d: usize,

@@ -17,11 +17,12 @@ use crate::error::{InferError, LoadError};
 use crate::format::{ModelConfig, PaqiConfig};
 
 /// One selected peak.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct Peak {
     /// Grid row u and column v.
-    pub row: usize,
-    pub col: usize,
+    pub row: u32,
+    pub col: u32,
     /// Normalized centre x = (v + 0.5) / Wp, y = (u + 0.5) / Hp.
     pub x: f32,
     pub y: f32,
@@ -63,7 +64,7 @@ impl Paqi {
     }
 
     /// Greedy peaks and the gate. `suppressed` is [Hp*Wp] scratch.
-    pub(crate) fn peaks(&self, p: &[f32], suppressed: &mut [bool], peaks: &mut [Peak]) -> Result<GateStats, InferError> {
+    pub(crate) fn peaks(&self, p: &[f32], suppressed: &mut [u8], peaks: &mut [Peak]) -> Result<GateStats, InferError> {
         let [hp, wp] = self.grid;
         let n = hp * wp;
         let p = fit!(p, ..n)?;
@@ -71,13 +72,13 @@ impl Paqi {
         if peaks.len() != self.cfg.k {
             return Err(shape_err!("peaks (K)", self.cfg.k, peaks.len()).into());
         }
-        suppressed.fill(false);
+        suppressed.fill(0);
         let r = self.cfg.radius;
         for pk in peaks.iter_mut() {
             let mut best: Option<(usize, f32)> = None;
             for (i, (&v, &s)) in p.iter().zip(suppressed.iter()).enumerate() {
                 // Strictly greater keeps the smallest index on ties.
-                if !s && best.is_none_or(|(_, bv)| v > bv) {
+                if s == 0 && best.is_none_or(|(_, bv)| v > bv) {
                     best = Some((i, v));
                 }
             }
@@ -85,10 +86,10 @@ impl Paqi {
             // repeat the last cell (never reached with the paper's sizes).
             let (i, v) = best.unwrap_or((0, p.first().copied().unwrap_or(0.0)));
             let (u, c) = (i / wp, i % wp);
-            *pk = Peak { row: u, col: c, x: (c as f32 + 0.5) / wp as f32, y: (u as f32 + 0.5) / hp as f32, value: v };
+            *pk = Peak { row: u as u32, col: c as u32, x: (c as f32 + 0.5) / wp as f32, y: (u as f32 + 0.5) / hp as f32, value: v };
             for uu in u.saturating_sub(r)..=(u + r).min(hp - 1) {
                 for vv in c.saturating_sub(r)..=(c + r).min(wp - 1) {
-                    suppressed[uu * wp + vv] = true;
+                    suppressed[uu * wp + vv] = 1;
                 }
             }
         }
@@ -157,5 +158,60 @@ impl Paqi {
             taps.f32("paqi.refpoints_unsig", &[n_inj, 4], fit!(ws.ref_unsig, nd * 4..(nd + n_inj) * 4)?);
         }
         Ok(nd + n_inj)
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::excessive_precision)] // the reference's values as it printed them
+mod tests {
+    use super::{Paqi, Peak};
+    use crate::format::PaqiConfig;
+    use std::vec;
+
+    // From the PyTorch reference's `_paqi_peaks` (golden-tests/reference/
+    // model_unit_values.py): a 6x6 map with a tie between (0, 0) and
+    // (0, 5), a runner-up inside (0, 0)'s window, K 3, radius 1.
+    const P: [f32; 36] = [0.1904761791229248, 0.18095237016677856, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.1904761791229248, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.0476190447807312, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624, 0.0952380895614624, 0.00952380895614624, 0.00952380895614624, 0.00952380895614624];
+    const PEAKS_XYV: [f32; 9] = [0.0833333358168602, 0.0833333358168602, 0.1904761791229248, 0.9166666865348816, 0.0833333358168602, 0.1904761791229248, 0.4166666567325592, 0.9166666865348816, 0.0952380895614624];
+    const STATS: [f32; 3] = [0.1904761791229248, 0.7489822506904602, 1.0];
+    const Q: [f32; 36] = [0.21052631735801697, 0.20000000298023224, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.10526315867900848, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.05263157933950424, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878, 0.10526315867900848, 0.010526316240429878, 0.010526316240429878, 0.010526316240429878];
+    const Q_PEAKS_XYV: [f32; 9] = [0.0833333358168602, 0.0833333358168602, 0.21052631735801697, 0.9166666865348816, 0.0833333358168602, 0.10526315867900848, 0.4166666567325592, 0.9166666865348816, 0.10526315867900848];
+    const Q_STATS: [f32; 3] = [0.21052631735801697, 0.7715451121330261, 2.0];
+
+    fn paqi() -> Paqi {
+        let cfg = PaqiConfig { k: 3, r: 1, radius: 1, ..PaqiConfig::default() };
+        Paqi { anchor_embed: vec![], type_embed: vec![], size_priors: vec![], cfg, grid: [6, 6], d: 0 }
+    }
+
+    fn check(p: &[f32], uv: [(u32, u32); 3], xyv: &[f32; 9], stats: &[f32; 3], accepted: bool) {
+        let (mut sup, mut peaks) = ([0u8; 36], [Peak::default(); 3]);
+        let g = paqi().peaks(p, &mut sup, &mut peaks).unwrap_or_else(|e| unreachable!("{e}"));
+        for (i, pk) in peaks.iter().enumerate() {
+            assert_eq!((pk.row, pk.col), uv[i], "peak {i}");
+            assert_eq!([pk.x, pk.y, pk.value], xyv[3 * i..3 * i + 3], "peak {i}");
+        }
+        assert_eq!(g.max, stats[0]);
+        assert!((g.entropy - stats[1]).abs() <= 1e-6, "entropy {} vs {}", g.entropy, stats[1]);
+        assert_eq!(g.ratio, stats[2]);
+        assert_eq!(g.accepted, accepted);
+    }
+
+    #[test]
+    fn peaks_break_ties_to_the_smaller_index_and_suppress_a_square_window() {
+        // Equal top peaks: ratio 1 < 1.05, the gate rejects.
+        check(&P, [(0, 0), (0, 5), (5, 2)], &PEAKS_XYV, &STATS, false);
+    }
+
+    #[test]
+    fn the_gate_accepts_a_clear_first_peak() {
+        // (0, 5) halved: ratio 2, and (0, 5) ties (5, 2) for second place.
+        check(&Q, [(0, 0), (0, 5), (5, 2)], &Q_PEAKS_XYV, &Q_STATS, true);
+    }
+
+    #[test]
+    fn a_short_peak_buffer_is_a_named_error() {
+        let (mut sup, mut peaks) = ([0u8; 36], [Peak::default(); 2]);
+        let e = paqi().peaks(&P, &mut sup, &mut peaks).err();
+        assert!(matches!(e, Some(crate::InferError::Kernel(crate::KernelError::Shape { expected: 3, got: 2, .. }))), "{e:?}");
     }
 }

@@ -111,6 +111,7 @@ pub(crate) fn sine_embed_boxes(boxes: &[f32], dim_t: &[f32], out: &mut [f32]) {
 }
 
 #[cfg(test)]
+#[allow(clippy::excessive_precision)] // the reference's values as it printed them
 mod tests {
     use super::PositionPlan;
 

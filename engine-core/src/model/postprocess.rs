@@ -4,10 +4,12 @@
 
 use super::{fit, Buffers, Taps};
 use crate::error::InferError;
+use crate::format::ModelConfig;
 use crate::kernels::softmax::sigmoid;
 
 /// One detection in original-frame pixels.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 pub struct Detection {
     /// Sigmoid score.
     pub score: f32,
@@ -69,9 +71,9 @@ pub(crate) fn postprocess(
 /// Post-process the `nq` queries' heads into `ws.dets` (for a frame of
 /// `frame_w` x `frame_h` pixels) and report them (spec section 8:
 /// `post.*`). Returns how many detections were kept.
-pub(crate) fn run(ws: &mut Buffers, nq: usize, frame_w: usize, frame_h: usize, taps: &mut Taps<'_>) -> Result<usize, InferError> {
-    let classes = ws.cfg.num_classes;
-    let keep = ws.cfg.num_select.min(nq * classes);
+pub(crate) fn run(ws: &mut Buffers, cfg: &ModelConfig, nq: usize, frame_w: usize, frame_h: usize, taps: &mut Taps<'_>) -> Result<usize, InferError> {
+    let classes = cfg.num_classes;
+    let keep = cfg.num_select.min(nq * classes);
     let dets = fit!(mut ws.dets, ..keep)?;
     postprocess(&ws.pred_logits, &ws.pred_boxes, nq, classes, frame_w, frame_h, &mut ws.post_prob, &mut ws.post_order, dets)?;
     if taps.on() {

@@ -13,7 +13,8 @@ use crate::error::InferError;
 use crate::format::{limits, ModelConfig};
 
 /// One output coordinate of a bilinear axis: two source indices and weights.
-#[derive(Clone, Copy, Debug, Default)]
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, bytemuck::Pod, bytemuck::Zeroable)]
 pub(crate) struct Tap {
     pub i0: usize,
     pub i1: usize,

@@ -12,6 +12,7 @@ use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::format::ModelConfig;
 use super::fit;
+use crate::mem::Mem;
 use crate::kernels::{pool, Exec, KernelError};
 
 #[derive(Debug)]
@@ -56,7 +57,7 @@ const LAYERS: [&str; 3] = ["backbone.layer2", "backbone.layer3", "backbone.layer
 
 impl ResNetPlan {
     /// Report the layer2/3/4 outputs (spec section 8 `backbone.*`).
-    pub(crate) fn report(&self, feats: &[Vec<f32>; 3], taps: &mut Taps<'_>) {
+    pub(crate) fn report(&self, feats: &[Mem<'_, f32>; 3], taps: &mut Taps<'_>) {
         for ((name, &(c, h, w)), f) in LAYERS.iter().zip(&self.outs).zip(feats) {
             taps.f32(name, &[c, h, w], f);
         }
@@ -142,7 +143,7 @@ impl ResNet {
         h: usize,
         w: usize,
         scratch: ResNetScratch<&mut [f32]>,
-        outs: &mut [Vec<f32>; 3],
+        outs: &mut [Mem<'_, f32>; 3],
     ) -> Result<(), InferError> {
         let ResNetScratch { a, b, t1, t2, ds, wino } = scratch;
         let (h1, w1) = self.stem.forward(ex, input, h, w, a, true, None)?;

@@ -5,9 +5,6 @@
 //! field; each stage's temporaries are a named scratch struct (see
 //! [`super::scratch`]) carved in turn from one shared arena.
 
-use alloc::vec;
-use alloc::vec::Vec;
-
 use super::decoder::DecoderScratch;
 use super::encoder::EncoderScratch;
 use super::paqi::{GateStats, Peak};
@@ -16,8 +13,10 @@ use super::preprocess::Tap;
 use super::resnet::ResNetScratch;
 use super::two_stage::TwoStageScratch;
 use super::{layers, Model};
-use crate::format::ModelConfig;
+use crate::error::LoadError;
+use crate::format::limits::MAX_LEVELS;
 use crate::kernels::Scratch;
+use crate::mem::{carved_bytes, Carver, Mem};
 
 /// Fewest rows of the encoder FFN computed at once. Its hidden activations
 /// (`rows x dim_feedforward`) are the largest encoder buffer; the planner
@@ -29,7 +28,7 @@ pub(crate) const FFN_ROWS: usize = 576;
 
 /// The scratch of each stage, carved in turn from the arena: the arena is
 /// as large as the largest stage, not their sum.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub(crate) struct ArenaPlan {
     pub backbone: ResNetScratch<usize>,
     pub encoder: EncoderScratch<usize>,
@@ -38,7 +37,7 @@ pub(crate) struct ArenaPlan {
 }
 
 impl ArenaPlan {
-    fn new(model: &Model) -> Self {
+    pub(crate) fn new(model: &Model) -> Self {
         let cfg = &model.cfg;
         let (s, nq) = (model.plan.valid.len(), cfg.max_queries());
         let wino = if model.has_winograd() { layers::WINOGRAD_SCRATCH_FLOATS } else { 0 };
@@ -57,83 +56,208 @@ impl ArenaPlan {
         plan
     }
 
-    fn floats(&self) -> usize {
+    pub(crate) fn floats(&self) -> usize {
         let stages = [self.backbone.floats(), self.encoder.floats(), self.two_stage.floats(), self.decoder.floats()];
         stages.into_iter().max().unwrap_or(0)
     }
 }
 
-/// Every activation buffer of one model, allocated once.
-#[derive(Debug)]
-pub struct Workspace {
-    /// Per-thread kernel scratch (lent to the kernels' [`crate::kernels::Exec`]).
-    pub(crate) slots: Scratch,
-    /// Everything the stages read and write.
-    pub(crate) bufs: Buffers,
+/// The element count of every workspace buffer, planned from the model at
+/// load: the same plan sizes an allocated workspace and one in caller
+/// memory, and a workspace fits a model exactly when their plans agree.
+macro_rules! buffers {
+    ($( $(#[$m:meta])* $f:ident : $t:ty ),+ $(,)?) => {
+        /// Element counts of the workspace's buffers.
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+        pub(crate) struct Lens {
+            $( pub $f: usize, )+
+            /// layer2/3/4 outputs.
+            pub feats: [usize; 3],
+            /// Projected features per level (unused levels 0).
+            pub srcs: [usize; MAX_LEVELS],
+            /// The stages' scratch, see [`ArenaPlan`].
+            pub plan: ArenaPlan,
+        }
+
+        /// The model's buffers: what crosses stages, and the stages' arena.
+        #[derive(Debug)]
+        pub(crate) struct Buffers<'m> {
+            $( $(#[$m])* pub(crate) $f: Mem<'m, $t>, )+
+            pub(crate) feats: [Mem<'m, f32>; 3],
+            pub(crate) srcs: [Mem<'m, f32>; MAX_LEVELS],
+            /// The stages' scratch.
+            pub(crate) arena: Mem<'m, f32>,
+            pub(crate) plan: ArenaPlan,
+            /// The PAQI gate of the last frame.
+            pub(crate) gate: GateStats,
+        }
+
+        impl Lens {
+            /// Bytes of every buffer carved from caller memory (each
+            /// rounded up to [`crate::mem::ALIGN`]).
+            fn carved_bytes(&self) -> usize {
+                let mut n = 0usize;
+                $( n = n.saturating_add(carved_bytes::<$t>(self.$f)); )+
+                for &f in self.feats.iter().chain(&self.srcs) {
+                    n = n.saturating_add(carved_bytes::<f32>(f));
+                }
+                n.saturating_add(carved_bytes::<f32>(self.plan.floats()))
+            }
+
+            /// Bytes the buffers hold.
+            fn held_bytes(&self) -> usize {
+                let mut n = 0usize;
+                $( n += self.$f * core::mem::size_of::<$t>(); )+
+                n + (self.feats.iter().sum::<usize>() + self.srcs.iter().sum::<usize>() + self.plan.floats()) * 4
+            }
+
+            /// Every buffer, allocated and zeroed.
+            fn alloc(&self) -> Buffers<'static> {
+                Buffers {
+                    $( $f: Mem::zeroed(self.$f), )+
+                    feats: self.feats.map(Mem::zeroed),
+                    srcs: self.srcs.map(Mem::zeroed),
+                    arena: Mem::zeroed(self.plan.floats()),
+                    plan: self.plan,
+                    gate: GateStats::default(),
+                }
+            }
+
+            /// Every buffer, zeroed, from `c` (short buffers when it runs
+            /// out: the caller checks `c.short()`).
+            fn carve<'m>(&self, c: &mut Carver<'m>) -> Buffers<'m> {
+                Buffers {
+                    $( $f: c.take(self.$f), )+
+                    feats: self.feats.map(|n| c.take(n)),
+                    srcs: self.srcs.map(|n| c.take(n)),
+                    arena: c.take(self.plan.floats()),
+                    plan: self.plan,
+                    gate: GateStats::default(),
+                }
+            }
+        }
+    };
 }
 
-/// The model's buffers: what crosses stages, and the stages' arena.
-#[derive(Debug)]
-pub(crate) struct Buffers {
-    /// The configuration planned for.
-    pub(crate) cfg: ModelConfig,
-    /// Stage scratch (see [`ArenaPlan`]).
-    pub(crate) arena: Vec<f32>,
-    pub(crate) plan: ArenaPlan,
+buffers! {
     /// Resize taps of the frame -> input resize: [H], [W].
-    pub(crate) taps_y: Vec<Tap>,
-    pub(crate) taps_x: Vec<Tap>,
+    taps_y: Tap,
+    taps_x: Tap,
     /// [3, H, W] normalized input.
-    pub(crate) input: Vec<f32>,
-    /// layer2/3/4 outputs [C_l, H_l, W_l].
-    pub(crate) feats: [Vec<f32>; 3],
-    /// Projected features [d, H_l, W_l] per level (RPFM modulates them in
-    /// place).
-    pub(crate) srcs: Vec<Vec<f32>>,
+    input: f32,
     /// Priority head: hidden [d, H0, W0], logits at level 0 [H0 * W0],
     /// logits and P on the grid [Hp * Wp].
-    pub(crate) prio_hidden: Vec<f32>,
-    pub(crate) prio_logits0: Vec<f32>,
-    pub(crate) prio_logits: Vec<f32>,
-    pub(crate) prio_map: Vec<f32>,
+    prio_hidden: f32,
+    prio_logits0: f32,
+    prio_logits: f32,
+    prio_map: f32,
     /// RPFM: P resized to one level [max H_l * W_l].
-    pub(crate) rpfm_pl: Vec<f32>,
+    rpfm_pl: f32,
     /// Encoder tokens / memory [S, d].
-    pub(crate) memory: Vec<f32>,
+    memory: f32,
     /// Two-stage: class logits [S, classes], boxes [S, 4], ranking scratch
     /// [S], max-class logits [S].
-    pub(crate) ts_class: Vec<f32>,
-    pub(crate) ts_coord: Vec<f32>,
-    pub(crate) ts_order: Vec<u32>,
-    pub(crate) ts_scores: Vec<f32>,
+    ts_class: f32,
+    ts_coord: f32,
+    ts_order: u32,
+    ts_scores: f32,
     /// The N_d selected tokens (and as i64 for the taps), their scores.
-    pub(crate) topk: Vec<u32>,
-    pub(crate) topk_i64: Vec<i64>,
-    pub(crate) topk_scores: Vec<f32>,
-    /// PAQI: peaks [K], suppression mask [Hp * Wp], gate.
-    pub(crate) peaks: Vec<Peak>,
-    pub(crate) suppressed: Vec<bool>,
-    pub(crate) gate: GateStats,
+    topk: u32,
+    topk_i64: i64,
+    topk_scores: f32,
+    /// PAQI: peaks [K], suppression mask [Hp * Wp].
+    peaks: Peak,
+    suppressed: u8,
     /// Decoder queries [N_q, d], initial references (unsigmoided) [N_q, 4],
     /// references before each layer and the last [layers + 1, N_q, 4],
     /// normed outputs [layers, N_q, d].
-    pub(crate) tgt: Vec<f32>,
-    pub(crate) ref_unsig: Vec<f32>,
-    pub(crate) refs: Vec<f32>,
-    pub(crate) hs: Vec<f32>,
+    tgt: f32,
+    ref_unsig: f32,
+    refs: f32,
+    hs: f32,
     /// Heads: [N_q, classes], [N_q, 4].
-    pub(crate) pred_logits: Vec<f32>,
-    pub(crate) pred_boxes: Vec<f32>,
+    pred_logits: f32,
+    pred_boxes: f32,
     /// Post-processing scratch [N_q * classes] x 2, the detections, and
     /// their tap copies.
-    pub(crate) post_prob: Vec<f32>,
-    pub(crate) post_order: Vec<u32>,
-    pub(crate) dets: Vec<Detection>,
-    pub(crate) post_f32: Vec<f32>,
-    pub(crate) post_i64: Vec<i64>,
+    post_prob: f32,
+    post_order: u32,
+    dets: Detection,
+    post_f32: f32,
+    post_i64: i64,
 }
 
-impl Workspace {
+impl Lens {
+    /// The plan for `model`.
+    pub(crate) fn new(model: &Model) -> Self {
+        let cfg = &model.cfg;
+        let d = cfg.d_model;
+        let [ih, iw] = cfg.input_size;
+        let s = model.plan.valid.len();
+        let nq = cfg.max_queries();
+        let nd = cfg.num_queries;
+        let [hp, wp] = cfg.priority_grid;
+        let (h0, w0) = model.plan.shapes.first().copied().unwrap_or((0, 0));
+        let max_hw = model.plan.shapes.iter().map(|(h, w)| h * w).max().unwrap_or(0);
+        let prio = |n: usize| if cfg.modules.priority_head { n } else { 0 };
+        let paqi = |n: usize| if cfg.modules.paqi { n } else { 0 };
+        let classes = cfg.num_classes;
+        let select = cfg.num_select.min(nq * classes);
+        let mut srcs = [0; MAX_LEVELS];
+        for (o, (h, w)) in srcs.iter_mut().zip(&model.plan.shapes) {
+            *o = d * h * w;
+        }
+        Self {
+            taps_y: ih,
+            taps_x: iw,
+            input: 3 * ih * iw,
+            prio_hidden: prio(d * h0 * w0),
+            prio_logits0: prio(h0 * w0),
+            prio_logits: prio(hp * wp),
+            prio_map: prio(hp * wp),
+            rpfm_pl: if cfg.modules.rpfm { max_hw } else { 0 },
+            memory: s * d,
+            ts_class: s * classes,
+            ts_coord: s * 4,
+            ts_order: s,
+            ts_scores: s,
+            topk: nd,
+            topk_i64: nd,
+            topk_scores: nd,
+            peaks: paqi(cfg.paqi.k),
+            suppressed: paqi(hp * wp),
+            tgt: nq * d,
+            ref_unsig: nq * 4,
+            refs: (cfg.dec_layers + 1) * nq * 4,
+            hs: cfg.dec_layers * nq * d,
+            pred_logits: nq * classes,
+            pred_boxes: nq * 4,
+            post_prob: nq * classes,
+            post_order: nq * classes,
+            dets: select,
+            post_f32: select * 5,
+            post_i64: select * 2,
+            feats: model.backbone_plan.outs.map(|(c, h, w)| c * h * w),
+            srcs,
+            plan: ArenaPlan::new(model),
+        }
+    }
+}
+
+/// Every activation buffer of one model, planned at load: allocated by
+/// [`Workspace::new`], or in caller memory with [`Workspace::in_buffer`]
+/// (no allocation at all).
+#[derive(Debug)]
+pub struct Workspace<'m> {
+    /// Per-thread kernel scratch (lent to the kernels' `Exec`).
+    pub(crate) slots: Scratch<'m>,
+    /// Everything the stages read and write.
+    pub(crate) bufs: Buffers<'m>,
+    /// The plan the buffers follow (checked against the model's).
+    pub(crate) lens: Lens,
+}
+
+impl Workspace<'static> {
     /// Plan and allocate every buffer for `model`, for one thread.
     pub fn new(model: &Model) -> Self {
         Self::with_threads(model, 1)
@@ -142,61 +266,39 @@ impl Workspace {
     /// Plan and allocate every buffer for `model`, with kernel scratch for
     /// up to `threads` threads working on one frame at once (see
     /// [`super::InferOptions::parallel`]); bytes grow by
-    /// [`crate::kernels::SLOT_FLOATS`] * 4 per thread.
+    /// [`crate::SLOT_FLOATS`] * 4 per thread.
     pub fn with_threads(model: &Model, threads: usize) -> Self {
-        let cfg = &model.cfg;
-        let d = cfg.d_model;
-        let [ih, iw] = cfg.input_size;
-        let s = model.plan.valid.len();
-        let nq = cfg.max_queries();
-        let [hp, wp] = cfg.priority_grid;
-        let (h0, w0) = model.plan.shapes.first().copied().unwrap_or((0, 0));
-        let max_hw = model.plan.shapes.iter().map(|(h, w)| h * w).max().unwrap_or(0);
-        let has_prio = cfg.modules.priority_head;
-        let classes = cfg.num_classes;
-        let select = cfg.num_select.min(nq * classes);
-        let plan = ArenaPlan::new(model);
-        let z = |n: usize| vec![0.0f32; n];
-        let prio = |n: usize| z(if has_prio { n } else { 0 });
-        let paqi = |n: usize| if cfg.modules.paqi { n } else { 0 };
-        let bufs = Buffers {
-            cfg: cfg.clone(),
-            arena: z(plan.floats()),
-            plan,
-            taps_y: vec![Tap::default(); ih],
-            taps_x: vec![Tap::default(); iw],
-            input: z(3 * ih * iw),
-            feats: model.backbone_plan.outs.map(|(c, h, w)| z(c * h * w)),
-            srcs: model.plan.shapes.iter().map(|(h, w)| z(d * h * w)).collect(),
-            prio_hidden: prio(d * h0 * w0),
-            prio_logits0: prio(h0 * w0),
-            prio_logits: prio(hp * wp),
-            prio_map: prio(hp * wp),
-            rpfm_pl: z(if cfg.modules.rpfm { max_hw } else { 0 }),
-            memory: z(s * d),
-            ts_class: z(s * classes),
-            ts_coord: z(s * 4),
-            ts_order: vec![0; s],
-            ts_scores: z(s),
-            topk: vec![0; cfg.num_queries],
-            topk_i64: vec![0; cfg.num_queries],
-            topk_scores: z(cfg.num_queries),
-            peaks: vec![Peak::default(); paqi(cfg.paqi.k)],
-            suppressed: vec![false; paqi(hp * wp)],
-            gate: GateStats::default(),
-            tgt: z(nq * d),
-            ref_unsig: z(nq * 4),
-            refs: z((cfg.dec_layers + 1) * nq * 4),
-            hs: z(cfg.dec_layers * nq * d),
-            pred_logits: z(nq * classes),
-            pred_boxes: z(nq * 4),
-            post_prob: z(nq * classes),
-            post_order: vec![0; nq * classes],
-            dets: vec![Detection::default(); select],
-            post_f32: z(select * 5),
-            post_i64: vec![0; select * 2],
-        };
-        Self { slots: Scratch::new(threads), bufs }
+        let lens = model.lens;
+        Self { slots: Scratch::new(threads), bufs: lens.alloc(), lens }
+    }
+}
+
+impl<'m> Workspace<'m> {
+    /// Bytes [`in_buffer`](Self::in_buffer) needs for `model` and
+    /// `threads`, known before anything is allocated (every buffer
+    /// [`crate::ALIGN`]-aligned, plus the slack to align the start).
+    pub fn required_bytes(model: &Model, threads: usize) -> usize {
+        let scratch = carved_bytes::<f32>(Scratch::floats(threads));
+        model.lens.carved_bytes().saturating_add(scratch).saturating_add(crate::mem::ALIGN)
+    }
+
+    /// Every buffer for `model` (and scratch for `threads` threads) in the
+    /// caller's `buf`, which must hold [`required_bytes`](Self::required_bytes):
+    /// nothing is allocated, the buffers are zeroed, and the workspace
+    /// borrows `buf` for as long as it lives.
+    pub fn in_buffer(model: &Model, threads: usize, buf: &'m mut [u8]) -> Result<Self, LoadError> {
+        let needed = Self::required_bytes(model, threads);
+        if buf.len() < needed {
+            return Err(LoadError::BufferTooSmall { needed, found: buf.len() });
+        }
+        let mut c = Carver::new(buf);
+        let lens = model.lens;
+        let scratch = c.take::<f32>(Scratch::floats(threads));
+        let bufs = lens.carve(&mut c);
+        if c.short() > 0 {
+            return Err(LoadError::BufferTooSmall { needed: needed.saturating_add(c.short()), found: needed });
+        }
+        Ok(Self { slots: Scratch::over(scratch, threads.clamp(1, crate::kernels::MAX_SLOTS)), bufs, lens })
     }
 
     /// Threads that can work on one frame at once.
@@ -206,41 +308,6 @@ impl Workspace {
 
     /// Bytes held by the workspace (all buffers).
     pub fn bytes(&self) -> usize {
-        self.slots.bytes() + self.bufs.bytes()
-    }
-}
-
-impl Buffers {
-    fn bytes(&self) -> usize {
-        use core::mem::size_of;
-        let f32s = [
-            &self.arena,
-            &self.input,
-            &self.prio_hidden,
-            &self.prio_logits0,
-            &self.prio_logits,
-            &self.prio_map,
-            &self.rpfm_pl,
-            &self.memory,
-            &self.ts_class,
-            &self.ts_coord,
-            &self.ts_scores,
-            &self.topk_scores,
-            &self.tgt,
-            &self.ref_unsig,
-            &self.refs,
-            &self.hs,
-            &self.pred_logits,
-            &self.pred_boxes,
-            &self.post_prob,
-            &self.post_f32,
-        ];
-        let mut n = f32s.iter().map(|v| v.len()).sum::<usize>() * 4;
-        n += self.feats.iter().chain(self.srcs.iter()).map(|v| v.len() * 4).sum::<usize>();
-        n += (self.ts_order.len() + self.topk.len() + self.post_order.len()) * 4;
-        n += (self.topk_i64.len() + self.post_i64.len()) * 8;
-        n += (self.taps_y.len() + self.taps_x.len()) * size_of::<Tap>();
-        n += self.peaks.len() * size_of::<Peak>() + self.suppressed.len() + self.dets.len() * size_of::<Detection>();
-        n
+        self.slots.bytes() + self.lens.held_bytes()
     }
 }
