@@ -3,6 +3,38 @@
 
 use core::fmt;
 
+/// Longest tensor name an error keeps, in bytes (longer names, e.g. from a
+/// hostile file, are cut on a character boundary and end in `...`).
+pub const NAME_CAP: usize = 128;
+/// Most dimensions an error keeps of a shape (the engine's tensors have at
+/// most 4; a longer shape from a file keeps its first 8).
+pub const DIMS_CAP: usize = 8;
+
+/// A tensor name held by an error: fixed capacity, so errors need no
+/// allocator (a firmware without a heap can still report them).
+pub type Name = heapless::String<NAME_CAP>;
+/// A shape held by an error.
+pub type Dims = heapless::Vec<usize, DIMS_CAP>;
+
+/// `s` as a [`Name`] (cut to [`NAME_CAP`] bytes, marked with `...`).
+pub fn name(s: &str) -> Name {
+    let mut n = Name::new();
+    if n.push_str(s).is_err() {
+        let mut end = NAME_CAP - 3;
+        while !s.is_char_boundary(end) {
+            end -= 1;
+        }
+        let _ = n.push_str(&s[..end]);
+        let _ = n.push_str("...");
+    }
+    n
+}
+
+/// `shape` as [`Dims`] (its first [`DIMS_CAP`] dimensions).
+pub fn dims(shape: &[usize]) -> Dims {
+    shape.iter().copied().take(DIMS_CAP).collect()
+}
+
 /// Why a weight file could not be loaded.
 #[derive(Debug, Clone, PartialEq)]
 pub enum LoadError {
@@ -17,15 +49,15 @@ pub enum LoadError {
     /// A size is beyond a documented cap (`format::limits`).
     Limit { what: &'static str, value: usize, limit: usize },
     /// A tensor the configuration needs is absent.
-    MissingTensor { name: alloc::string::String },
+    MissingTensor { name: Name },
     /// The file holds a tensor the configuration does not use.
-    UnexpectedTensor { name: alloc::string::String },
+    UnexpectedTensor { name: Name },
     /// A tensor has the wrong shape.
-    Shape { name: alloc::string::String, expected: alloc::vec::Vec<usize>, found: alloc::vec::Vec<usize> },
+    Shape { name: Name, expected: Dims, found: Dims },
     /// A tensor has a dtype other than the file's declared one.
-    DType { name: alloc::string::String, expected: &'static str, found: alloc::string::String },
+    DType { name: Name, expected: &'static str, found: heapless::String<16> },
     /// A tensor holds NaN or infinity.
-    NonFinite { name: alloc::string::String },
+    NonFinite { name: Name },
     /// A kernel rejected a planned shape (an internal inconsistency).
     Kernel(crate::kernels::KernelError),
     /// The caller's workspace memory is smaller than the plan
@@ -118,5 +150,23 @@ impl core::error::Error for InferError {
 impl From<crate::kernels::KernelError> for InferError {
     fn from(e: crate::kernels::KernelError) -> Self {
         Self::Kernel(e)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{dims, name, NAME_CAP};
+
+    #[test]
+    fn names_and_shapes_keep_a_fixed_capacity() {
+        assert_eq!(name("transformer.level_embed").as_str(), "transformer.level_embed");
+        // A hostile 300-byte name of 2-byte characters: cut on a character
+        // boundary, marked.
+        let long = "é".repeat(150);
+        let n = name(&long);
+        assert!(n.len() <= NAME_CAP && n.ends_with("...") && n.starts_with("éé"), "{n}");
+        assert_eq!(n.len(), 124 + 3);
+        assert_eq!(dims(&[1, 2, 3]).as_slice(), &[1, 2, 3]);
+        assert_eq!(dims(&[7; 20]).len(), 8);
     }
 }

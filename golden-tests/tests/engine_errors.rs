@@ -97,7 +97,7 @@ fn tensor_problems_are_typed_errors() {
     let e = load_err(&rebuild(&f, |t, _| {
         t.remove(&name);
     }));
-    assert!(matches!(&e, LoadError::MissingTensor { name: n } if *n == name), "{e}");
+    assert!(matches!(&e, LoadError::MissingTensor { name: n } if n.as_str() == name), "{e}");
     let e = load_err(&rebuild(&f, |t, _| {
         t.insert("label_enc.weight".into(), (Dtype::F32, vec![1], vec![0; 4]));
     }));
@@ -182,7 +182,7 @@ fn f16_files_with_mixed_dtypes_or_non_finite_halves_are_rejected() {
         v.0 = Dtype::F32;
         v.2 = v.2.chunks_exact(2).flat_map(|h| half::f16::from_le_bytes([h[0], h[1]]).to_f32().to_le_bytes()).collect();
     }));
-    assert!(matches!(&e, LoadError::DType { name, expected: "F16", .. } if *name == weight), "{e}");
+    assert!(matches!(&e, LoadError::DType { name, expected: "F16", .. } if name.as_str() == weight), "{e}");
     // Declared f32 by the config while the tensors are f16 (with and
     // without the f16 exponents, which an f32 file must not carry).
     let e = load_err(&rebuild(&f, |_, md| {
@@ -225,7 +225,7 @@ fn f16_files_with_mixed_dtypes_or_non_finite_halves_are_rejected() {
             let at = v.2.len() / 2 / 2 * 2; // an element in the middle
             v.2[at..at + 2].copy_from_slice(&bits.to_le_bytes());
         }));
-        assert!(matches!(&e, LoadError::NonFinite { name } if *name == weight), "{what}: {e}");
+        assert!(matches!(&e, LoadError::NonFinite { name } if name.as_str() == weight), "{what}: {e}");
     }
     // The largest finite half loads.
     let big = rebuild(&f, |t, _| {

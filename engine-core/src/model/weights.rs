@@ -5,12 +5,12 @@
 // Parsing code: every index and every size read from a file is checked.
 #![deny(clippy::indexing_slicing, clippy::arithmetic_side_effects)]
 
-use alloc::string::{String, ToString};
+use alloc::string::String;
 use alloc::vec::Vec;
 
 use safetensors::tensor::{Dtype, SafeTensors};
 
-use crate::error::LoadError;
+use crate::error::{self, dims, name, LoadError};
 use crate::format::{self, limits, ModelConfig, WeightDtype};
 
 /// The tensors of a validated file (borrowed from the caller's bytes) in
@@ -59,7 +59,7 @@ impl Tensor {
     }
 
     pub(crate) fn shape_error(&self, expected: &[usize]) -> LoadError {
-        LoadError::Shape { name: self.name.clone(), expected: expected.to_vec(), found: self.shape.clone() }
+        LoadError::Shape { name: name(&self.name), expected: dims(expected), found: dims(&self.shape) }
     }
 }
 
@@ -71,7 +71,7 @@ impl TensorStore<'_> {
         self.next = self.next.saturating_add(1);
         let n = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
         let data = n.and_then(|n| decode(bytes, self.dtype, n, *e));
-        let data = data.ok_or_else(|| LoadError::Shape { name: name.clone(), expected: shape.clone(), found: shape.clone() })?;
+        let data = data.ok_or_else(|| LoadError::Shape { name: error::name(name), expected: dims(shape), found: dims(shape) })?;
         Ok(Tensor { name: name.clone(), shape: shape.clone(), data, e: *e })
     }
 
@@ -90,14 +90,16 @@ impl TensorStore<'_> {
     /// Error if anything was not taken.
     pub(crate) fn finish(self) -> Result<(), LoadError> {
         match self.tensors.into_iter().nth(self.next) {
-            Some((name, ..)) => Err(LoadError::UnexpectedTensor { name }),
+            Some((n, ..)) => Err(LoadError::UnexpectedTensor { name: name(&n) }),
             None => Ok(()),
         }
     }
 }
 
-fn dtype_name(d: Dtype) -> String {
-    alloc::format!("{d:?}")
+fn dtype_name(d: Dtype) -> heapless::String<16> {
+    let mut s = heapless::String::new();
+    let _ = core::fmt::Write::write_fmt(&mut s, format_args!("{d:?}"));
+    s
 }
 
 /// Parse and validate a converted file. Returns the configuration and the
@@ -139,7 +141,7 @@ pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore<'_>), LoadE
     // (never silently ignored).
     for name in st.names() {
         if !specs.iter().any(|s| s.name == name) {
-            return Err(LoadError::UnexpectedTensor { name: name.to_string() });
+            return Err(LoadError::UnexpectedTensor { name: error::name(name) });
         }
     }
     let (want, want_name) = match cfg.dtype {
@@ -154,12 +156,12 @@ pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore<'_>), LoadE
     };
     let mut tensors = Vec::with_capacity(specs.len());
     for (spec, &e) in specs.iter().zip(&exponents) {
-        let view = st.tensor(&spec.name).map_err(|_| LoadError::MissingTensor { name: spec.name.clone() })?;
+        let view = st.tensor(&spec.name).map_err(|_| LoadError::MissingTensor { name: name(&spec.name) })?;
         if view.shape() != spec.shape.as_slice() {
-            return Err(LoadError::Shape { name: spec.name.clone(), expected: spec.shape.clone(), found: view.shape().to_vec() });
+            return Err(LoadError::Shape { name: name(&spec.name), expected: dims(&spec.shape), found: dims(view.shape()) });
         }
         if view.dtype() != want {
-            return Err(LoadError::DType { name: spec.name.clone(), expected: want_name, found: dtype_name(view.dtype()) });
+            return Err(LoadError::DType { name: name(&spec.name), expected: want_name, found: dtype_name(view.dtype()) });
         }
         let n = spec.numel();
         if n > limits::MAX_TENSOR_ELEMS {
@@ -171,10 +173,10 @@ pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore<'_>), LoadE
             WeightDtype::F16 => 2,
         };
         if n.checked_mul(width) != Some(data.len()) {
-            return Err(LoadError::Shape { name: spec.name.clone(), expected: spec.shape.clone(), found: view.shape().to_vec() });
+            return Err(LoadError::Shape { name: name(&spec.name), expected: dims(&spec.shape), found: dims(view.shape()) });
         }
         if !all_finite(data, cfg.dtype) {
-            return Err(LoadError::NonFinite { name: spec.name.clone() });
+            return Err(LoadError::NonFinite { name: name(&spec.name) });
         }
         tensors.push((spec.name.clone(), spec.shape.clone(), data, e));
     }
