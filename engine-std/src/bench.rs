@@ -12,7 +12,7 @@ use serde_json::{json, Map, Value};
 use crate::error::{Error, Result};
 use crate::frames::FramePixels;
 use crate::json::f64_value;
-use crate::model_file::load_model_with;
+use crate::model_file::{load_model_with, Weights};
 use crate::threads::{host_options, kernels_name, Pool};
 
 /// Usage of `gaze-detr bench`.
@@ -25,7 +25,7 @@ reporting the median, min and max milliseconds per frame and the median per
 stage (preprocess, backbone, neck, encoder, two_stage, decoder, post, and
 `sampling`: the deformable-attention sampling inside encoder and decoder).
 --kernels avx2 runs the AVX2 kernels on an AVX-512 CPU (same results).
---threads N splits each frame over N threads (0: one per core; default 1).
+--threads N splits each frame over N threads (default and 0: one per core).
 Without --image the frame is a synthetic 16-bit 640x512 thermal pattern.
 --no-winograd loads the model without Winograd filters (every convolution
 direct: less memory, slower 3x3 convolutions; see `gaze-detr info`).
@@ -34,7 +34,7 @@ direct: less memory, slower 3x3 convolutions; see `gaze-detr info`).
 /// What `bench` was asked to do.
 #[derive(Clone, Debug)]
 pub struct BenchArgs {
-    pub weights: PathBuf,
+    pub weights: Weights,
     pub threads: usize,
     pub iters: usize,
     pub kernels: KernelMode,
@@ -147,7 +147,7 @@ pub fn bench(args: &BenchArgs) -> Result<Value> {
         }
     }
     let report = json!({
-        "weights": args.weights.display().to_string(),
+        "weights": args.weights.path.display().to_string(),
         "threads": pool.threads(),
         "kernels": kernels_name(args.kernels),
         "iters": iters,
@@ -160,20 +160,20 @@ pub fn bench(args: &BenchArgs) -> Result<Value> {
         "stages": Value::Object(st.clone()),
     });
     if args.json {
-        println!("{report}");
+        crate::outln!("{report}");
     } else {
-        println!(
+        crate::outln!(
             "{}: {} thread(s), {} kernels, {} iters, input {:?}",
-            args.weights.display(),
+            args.weights.path.display(),
             pool.threads(),
             kernels_name(args.kernels),
             iters,
             model.config().input_size
         );
-        println!("per frame: median {med:.1} ms, min {min:.1} ms, max {max:.1} ms ({:.2} frames/s)", 1e3 / med);
+        crate::outln!("per frame: median {med:.1} ms, min {min:.1} ms, max {max:.1} ms ({:.2} frames/s)", 1e3 / med);
         for (k, v) in &st {
             let ms = v.as_f64().unwrap_or(f64::NAN);
-            println!("  {k:<10} {ms:9.1} ms  {:5.1}%", 100.0 * ms / med);
+            crate::outln!("  {k:<10} {ms:9.1} ms  {:5.1}%", 100.0 * ms / med);
         }
     }
     Ok(report)

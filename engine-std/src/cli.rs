@@ -1,5 +1,6 @@
-//! The `gaze-detr` command line. Arguments are parsed with std only (four
-//! subcommands with `--flag value` options do not justify a dependency).
+//! The `gaze-detr` command line: one table of subcommands (`COMMANDS`),
+//! each parsing its own `--flag value` options with std only (a handful of
+//! subcommands do not justify a dependency).
 
 use std::collections::{HashMap, HashSet};
 use std::path::PathBuf;
@@ -9,6 +10,7 @@ use crate::dump::DumpArgs;
 use crate::error::{Error, Result};
 use crate::eval::{DetSource, EvalArgs};
 use crate::frames::Window;
+use crate::model_file::Weights;
 
 /// Top-level usage.
 pub const USAGE: &str = "\
@@ -16,13 +18,16 @@ gaze-detr: Gaze-DETR inference on the desk
 
 usage:
   gaze-detr detect --weights W IMAGE|DIR... [--out-dir D] [--threshold T] [--draw]
-                   [--priority-map] [--threads N] [--json FILE] [--window LO:HI]
+                   [--priority-map] [--threads N] [--parallel-frames N] [--json FILE]
+                   [--window LO:HI]
   gaze-detr eval   --annotations GT.json (--weights W --images DIR | --detections DETS.json)
                    [--threshold T] [--report FILE.json] [--pr-csv FILE] [--pr-png FILE]
   gaze-detr dump   --weights W IMAGE --out stages.safetensors
   gaze-detr info   W
   gaze-detr bench  --weights W [--threads N] [--iters N] [--json]
 
+--threads N is the threads working within one frame (default: one per core);
+--parallel-frames N runs N frames at once, each with --threads threads (1).
 `gaze-detr COMMAND --help` describes a command. Weight files are written by
 `gaze-detr-convert convert CHECKPOINT OUT`.";
 
@@ -99,21 +104,46 @@ fn threshold(p: &Parsed) -> Result<f32> {
     }
 }
 
-fn threads(p: &Parsed) -> Result<usize> {
-    match p.value("--threads") {
-        None => Ok(1),
+/// Largest thread count accepted by `--threads` and `--parallel-frames`.
+const MAX_THREADS: usize = 1024;
+
+/// One thread per available core.
+fn all_cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// A thread count: `default` when absent, 0 for one per core.
+fn count(p: &Parsed, flag: &str, default: usize) -> Result<usize> {
+    match p.value(flag) {
+        None => Ok(default),
         Some(v) => {
-            let n: usize = v.trim().parse().map_err(|_| Error::usage(format!("--threads: `{v}` is not a whole number")))?;
+            let n: usize = v.trim().parse().map_err(|_| Error::usage(format!("{flag}: `{v}` is not a whole number")))?;
             if n == 0 {
-                // 0: one thread per available core.
-                Ok(std::thread::available_parallelism().map_or(1, |n| n.get()))
-            } else if n > 1024 {
-                Err(Error::usage(format!("--threads {n} is more than 1024")))
+                Ok(all_cores())
+            } else if n > MAX_THREADS {
+                Err(Error::usage(format!("{flag} {n} is more than {MAX_THREADS}")))
             } else {
                 Ok(n)
             }
         }
     }
+}
+
+/// `--threads N`: threads working within one frame (latency); default one
+/// per available core.
+fn threads(p: &Parsed) -> Result<usize> {
+    count(p, "--threads", all_cores())
+}
+
+/// `--parallel-frames N`: frames run at once, each with its own workspace
+/// and `--threads` threads; default 1.
+fn parallel_frames(p: &Parsed) -> Result<usize> {
+    count(p, "--parallel-frames", 1)
+}
+
+/// The weight file of `--weights` (or `path`), with `--allow-special-weights`.
+fn weights_arg(p: &Parsed, path: PathBuf) -> Weights {
+    Weights { path, allow_special: p.has("--allow-special-weights") }
 }
 
 fn window(p: &Parsed) -> Result<Option<Window>> {
@@ -134,152 +164,180 @@ pub fn run(args: &[String]) -> u8 {
     match dispatch(args) {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("gaze-detr: error: {e}");
+            crate::errln!("gaze-detr: error: {e}");
             e.exit_code
         }
     }
 }
 
+/// A subcommand: its name, its usage text and what runs it (on the
+/// arguments after the name).
+struct Command {
+    name: &'static str,
+    usage: &'static str,
+    run: fn(&[String]) -> Result<u8>,
+}
+
+/// Every subcommand, in the order of [`USAGE`].
+const COMMANDS: &[Command] = &[
+    Command { name: "detect", usage: crate::detect::USAGE, run: run_detect },
+    Command { name: "eval", usage: crate::eval::USAGE, run: run_eval },
+    Command { name: "dump", usage: crate::dump::USAGE, run: run_dump },
+    Command { name: "info", usage: crate::info::USAGE, run: run_info },
+    Command { name: "bench", usage: crate::bench::USAGE, run: run_bench },
+];
+
 fn dispatch(args: &[String]) -> Result<u8> {
     let Some(cmd) = args.first() else {
-        eprintln!("{USAGE}");
-        return Err(Error::usage("no command given"));
+        return Err(Error::usage(format!("no command given\n\n{USAGE}")));
     };
     let rest = &args[1..];
-    let usage = match cmd.as_str() {
-        "detect" => crate::detect::USAGE,
-        "eval" => crate::eval::USAGE,
-        "dump" => crate::dump::USAGE,
-        "info" => crate::info::USAGE,
-        "bench" => crate::bench::USAGE,
+    match cmd.as_str() {
         "help" | "--help" | "-h" => {
-            println!("{USAGE}");
-            return Ok(0);
+            crate::outln!("{USAGE}");
+            Ok(0)
         }
         "--version" | "-V" => {
-            println!("gaze-detr {} (engine {})", env!("CARGO_PKG_VERSION"), engine_core::SPEC_VERSION);
-            return Ok(0);
+            crate::outln!("gaze-detr {} (engine {})", env!("CARGO_PKG_VERSION"), engine_core::SPEC_VERSION);
+            Ok(0)
         }
-        other => return Err(Error::usage(format!("unknown command `{other}`\n\n{USAGE}"))),
+        name => match COMMANDS.iter().find(|c| c.name == name) {
+            Some(c) if wants_help(rest) => {
+                crate::outln!("{}", c.usage);
+                Ok(0)
+            }
+            Some(c) => (c.run)(rest),
+            None => Err(Error::usage(format!("unknown command `{name}`\n\n{USAGE}"))),
+        },
+    }
+}
+
+/// Switch every command that reads a weight file accepts.
+const WEIGHT_SWITCHES: [&str; 1] = ["--allow-special-weights"];
+
+fn run_detect(rest: &[String]) -> Result<u8> {
+    let p = parse(
+        rest,
+        &["--weights", "--out-dir", "--threshold", "--threads", "--parallel-frames", "--json", "--window", "--annotations"],
+        &["--draw", "--priority-map", "--no-winograd", WEIGHT_SWITCHES[0]],
+        "detect",
+    )?;
+    let args = DetectArgs {
+        weights: weights_arg(&p, require(&p, "--weights", "detect")?),
+        inputs: p.positional.iter().map(PathBuf::from).collect(),
+        out_dir: p.path("--out-dir").unwrap_or_else(|| PathBuf::from(DEFAULT_OUT_DIR)),
+        threshold: threshold(&p)?,
+        draw: p.has("--draw"),
+        priority_map: p.has("--priority-map"),
+        threads: threads(&p)?,
+        parallel_frames: parallel_frames(&p)?,
+        json: p.path("--json"),
+        window: window(&p)?,
+        annotations: p.path("--annotations"),
+        winograd: !p.has("--no-winograd"),
     };
-    if wants_help(rest) {
-        println!("{usage}");
-        return Ok(0);
+    if args.inputs.is_empty() {
+        return Err(Error::usage("`detect` needs at least one IMAGE or DIR (see `gaze-detr detect --help`)"));
     }
-    match cmd.as_str() {
-        "detect" => {
-            let p = parse(
-                rest,
-                &["--weights", "--out-dir", "--threshold", "--threads", "--json", "--window", "--annotations"],
-                &["--draw", "--priority-map", "--no-winograd"],
-                "detect",
-            )?;
-            let args = DetectArgs {
-                weights: require(&p, "--weights", "detect")?,
-                inputs: p.positional.iter().map(PathBuf::from).collect(),
-                out_dir: p.path("--out-dir").unwrap_or_else(|| PathBuf::from(DEFAULT_OUT_DIR)),
-                threshold: threshold(&p)?,
-                draw: p.has("--draw"),
-                priority_map: p.has("--priority-map"),
-                threads: threads(&p)?,
-                json: p.path("--json"),
-                window: window(&p)?,
-                annotations: p.path("--annotations"),
-                winograd: !p.has("--no-winograd"),
-            };
-            if args.inputs.is_empty() {
-                return Err(Error::usage("`detect` needs at least one IMAGE or DIR (see `gaze-detr detect --help`)"));
-            }
-            Ok(crate::detect::detect(&args)?.exit_code())
-        }
-        "bench" => {
-            let p = parse(rest, &["--weights", "--threads", "--iters", "--kernels", "--image"], &["--json", "--no-winograd"], "bench")?;
-            let iters = match p.value("--iters") {
-                None => 5,
-                Some(v) => v.trim().parse().map_err(|_| Error::usage(format!("--iters: `{v}` is not a whole number")))?,
-            };
-            let args = crate::bench::BenchArgs {
-                weights: require(&p, "--weights", "bench")?,
-                threads: threads(&p)?,
-                iters,
-                kernels: crate::bench::parse_kernels(p.value("--kernels"))?,
-                image: p.path("--image"),
-                json: p.has("--json"),
-                winograd: !p.has("--no-winograd"),
-            };
-            crate::bench::bench(&args)?;
-            Ok(0)
-        }
-        "dump" => {
-            let p = parse(rest, &["--weights", "--out", "--window"], &[], "dump")?;
-            let image = match p.positional.as_slice() {
-                [one] => PathBuf::from(one),
-                [] => return Err(Error::usage("`dump` needs an IMAGE (see `gaze-detr dump --help`)")),
-                _ => return Err(Error::usage("`dump` takes exactly one IMAGE")),
-            };
-            let args = DumpArgs {
-                weights: require(&p, "--weights", "dump")?,
-                image,
-                out: require(&p, "--out", "dump")?,
-                window: window(&p)?,
-            };
-            crate::dump::dump(&args)?;
-            Ok(0)
-        }
-        "eval" => {
-            let p = parse(
-                rest,
-                &[
-                    "--annotations",
-                    "--weights",
-                    "--images",
-                    "--detections",
-                    "--threshold",
-                    "--report",
-                    "--pr-csv",
-                    "--pr-png",
-                    "--threads",
-                    "--window",
-                ],
-                &[],
-                "eval",
-            )?;
-            if let Some(x) = p.positional.first() {
-                return Err(Error::usage(format!("`eval` takes no positional argument (got `{x}`)")));
-            }
-            let source = match (p.path("--detections"), p.path("--weights"), p.path("--images")) {
-                (Some(d), None, None) => DetSource::File(d),
-                (None, Some(weights), Some(images)) => DetSource::Model { weights, images },
-                (Some(_), _, _) => return Err(Error::usage("give either --detections or --weights with --images, not both")),
-                _ => {
-                    return Err(Error::usage(
-                        "`eval` needs --detections DETS.json, or --weights W with --images DIR (see `gaze-detr eval --help`)",
-                    ))
-                }
-            };
-            let args = EvalArgs {
-                annotations: require(&p, "--annotations", "eval")?,
-                source,
-                threshold: threshold(&p)?,
-                report: p.path("--report"),
-                pr_csv: p.path("--pr-csv"),
-                pr_png: p.path("--pr-png"),
-                threads: threads(&p)?,
-                window: window(&p)?,
-            };
-            crate::eval::eval(&args)?;
-            Ok(0)
-        }
+    Ok(crate::detect::detect(&args)?.exit_code())
+}
+
+fn run_bench(rest: &[String]) -> Result<u8> {
+    let p = parse(
+        rest,
+        &["--weights", "--threads", "--iters", "--kernels", "--image"],
+        &["--json", "--no-winograd", WEIGHT_SWITCHES[0]],
+        "bench",
+    )?;
+    let iters = match p.value("--iters") {
+        None => 5,
+        Some(v) => v.trim().parse().map_err(|_| Error::usage(format!("--iters: `{v}` is not a whole number")))?,
+    };
+    let args = crate::bench::BenchArgs {
+        weights: weights_arg(&p, require(&p, "--weights", "bench")?),
+        threads: threads(&p)?,
+        iters,
+        kernels: crate::bench::parse_kernels(p.value("--kernels"))?,
+        image: p.path("--image"),
+        json: p.has("--json"),
+        winograd: !p.has("--no-winograd"),
+    };
+    crate::bench::bench(&args)?;
+    Ok(0)
+}
+
+fn run_dump(rest: &[String]) -> Result<u8> {
+    let p = parse(rest, &["--weights", "--out", "--window"], &WEIGHT_SWITCHES, "dump")?;
+    let image = match p.positional.as_slice() {
+        [one] => PathBuf::from(one),
+        [] => return Err(Error::usage("`dump` needs an IMAGE (see `gaze-detr dump --help`)")),
+        _ => return Err(Error::usage("`dump` takes exactly one IMAGE")),
+    };
+    let args = DumpArgs {
+        weights: weights_arg(&p, require(&p, "--weights", "dump")?),
+        image,
+        out: require(&p, "--out", "dump")?,
+        window: window(&p)?,
+    };
+    crate::dump::dump(&args)?;
+    Ok(0)
+}
+
+fn run_eval(rest: &[String]) -> Result<u8> {
+    let p = parse(
+        rest,
+        &[
+            "--annotations",
+            "--weights",
+            "--images",
+            "--detections",
+            "--threshold",
+            "--report",
+            "--pr-csv",
+            "--pr-png",
+            "--threads",
+            "--parallel-frames",
+            "--window",
+        ],
+        &WEIGHT_SWITCHES,
+        "eval",
+    )?;
+    if let Some(x) = p.positional.first() {
+        return Err(Error::usage(format!("`eval` takes no positional argument (got `{x}`)")));
+    }
+    let source = match (p.path("--detections"), p.path("--weights"), p.path("--images")) {
+        (Some(d), None, None) => DetSource::File(d),
+        (None, Some(w), Some(images)) => DetSource::Model { weights: weights_arg(&p, w), images },
+        (Some(_), _, _) => return Err(Error::usage("give either --detections or --weights with --images, not both")),
         _ => {
-            let p = parse(rest, &["--weights"], &[], "info")?;
-            let w = match (p.positional.as_slice(), p.path("--weights")) {
-                ([one], None) => PathBuf::from(one),
-                ([], Some(w)) => w,
-                ([], None) => return Err(Error::usage("`info` needs a weight file: gaze-detr info W")),
-                _ => return Err(Error::usage("`info` takes exactly one weight file")),
-            };
-            crate::info::info(&w)?;
-            Ok(0)
+            return Err(Error::usage(
+                "`eval` needs --detections DETS.json, or --weights W with --images DIR (see `gaze-detr eval --help`)",
+            ))
         }
-    }
+    };
+    let args = EvalArgs {
+        annotations: require(&p, "--annotations", "eval")?,
+        source,
+        threshold: threshold(&p)?,
+        report: p.path("--report"),
+        pr_csv: p.path("--pr-csv"),
+        pr_png: p.path("--pr-png"),
+        threads: threads(&p)?,
+        parallel_frames: parallel_frames(&p)?,
+        window: window(&p)?,
+    };
+    crate::eval::eval(&args)?;
+    Ok(0)
+}
+
+fn run_info(rest: &[String]) -> Result<u8> {
+    let p = parse(rest, &["--weights"], &WEIGHT_SWITCHES, "info")?;
+    let w = match (p.positional.as_slice(), p.path("--weights")) {
+        ([one], None) => PathBuf::from(one),
+        ([], Some(w)) => w,
+        ([], None) => return Err(Error::usage("`info` needs a weight file: gaze-detr info W")),
+        _ => return Err(Error::usage("`info` takes exactly one weight file")),
+    };
+    crate::info::info(&weights_arg(&p, w))?;
+    Ok(0)
 }

@@ -5,16 +5,17 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use engine_core::{infer_with, Detection, GateStats, InferOptions, Model, Peak, Workspace};
+use engine_core::{infer_with, Detection, GateStats, InferOptions, Model, Peak};
 use serde_json::{json, Value};
 
+use crate::coco::result_entry;
 use crate::draw::Canvas;
 use crate::error::{Error, Result, EXIT_PARTIAL};
-use crate::frames::{collect_inputs, FramePixels, Window};
+use crate::frames::{collect_inputs, draw_scale, FramePixels, Window};
 use crate::json::{f32_value, write_pretty};
-use crate::model_file::{human_bytes, load_model_with};
+use crate::model_file::{human_bytes, load_model_with, Weights};
 use crate::progress::Progress;
-use crate::runner::run_indexed;
+use crate::runner::{run_indexed, Worker};
 use crate::visual::{render_detections, render_priority};
 
 /// Default score threshold of `detect` and `eval`'s fixed operating point.
@@ -25,13 +26,16 @@ pub const DEFAULT_OUT_DIR: &str = "gaze-detr-out";
 /// What `detect` was asked to do.
 #[derive(Clone, Debug)]
 pub struct DetectArgs {
-    pub weights: PathBuf,
+    pub weights: Weights,
     pub inputs: Vec<PathBuf>,
     pub out_dir: PathBuf,
     pub threshold: f32,
     pub draw: bool,
     pub priority_map: bool,
+    /// Threads working within one frame.
     pub threads: usize,
+    /// Frames run at once, each on `threads` threads.
+    pub parallel_frames: usize,
     pub json: Option<PathBuf>,
     pub window: Option<Window>,
     /// COCO annotations whose `images[].file_name` give the `image_id`s.
@@ -69,16 +73,20 @@ pub struct FrameResult {
     pub infer_s: f64,
     /// Pictures written.
     pub written: Vec<PathBuf>,
+    /// The pictures show the frame shrunk by this factor (1: full size; see
+    /// [`crate::frames::MAX_DRAW_PIXELS`]).
+    pub draw_scale: usize,
 }
 
-/// Decode, run and (optionally) draw one frame.
-pub fn process_frame(model: &Model, ws: &mut Workspace, path: &Path, name: &str, opts: &FrameOptions) -> Result<FrameResult> {
+/// Decode, run and (optionally) draw one frame on `worker`'s threads.
+pub fn process_frame(model: &Model, worker: &mut Worker, path: &Path, name: &str, opts: &FrameOptions) -> Result<FrameResult> {
     let mut pixels = FramePixels::load(path)?;
     if let Some(w) = opts.window {
         pixels.apply_window(w, model.config().u16_window);
     }
     let frame = pixels.frame();
-    let iopts = InferOptions { score_threshold: opts.threshold, forced_topk: None, ..crate::threads::host_options(None) };
+    let (ws, host) = worker.split();
+    let iopts = InferOptions { score_threshold: opts.threshold, forced_topk: None, ..host };
     let t0 = Instant::now();
     let out = infer_with(model, ws, &frame, &iopts, None).map_err(|e| Error::failed(format!("{}: inference failed: {e}", path.display())))?;
     let infer_s = t0.elapsed().as_secs_f64();
@@ -86,14 +94,22 @@ pub fn process_frame(model: &Model, ws: &mut Workspace, path: &Path, name: &str,
     let peaks = out.peaks.to_vec();
     let gate = out.gate;
     let map = out.priority_map.map(<[f32]>::to_vec);
-    let (width, height) = (pixels.width(), pixels.height());
+    let (width, height, kind) = (pixels.width(), pixels.height(), pixels.kind());
     let mut written = Vec::new();
+    let draw_scale = draw_scale(width, height);
     if opts.draw_dir.is_some() || opts.priority_dir.is_some() {
-        let base = Canvas::from_rgb(width, height, pixels.display_rgb(opts.window))?;
+        // The drawings are at most MAX_DRAW_PIXELS, whatever the frame's
+        // size: a shrunk copy of the frame, the frame itself freed first.
+        let (cw, ch, rgb) = pixels.display_rgb_scaled(opts.window, draw_scale);
+        drop(pixels);
+        let base = Canvas::from_rgb(cw, ch, rgb)?;
         let file = path.file_name().map_or_else(|| name.to_string(), |f| f.to_string_lossy().into_owned());
+        let file = if draw_scale > 1 { format!("{file} (DRAWN AT 1/{draw_scale} SIZE)") } else { file };
         if let Some(dir) = &opts.draw_dir {
             let header = format!("{file}: {} DETECTIONS, SCORE >= {}", detections.len(), opts.threshold);
-            let pic = render_detections(&base, &detections, &header);
+            let k = draw_scale as f32;
+            let shown: Vec<Detection> = detections.iter().map(|d| Detection { bbox: d.bbox.map(|v| v / k), ..*d }).collect();
+            let pic = render_detections(&base, &shown, &header);
             let p = dir.join(format!("{name}.det.png"));
             pic.save_png(&p)?;
             written.push(p);
@@ -110,12 +126,13 @@ pub fn process_frame(model: &Model, ws: &mut Workspace, path: &Path, name: &str,
         name: name.to_string(),
         width,
         height,
-        kind: pixels.kind(),
+        kind,
         detections,
         peaks,
         gate,
         infer_s,
         written,
+        draw_scale,
     })
 }
 
@@ -137,17 +154,6 @@ pub fn unique_names(paths: &[PathBuf]) -> Vec<String> {
         out.push(name);
     }
     out
-}
-
-/// One COCO result entry (`bbox` as [x, y, w, h] in frame pixels).
-pub fn coco_entry(image_id: &Value, d: &Detection) -> Value {
-    let [x0, y0, x1, y1] = d.bbox;
-    json!({
-        "image_id": image_id,
-        "category_id": d.label,
-        "bbox": [f32_value(x0), f32_value(y0), f32_value(x1 - x0), f32_value(y1 - y0)],
-        "score": f32_value(d.score),
-    })
 }
 
 fn gate_json(g: &Option<GateStats>) -> Value {
@@ -189,15 +195,20 @@ pub fn detect(args: &DetectArgs) -> Result<DetectSummary> {
         return Err(Error::usage(format!("--threshold must be within 0..1, got {}", args.threshold)));
     }
     let paths = collect_inputs(&args.inputs)?;
+    // Every output must be writable before a frame runs.
+    crate::writable::check_dir(&args.out_dir)?;
+    let json_path = args.json.clone().unwrap_or_else(|| args.out_dir.join("detections.json"));
+    let record_path = args.out_dir.join("frames.json");
+    for p in [&json_path, &record_path] {
+        crate::writable::check_file(p)?;
+    }
     let lm = load_model_with(&args.weights, &engine_core::LoadOptions { winograd: args.winograd })?;
     let model = &lm.model;
     let cfg = model.config();
     let ids: Option<HashMap<String, Value>> = match &args.annotations {
-        Some(a) => Some(crate::eval::Annotations::load(a)?.file_ids()),
+        Some(a) => Some(crate::coco::Annotations::load(a)?.file_ids()),
         None => None,
     };
-    std::fs::create_dir_all(&args.out_dir)
-        .map_err(|e| Error::failed(format!("cannot create output folder {}: {e}", args.out_dir.display())))?;
     let mut priority_dir = None;
     let mut notes = Vec::new();
     if args.priority_map {
@@ -225,9 +236,10 @@ pub fn detect(args: &DetectArgs) -> Result<DetectSummary> {
     let results = run_indexed(
         model,
         paths.len(),
+        args.parallel_frames,
         args.threads,
-        |ws, i| match (paths.get(i), names.get(i)) {
-            (Some(p), Some(n)) => process_frame(model, ws, p, n, &opts),
+        |worker, i| match (paths.get(i), names.get(i)) {
+            (Some(p), Some(n)) => process_frame(model, worker, p, n, &opts),
             _ => Err(Error::failed("internal: frame index out of range")),
         },
         |_, r| {
@@ -256,13 +268,13 @@ pub fn detect(args: &DetectArgs) -> Result<DetectSummary> {
             Some(m) => match f.path.file_name().and_then(|n| m.get(&*n.to_string_lossy())) {
                 Some(id) => id.clone(),
                 None => {
-                    eprintln!("warning: {} is not among the annotations' images; image_id = \"{}\"", f.path.display(), f.name);
+                    crate::errln!("warning: {} is not among the annotations' images; image_id = \"{}\"", f.path.display(), f.name);
                     Value::from(f.name.clone())
                 }
             },
             None => Value::from(f.name.clone()),
         };
-        results_json.extend(f.detections.iter().map(|d| coco_entry(&id, d)));
+        results_json.extend(f.detections.iter().map(|d| result_entry(&id, d)));
         let peaks: Vec<Value> = f
             .peaks
             .iter()
@@ -280,10 +292,11 @@ pub fn detect(args: &DetectArgs) -> Result<DetectSummary> {
             "peaks": peaks,
             "infer_ms": f.infer_s * 1e3,
             "outputs": f.written.iter().map(|p| p.to_string_lossy().into_owned()).collect::<Vec<_>>(),
+            "draw_scale": f.draw_scale,
         }));
     }
-    let json_path = args.json.clone().unwrap_or_else(|| args.out_dir.join("detections.json"));
-    write_pretty(&json_path, &Value::Array(results_json))?;
+    // Written before the summary, which is printed whatever happened.
+    let written_json = write_pretty(&json_path, &Value::Array(results_json));
     let skipped_json: Vec<Value> =
         skipped.iter().map(|(p, m)| json!({"file": p.to_string_lossy(), "error": m})).collect();
     let record = json!({
@@ -291,14 +304,17 @@ pub fn detect(args: &DetectArgs) -> Result<DetectSummary> {
         "module_set": cfg.modules.module_set(),
         "threshold": f32_value(args.threshold),
         "threads": args.threads,
+        "parallel_frames": args.parallel_frames,
         "wall_s": wall_s,
         "frames": frames_json,
         "skipped": skipped_json,
     });
-    write_pretty(&args.out_dir.join("frames.json"), &record)?;
+    let written_record = write_pretty(&record_path, &record);
 
     let summary = DetectSummary { frames, skipped, json_path, wall_s };
     print_summary(args, &lm, &summary);
+    written_json?;
+    written_record?;
     if summary.frames.is_empty() {
         return Err(Error::failed(format!("no frame could be processed ({} skipped)", summary.skipped.len())));
     }
@@ -311,18 +327,19 @@ fn print_summary(args: &DetectArgs, lm: &crate::model_file::LoadedModel, s: &Det
     let infer: f64 = s.frames.iter().map(|f| f.infer_s).sum();
     let dets: usize = s.frames.iter().map(|f| f.detections.len()).sum();
     let [ih, iw] = cfg.input_size;
-    println!(
-        "gaze-detr detect: {} model {}x{} ({} weights), {} thread(s), score >= {}",
+    crate::outln!(
+        "gaze-detr detect: {} model {}x{} ({} weights), {} thread(s) per frame, {} frame(s) at once, score >= {}",
         cfg.modules.module_set(),
         iw,
         ih,
         human_bytes(lm.weight_bytes),
         args.threads.max(1),
+        args.parallel_frames.max(1),
         args.threshold
     );
     let per_frame = if n > 0 { infer / n as f64 * 1e3 } else { 0.0 };
     let fps = if s.wall_s > 0.0 { n as f64 / s.wall_s } else { 0.0 };
-    println!(
+    crate::outln!(
         "{n} frame(s) done, {} skipped, {dets} detection(s); {:.2} s wall ({fps:.2} frames/s), {per_frame:.1} ms inference per frame",
         s.skipped.len(),
         s.wall_s
@@ -335,7 +352,7 @@ fn print_summary(args: &DetectArgs, lm: &crate::model_file::LoadedModel, s: &Det
             Some(_) => ", gate rejected",
             None => "",
         };
-        println!(
+        crate::outln!(
             "  {}  {}x{} {}  {} det{best}{gate}  {:.1} ms",
             f.path.display(),
             f.width,
@@ -346,16 +363,16 @@ fn print_summary(args: &DetectArgs, lm: &crate::model_file::LoadedModel, s: &Det
         );
     }
     if n > LIST {
-        println!("  ... and {} more (see frames.json)", n - LIST);
+        crate::outln!("  ... and {} more (see frames.json)", n - LIST);
     }
     for (p, m) in &s.skipped {
-        println!("  skipped {}: {m}", p.display());
+        crate::outln!("  skipped {}: {m}", p.display());
     }
-    println!("results: {}", s.json_path.display());
-    println!("per-frame record: {}", args.out_dir.join("frames.json").display());
+    crate::outln!("results: {}", s.json_path.display());
+    crate::outln!("per-frame record: {}", args.out_dir.join("frames.json").display());
     let pics: usize = s.frames.iter().map(|f| f.written.len()).sum();
     if pics > 0 {
-        println!("pictures: {pics} in {}", args.out_dir.display());
+        crate::outln!("pictures: {pics} in {}", args.out_dir.display());
     }
 }
 
@@ -372,11 +389,17 @@ options:
   --out-dir D        output folder (gaze-detr-out)
   --json FILE        COCO results file (D/detections.json)
   --threshold T      keep detections with score >= T (0.3)
-  --draw             write D/<name>.det.png: boxes, labels, scores
+  --draw             write D/<name>.det.png: boxes, labels, scores (frames
+                     above 4096x4096 pixels are drawn shrunk by a whole
+                     factor to at most that many pixels)
   --priority-map     write D/<name>.prio.png: priority map over the frame,
                      PAQI peaks and the gate decision
   --window LO:HI     16-bit frames: map counts LO..HI to 0..1 (clamped)
-  --threads N        frames in parallel, one workspace per thread (1)
+  --threads N        threads working within one frame, for latency (default
+                     and 0: one per core); results do not depend on it
+  --parallel-frames N  run N frames at once, each with its own workspace
+                     and --threads threads (1); for throughput on many
+                     frames, at N times the workspace memory
   --annotations GT   take image_id from GT's images[].file_name (default:
                      the file stem, as a string)
   --no-winograd      every convolution direct: no Winograd filters (27 MiB

@@ -10,7 +10,7 @@ use safetensors::tensor::{Dtype, TensorView};
 
 use crate::error::{Error, Result};
 use crate::frames::{FramePixels, Window};
-use crate::model_file::load_model;
+use crate::model_file::{load_model, Weights};
 
 /// One captured stage.
 #[derive(Clone, Debug)]
@@ -51,7 +51,7 @@ impl StageSink for StageRecorder {
 /// What `dump` was asked to do.
 #[derive(Clone, Debug)]
 pub struct DumpArgs {
-    pub weights: PathBuf,
+    pub weights: Weights,
     pub image: PathBuf,
     pub out: PathBuf,
     pub window: Option<Window>,
@@ -96,12 +96,12 @@ pub fn dump(args: &DumpArgs) -> Result<Vec<Stage>> {
     if let Some(w) = args.window {
         meta.insert("frame.window".to_string(), format!("{}:{}", w.lo, w.hi));
     }
-    meta.insert("weights".to_string(), args.weights.display().to_string());
+    meta.insert("weights".to_string(), args.weights.path.display().to_string());
     meta.insert("module_set".to_string(), cfg.modules.module_set().to_string());
     meta.insert("spec".to_string(), engine_core::SPEC_VERSION.to_string());
     meta.insert("writer".to_string(), format!("gaze-detr dump {}", env!("CARGO_PKG_VERSION")));
     write_stages(&rec.stages, meta, &args.out)?;
-    println!(
+    crate::outln!(
         "gaze-detr dump: {} stages of {} ({}x{} {}, {} detections) -> {}",
         rec.stages.len(),
         args.image.display(),
@@ -112,7 +112,7 @@ pub fn dump(args: &DumpArgs) -> Result<Vec<Stage>> {
         args.out.display()
     );
     for s in &rec.stages {
-        println!("  {:<26} {:<4} {:?}", s.name, if s.dtype == Dtype::I64 { "i64" } else { "f32" }, s.shape);
+        crate::outln!("  {:<26} {:<4} {:?}", s.name, if s.dtype == Dtype::I64 { "i64" } else { "f32" }, s.shape);
     }
     Ok(rec.stages)
 }

@@ -33,8 +33,10 @@ use std::path::{Path, PathBuf};
 
 use serde_json::{json, Map, Value};
 
+use crate::coco::{Annotations, DetBox, GtBox};
 use crate::error::{Error, Result};
 use crate::json::f64_value;
+use crate::pr_curve::{pr_csv, Curve, OpPoint};
 
 /// Detections with a score at or below this are dropped (the paper).
 pub const MIN_SCORE: f64 = 0.001;
@@ -52,241 +54,6 @@ fn in_area_bin(bin: usize, a: f64) -> bool {
     }
 }
 
-/// An image id as the annotations spell it.
-#[derive(Clone, Debug, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub enum ImageId {
-    Int(i64),
-    Str(String),
-}
-
-impl ImageId {
-    fn from_value(v: &Value) -> Option<Self> {
-        match v {
-            Value::Number(n) => n.as_i64().map(Self::Int),
-            Value::String(s) => Some(Self::Str(s.clone())),
-            _ => None,
-        }
-    }
-
-    /// As JSON.
-    pub fn to_value(&self) -> Value {
-        match self {
-            Self::Int(i) => Value::from(*i),
-            Self::Str(s) => Value::from(s.clone()),
-        }
-    }
-}
-
-/// One image of the annotations.
-#[derive(Clone, Debug)]
-pub struct Image {
-    pub id: ImageId,
-    pub file_name: Option<String>,
-    pub tags: Vec<String>,
-}
-
-/// One ground-truth box.
-#[derive(Clone, Debug)]
-pub struct GtBox {
-    /// Index into [`Annotations::images`].
-    pub image: usize,
-    pub category: i64,
-    /// [x, y, w, h].
-    pub bbox: [f64; 4],
-    pub area: f64,
-    pub crowd: bool,
-    pub tags: Vec<String>,
-}
-
-/// One detection.
-#[derive(Clone, Debug)]
-pub struct DetBox {
-    /// Index into [`Annotations::images`].
-    pub image: usize,
-    pub category: i64,
-    /// [x, y, w, h].
-    pub bbox: [f64; 4],
-    pub score: f64,
-}
-
-/// COCO-format ground truth.
-#[derive(Clone, Debug)]
-pub struct Annotations {
-    /// Sorted by id (the order pycocotools evaluates them in).
-    pub images: Vec<Image>,
-    pub boxes: Vec<GtBox>,
-    /// (id, name), sorted by id: the evaluated categories.
-    pub categories: Vec<(i64, String)>,
-    index: HashMap<ImageId, usize>,
-    by_file: HashMap<String, usize>,
-}
-
-fn malformed(src: &str, what: impl std::fmt::Display) -> Error {
-    Error::failed(format!("malformed annotations {src}: {what}"))
-}
-
-fn parse_tags(v: Option<&Value>) -> std::result::Result<Vec<String>, String> {
-    let mut out = Vec::new();
-    match v {
-        None | Some(Value::Null) => {}
-        Some(Value::String(s)) => out.push(s.clone()),
-        Some(Value::Array(a)) => {
-            for t in a {
-                match t {
-                    Value::String(s) => out.push(s.clone()),
-                    other => return Err(format!("attribute {other} is not a string")),
-                }
-            }
-        }
-        Some(Value::Object(m)) => {
-            for (k, v) in m {
-                match v {
-                    Value::Bool(true) => out.push(k.clone()),
-                    Value::Number(n) if n.as_f64().is_some_and(|x| x != 0.0) => out.push(k.clone()),
-                    Value::String(s) => out.push(format!("{k}={s}")),
-                    Value::Bool(false) | Value::Number(_) | Value::Null => {}
-                    other => return Err(format!("attribute `{k}` = {other} is not a boolean, number or string")),
-                }
-            }
-        }
-        Some(other) => return Err(format!("`attributes` = {other} is not a list, string or object")),
-    }
-    out.sort();
-    out.dedup();
-    Ok(out)
-}
-
-fn num(v: &Value) -> Option<f64> {
-    v.as_f64().filter(|x| x.is_finite())
-}
-
-fn bbox4(v: Option<&Value>) -> Option<[f64; 4]> {
-    let a = v?.as_array()?;
-    if a.len() != 4 {
-        return None;
-    }
-    let b = [num(&a[0])?, num(&a[1])?, num(&a[2])?, num(&a[3])?];
-    (b[2] >= 0.0 && b[3] >= 0.0).then_some(b)
-}
-
-fn basename(s: &str) -> &str {
-    s.rsplit(['/', '\\']).next().unwrap_or(s)
-}
-
-fn stem(s: &str) -> &str {
-    let b = basename(s);
-    match b.rfind('.') {
-        Some(i) if i > 0 => &b[..i],
-        _ => b,
-    }
-}
-
-impl Annotations {
-    /// Read a COCO annotations file.
-    pub fn load(path: &Path) -> Result<Self> {
-        let v = crate::json::read(path, "annotations")?;
-        Self::parse(&v, &path.display().to_string())
-    }
-
-    /// Parse COCO annotations (`images`, `annotations`, optional `categories`).
-    pub fn parse(v: &Value, src: &str) -> Result<Self> {
-        let obj = v.as_object().ok_or_else(|| malformed(src, "the top level is not an object"))?;
-        let imgs = obj.get("images").and_then(Value::as_array).ok_or_else(|| malformed(src, "no `images` list"))?;
-        let anns = obj
-            .get("annotations")
-            .and_then(Value::as_array)
-            .ok_or_else(|| malformed(src, "no `annotations` list"))?;
-        let mut images = Vec::with_capacity(imgs.len());
-        for (i, im) in imgs.iter().enumerate() {
-            let id = im.get("id").and_then(ImageId::from_value).ok_or_else(|| malformed(src, format!("images[{i}] has no integer or string `id`")))?;
-            let file_name = match im.get("file_name") {
-                None | Some(Value::Null) => None,
-                Some(Value::String(s)) => Some(s.clone()),
-                Some(_) => return Err(malformed(src, format!("images[{i}].file_name is not a string"))),
-            };
-            let tags = parse_tags(im.get("attributes")).map_err(|e| malformed(src, format!("images[{i}]: {e}")))?;
-            images.push(Image { id, file_name, tags });
-        }
-        images.sort_by(|a, b| a.id.cmp(&b.id));
-        let mut index = HashMap::new();
-        for (i, im) in images.iter().enumerate() {
-            if index.insert(im.id.clone(), i).is_some() {
-                return Err(malformed(src, format!("image id {} appears twice", im.id.to_value())));
-            }
-        }
-        let mut by_file = HashMap::new();
-        for (i, im) in images.iter().enumerate() {
-            if let Some(f) = &im.file_name {
-                by_file.entry(basename(f).to_string()).or_insert(i);
-                by_file.entry(stem(f).to_string()).or_insert(i);
-            }
-        }
-        let mut boxes = Vec::with_capacity(anns.len());
-        for (i, a) in anns.iter().enumerate() {
-            let at = |what: &str| malformed(src, format!("annotations[{i}]: {what}"));
-            let img_id = a.get("image_id").and_then(ImageId::from_value).ok_or_else(|| at("no integer or string `image_id`"))?;
-            let image = *index.get(&img_id).ok_or_else(|| at(&format!("image_id {} is not in `images`", img_id.to_value())))?;
-            let category = a.get("category_id").and_then(Value::as_i64).ok_or_else(|| at("no integer `category_id`"))?;
-            let bbox = bbox4(a.get("bbox")).ok_or_else(|| at("`bbox` is not [x, y, w, h] with finite numbers and w, h >= 0"))?;
-            let area = match a.get("area") {
-                None | Some(Value::Null) => bbox[2] * bbox[3],
-                Some(v) => num(v).ok_or_else(|| at("`area` is not a finite number"))?,
-            };
-            let crowd = match a.get("iscrowd") {
-                None | Some(Value::Null) => false,
-                Some(Value::Bool(b)) => *b,
-                Some(v) => v.as_i64().ok_or_else(|| at("`iscrowd` is not 0/1"))? != 0,
-            };
-            let tags = parse_tags(a.get("attributes")).map_err(|e| at(&e))?;
-            boxes.push(GtBox { image, category, bbox, area, crowd, tags });
-        }
-        let mut categories: Vec<(i64, String)> = Vec::new();
-        match obj.get("categories") {
-            Some(Value::Array(cats)) => {
-                for (i, c) in cats.iter().enumerate() {
-                    let id = c.get("id").and_then(Value::as_i64).ok_or_else(|| malformed(src, format!("categories[{i}] has no integer `id`")))?;
-                    let name = c.get("name").and_then(Value::as_str).map_or_else(|| id.to_string(), str::to_string);
-                    categories.push((id, name));
-                }
-            }
-            None | Some(Value::Null) => {
-                let ids: BTreeSet<i64> = boxes.iter().map(|b| b.category).collect();
-                categories = ids.into_iter().map(|i| (i, i.to_string())).collect();
-            }
-            Some(_) => return Err(malformed(src, "`categories` is not a list")),
-        }
-        categories.sort_by_key(|c| c.0);
-        categories.dedup_by_key(|c| c.0);
-        Ok(Self { images, boxes, categories, index, by_file })
-    }
-
-    /// `file name -> image_id` (base names), for `detect --annotations`.
-    pub fn file_ids(&self) -> HashMap<String, Value> {
-        self.images
-            .iter()
-            .filter_map(|im| im.file_name.as_ref().map(|f| (basename(f).to_string(), im.id.to_value())))
-            .collect()
-    }
-
-    /// The image a result's `image_id` names: the id itself, or for a
-    /// string, an image whose file name (or its stem) it is.
-    pub fn resolve(&self, id: &Value) -> Option<usize> {
-        let key = ImageId::from_value(id)?;
-        if let Some(&i) = self.index.get(&key) {
-            return Some(i);
-        }
-        match &key {
-            ImageId::Str(s) => self.by_file.get(basename(s)).or_else(|| self.by_file.get(stem(s))).copied(),
-            ImageId::Int(_) => None,
-        }
-    }
-
-    /// Index of an image by its id.
-    pub fn image_index(&self, id: &ImageId) -> Option<usize> {
-        self.index.get(id).copied()
-    }
-}
-
 /// Detections read from a results file.
 #[derive(Clone, Debug, Default)]
 pub struct LoadedDetections {
@@ -295,32 +62,23 @@ pub struct LoadedDetections {
     pub low_score: usize,
 }
 
-/// Parse COCO results (a list of `{image_id, category_id, bbox, score}`).
-pub fn parse_detections(v: &Value, gt: &Annotations, src: &str) -> Result<LoadedDetections> {
-    let bad = |what: String| Error::failed(format!("malformed detections {src}: {what}"));
-    let list = v.as_array().ok_or_else(|| bad(String::from("the top level is not a list of results")))?;
-    let mut out = LoadedDetections::default();
-    for (i, d) in list.iter().enumerate() {
-        let idv = d.get("image_id").ok_or_else(|| bad(format!("[{i}] has no `image_id`")))?;
-        let image = gt
-            .resolve(idv)
-            .ok_or_else(|| bad(format!("[{i}]: image_id {idv} is not an image of the annotations (by id or file name)")))?;
-        let category = d.get("category_id").and_then(Value::as_i64).ok_or_else(|| bad(format!("[{i}] has no integer `category_id`")))?;
-        let bbox = bbox4(d.get("bbox")).ok_or_else(|| bad(format!("[{i}]: `bbox` is not [x, y, w, h] with finite numbers and w, h >= 0")))?;
-        let score = d.get("score").and_then(num).ok_or_else(|| bad(format!("[{i}] has no finite `score`")))?;
-        if score > MIN_SCORE {
-            out.kept.push(DetBox { image, category, bbox, score });
-        } else {
-            out.low_score += 1;
-        }
+impl LoadedDetections {
+    /// Keep the detections with score > [`MIN_SCORE`], count the others.
+    pub fn new(all: Vec<DetBox>) -> Self {
+        let n = all.len();
+        let kept: Vec<DetBox> = all.into_iter().filter(|d| d.score > MIN_SCORE).collect();
+        Self { low_score: n - kept.len(), kept }
     }
-    Ok(out)
 }
 
-/// Read a COCO results file.
+/// Parse COCO results, keeping those the protocol evaluates.
+pub fn parse_detections(v: &Value, gt: &Annotations, src: &str) -> Result<LoadedDetections> {
+    Ok(LoadedDetections::new(crate::coco::parse_results(v, gt, src)?))
+}
+
+/// Read a COCO results file, keeping the detections the protocol evaluates.
 pub fn load_detections(path: &Path, gt: &Annotations) -> Result<LoadedDetections> {
-    let v = crate::json::read(path, "detections")?;
-    parse_detections(&v, gt, &path.display().to_string())
+    Ok(LoadedDetections::new(crate::coco::load_results(path, gt)?))
 }
 
 /// pycocotools' bbox IoU (crowd: intersection over the detection's area).
@@ -490,103 +248,6 @@ pub fn coco_ap(scored: &[Scored], npig: usize) -> Option<f64> {
     Some(sum / 101.0)
 }
 
-/// Precision, recall and F1 at a threshold.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct OpPoint {
-    /// Detections with score >= this are counted (None: none at all).
-    pub threshold: Option<f64>,
-    pub precision: f64,
-    pub recall: f64,
-    pub f1: f64,
-    pub tp: usize,
-    pub fp: usize,
-    pub gt: usize,
-}
-
-impl OpPoint {
-    fn new(threshold: Option<f64>, tp: usize, fp: usize, gt: usize) -> Self {
-        let precision = if tp + fp > 0 { tp as f64 / (tp + fp) as f64 } else { 0.0 };
-        let recall = if gt > 0 { tp as f64 / gt as f64 } else { 0.0 };
-        let f1 = if precision + recall > 0.0 { 2.0 * precision * recall / (precision + recall) } else { 0.0 };
-        Self { threshold, precision, recall, f1, tp, fp, gt }
-    }
-
-    /// As JSON.
-    pub fn to_json(&self) -> Value {
-        json!({
-            "threshold": self.threshold.map_or(Value::Null, f64_value),
-            "precision": f64_value(self.precision),
-            "recall": f64_value(self.recall),
-            "f1": f64_value(self.f1),
-            "tp": self.tp,
-            "fp": self.fp,
-            "fn": self.gt.saturating_sub(self.tp),
-            "gt": self.gt,
-        })
-    }
-}
-
-/// The pooled (all categories) operating curve of a subset: one point per
-/// distinct score, from the highest.
-#[derive(Clone, Debug)]
-pub struct Curve {
-    pub points: Vec<OpPoint>,
-    pub gt: usize,
-    /// (score, tp) of the non-ignored detections, by descending score.
-    pooled: Vec<(f64, bool)>,
-}
-
-impl Curve {
-    /// Pool the categories of `m`.
-    pub fn new(m: &Matched) -> Self {
-        let gt = m.per_category.iter().map(|c| c.1).sum();
-        let mut pooled: Vec<(f64, bool)> =
-            m.per_category.iter().flat_map(|(v, _)| v.iter().filter(|s| !s.ignored).map(|s| (s.score, s.tp))).collect();
-        pooled.sort_by(|a, b| b.0.total_cmp(&a.0));
-        let mut points = Vec::new();
-        let (mut tp, mut fp) = (0usize, 0usize);
-        for (i, &(s, t)) in pooled.iter().enumerate() {
-            if t {
-                tp += 1;
-            } else {
-                fp += 1;
-            }
-            let last_of_score = pooled.get(i + 1).is_none_or(|n| n.0 != s);
-            if last_of_score {
-                points.push(OpPoint::new(Some(s), tp, fp, gt));
-            }
-        }
-        Self { points, gt, pooled }
-    }
-
-    /// The F1-maximising point (the highest threshold among equals).
-    pub fn best_f1(&self) -> OpPoint {
-        let mut best = OpPoint::new(None, 0, 0, self.gt);
-        for p in &self.points {
-            if p.f1 > best.f1 {
-                best = *p;
-            }
-        }
-        best
-    }
-
-    /// Counting the detections with score >= `t`.
-    pub fn at(&self, t: f64) -> OpPoint {
-        let (mut tp, mut fp) = (0, 0);
-        for &(s, hit) in &self.pooled {
-            if s < t {
-                break;
-            }
-            if hit {
-                tp += 1;
-            } else {
-                fp += 1;
-            }
-        }
-        OpPoint::new(Some(t), tp, fp, self.gt)
-    }
-}
-
 /// Figures of one subset.
 #[derive(Clone, Debug)]
 pub struct SubsetReport {
@@ -604,7 +265,9 @@ pub fn evaluate_subset(gt: &Annotations, dets: &[DetBox], subset: Subset<'_>) ->
     let ap: Vec<Option<f64>> = m.per_category.iter().map(|(v, n)| coco_ap(v, *n)).collect();
     let with_gt: Vec<f64> = ap.iter().flatten().copied().collect();
     let map50 = if with_gt.is_empty() { None } else { Some(with_gt.iter().sum::<f64>() / with_gt.len() as f64) };
-    let curve = Curve::new(&m);
+    let gt_boxes = m.per_category.iter().map(|c| c.1).sum();
+    let pooled = m.per_category.iter().flat_map(|(v, _)| v.iter().filter(|s| !s.ignored).map(|s| (s.score, s.tp))).collect();
+    let curve = Curve::new(pooled, gt_boxes);
     SubsetReport { ap, map50, gt: curve.gt, curve }
 }
 
@@ -707,23 +370,6 @@ fn all_gt_counts(gt: &Annotations) -> Vec<usize> {
     gt.categories.iter().map(|(id, _)| gt.boxes.iter().filter(|b| b.category == *id && !b.crowd).count()).collect()
 }
 
-/// The PR curve as CSV: one row per distinct score.
-pub fn pr_csv(curve: &Curve) -> String {
-    let mut s = String::from("threshold,precision,recall,f1,tp,fp\n");
-    for p in &curve.points {
-        s.push_str(&format!(
-            "{},{},{},{},{},{}\n",
-            p.threshold.unwrap_or(f64::NAN),
-            p.precision,
-            p.recall,
-            p.f1,
-            p.tp,
-            p.fp
-        ));
-    }
-    s
-}
-
 /// What `eval` was asked to do.
 #[derive(Clone, Debug)]
 pub struct EvalArgs {
@@ -733,7 +379,10 @@ pub struct EvalArgs {
     pub report: Option<PathBuf>,
     pub pr_csv: Option<PathBuf>,
     pub pr_png: Option<PathBuf>,
+    /// Threads working within one frame (with `--weights`).
     pub threads: usize,
+    /// Frames run at once, each on `threads` threads.
+    pub parallel_frames: usize,
     pub window: Option<crate::frames::Window>,
 }
 
@@ -743,11 +392,11 @@ pub enum DetSource {
     /// A COCO results file.
     File(PathBuf),
     /// Run the model on the annotated images of a folder.
-    Model { weights: PathBuf, images: PathBuf },
+    Model { weights: crate::model_file::Weights, images: PathBuf },
 }
 
 /// Detect on the annotated images (`images[].file_name` under `dir`).
-fn detect_for_eval(gt: &Annotations, weights: &Path, dir: &Path, args: &EvalArgs) -> Result<LoadedDetections> {
+fn detect_for_eval(gt: &Annotations, weights: &crate::model_file::Weights, dir: &Path, args: &EvalArgs) -> Result<LoadedDetections> {
     let lm = crate::model_file::load_model(weights)?;
     let mut jobs: Vec<(usize, PathBuf)> = Vec::new();
     let mut missing = Vec::new();
@@ -780,9 +429,10 @@ fn detect_for_eval(gt: &Annotations, weights: &Path, dir: &Path, args: &EvalArgs
     let results = crate::runner::run_indexed(
         model,
         jobs.len(),
+        args.parallel_frames,
         args.threads,
-        |ws, i| match jobs.get(i) {
-            Some((_, p)) => crate::detect::process_frame(model, ws, p, "eval", &opts),
+        |worker, i| match jobs.get(i) {
+            Some((_, p)) => crate::detect::process_frame(model, worker, p, "eval", &opts),
             None => Err(Error::failed("internal: frame index out of range")),
         },
         |_, _| progress.tick(),
@@ -810,6 +460,10 @@ pub fn eval(args: &EvalArgs) -> Result<EvalReport> {
         return Err(Error::usage(format!("--threshold must be within 0..1, got {}", args.threshold)));
     }
     let gt = Annotations::load(&args.annotations)?;
+    // Every requested output must be writable before any frame runs.
+    for p in [&args.report, &args.pr_csv, &args.pr_png].into_iter().flatten() {
+        crate::writable::check_file(p)?;
+    }
     let dets = match &args.source {
         DetSource::File(p) => load_detections(p, &gt)?,
         DetSource::Model { weights, images } => {
@@ -823,15 +477,15 @@ pub fn eval(args: &EvalArgs) -> Result<EvalReport> {
     print_report(&gt, &r);
     if let Some(p) = &args.report {
         crate::json::write_pretty(p, &r.report)?;
-        println!("report: {}", p.display());
+        crate::outln!("report: {}", p.display());
     }
     if let Some(p) = &args.pr_csv {
         std::fs::write(p, pr_csv(&r.all.curve)).map_err(|e| Error::failed(format!("cannot write {}: {e}", p.display())))?;
-        println!("PR curve (CSV): {}", p.display());
+        crate::outln!("PR curve (CSV): {}", p.display());
     }
     if let Some(p) = &args.pr_png {
-        crate::plot::pr_plot(&r).save_png(p)?;
-        println!("PR curve (PNG): {}", p.display());
+        crate::plot::pr_plot(&r.all.curve, r.all.map50, &r.best, &r.fixed).save_png(p)?;
+        crate::outln!("PR curve (PNG): {}", p.display());
     }
     Ok(r)
 }
@@ -842,16 +496,16 @@ fn fmt_opt(v: Option<f64>) -> String {
 
 fn print_report(gt: &Annotations, r: &EvalReport) {
     let rep = &r.report;
-    println!(
+    crate::outln!(
         "gaze-detr eval: {} images ({} without targets), {} ground-truth boxes, {} detections (score > {MIN_SCORE}), IoU {IOU_THRESHOLD}",
         gt.images.len(),
         rep["images_without_targets"],
         r.all.gt,
         rep["detections"]
     );
-    println!("mAP50 {}", fmt_opt(r.all.map50));
+    crate::outln!("mAP50 {}", fmt_opt(r.all.map50));
     let op = |name: &str, p: &OpPoint| {
-        println!(
+        crate::outln!(
             "{name:<22} threshold {:<8} P {:.2}  R {:.2}  F1 {:.2}  (TP {} FP {} FN {})",
             p.threshold.map_or_else(|| String::from("-"), |t| format!("{t:.4}")),
             100.0 * p.precision,
@@ -865,13 +519,13 @@ fn print_report(gt: &Annotations, r: &EvalReport) {
     op("best F1", &r.best);
     op("at --threshold", &r.fixed);
     for ((id, name), ap) in gt.categories.iter().zip(&r.all.ap) {
-        println!("  category {id} ({name}): AP50 {}", fmt_opt(*ap));
+        crate::outln!("  category {id} ({name}): AP50 {}", fmt_opt(*ap));
     }
     let row = |label: &str, v: &Value| {
         let pct = |k: &str| v[k].as_f64().map_or_else(|| String::from("n/a"), |x| format!("{:.2}", 100.0 * x));
-        println!("  {label:<28} GT {:<6} mAP50 {:<6} P {:<6} R {:<6} F1 {}", v["gt"], pct("map50"), pct("precision"), pct("recall"), pct("f1"));
+        crate::outln!("  {label:<28} GT {:<6} mAP50 {:<6} P {:<6} R {:<6} F1 {}", v["gt"], pct("map50"), pct("precision"), pct("recall"), pct("f1"));
     };
-    println!("by area (P/R/F1 at the best-F1 threshold):");
+    crate::outln!("by area (P/R/F1 at the best-F1 threshold):");
     if let Some(m) = rep["by_area"].as_object() {
         for (name, range) in AREA_BINS {
             if let Some(v) = m.get(name) {
@@ -880,7 +534,7 @@ fn print_report(gt: &Annotations, r: &EvalReport) {
         }
     }
     if let Some(m) = rep["by_attribute"].as_object().filter(|m| !m.is_empty()) {
-        println!("by attribute:");
+        crate::outln!("by attribute:");
         for (name, v) in m {
             row(&format!("{name} ({})", v["level"].as_str().unwrap_or("")), v);
         }
@@ -907,5 +561,8 @@ options:
   --report FILE      every figure as JSON
   --pr-csv FILE      pooled PR curve, one row per distinct score
   --pr-png FILE      PR curve plot
-  --threads N        frames in parallel with --weights (1)
+  --threads N        with --weights: threads working within one frame
+                     (default and 0: one per core)
+  --parallel-frames N  with --weights: frames run at once, each with
+                     --threads threads (1)
   --window LO:HI     16-bit frames: linear window (with --weights)";

@@ -11,6 +11,20 @@ use crate::error::Error;
 /// File extensions taken from a folder (case-insensitive).
 pub const IMAGE_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg", "tif", "tiff", "pgm", "ppm", "pnm", "pbm", "pam"];
 
+/// Most pixels of a picture `detect` draws: a larger frame is drawn shrunk
+/// by the smallest whole factor that fits (so a hostile 16384x16384 frame
+/// costs a 4096x4096 canvas, not sixteen times that, per picture).
+pub const MAX_DRAW_PIXELS: usize = 4096 * 4096;
+
+/// The whole factor a `width` x `height` frame is shrunk by for drawing.
+pub fn draw_scale(width: usize, height: usize) -> usize {
+    let mut k = 1;
+    while width.div_ceil(k).saturating_mul(height.div_ceil(k)) > MAX_DRAW_PIXELS {
+        k += 1;
+    }
+    k
+}
+
 /// Decoded pixels in one of the engine's three frame formats.
 #[derive(Clone, Debug)]
 pub enum FramePixels {
@@ -109,6 +123,69 @@ impl FramePixels {
         }
     }
 
+    /// [`display_rgb`](Self::display_rgb) shrunk by the whole factor `k`:
+    /// each output pixel is the mean of its `k` x `k` block (clipped at the
+    /// right and bottom edges); `k <= 1` is `display_rgb` itself. Returns
+    /// (width, height, pixels); nothing of the full size is allocated.
+    pub fn display_rgb_scaled(&self, window: Option<Window>, k: usize) -> (usize, usize, Vec<u8>) {
+        let (w, h) = (self.width(), self.height());
+        if k <= 1 {
+            return (w, h, self.display_rgb(window));
+        }
+        let (ow, oh) = (w.div_ceil(k), h.div_ceil(k));
+        let (lo, span) = self.gray16_range(window);
+        let g16 = |v: u16| (((f64::from(v) - lo) / span).clamp(0.0, 1.0) * 255.0).round() as u8;
+        let px = |i: usize| -> [u8; 3] {
+            match self {
+                Self::Gray8 { data, .. } => {
+                    let v = data.get(i).copied().unwrap_or(0);
+                    [v, v, v]
+                }
+                Self::Rgb8 { data, .. } => match data.get(3 * i..3 * i + 3) {
+                    Some(p) => [p[0], p[1], p[2]],
+                    None => [0; 3],
+                },
+                Self::Gray16 { data, .. } => {
+                    let g = g16(data.get(i).copied().unwrap_or(0));
+                    [g, g, g]
+                }
+            }
+        };
+        let mut out = Vec::with_capacity(ow * oh * 3);
+        for oy in 0..oh {
+            let ys = oy * k..((oy + 1) * k).min(h);
+            for ox in 0..ow {
+                let xs = ox * k..((ox + 1) * k).min(w);
+                let mut sum = [0u64; 3];
+                for y in ys.clone() {
+                    for x in xs.clone() {
+                        for (s, v) in sum.iter_mut().zip(px(y * w + x)) {
+                            *s += u64::from(v);
+                        }
+                    }
+                }
+                let n = (ys.len() * xs.len()).max(1) as u64;
+                out.extend(sum.map(|s| ((s + n / 2) / n) as u8));
+            }
+        }
+        (ow, oh, out)
+    }
+
+    /// The 16-bit display range: `window`, else the frame's minimum to
+    /// maximum; (lo, span) with span > 0.
+    fn gray16_range(&self, window: Option<Window>) -> (f64, f64) {
+        let (lo, hi) = match (window, self) {
+            (Some(w), _) => (w.lo, w.hi),
+            (None, Self::Gray16 { data, .. }) => {
+                let lo = data.iter().copied().min().unwrap_or(0);
+                let hi = data.iter().copied().max().unwrap_or(0);
+                (f64::from(lo), f64::from(hi))
+            }
+            (None, _) => (0.0, 1.0),
+        };
+        (lo, if hi > lo { hi - lo } else { 1.0 })
+    }
+
     /// An 8-bit RGB view for drawing. 16-bit frames are shown through
     /// `window` when given, else stretched from their minimum to maximum.
     pub fn display_rgb(&self, window: Option<Window>) -> Vec<u8> {
@@ -116,15 +193,7 @@ impl FramePixels {
             Self::Gray8 { data, .. } => data.iter().flat_map(|&v| [v, v, v]).collect(),
             Self::Rgb8 { data, .. } => data.clone(),
             Self::Gray16 { data, .. } => {
-                let (lo, hi) = match window {
-                    Some(w) => (w.lo, w.hi),
-                    None => {
-                        let lo = data.iter().copied().min().unwrap_or(0);
-                        let hi = data.iter().copied().max().unwrap_or(0);
-                        (f64::from(lo), f64::from(hi))
-                    }
-                };
-                let span = if hi > lo { hi - lo } else { 1.0 };
+                let (lo, span) = self.gray16_range(window);
                 data.iter()
                     .flat_map(|&v| {
                         let g = (((f64::from(v) - lo) / span).clamp(0.0, 1.0) * 255.0).round() as u8;
@@ -240,6 +309,27 @@ mod tests {
         let mut v = vec!["f10.png", "f2.png", "f1.png", "f02.png", "a.png"];
         v.sort_by(|a, b| natural_cmp(a, b));
         assert_eq!(v, ["a.png", "f1.png", "f02.png", "f2.png", "f10.png"]);
+    }
+
+    #[test]
+    fn drawings_are_bounded_and_block_averaged() {
+        assert_eq!(draw_scale(640, 512), 1);
+        assert_eq!(draw_scale(4096, 4096), 1);
+        assert_eq!(draw_scale(4097, 4096), 2);
+        assert_eq!(draw_scale(16384, 16384), 4);
+        assert_eq!(draw_scale(16384, 1), 1);
+        for (w, h) in [(16384, 16384), (16384, 16383), (10000, 3), (5000, 5000)] {
+            let k = draw_scale(w, h);
+            assert!(w.div_ceil(k) * h.div_ceil(k) <= MAX_DRAW_PIXELS, "{w}x{h}");
+            assert!(k == 1 || w.div_ceil(k - 1) * h.div_ceil(k - 1) > MAX_DRAW_PIXELS, "{w}x{h}: {k} is not the smallest");
+        }
+        // 5x3 gray frame shrunk by 2: blocks [0,1;5,6], [2,3;7,8], [4;9], [10,11], [12,13], [14].
+        let f = FramePixels::Gray8 { width: 5, height: 3, data: (0..15).map(|v| v * 10).collect() };
+        let (w, h, rgb) = f.display_rgb_scaled(None, 2);
+        assert_eq!((w, h), (3, 2));
+        let gray: Vec<u8> = rgb.chunks(3).map(|p| p[0]).collect();
+        assert_eq!(gray, [30, 50, 65, 105, 125, 140]);
+        assert_eq!(f.display_rgb_scaled(None, 1).2, f.display_rgb(None));
     }
 
     #[test]

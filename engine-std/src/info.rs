@@ -1,12 +1,11 @@
 //! `gaze-detr info`: what a weight file holds and what running it costs.
 
 use std::fmt::Write as _;
-use std::path::Path;
 
 use engine_core::Workspace;
 
 use crate::error::Result;
-use crate::model_file::{human_bytes, load_model, LoadedModel};
+use crate::model_file::{human_bytes, load_model, LoadedModel, Weights};
 
 /// The paper's name for a module set.
 pub fn module_set_meaning(set: &str) -> &'static str {
@@ -122,9 +121,9 @@ impl FloorCharBoundary for String {
 }
 
 /// Run `info`.
-pub fn info(weights: &Path) -> Result<()> {
+pub fn info(weights: &Weights) -> Result<()> {
     let lm = load_model(weights)?;
-    print!("{}", describe(&lm));
+    crate::out!("{}", describe(&lm));
     Ok(())
 }
 

@@ -4,16 +4,20 @@
 //! * [`detect`]: frames in, COCO results JSON, pictures ([`visual`]) out;
 //!   [`runner`] runs frames on N threads, one workspace each.
 //! * [`eval`]: the paper's protocol (mAP50 with COCO 101-point
-//!   interpolation, P/R/F1, area and attribute breakdowns); [`plot`] draws
-//!   its PR curve.
+//!   interpolation, P/R/F1, area and attribute breakdowns) over [`coco`]
+//!   files; [`pr_curve`] holds its operating points, [`plot`] draws them.
 //! * [`dump`]: every stage of a frame into a safetensors file.
 //! * [`info`]: what a weight file holds.
 //! * [`bench`](mod@bench): latency per frame and per stage; [`threads`]: CPU feature
 //!   detection and the thread pool behind `--threads` within a frame.
 //! * [`cli`]: the argument parsing behind `src/bin/gaze-detr.rs`.
 
+// Every message goes through `out` (a closed stdout must not panic).
+#![deny(clippy::print_stdout, clippy::print_stderr)]
+
 pub mod bench;
 pub mod cli;
+pub mod coco;
 pub mod detect;
 pub mod draw;
 pub mod dump;
@@ -23,10 +27,14 @@ pub mod frames;
 pub mod info;
 pub mod json;
 pub mod model_file;
+pub mod out;
 pub mod plot;
+pub mod pr_curve;
 pub mod progress;
 pub mod runner;
+pub mod safetensors_header;
 pub mod threads;
 pub mod visual;
+pub mod writable;
 
 pub use error::{Error, Result};

@@ -1,11 +1,17 @@
-//! Loading a converted weight file with messages a user can act on.
+//! Loading a converted weight file with messages a user can act on: what a
+//! wrong file is (a checkpoint, an image, an unconverted state dict) and the
+//! command that converts it, told from its first bytes; never more read
+//! than the file's header declares.
 
 use std::collections::HashMap;
+use std::io::Read;
 use std::path::{Path, PathBuf};
 
+use engine_core::format::limits;
 use engine_core::{LoadOptions, Model};
 
 use crate::error::{Error, Result};
+use crate::safetensors_header;
 
 /// A loaded model and what its file says about itself.
 #[derive(Debug)]
@@ -24,18 +30,142 @@ pub struct LoadedModel {
     pub metadata: HashMap<String, String>,
 }
 
+/// A weight file named on the command line.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Weights {
+    pub path: PathBuf,
+    /// Read it even when it is not a regular file (a pipe, a device):
+    /// `--allow-special-weights`.
+    pub allow_special: bool,
+}
+
+impl Weights {
+    /// A regular file at `path`.
+    pub fn file(path: impl Into<PathBuf>) -> Self {
+        Self { path: path.into(), allow_special: false }
+    }
+}
+
+/// The torch legacy (non-zip) serialization opens with `PROTO 2`, `LONG1
+/// 10` and this magic number (torch/serialization.py `MAGIC_NUMBER`).
+const TORCH_LEGACY_MAGIC: [u8; 14] = [0x80, 0x02, 0x8a, 0x0a, 0x6c, 0xfc, 0x9c, 0x46, 0xf9, 0x20, 0x6a, 0xa8, 0x50, 0x19];
+
+/// What the first bytes say a file is, when it is not a safetensors file.
+pub fn sniff_foreign(head: &[u8]) -> Option<&'static str> {
+    let what = if head.starts_with(b"PK\x03\x04") || head.starts_with(b"PK\x05\x06") {
+        "a PyTorch checkpoint (zip archive, as torch.save writes) or another zip file"
+    } else if head.starts_with(&TORCH_LEGACY_MAGIC) {
+        "a PyTorch checkpoint in torch's legacy (non-zip) format, as torch.save writes with \
+         _use_new_zipfile_serialization=False"
+    } else if head.first() == Some(&0x80) && head.get(1).is_some_and(|p| (2..=5).contains(p)) {
+        "a Python pickle (a pickled checkpoint or object)"
+    } else if head.starts_with(b"\x89PNG\r\n\x1a\n") {
+        "a PNG image"
+    } else if head.starts_with(&[0xff, 0xd8, 0xff]) {
+        "a JPEG image"
+    } else if head.starts_with(b"II*\0") || head.starts_with(b"MM\0*") {
+        "a TIFF image"
+    } else if head.starts_with(&[0x1f, 0x8b]) {
+        "a gzip file"
+    } else {
+        return None;
+    };
+    Some(what)
+}
+
+fn convert_hint(path: &Path) -> String {
+    format!("convert it first: gaze-detr-convert convert {} model.safetensors", path.display())
+}
+
+/// Read the whole of `r` into `buf` up to `len` bytes; fewer is an error.
+fn read_exact_into(r: &mut impl Read, buf: &mut Vec<u8>, len: u64, shown: &dyn std::fmt::Display) -> Result<()> {
+    let want = usize::try_from(len).map_err(|_| Error::failed(format!("weights {shown}: {len} bytes do not fit in memory")))?;
+    buf.try_reserve_exact(want.saturating_sub(buf.len()))
+        .map_err(|_| Error::failed(format!("weights {shown}: cannot allocate {len} bytes")))?;
+    let before = buf.len() as u64;
+    r.take(len - before.min(len)).read_to_end(buf).map_err(|e| Error::failed(format!("cannot read weights {shown}: {e}")))?;
+    if (buf.len() as u64) < len {
+        return Err(Error::failed(format!(
+            "weights {shown}: not a usable gaze-detr weight file: the file ends after {} bytes, its header declares {len}",
+            buf.len()
+        )));
+    }
+    Ok(())
+}
+
+/// Read a weight file, checking before each step what the bytes so far
+/// allow: a regular file (unless `allow_special`), a safetensors length
+/// prefix within the header cap (else: what the file is and how to convert
+/// it), a header whose tensors tile the data (each fault named), and then
+/// exactly the declared bytes, never more.
+pub fn read_weight_bytes(w: &Weights) -> Result<Vec<u8>> {
+    let path = &w.path;
+    let shown = path.display();
+    let meta = std::fs::metadata(path).map_err(|e| Error::failed(format!("cannot read weights {shown}: {e}")))?;
+    if meta.is_dir() {
+        return Err(Error::failed(format!("weights {shown}: is a folder, expected a converted .safetensors file")));
+    }
+    if !meta.is_file() && !w.allow_special {
+        return Err(Error::failed(format!(
+            "weights {shown}: not a regular file (a pipe, device or socket); pass --allow-special-weights to read it \
+             anyway (at most the size its header declares)"
+        )));
+    }
+    let file_len = meta.is_file().then(|| meta.len());
+    let mut f = std::fs::File::open(path).map_err(|e| Error::failed(format!("cannot read weights {shown}: {e}")))?;
+    let bad = |what: String| Error::failed(format!("weights {shown}: not a usable gaze-detr weight file: {what}"));
+    let mut bytes = Vec::new();
+    // The 8-byte header length and the first header byte.
+    (&mut f).take(16).read_to_end(&mut bytes).map_err(|e| Error::failed(format!("cannot read weights {shown}: {e}")))?;
+    if let Some(what) = sniff_foreign(&bytes) {
+        let hint = match what {
+            w if w.contains("PyTorch") || w.contains("pickle") => convert_hint(path),
+            w if w.contains("image") => String::from("was an image given as --weights?"),
+            _ => String::from("expected a file written by `gaze-detr-convert convert CHECKPOINT OUT`"),
+        };
+        return Err(bad(format!("it is {what}; {hint}")));
+    }
+    let header_len = bytes.get(..8).and_then(|b| <[u8; 8]>::try_from(b).ok()).map(u64::from_le_bytes);
+    let Some(header_len) = header_len.filter(|_| bytes.get(8) == Some(&b'{')) else {
+        let head: Vec<String> = bytes.iter().take(8).map(|b| format!("{b:02x}")).collect();
+        return Err(bad(format!(
+            "not a safetensors file (it opens with bytes {}; expected an 8-byte header length and a JSON header), \
+             expected a file written by `gaze-detr-convert convert CHECKPOINT OUT`",
+            head.join(" ")
+        )));
+    };
+    if header_len > limits::MAX_HEADER_BYTES as u64 {
+        return Err(bad(format!(
+            "its safetensors header declares {header_len} bytes, beyond the limit {} (a damaged file?)",
+            limits::MAX_HEADER_BYTES
+        )));
+    }
+    read_exact_into(&mut f, &mut bytes, 8 + header_len, &shown)?;
+    let json = bytes.get(8..).unwrap_or_default();
+    let data_len = file_len.map(|l| l.saturating_sub(8 + header_len));
+    let header = safetensors_header::check(json, data_len).map_err(|e| bad(e.to_string()))?;
+    let converted = header.metadata.as_ref().is_some_and(|m| m.contains_key(engine_core::format::META_FORMAT));
+    if !converted {
+        return Err(bad(format!(
+            "it is a safetensors state dict that was not converted (no {} metadata); {}",
+            engine_core::format::META_FORMAT,
+            convert_hint(path)
+        )));
+    }
+    read_exact_into(&mut f, &mut bytes, 8 + header_len + header.data_len, &shown)?;
+    Ok(bytes)
+}
+
 /// Read and validate a converted weight file (default load options).
-pub fn load_model(path: &Path) -> Result<LoadedModel> {
-    load_model_with(path, &LoadOptions::default())
+pub fn load_model(w: &Weights) -> Result<LoadedModel> {
+    load_model_with(w, &LoadOptions::default())
 }
 
 /// [`load_model`] with the given load options (`--no-winograd`).
-pub fn load_model_with(path: &Path, opts: &LoadOptions) -> Result<LoadedModel> {
+pub fn load_model_with(w: &Weights, opts: &LoadOptions) -> Result<LoadedModel> {
+    let path = &w.path;
     let shown = path.display();
-    if path.is_dir() {
-        return Err(Error::failed(format!("weights {shown}: is a folder, expected a converted .safetensors file")));
-    }
-    let bytes = std::fs::read(path).map_err(|e| Error::failed(format!("cannot read weights {shown}: {e}")))?;
+    let bytes = read_weight_bytes(w)?;
     let model = Model::from_bytes_with(&bytes, opts).map_err(|e| {
         let hint = match e {
             engine_core::LoadError::Metadata { .. } | engine_core::LoadError::Safetensors { .. } => {

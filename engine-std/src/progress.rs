@@ -73,7 +73,7 @@ impl Progress {
     /// Print a warning on its own line.
     pub fn warn(&mut self, msg: &str) {
         self.clear();
-        eprintln!("warning: {msg}");
+        crate::errln!("warning: {msg}");
         if self.enabled && self.done > 0 {
             self.draw(Instant::now());
         }

@@ -1,37 +1,70 @@
-//! Frames in parallel: N std threads, each with its own [`Workspace`], the
-//! model shared by reference, results returned in input order.
+//! Frames in parallel (`--parallel-frames`): N std threads, each with its
+//! own [`Worker`] (a workspace and a pool of `--threads` threads working
+//! within its frames), the model shared by reference, results returned in
+//! input order.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc;
 
-use engine_core::{Model, Workspace};
+use engine_core::{InferOptions, Model, Parallel, Workspace};
 
-/// Run `work(workspace, i)` for every `i` in `0..n` on `threads` threads
-/// (at least 1, at most `n`). `on_done` sees each result on the calling
-/// thread as soon as it is ready (in completion order, e.g. for progress);
-/// the returned vector is in input order.
-pub fn run_indexed<T, F, D>(model: &Model, n: usize, threads: usize, work: F, mut on_done: D) -> Vec<T>
+use crate::threads::{host_options, Pool};
+
+/// What one frame at a time needs: a workspace planned for `threads`
+/// threads and the pool that runs them.
+#[derive(Debug)]
+pub struct Worker {
+    pub ws: Workspace,
+    pool: Pool,
+}
+
+impl Worker {
+    /// A worker whose frames each run on `threads` threads (at least 1).
+    pub fn new(model: &Model, threads: usize) -> Self {
+        let pool = Pool::new(threads.max(1));
+        Self { ws: Workspace::with_threads(model, pool.threads()), pool }
+    }
+
+    /// Threads working within a frame.
+    pub fn threads(&self) -> usize {
+        self.pool.threads()
+    }
+
+    /// The workspace and the host's inference options (this worker's pool
+    /// when it has more than one thread).
+    pub fn split(&mut self) -> (&mut Workspace, InferOptions<'_>) {
+        let parallel: Option<&dyn Parallel> = if self.pool.threads() > 1 { Some(&self.pool) } else { None };
+        (&mut self.ws, host_options(parallel))
+    }
+}
+
+/// Run `work(worker, i)` for every `i` in `0..n` on `frames` threads (at
+/// least 1, at most `n`), each with a [`Worker`] of `threads` threads.
+/// `on_done` sees each result on the calling thread as soon as it is ready
+/// (in completion order, e.g. for progress); the returned vector is in
+/// input order.
+pub fn run_indexed<T, F, D>(model: &Model, n: usize, frames: usize, threads: usize, work: F, mut on_done: D) -> Vec<T>
 where
     T: Send,
-    F: Fn(&mut Workspace, usize) -> T + Sync,
+    F: Fn(&mut Worker, usize) -> T + Sync,
     D: FnMut(usize, &T),
 {
-    let threads = threads.clamp(1, n.max(1));
+    let frames = frames.clamp(1, n.max(1));
     let next = AtomicUsize::new(0);
     let mut slots: Vec<Option<T>> = (0..n).map(|_| None).collect();
     std::thread::scope(|s| {
         let (tx, rx) = mpsc::channel::<(usize, T)>();
-        for _ in 0..threads {
+        for _ in 0..frames {
             let tx = tx.clone();
             let (next, work) = (&next, &work);
             s.spawn(move || {
-                let mut ws = Workspace::new(model);
+                let mut worker = Worker::new(model, threads);
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     if i >= n {
                         break;
                     }
-                    let r = work(&mut ws, i);
+                    let r = work(&mut worker, i);
                     if tx.send((i, r)).is_err() {
                         break;
                     }
