@@ -120,8 +120,8 @@ pub struct Report {
     pub input_kind: Option<InputKind>,
     /// Top-level key the state dict came from (`.pth`), when chosen by name.
     pub selected: Option<String>,
-    /// Whether a `module.` prefix was stripped.
-    pub stripped_module_prefix: bool,
+    /// The wrapper prefixes stripped from every key (empty: none).
+    pub stripped_prefix: String,
     /// Tensors in the source state dict.
     pub source_tensors: usize,
     /// Tensors written.
@@ -147,8 +147,8 @@ impl fmt::Display for Report {
             if let Some(s) = &self.selected {
                 write!(f, ", state dict under `{s}`")?;
             }
-            if self.stripped_module_prefix {
-                write!(f, ", `module.` prefix stripped")?;
+            if !self.stripped_prefix.is_empty() {
+                write!(f, ", `{}` prefix stripped", self.stripped_prefix)?;
             }
             writeln!(f)?;
         }
@@ -246,7 +246,7 @@ fn convert_with<W: Write>(
     let mut report = Report {
         input_kind: sd.kind,
         selected: sd.selected.clone(),
-        stripped_module_prefix: sd.stripped_module_prefix,
+        stripped_prefix: sd.stripped_prefix.clone(),
         source_tensors: sd.len(),
         ..Default::default()
     };
@@ -258,10 +258,10 @@ fn convert_with<W: Write>(
             "nheads is not derivable from the shapes; assumed {DEFAULT_NHEADS} (DINO default); pass --nheads if the model differs"
         ));
     }
-    let mut cfg = derive_config(&sd, opts)?;
+    let mut cfg = derive_config(&sd, opts).map_err(|e| explain_missing(e, &sd))?;
     cfg.source_sha256 = Some(source_sha256);
     let specs = tensor_specs(&cfg);
-    let plan = plan(&sd, &cfg, &specs, opts, &mut report)?;
+    let plan = plan(&sd, &cfg, &specs, opts, &mut report).map_err(|e| explain_missing(e, &sd))?;
     // f16: each tensor's exponent from its largest magnitude (a first pass
     // over the values; the header that records them precedes the data).
     let exps = match cfg.dtype {
@@ -283,19 +283,13 @@ fn convert_with<W: Write>(
     Ok((cfg, report, out))
 }
 
-/// Derives the configuration and checks every name and shape (missing,
-/// unknown, aliases present) without computing any value: what `convert`
-/// would do up to writing. The key map is applied first.
-pub fn check_state_dict(mut sd: StateDict<'_>, opts: &ConvertOptions) -> Result<(ModelConfig, Report), ConvertError> {
-    if is_converted(&sd) {
-        return Err(ConvertError::AlreadyConverted);
-    }
-    sd.apply_key_map(&opts.key_map)?;
-    let mut report = Report { input_kind: sd.kind, source_tensors: sd.len(), ..Default::default() };
-    let cfg = derive_config(&sd, opts)?;
-    let specs = tensor_specs(&cfg);
-    plan(&sd, &cfg, &specs, opts, &mut report)?;
-    report.output_tensors = specs.len();
+/// Everything `convert` checks, with the output thrown away: names,
+/// shapes, dtypes, finite values, identical aliases, BatchNorm folding and
+/// the f16 range (the conversion itself, written to [`std::io::sink`]), so
+/// `inspect` says "convertible" exactly when `convert` succeeds. The key
+/// map is applied first.
+pub fn check_state_dict(sd: StateDict<'_>, opts: &ConvertOptions) -> Result<(ModelConfig, Report), ConvertError> {
+    let (cfg, report, _) = convert_state_dict_to(sd, String::new(), opts, std::io::sink())?;
     Ok((cfg, report))
 }
 
@@ -305,7 +299,47 @@ pub fn is_converted(sd: &StateDict<'_>) -> bool {
 }
 
 fn need<'s, 'a>(sd: &'s StateDict<'a>, name: &str) -> Result<&'s SrcTensor<'a>, ConvertError> {
-    sd.get(name).ok_or_else(|| ConvertError::Missing { names: vec![name.to_owned()] })
+    sd.get(name).ok_or_else(|| ConvertError::missing(vec![name.to_owned()]))
+}
+
+/// The first path component of every name a gaze-detr checkpoint uses
+/// (every module on, aliases and training-only tensors included).
+fn known_roots() -> HashSet<String> {
+    let cfg = ModelConfig::paper(Modules { priority_head: true, rpfm: true, paqi: true });
+    let root = |n: &str| n.split('.').next().unwrap_or_default().to_owned();
+    let mut roots: HashSet<String> = names::TRAINING_ONLY_PREFIXES.iter().map(|p| root(p)).collect();
+    for s in tensor_specs(&cfg) {
+        roots.insert(root(&s.name));
+        match &s.source {
+            Source::Copy { name, aliases } => roots.extend(std::iter::once(name).chain(aliases).map(|n| root(n))),
+            Source::FoldedConvWeight { conv, bn } => roots.extend([root(conv), root(bn)]),
+            Source::FoldedConvBias { bn } => {
+                roots.insert(root(bn));
+            }
+        }
+    }
+    roots
+}
+
+/// A `Missing` error with the source keys no known name accounts for and,
+/// when one of them is a missing name under a prefix, the `--key-map` rule
+/// that strips it.
+pub(crate) fn explain_missing(e: ConvertError, sd: &StateDict<'_>) -> ConvertError {
+    let ConvertError::Missing { names, .. } = e else { return e };
+    let roots = known_roots();
+    let unrecognised: Vec<String> = sd
+        .tensors()
+        .iter()
+        .map(|t| t.name.clone())
+        .filter(|n| !roots.contains(n.split('.').next().unwrap_or_default()))
+        .collect();
+    let suggested_map = names.first().and_then(|m| {
+        unrecognised.iter().find_map(|k| {
+            let prefix = k.strip_suffix(m.as_str())?;
+            (prefix.ends_with('.') && prefix.len() > 1).then(|| (prefix.to_owned(), String::new()))
+        })
+    });
+    ConvertError::Missing { names, unrecognised, suggested_map }
 }
 
 /// The shape of `name`, which must have `rank` dimensions.
@@ -388,7 +422,7 @@ pub fn derive_config(sd: &StateDict<'_>, opts: &ConvertOptions) -> Result<ModelC
     let enc_layers = count_indexed(sd, "transformer.encoder.layers.");
     let dec_layers = count_indexed(sd, "transformer.decoder.layers.");
     if dec_layers == 0 {
-        return Err(ConvertError::Missing { names: vec!["transformer.decoder.layers.0.*".into()] });
+        return Err(ConvertError::missing(vec!["transformer.decoder.layers.0.*".into()]));
     }
     let dim_feedforward = if enc_layers > 0 {
         dims(sd, "transformer.encoder.layers.0.linear1.weight", 2)?[0]
@@ -406,7 +440,7 @@ pub fn derive_config(sd: &StateDict<'_>, opts: &ConvertOptions) -> Result<ModelC
     for (s, b) in backbone_blocks.iter_mut().enumerate() {
         *b = count_indexed(sd, &format!("{}.layer{}.", names::BODY, s + 1));
         if *b == 0 {
-            return Err(ConvertError::Missing { names: vec![format!("{}.0.conv1.weight", names::block(s + 1, 0))] });
+            return Err(ConvertError::missing(vec![format!("{}.0.conv1.weight", names::block(s + 1, 0))]));
         }
     }
     let modules = Modules {
@@ -596,7 +630,7 @@ fn plan<'s, 'a>(
     if !missing.is_empty() {
         let mut seen = HashSet::new();
         missing.retain(|n| seen.insert(n.clone()));
-        return Err(ConvertError::Missing { names: missing });
+        return Err(ConvertError::missing(missing));
     }
     report.folded_batchnorms = folded_bns.len();
 

@@ -8,6 +8,8 @@ use crate::pth::PthError;
 
 /// Most names quoted in one error message.
 const MAX_LISTED: usize = 24;
+/// Most unrecognised keys shown as examples beside missing tensors.
+const MAX_HINTED: usize = 5;
 
 /// Everything that can make a conversion (or a check of a converted file)
 /// fail. Every variant names what was wrong.
@@ -48,6 +50,13 @@ pub enum ConvertError {
     Missing {
         /// Their names (the first name of each, aliases not listed).
         names: Vec<String>,
+        /// Source keys under no name this model knows (after the key map),
+        /// in source order: often the missing tensors under a wrapper's
+        /// prefix.
+        unrecognised: Vec<String>,
+        /// A `--key-map` rule `(from, to)` that makes the first missing
+        /// name appear, when an unrecognised key ends with it.
+        suggested_map: Option<(String, String)>,
     },
     /// Source tensors nobody uses (and not known training-only tensors).
     Unknown {
@@ -131,6 +140,14 @@ pub enum ConvertError {
     },
 }
 
+impl ConvertError {
+    /// [`ConvertError::Missing`] of `names`, before the source keys are
+    /// looked at (`convert` adds them).
+    pub fn missing(names: Vec<String>) -> Self {
+        Self::Missing { names, unrecognised: Vec::new(), suggested_map: None }
+    }
+}
+
 /// `a`, `b`, ... and N more.
 pub(crate) fn list(names: &[String]) -> String {
     let mut s = names.iter().take(MAX_LISTED).map(|n| format!("`{n}`")).collect::<Vec<_>>().join(", ");
@@ -150,7 +167,21 @@ impl fmt::Display for ConvertError {
             Self::DuplicateKey { name } => write!(f, "tensor name `{name}` appears twice in the state dict"),
             Self::KeyMap { line, reason } => write!(f, "key map line {line}: {reason}"),
             Self::KeyMapCollision { name, from } => write!(f, "key map renames {} to the same name `{name}`", list(from)),
-            Self::Missing { names } => write!(f, "{} required tensor(s) missing: {}", names.len(), list(names)),
+            Self::Missing { names, unrecognised, suggested_map } => {
+                write!(f, "{} required tensor(s) missing: {}", names.len(), list(names))?;
+                if !unrecognised.is_empty() {
+                    let shown: Vec<String> = unrecognised.iter().take(MAX_HINTED).cloned().collect();
+                    write!(f, "; {} key(s) of the checkpoint are not recognised, e.g. {}", unrecognised.len(), list(&shown))?;
+                }
+                if let Some((from, to)) = suggested_map {
+                    write!(
+                        f,
+                        "; they carry the prefix `{from}`: a key-map file with the line `{from} -> {to}` \
+                         (gaze-detr-convert ... --key-map FILE) renames them"
+                    )?;
+                }
+                Ok(())
+            }
             Self::Unknown { names } => write!(
                 f,
                 "{} unknown tensor(s) in the checkpoint (not part of this model; pass --allow-unknown to ignore them): {}",

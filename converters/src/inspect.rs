@@ -45,8 +45,8 @@ pub struct Inspection {
     /// The configuration: derived from the shapes (state dicts) or stored
     /// in the metadata (converted files).
     pub config: Result<ModelConfig, ConvertError>,
-    /// State dicts: whether every tensor is accounted for (a dry run of
-    /// `convert` up to computing values).
+    /// State dicts: whether `convert` succeeds (the conversion run with
+    /// its output discarded: every check `convert` makes).
     pub convertible: Option<Result<(), ConvertError>>,
     /// State dicts: tensors `convert` would drop.
     pub dropped: Vec<Dropped>,
@@ -82,8 +82,8 @@ pub fn inspect(bytes: &[u8], kind: InputKind, opts: &ConvertOptions) -> Result<I
     if let Some(s) = &sd.selected {
         notes.push(format!("state dict under `{s}`"));
     }
-    if sd.stripped_module_prefix {
-        notes.push("`module.` prefix stripped from every key".into());
+    if !sd.stripped_prefix.is_empty() {
+        notes.push(format!("`{}` prefix stripped from every key", sd.stripped_prefix));
     }
     if is_converted(&sd) {
         let metadata: BTreeMap<String, String> = sd.metadata.clone().unwrap_or_default().into_iter().collect();
@@ -122,8 +122,9 @@ pub fn inspect(bytes: &[u8], kind: InputKind, opts: &ConvertOptions) -> Result<I
     let tensors = infos(&sd);
     let file_kind = if kind == InputKind::Pth { FileKind::Pth } else { FileKind::StateDict };
     let (config, convertible, dropped) = match crate::convert::derive_config(&sd, opts) {
-        Err(e) => (Err(e), None, Vec::new()),
-        Ok(cfg) => match check_state_dict(sd, opts) {
+        Err(e) => (Err(crate::convert::explain_missing(e, &sd)), None, Vec::new()),
+        // The key map is applied already.
+        Ok(cfg) => match check_state_dict(sd, &ConvertOptions { key_map: crate::keymap::KeyMap::default(), ..opts.clone() }) {
             Ok((_, report)) => (Ok(cfg), Some(Ok(())), report.dropped),
             Err(e) => (Ok(cfg), Some(Err(e)), Vec::new()),
         },

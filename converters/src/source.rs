@@ -11,8 +11,13 @@ use crate::error::ConvertError;
 use crate::keymap::KeyMap;
 use crate::pth::{self, DType, PthLimits, Select};
 
-/// The DataParallel / EMA-wrapper prefix, stripped when every key has it.
-const MODULE_PREFIX: &str = "module.";
+/// Prefixes that wrappers put in front of every key, stripped (repeatedly,
+/// for nested wrappers) while every key carries the same one:
+/// DataParallel / DistributedDataParallel and EMA wrappers (`module.`),
+/// `torch.compile` (`_orig_mod.`) and a LightningModule holding the model
+/// as `self.model` (`model.`; Lightning saves it under `state_dict`, which
+/// the `.pth` reader selects).
+pub const WRAPPER_PREFIXES: [&str; 3] = ["module.", "_orig_mod.", "model."];
 
 /// What kind of file a byte buffer holds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -159,8 +164,9 @@ pub struct StateDict<'a> {
     /// The `__metadata__` of a safetensors input (a converted file has
     /// `gaze_detr.format`).
     pub metadata: Option<HashMap<String, String>>,
-    /// Whether a `module.` prefix was stripped from every key.
-    pub stripped_module_prefix: bool,
+    /// The wrapper prefixes stripped from every key, outermost first (e.g.
+    /// `module._orig_mod.`); empty when none.
+    pub stripped_prefix: String,
     /// The top-level key the state dict was found under, if chosen by name.
     pub selected: Option<String>,
 }
@@ -209,16 +215,23 @@ impl<'a> StateDict<'a> {
         self.index.contains_key(name)
     }
 
-    /// Strips `module.` from every key when every key has it.
-    fn strip_module_prefix(&mut self) -> Result<(), ConvertError> {
-        if self.tensors.is_empty() || !self.tensors.iter().all(|t| t.name.starts_with(MODULE_PREFIX)) {
-            return Ok(());
+    /// Strips [`WRAPPER_PREFIXES`] while every key carries the same one.
+    fn strip_wrapper_prefixes(&mut self) -> Result<(), ConvertError> {
+        let mut stripped = false;
+        while let Some(p) = WRAPPER_PREFIXES
+            .iter()
+            .find(|p| !self.tensors.is_empty() && self.tensors.iter().all(|t| t.name.starts_with(*p)))
+        {
+            for t in &mut self.tensors {
+                t.name = t.name.split_off(p.len());
+            }
+            self.stripped_prefix.push_str(p);
+            stripped = true;
         }
-        for t in &mut self.tensors {
-            t.name = t.name.split_off(MODULE_PREFIX.len());
+        if stripped {
+            self.reindex()?;
         }
-        self.stripped_module_prefix = true;
-        self.reindex()
+        Ok(())
     }
 
     /// Renames every key through the map; two keys landing on one name are
@@ -319,10 +332,12 @@ pub fn read_pth(bytes: &[u8], select: &SourceSelect, limits: &PthLimits) -> Resu
         })
         .collect();
     // The reader already stripped a common `module.` prefix and rejected
-    // duplicate keys.
+    // duplicate keys; the other wrappers are stripped here, as for
+    // safetensors inputs.
     let mut sd = StateDict::new(tensors)?;
     sd.kind = Some(InputKind::Pth);
     sd.selected = selected;
+    sd.strip_wrapper_prefixes()?;
     Ok(sd)
 }
 
@@ -337,8 +352,8 @@ fn st_dtype(d: Dtype) -> SrcDtype {
 }
 
 /// Reads a safetensors file (a plain state dict, or a converted file for
-/// `inspect`); tensor data stays borrowed from `bytes`. A common `module.`
-/// prefix is stripped.
+/// `inspect`); tensor data stays borrowed from `bytes`. Common wrapper
+/// prefixes ([`WRAPPER_PREFIXES`]) are stripped.
 pub fn read_safetensors(bytes: &[u8]) -> Result<StateDict<'_>, ConvertError> {
     let st = SafeTensors::deserialize(bytes).map_err(|e| ConvertError::Source { reason: format!("not a valid safetensors file: {e}") })?;
     let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| ConvertError::Source { reason: format!("not a valid safetensors file: {e}") })?;
@@ -352,6 +367,6 @@ pub fn read_safetensors(bytes: &[u8]) -> Result<StateDict<'_>, ConvertError> {
     let mut sd = StateDict::new(tensors)?;
     sd.kind = Some(InputKind::Safetensors);
     sd.metadata = meta.metadata().clone();
-    sd.strip_module_prefix()?;
+    sd.strip_wrapper_prefixes()?;
     Ok(sd)
 }

@@ -459,7 +459,7 @@ fn missing_tensor_is_an_error_naming_it() {
     for key in ["transformer.encoder.layers.1.norm2.bias", "backbone.0.body.layer2.1.bn2.running_var", "paqi.type_embed.weight", "input_proj.3.0.weight"] {
         let ts: Vec<T> = load_st(&read(&case.model_safetensors_path())).into_iter().filter(|t| t.name != key).collect();
         let err = conv_st(&save_st(&ts), &opts).unwrap_err();
-        let ConvertError::Missing { names } = &err else { panic!("{key}: {err}") };
+        let ConvertError::Missing { names, .. } = &err else { panic!("{key}: {err}") };
         assert_eq!(names, &[key.to_owned()]);
         assert!(err.to_string().contains(key));
     }
@@ -734,7 +734,7 @@ fn module_prefix_is_stripped_from_safetensors() {
     let reference = out_tensors(&conv_st(&save_st(&base), &opts).unwrap().bytes);
     let prefixed: Vec<T> = base.iter().map(|t| T { name: format!("module.{}", t.name), ..t.clone() }).collect();
     let out = conv_st(&save_st(&prefixed), &opts).unwrap();
-    assert!(out.report.stripped_module_prefix);
+    assert_eq!(out.report.stripped_prefix, "module.");
     let got = out_tensors(&out.bytes);
     for (n, t) in &reference {
         assert_eq!(t.data, got[n].data, "{n}");
@@ -905,4 +905,211 @@ fn cli_convert_and_inspect() {
     assert_eq!(r.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&r.stderr).contains("error:"));
     assert!(!tmp("never.safetensors").exists());
+}
+
+// ------------------------------------------------- careless inputs (issue 23)
+
+#[test]
+fn every_wrapper_prefix_gives_the_plain_tensors() {
+    let case = tiny("tiny_m1");
+    let opts = opts_for(&case);
+    let base = load_st(&read(&case.model_safetensors_path()));
+    let reference = out_tensors(&conv_st(&save_st(&base), &opts).unwrap().bytes);
+    for prefix in ["module.", "_orig_mod.", "model.", "model._orig_mod.", "module._orig_mod.", "_orig_mod.module."] {
+        let prefixed: Vec<T> = base.iter().map(|t| T { name: format!("{prefix}{}", t.name), ..t.clone() }).collect();
+        let out = conv_st(&save_st(&prefixed), &opts).unwrap_or_else(|e| panic!("{prefix}: {e}"));
+        assert_eq!(out.report.stripped_prefix, prefix);
+        assert!(out.report.to_string().contains(&format!("`{prefix}` prefix stripped")), "{}", out.report);
+        let got = out_tensors(&out.bytes);
+        assert_eq!(got.len(), reference.len(), "{prefix}");
+        for (n, t) in &reference {
+            assert_eq!(t.data, got[n].data, "{prefix}: {n}");
+        }
+        let i = inspect(&save_st(&prefixed), InputKind::Safetensors, &opts).unwrap();
+        assert!(matches!(i.convertible, Some(Ok(()))), "{prefix}: {i}");
+    }
+    // A prefix on only some keys is not stripped: the error counts the
+    // unrecognised keys, shows a few and names the key map that fixes it.
+    let mut mixed: Vec<T> = base.iter().map(|t| T { name: format!("net.{}", t.name), ..t.clone() }).collect();
+    mixed.push(T { name: "criterion.empty_weight".into(), dtype: Dtype::F32, shape: vec![2], data: vec![0; 8] });
+    let err = conv_st(&save_st(&mixed), &opts).unwrap_err();
+    let ConvertError::Missing { unrecognised, suggested_map, .. } = &err else { panic!("{err}") };
+    assert_eq!(unrecognised.len(), mixed.len());
+    assert_eq!(suggested_map, &Some(("net.".to_string(), String::new())));
+    let text = err.to_string();
+    assert!(text.contains(&format!("{} key(s) of the checkpoint are not recognised", mixed.len())), "{text}");
+    assert!(text.contains("`net. -> `") && text.contains("--key-map FILE"), "{text}");
+    // And the suggested map does fix it (the odd key then is merely unknown).
+    let map = KeyMap::from_rules([("net.", "")]).unwrap();
+    let o = ConvertOptions { key_map: map, allow_unknown: true, ..opts.clone() };
+    let fixed = out_tensors(&conv_st(&save_st(&mixed), &o).unwrap().bytes);
+    assert!(reference.iter().all(|(n, t)| fixed[n].data == t.data));
+}
+
+#[test]
+fn inspect_says_convertible_exactly_when_convert_succeeds() {
+    let case = tiny("tiny_m2");
+    let opts = opts_for(&case);
+    let base = load_st(&read(&case.model_safetensors_path()));
+    let edit = |name: &str, f: &dyn Fn(&mut T)| {
+        let mut ts = base.clone();
+        f(find(&mut ts, name));
+        save_st(&ts)
+    };
+    let nan = |t: &mut T| {
+        let mut v = t.f32s();
+        v[1] = f32::NAN;
+        t.set_f32s(&v);
+    };
+    let bump = |t: &mut T| {
+        let mut v = t.f32s();
+        v[0] += 1e-3;
+        t.set_f32s(&v);
+    };
+    // Beyond f16 even with the per-tensor exponent (capped at -40).
+    let huge = |t: &mut T| {
+        let mut v = t.f32s();
+        v[0] = 1e20;
+        t.set_f32s(&v);
+    };
+    let int64 = |t: &mut T| {
+        t.dtype = Dtype::I64;
+        t.data = vec![0; t.data.len() * 2];
+    };
+    let rejected: Vec<(&str, Vec<u8>, ConvertOptions)> = vec![
+        ("NaN weight", edit("transformer.level_embed", &nan), opts.clone()),
+        ("int64 tensor", edit("rpfm.gamma", &int64), opts.clone()),
+        ("aliases that differ", edit("transformer.decoder.bbox_embed.1.layers.0.weight", &bump), opts.clone()),
+        ("negative running_var", edit("backbone.0.body.layer1.1.bn2.running_var", &|t: &mut T| t.set_f32s(&vec![-1.0; t.shape[0]])), opts.clone()),
+        ("beyond f16", edit("transformer.level_embed", &huge), ConvertOptions { dtype: WeightDtype::F16, ..opts.clone() }),
+    ];
+    for (what, bytes, o) in rejected {
+        let convert_err = conv_st(&bytes, &o).unwrap_err();
+        let i = inspect(&bytes, InputKind::Safetensors, &o).unwrap();
+        assert_eq!(i.convertible, Some(Err(convert_err.clone())), "{what}");
+        assert!(i.to_string().contains(&format!("convertible: no: {convert_err}")), "{what}: {i}");
+    }
+    let ok = save_st(&base);
+    assert!(conv_st(&ok, &opts).is_ok());
+    assert_eq!(inspect(&ok, InputKind::Safetensors, &opts).unwrap().convertible, Some(Ok(())));
+}
+
+/// The entries of a stored zip as torch writes it (no comment, no ZIP64),
+/// from its central directory, in directory order.
+fn stored_entries(zip: &[u8]) -> Vec<(String, Vec<u8>)> {
+    let le16 = |i: usize| u16::from_le_bytes([zip[i], zip[i + 1]]) as usize;
+    let le32 = |i: usize| u32::from_le_bytes(zip[i..i + 4].try_into().unwrap()) as usize;
+    let eocd = zip.len() - 22;
+    assert_eq!(le32(eocd), 0x0605_4b50);
+    let (n, mut at) = (le16(eocd + 10), le32(eocd + 16));
+    let mut out = Vec::new();
+    for _ in 0..n {
+        assert_eq!(le32(at), 0x0201_4b50);
+        assert_eq!(le16(at + 10), 0, "a stored entry");
+        let (size, name_len, extra_len, comment_len, local) = (le32(at + 20), le16(at + 28), le16(at + 30), le16(at + 32), le32(at + 42));
+        let name = String::from_utf8(zip[at + 46..at + 46 + name_len].to_vec()).unwrap();
+        let start = local + 30 + le16(local + 26) + le16(local + 28);
+        out.push((name, zip[start..start + size].to_vec()));
+        at += 46 + name_len + extra_len + comment_len;
+    }
+    out
+}
+
+/// A zip of deflated entries (as `zip -r` or Python's ZIP_DEFLATED write).
+fn deflated_zip(entries: &[(String, Vec<u8>)]) -> Vec<u8> {
+    let (mut out, mut central) = (Vec::new(), Vec::new());
+    let p16 = |v: &mut Vec<u8>, x: usize| v.extend_from_slice(&(x as u16).to_le_bytes());
+    let p32 = |v: &mut Vec<u8>, x: usize| v.extend_from_slice(&(x as u32).to_le_bytes());
+    for (name, data) in entries {
+        let body = miniz_oxide::deflate::compress_to_vec(data, 9);
+        let (offset, crc) = (out.len(), crc32fast::hash(data) as usize);
+        p32(&mut out, 0x0403_4b50);
+        for x in [20, 0, 8, 0, 0] {
+            p16(&mut out, x);
+        }
+        for x in [crc, body.len(), data.len()] {
+            p32(&mut out, x);
+        }
+        p16(&mut out, name.len());
+        p16(&mut out, 0);
+        out.extend_from_slice(name.as_bytes());
+        out.extend_from_slice(&body);
+        p32(&mut central, 0x0201_4b50);
+        for x in [20, 20, 0, 8, 0, 0] {
+            p16(&mut central, x);
+        }
+        for x in [crc, body.len(), data.len()] {
+            p32(&mut central, x);
+        }
+        for x in [name.len(), 0, 0, 0, 0] {
+            p16(&mut central, x);
+        }
+        p32(&mut central, 0);
+        p32(&mut central, offset);
+        central.extend_from_slice(name.as_bytes());
+    }
+    let (cd_offset, cd_size) = (out.len(), central.len());
+    out.extend_from_slice(&central);
+    p32(&mut out, 0x0605_4b50);
+    for x in [0, 0, entries.len(), entries.len()] {
+        p16(&mut out, x);
+    }
+    p32(&mut out, cd_size);
+    p32(&mut out, cd_offset);
+    p16(&mut out, 0);
+    out
+}
+
+#[test]
+fn a_deflated_checkpoint_converts_to_the_same_tensors() {
+    for name in ["tiny_m4", "tiny_m0"] {
+        let case = tiny(name);
+        let opts = opts_for(&case);
+        let stored = read(&case.model_pth_path());
+        let entries = stored_entries(&stored);
+        assert!(entries.iter().any(|(n, _)| n.ends_with("/data.pkl")), "{name}: {:?}", entries.iter().map(|e| &e.0).collect::<Vec<_>>());
+        let deflated = deflated_zip(&entries);
+        assert!(deflated.len() < stored.len(), "{name}: deflate shrinks the checkpoint");
+        let a = out_tensors(&convert(&stored, InputKind::Pth, &opts).unwrap().bytes);
+        let b = out_tensors(&convert(&deflated, InputKind::Pth, &opts).unwrap().bytes);
+        assert_eq!(a.len(), b.len());
+        for (n, t) in &a {
+            assert_eq!(t.data, b[n].data, "{name}: {n}");
+        }
+        // One flipped byte of a deflated stream: a typed error, no panic.
+        let mut broken = deflated.clone();
+        let mid = broken.len() / 3;
+        broken[mid] ^= 0xff;
+        assert!(convert(&broken, InputKind::Pth, &opts).is_err());
+    }
+}
+
+/// `gaze-detr-convert` with stdout a pipe whose reader is already closed.
+fn convert_cli_into_closed_pipe(args: &[&str]) -> (i32, String) {
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let out = Command::new(env!("CARGO_BIN_EXE_gaze-detr-convert"))
+        .args(args)
+        .stdout(std::process::Stdio::from(writer))
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .unwrap();
+    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+#[test]
+fn the_converter_cli_ends_quietly_on_a_closed_stdout() {
+    let case = tiny("tiny_m1");
+    let src = case.model_pth_path();
+    let (code, err) = convert_cli_into_closed_pipe(&["inspect", &src.to_string_lossy(), "--nheads", "4"]);
+    assert_eq!((code, err.as_str()), (0, ""));
+    let (code, err) = convert_cli_into_closed_pipe(&["--help"]);
+    assert_eq!((code, err.as_str()), (0, ""));
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("converters-closed-pipe");
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = dir.join("m.safetensors");
+    let _ = std::fs::remove_file(&out);
+    let (code, err) = convert_cli_into_closed_pipe(&["convert", &src.to_string_lossy(), &out.to_string_lossy(), "--nheads", "4", "--input-size", "128x128", "--num-select", "40"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(check_converted(&std::fs::read(&out).unwrap()).is_ok());
 }

@@ -223,6 +223,9 @@ fn legacy_format_is_a_typed_error() {
         read("legacy.pth", Select::Auto).unwrap_err(),
         PthError::LegacyFormat
     );
+    // Current torch still writes it on request: the message says so.
+    let text = PthError::LegacyFormat.to_string();
+    assert!(text.contains("_use_new_zipfile_serialization=False") && !text.contains("pre-1.6"), "{text}");
     assert_eq!(
         read_state_dict(b"hello", Select::Auto, &PthLimits::default()).unwrap_err(),
         PthError::NotAZip

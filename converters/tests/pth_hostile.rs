@@ -27,7 +27,10 @@ struct ZipOpts {
 struct Entry<'a> {
     name: &'a str,
     data: &'a [u8],
+    /// 0 stored, 8 deflated (compressed here), anything else written raw.
     method: u16,
+    /// Uncompressed size to declare instead of the true one.
+    declared: Option<u32>,
 }
 
 fn e<'a>(name: &'a str, data: &'a [u8]) -> Entry<'a> {
@@ -35,6 +38,17 @@ fn e<'a>(name: &'a str, data: &'a [u8]) -> Entry<'a> {
         name,
         data,
         method: 0,
+        declared: None,
+    }
+}
+
+/// A deflated entry (optionally declaring another inflated size).
+fn deflated<'a>(name: &'a str, data: &'a [u8], declared: Option<u32>) -> Entry<'a> {
+    Entry {
+        name,
+        data,
+        method: 8,
+        declared,
     }
 }
 
@@ -55,6 +69,12 @@ fn zip(entries: &[Entry<'_>], o: ZipOpts) -> Vec<u8> {
     for en in entries {
         let offset = out.len() as u64;
         let crc = crc32fast::hash(en.data);
+        let body = if en.method == 8 {
+            miniz_oxide::deflate::compress_to_vec(en.data, 6)
+        } else {
+            en.data.to_vec()
+        };
+        let (csize, usize_) = (body.len() as u32, en.declared.unwrap_or(en.data.len() as u32));
         let base = out.len() + 30 + en.name.len() + 4;
         let pad = (64 - base % 64) % 64;
         put32(&mut out, 0x0403_4b50);
@@ -64,15 +84,15 @@ fn zip(entries: &[Entry<'_>], o: ZipOpts) -> Vec<u8> {
         put16(&mut out, 0);
         put16(&mut out, 0);
         put32(&mut out, crc);
-        put32(&mut out, en.data.len() as u32);
-        put32(&mut out, en.data.len() as u32);
+        put32(&mut out, csize);
+        put32(&mut out, usize_);
         put16(&mut out, en.name.len() as u16);
         put16(&mut out, (pad + 4) as u16);
         out.extend_from_slice(en.name.as_bytes());
         put16(&mut out, 0x4246); // "FB" padding field, as torch writes
         put16(&mut out, pad as u16);
         out.resize(out.len() + pad, b'Z');
-        out.extend_from_slice(en.data);
+        out.extend_from_slice(&body);
 
         put32(&mut central, 0x0201_4b50);
         put16(&mut central, 45);
@@ -82,13 +102,13 @@ fn zip(entries: &[Entry<'_>], o: ZipOpts) -> Vec<u8> {
         put16(&mut central, 0);
         put16(&mut central, 0);
         put32(&mut central, crc);
-        let (size32, off32) = if o.zip64_extra {
-            (u32::MAX, u32::MAX)
+        let (csize32, usize32, off32) = if o.zip64_extra {
+            (u32::MAX, u32::MAX, u32::MAX)
         } else {
-            (en.data.len() as u32, offset as u32)
+            (csize, usize_, offset as u32)
         };
-        put32(&mut central, size32);
-        put32(&mut central, size32);
+        put32(&mut central, csize32);
+        put32(&mut central, usize32);
         put16(&mut central, en.name.len() as u16);
         put16(&mut central, if o.zip64_extra { 4 + 24 } else { 0 });
         put16(&mut central, 0);
@@ -100,8 +120,8 @@ fn zip(entries: &[Entry<'_>], o: ZipOpts) -> Vec<u8> {
         if o.zip64_extra {
             put16(&mut central, 1);
             put16(&mut central, 24);
-            put64(&mut central, en.data.len() as u64);
-            put64(&mut central, en.data.len() as u64);
+            put64(&mut central, u64::from(usize_));
+            put64(&mut central, u64::from(csize));
             put64(&mut central, offset);
         }
     }
@@ -439,58 +459,84 @@ fn zip64_record_disagreeing_with_the_classic_one_is_rejected() {
 }
 
 #[test]
-fn compressed_entries_are_a_typed_error() {
+fn deflated_entries_read_as_stored_ones() {
     let pkl = two_tensors();
     let g = grid();
-    let bytes = zip(
-        &[
-            Entry {
-                name: "archive/data.pkl",
-                data: &pkl,
-                method: 8,
-            },
-            e("archive/data/0", &g),
-        ],
-        ZipOpts::default(),
-    );
-    let err = read(&bytes).unwrap_err();
-    assert_eq!(
-        err,
-        PthError::UnsupportedCompression {
-            name: "archive/data.pkl".into(),
-            method: 8
-        }
-    );
-    // A compressed storage that is referenced is an error too...
-    let bytes = zip(
-        &[
-            e("archive/data.pkl", &pkl),
-            Entry {
-                name: "archive/data/0",
-                data: &g,
-                method: 8,
-            },
-        ],
-        ZipOpts::default(),
-    );
-    assert!(matches!(
-        read(&bytes).unwrap_err(),
-        PthError::UnsupportedCompression { .. }
-    ));
+    let stored = read(&zip(&[e("archive/data.pkl", &pkl), e("archive/data/0", &g)], ZipOpts::default())).unwrap();
+    for o in [ZipOpts::default(), ZipOpts { zip64_extra: true, zip64_end: true, ..ZipOpts::default() }] {
+        let bytes = zip(&[deflated("archive/data.pkl", &pkl, None), deflated("archive/data/0", &g, None)], o);
+        assert_eq!(read(&bytes).unwrap(), stored);
+    }
+}
+
+#[test]
+fn deflate_faults_and_zip_bombs_are_refused_within_their_caps() {
+    let pkl = two_tensors();
+    let g = grid();
+    let with = |storage: Entry<'_>| zip(&[e("archive/data.pkl", &pkl), storage], ZipOpts::default());
+    // Declared sizes that the stream does not inflate to.
+    for declared in [g.len() as u32 - 4, g.len() as u32 + 4] {
+        let err = read(&with(deflated("archive/data/0", &g, Some(declared)))).unwrap_err();
+        assert!(matches!(&err, PthError::BadEntry { name, reason } if name == "archive/data/0" && reason.contains("declares")), "{err}");
+    }
+    // A corrupt stream: the CRC of what it inflates to is checked too.
+    let mut bad = zip(&[e("archive/data.pkl", &pkl), deflated("archive/data/0", &g, None)], ZipOpts::default());
+    let body = miniz_oxide::deflate::compress_to_vec(&g, 6);
+    let at = bad.windows(body.len()).position(|w| w == body.as_slice()).unwrap();
+    bad[at + body.len() / 2] ^= 0x55;
+    let err = read(&bad).unwrap_err();
+    assert!(matches!(err, PthError::BadEntry { .. } | PthError::CrcMismatch { .. }), "{err}");
+    // A zip bomb: 64 MiB of zeros deflate to about 64 KiB (ratio ~1000),
+    // refused before anything is inflated; the caps are fields to raise.
+    let zeros = vec![0u8; 64 << 20];
+    let bomb = with(deflated("archive/data/0", &zeros, None));
+    assert!(bomb.len() < 1 << 20, "{}", bomb.len());
+    let err = quick("zip bomb", || read(&bomb).unwrap_err());
+    assert_eq!(err, PthError::LimitExceeded { what: "max_inflate_ratio", limit: 256 });
+    let mut limits = PthLimits::default();
+    limits.max_inflated_bytes = 32 << 20;
+    limits.max_inflate_ratio = 2000;
+    let err = read_state_dict(&bomb, Select::Auto, &limits).unwrap_err();
+    assert_eq!(err, PthError::LimitExceeded { what: "max_inflated_bytes", limit: 32 << 20 });
+    // Within raised caps it inflates (and then fails only because the
+    // storage is not the 12 floats the pickle declares).
+    limits.max_inflated_bytes = 128 << 20;
+    let err = read_state_dict(&bomb, Select::Auto, &limits).unwrap_err();
+    assert!(matches!(err, PthError::BadTensor { .. }), "{err}");
+    // Small entries pass the ratio cap whatever their ratio.
+    let small = vec![0u8; 4096];
+    assert!(matches!(read(&with(deflated("archive/data/0", &small, None))).unwrap_err(), PthError::BadTensor { .. }));
+}
+
+#[test]
+fn other_compression_methods_are_a_typed_error() {
+    let pkl = two_tensors();
+    let g = grid();
+    let bzip2 = |name, data| Entry { name, data, method: 12, declared: None };
+    let err = read(&zip(&[bzip2("archive/data.pkl", &pkl), e("archive/data/0", &g)], ZipOpts::default())).unwrap_err();
+    assert_eq!(err, PthError::UnsupportedCompression { name: "archive/data.pkl".into(), method: 12 });
+    assert!(err.to_string().contains("only stored (0) and deflated (8) entries are read"), "{err}");
+    let err = read(&zip(&[e("archive/data.pkl", &pkl), bzip2("archive/data/0", &g)], ZipOpts::default())).unwrap_err();
+    assert!(matches!(err, PthError::UnsupportedCompression { .. }), "{err}");
     // ...but one that is never referenced is never looked at.
-    let bytes = zip(
-        &[
-            e("archive/data.pkl", &pkl),
-            e("archive/data/0", &g),
-            Entry {
-                name: "archive/data/9",
-                data: &g,
-                method: 8,
-            },
-        ],
-        ZipOpts::default(),
-    );
+    let bytes = zip(&[e("archive/data.pkl", &pkl), e("archive/data/0", &g), bzip2("archive/data/9", &g)], ZipOpts::default());
     assert!(read(&bytes).is_ok());
+}
+
+#[test]
+fn lightning_and_compile_wrappers_are_stripped() {
+    // {'state_dict': {'model._orig_mod.a': t, 'model._orig_mod.b': t}, 'epoch': 3}
+    let mut p = P::new();
+    p.dict().mark().str("epoch").int(3).str("state_dict").dict().mark();
+    for name in ["model._orig_mod.a", "model._orig_mod.b"] {
+        p.str(name).tensor("FloatStorage", "0", 12, 0, &[3, 4], &[4, 1]);
+    }
+    p.setitems().setitems().stop();
+    let bytes = ckpt("archive", &p.bytes(), &[("0", grid())], ZipOpts::default());
+    let sd = converters::source::read_pth(&bytes, &converters::SourceSelect::Auto, &PthLimits::default()).unwrap();
+    let names: Vec<&str> = sd.tensors().iter().map(|t| t.name.as_str()).collect();
+    assert_eq!(names, ["a", "b"]);
+    assert_eq!(sd.stripped_prefix, "model._orig_mod.");
 }
 
 #[test]

@@ -11,13 +11,46 @@ use converters::source::read_pth;
 use converters::{convert_state_dict_to, inspect, read_source, sha256_hex, ConvertError, ConvertOptions, InputKind, KeyMap, SourceSelect};
 use engine_core::format::WeightDtype;
 
+/// Write to stdout; once a write fails (the reader of a pipe has gone:
+/// `| head`, `| true`) the rest of the output is dropped quietly instead of
+/// panicking as `println!` does, and the run finishes as it would have.
+fn stdout(args: std::fmt::Arguments<'_>) {
+    use std::io::Write;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    static GONE: AtomicBool = AtomicBool::new(false);
+    if GONE.load(Ordering::Relaxed) {
+        return;
+    }
+    let mut o = std::io::stdout().lock();
+    if o.write_fmt(args).and_then(|()| o.flush()).is_err() {
+        GONE.store(true, Ordering::Relaxed);
+    }
+}
+
+/// Write a line to stderr, ignoring a closed stderr.
+fn stderr(args: std::fmt::Arguments<'_>) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr().lock(), "{args}");
+}
+
+macro_rules! say {
+    ($($t:tt)*) => { stdout(format_args!($($t)*)) };
+}
+macro_rules! sayln {
+    ($($t:tt)*) => { stdout(format_args!("{}\n", format_args!($($t)*))) };
+}
+macro_rules! complain {
+    ($($t:tt)*) => { stderr(format_args!($($t)*)) };
+}
+
 const USAGE: &str = "\
 usage:
   gaze-detr-convert convert IN OUT [options]
   gaze-detr-convert inspect FILE [--nheads N] [--select S] [--key-map FILE]
 
-IN is a PyTorch checkpoint (.pth, torch >= 1.6 zip) or a .safetensors state
-dict; OUT is the engine's weight file (safetensors with gaze_detr metadata).
+IN is a PyTorch checkpoint (.pth: the zip format of torch.save, stored or
+re-zipped with deflate) or a .safetensors state dict, wrappers' key prefixes
+(module., _orig_mod., model.) stripped; OUT is the engine's weight file (safetensors with gaze_detr metadata).
 `inspect` accepts a .pth, a .safetensors state dict or a converted file.
 
 options (defaults from the inference contract):
@@ -227,13 +260,13 @@ fn run_convert(input: &Path, output: &Path, mut opts: ConvertOptions) -> Result<
         }
     };
     std::fs::rename(&tmp, output).map_err(|e| Failure::Io(format!("{}: {e}", output.display())))?;
-    println!("{} -> {}", input.display(), output.display());
-    println!("{report}");
-    println!("module set: {}", config.modules.module_set());
+    sayln!("{} -> {}", input.display(), output.display());
+    sayln!("{report}");
+    sayln!("module set: {}", config.modules.module_set());
     for line in converters::inspect::describe_config(&config).lines() {
-        println!("  {line}");
+        sayln!("  {line}");
     }
-    println!("converted in {:.2} s", t0.elapsed().as_secs_f64());
+    sayln!("converted in {:.2} s", t0.elapsed().as_secs_f64());
     Ok(())
 }
 
@@ -241,7 +274,7 @@ fn run_inspect(path: &Path, opts: &ConvertOptions) -> Result<bool, Failure> {
     let bytes = read_file(path)?;
     let kind = kind_of(&bytes, path)?;
     let report = inspect(&bytes, kind, opts)?;
-    print!("{report}");
+    say!("{report}");
     let ok = !matches!(report.validation, Some(Err(_)))
         && !matches!(report.engine_load, Some(Err(_)))
         && !matches!(report.convertible, Some(Err(_))) && report.config.is_ok();
@@ -254,11 +287,11 @@ fn run(args: &[String]) -> Result<bool, Failure> {
     };
     match cmd.as_str() {
         "-h" | "--help" | "help" => {
-            print!("{USAGE}");
+            say!("{USAGE}");
             Ok(true)
         }
         "-V" | "--version" => {
-            println!("gaze-detr-convert {}", env!("CARGO_PKG_VERSION"));
+            sayln!("gaze-detr-convert {}", env!("CARGO_PKG_VERSION"));
             Ok(true)
         }
         "convert" => {
@@ -286,15 +319,15 @@ fn main() -> ExitCode {
         Ok(true) => ExitCode::SUCCESS,
         Ok(false) => ExitCode::from(1),
         Err(Failure::Usage(Usage(m))) => {
-            eprintln!("error: {m}\n\n{USAGE}");
+            complain!("error: {m}\n\n{USAGE}");
             ExitCode::from(2)
         }
         Err(Failure::Convert(e)) => {
-            eprintln!("error: {e}");
+            complain!("error: {e}");
             ExitCode::from(1)
         }
         Err(Failure::Io(m)) => {
-            eprintln!("error: {m}");
+            complain!("error: {m}");
             ExitCode::from(1)
         }
     }

@@ -11,9 +11,11 @@ use core::fmt;
 pub enum PthError {
     /// No end-of-central-directory record: the bytes are not a zip archive.
     NotAZip,
-    /// The file is a pre-1.6 `torch.save` checkpoint (a bare pickle stream
-    /// with torch's legacy magic number), which this reader does not accept.
-    /// Re-save it with a current torch (`torch.save(torch.load(f), g)`).
+    /// The file is in torch's legacy (non-zip) serialization: a bare pickle
+    /// stream with torch's legacy magic number, as `torch.save` wrote before
+    /// torch 1.6 and still writes with `_use_new_zipfile_serialization=False`.
+    /// This reader does not accept it; re-save it in the zip format
+    /// (`torch.save(torch.load(f), g)` with the default serialization).
     LegacyFormat,
     /// A structure of the zip archive is malformed or inconsistent.
     BadZip {
@@ -39,8 +41,9 @@ pub enum PthError {
         /// What is wrong.
         reason: String,
     },
-    /// A zip entry needed by the reader is not stored uncompressed.
-    /// `torch.save` always stores entries; a re-zipped checkpoint may not be.
+    /// A zip entry needed by the reader is neither stored nor deflated
+    /// (`torch.save` stores entries; a re-zipped checkpoint may deflate
+    /// them; other methods are not read).
     UnsupportedCompression {
         /// The entry's name.
         name: String,
@@ -136,7 +139,9 @@ impl fmt::Display for PthError {
         match self {
             Self::NotAZip => f.write_str("not a zip archive (no end-of-central-directory record)"),
             Self::LegacyFormat => f.write_str(
-                "legacy (pre-1.6, non-zip) torch.save checkpoint; re-save it with a current torch",
+                "torch's legacy (non-zip) serialization, as torch.save writes before torch 1.6 and with \
+                 _use_new_zipfile_serialization=False; re-save it in the zip format: \
+                 torch.save(torch.load(f), g) with the default serialization",
             ),
             Self::BadZip { reason } => write!(f, "malformed zip archive: {reason}"),
             Self::Truncated { what, offset, needed, available } => write!(
@@ -146,7 +151,7 @@ impl fmt::Display for PthError {
             Self::BadEntry { name, reason } => write!(f, "bad zip entry {name:?}: {reason}"),
             Self::UnsupportedCompression { name, method } => write!(
                 f,
-                "zip entry {name:?} uses compression method {method}; only stored (0) entries are supported"
+                "zip entry {name:?} uses compression method {method}; only stored (0) and deflated (8) entries are read"
             ),
             Self::CrcMismatch { name } => write!(f, "CRC-32 mismatch in zip entry {name:?}"),
             Self::MissingEntry { name } => write!(f, "archive member {name} is missing"),
@@ -161,7 +166,10 @@ impl fmt::Display for PthError {
             Self::Pickle { offset, reason } => {
                 write!(f, "malformed pickle at offset {offset}: {reason}")
             }
-            Self::LimitExceeded { what, limit } => write!(f, "limit exceeded: {what} (limit {limit})"),
+            Self::LimitExceeded { what, limit } => write!(
+                f,
+                "limit exceeded: {what} (limit {limit}; converters::pth::PthLimits::{what} raises it)"
+            ),
             Self::OutOfMemory { bytes } => write!(f, "could not allocate {bytes} bytes"),
             Self::NotAStateDict { reason } => write!(f, "not a state dict: {reason}"),
             Self::SelectKeyMissing { key, available } => {

@@ -44,6 +44,14 @@ pub struct PthLimits {
     /// Largest sum of materialised tensor bytes over the state dict (shared
     /// storages are copied once per key). Default 16 GiB.
     pub max_total_bytes: u64,
+    /// Deflated entries: most inflated bytes per compressed byte of one
+    /// entry (entries inflating to at most 1 MiB are exempt). Deflate's
+    /// own maximum is about 1032; a trained model's weights compress to
+    /// about 1.1. Default 256.
+    pub max_inflate_ratio: u64,
+    /// Deflated entries: most bytes inflated from one archive in all.
+    /// Default 16 GiB.
+    pub max_inflated_bytes: u64,
     /// Verify the CRC-32 of every zip entry that is read (`data.pkl`,
     /// `byteorder` and the storages the state dict references). Default `true`.
     pub verify_crc32: bool,
@@ -62,6 +70,8 @@ impl Default for PthLimits {
             max_tensor_rank: 64,
             max_tensor_bytes: 4 << 30,
             max_total_bytes: 16 << 30,
+            max_inflate_ratio: 256,
+            max_inflated_bytes: 16 << 30,
             verify_crc32: true,
         }
     }

@@ -3,7 +3,8 @@
 //!
 //! # What it reads
 //!
-//! A `.pth`/`.pt` checkpoint is a zip archive of *stored* entries under one
+//! A `.pth`/`.pt` checkpoint is a zip archive of entries (stored, as
+//! `torch.save` writes them, or deflated) under one
 //! top folder (`archive/`, or the stem of the file name it was saved to):
 //!
 //! * `<prefix>/data.pkl` — a pickle (protocol 2 by default) of the saved
@@ -17,8 +18,10 @@
 //!
 //! * The zip central directory, ZIP64 records and local headers are parsed
 //!   here with checked arithmetic; every offset and length is checked
-//!   against the file before use. Compressed or encrypted entries are a
-//!   typed error, not a decompression.
+//!   against the file before use. Deflated entries (a re-zipped
+//!   checkpoint) are inflated within `max_inflate_ratio` and
+//!   `max_inflated_bytes`, to exactly their declared size; other
+//!   compression methods and encrypted entries are a typed error.
 //! * The unpickler is an interpreter of *data* opcodes only. `GLOBAL`
 //!   produces an inert reference; `REDUCE` is interpreted structurally for
 //!   `collections.OrderedDict()` and the torch tensor/parameter rebuild
@@ -46,6 +49,7 @@
 
 mod cursor;
 mod error;
+mod inflate;
 mod limits;
 mod pickle;
 mod select;
@@ -74,8 +78,9 @@ pub enum Select {
     Path(Vec<String>),
 }
 
-/// The magic number a pre-1.6 `torch.save` stream opens with, after
-/// `PROTO 2` and `LONG1 10`.
+/// The magic number torch's legacy (non-zip) serialization opens with,
+/// after `PROTO 2` and `LONG1 10`: the default before torch 1.6, and what
+/// current torch writes with `_use_new_zipfile_serialization=False`.
 const LEGACY_MAGIC: [u8; 14] = [
     0x80, 0x02, 0x8a, 0x0a, 0x6c, 0xfc, 0x9c, 0x46, 0xf9, 0x20, 0x6a, 0xa8, 0x50, 0x19,
 ];
@@ -129,7 +134,7 @@ pub fn read_state_dict(
     let prefix = find_prefix(&archive)?;
 
     let byteorder = format!("{prefix}/byteorder");
-    if let Some(order) = archive.read(byteorder.as_bytes(), limits.verify_crc32)? {
+    if let Some(order) = archive.read(byteorder.as_bytes(), limits)? {
         let order = order.trim_ascii();
         if order != b"little" {
             return Err(PthError::UnsupportedByteOrder {
@@ -145,11 +150,11 @@ pub fn read_state_dict(
             pkl_name.as_bytes(),
             limits.max_pickle_bytes as u64,
             "max_pickle_bytes",
-            limits.verify_crc32,
+            limits,
         )?
         .ok_or_else(|| PthError::MissingEntry {
             name: pkl_name.clone(),
         })?;
-    let graph = pickle::unpickle(pkl, limits)?;
+    let graph = pickle::unpickle(&pkl, limits)?;
     select::materialise(&graph, &archive, prefix, &select, limits)
 }

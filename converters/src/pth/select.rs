@@ -1,5 +1,6 @@
 //! Finding the state dict in the unpickled object and materialising it.
 
+use std::borrow::Cow;
 use std::collections::{HashMap, HashSet};
 
 use super::pickle::{Id, Pickle, Value};
@@ -205,7 +206,7 @@ pub(crate) fn materialise(
     }
     let strip = !items.is_empty() && items.iter().all(|(k, _)| k.starts_with(MODULE_PREFIX));
     let mut seen = HashSet::with_capacity(items.len());
-    let mut storages: HashMap<&str, &[u8]> = HashMap::new();
+    let mut storages: HashMap<&str, Cow<'_, [u8]>> = HashMap::new();
     let mut total: u64 = 0;
     let mut out = Vec::with_capacity(items.len());
     for (key, v) in items {
@@ -235,19 +236,16 @@ pub(crate) fn materialise(
         })?;
         let elem = dtype.size();
 
-        let data = match storages.get(s.key) {
-            Some(d) => *d,
-            None => {
-                let entry = format!("{prefix}/data/{}", s.key);
-                let d = archive
-                    .read(entry.as_bytes(), limits.verify_crc32)?
-                    .ok_or_else(|| PthError::MissingStorage {
-                        key: s.key.to_owned(),
-                    })?;
-                storages.insert(s.key, d);
-                d
-            }
-        };
+        if !storages.contains_key(s.key) {
+            let entry = format!("{prefix}/data/{}", s.key);
+            let d = archive
+                .read(entry.as_bytes(), limits)?
+                .ok_or_else(|| PthError::MissingStorage {
+                    key: s.key.to_owned(),
+                })?;
+            storages.insert(s.key, d);
+        }
+        let data: &[u8] = storages.get(s.key).map_or(&[], |d| d);
         let storage_bytes = s.numel.checked_mul(elem as u64);
         if storage_bytes != Some(data.len() as u64) {
             return Err(bad(format!(

@@ -1,12 +1,17 @@
 //! A minimal, strict reader for the zip archives `torch.save` writes:
-//! stored (uncompressed) entries, optional ZIP64 records, one disk.
+//! stored (uncompressed) entries, optional ZIP64 records, one disk; and
+//! deflated entries of re-zipped checkpoints, within the caps of
+//! [`super::inflate`].
 //!
 //! Only the central directory is parsed eagerly; an entry's local header and
 //! data are looked at (and CRC-checked) only when the entry is read.
 
+use std::borrow::Cow;
+use std::cell::Cell;
 use std::collections::HashMap;
 
 use super::cursor::Cursor;
+use super::inflate;
 use super::{PthError, PthLimits};
 
 const EOCD_SIG: u32 = 0x0605_4b50;
@@ -20,6 +25,9 @@ const CENTRAL_LEN: u64 = 46;
 const LOCAL_SIG: u32 = 0x0403_4b50;
 const ZIP64_EXTRA_ID: u16 = 0x0001;
 const MAX_COMMENT: usize = 0xFFFF;
+
+const METHOD_STORED: u16 = 0;
+const METHOD_DEFLATE: u16 = 8;
 
 const FLAG_ENCRYPTED: u16 = 0x0001;
 const FLAG_DATA_DESCRIPTOR: u16 = 0x0008;
@@ -43,6 +51,8 @@ pub(crate) struct Archive<'a> {
     entries: HashMap<&'a [u8], CentralEntry>,
     /// Where the central directory starts: entry data must end before it.
     cd_offset: u64,
+    /// Bytes inflated from deflated entries so far (`max_inflated_bytes`).
+    inflated: Cell<u64>,
 }
 
 fn bad_zip(reason: impl Into<String>) -> PthError {
@@ -319,6 +329,7 @@ impl<'a> Archive<'a> {
             file,
             entries,
             cd_offset: dir.cd_offset,
+            inflated: Cell::new(0),
         })
     }
 
@@ -334,37 +345,38 @@ impl<'a> Archive<'a> {
         name: &[u8],
         max: u64,
         what: &'static str,
-        verify_crc32: bool,
-    ) -> Result<Option<&'a [u8]>, PthError> {
+        limits: &PthLimits,
+    ) -> Result<Option<Cow<'a, [u8]>>, PthError> {
         if let Some(e) = self.entries.get(name) {
             if e.uncompressed_size > max || e.compressed_size > max {
                 return Err(PthError::LimitExceeded { what, limit: max });
             }
         }
-        self.read(name, verify_crc32)
+        self.read(name, limits)
     }
 
-    /// The data of entry `name`, or `Ok(None)` if there is no such entry.
-    /// Checks the local header against the central record and, when asked,
-    /// the CRC-32.
+    /// The data of entry `name` (borrowed when stored, inflated when
+    /// deflated), or `Ok(None)` if there is no such entry. Checks the local
+    /// header against the central record, the inflate caps and, when asked,
+    /// the CRC-32 (of the inflated data).
     pub(crate) fn read(
         &self,
         name: &[u8],
-        verify_crc32: bool,
-    ) -> Result<Option<&'a [u8]>, PthError> {
+        limits: &PthLimits,
+    ) -> Result<Option<Cow<'a, [u8]>>, PthError> {
         let Some(e) = self.entries.get(name).copied() else {
             return Ok(None);
         };
         if e.flags & (FLAG_ENCRYPTED | FLAG_STRONG_ENCRYPTION) != 0 {
             return Err(bad_entry(name, "encrypted entries are not supported"));
         }
-        if e.method != 0 {
+        if e.method != METHOD_STORED && e.method != METHOD_DEFLATE {
             return Err(PthError::UnsupportedCompression {
                 name: String::from_utf8_lossy(name).into_owned(),
                 method: e.method,
             });
         }
-        if e.compressed_size != e.uncompressed_size {
+        if e.method == METHOD_STORED && e.compressed_size != e.uncompressed_size {
             return Err(bad_entry(
                 name,
                 "stored entry with different compressed and uncompressed sizes",
@@ -415,7 +427,15 @@ impl<'a> Archive<'a> {
         if data_end > self.cd_offset {
             return Err(bad_entry(name, "entry data overlaps the central directory"));
         }
-        if verify_crc32 && crc32fast::hash(data) != e.crc32 {
+        let data = if e.method == METHOD_DEFLATE {
+            inflate::check_caps(e.compressed_size, e.uncompressed_size, self.inflated.get(), limits)?;
+            let out = inflate::inflate(name, data, e.uncompressed_size)?;
+            self.inflated.set(self.inflated.get().saturating_add(e.uncompressed_size));
+            Cow::Owned(out)
+        } else {
+            Cow::Borrowed(data)
+        };
+        if limits.verify_crc32 && crc32fast::hash(&data) != e.crc32 {
             return Err(PthError::CrcMismatch {
                 name: String::from_utf8_lossy(name).into_owned(),
             });
