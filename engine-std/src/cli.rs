@@ -28,6 +28,8 @@ usage:
 
 --threads N is the threads working within one frame (default: one per core);
 --parallel-frames N runs N frames at once, each with --threads threads (1).
+A weight file must be a regular file; --allow-special-weights reads a pipe or
+device (at most the size its header declares).
 `gaze-detr COMMAND --help` describes a command. Weight files are written by
 `gaze-detr-convert convert CHECKPOINT OUT`.";
 

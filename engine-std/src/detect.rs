@@ -402,6 +402,7 @@ options:
                      frames, at N times the workspace memory
   --annotations GT   take image_id from GT's images[].file_name (default:
                      the file stem, as a string)
+  --allow-special-weights  read W even if it is a pipe or device
   --no-winograd      every convolution direct: no Winograd filters (27 MiB
                      less for the paper model, slower 3x3 convolutions)
 

@@ -111,7 +111,7 @@ pub fn read_weight_bytes(w: &Weights) -> Result<Vec<u8>> {
              anyway (at most the size its header declares)"
         )));
     }
-    let file_len = meta.is_file().then(|| meta.len());
+    let file_len = meta.is_file().then_some(meta.len());
     let mut f = std::fs::File::open(path).map_err(|e| Error::failed(format!("cannot read weights {shown}: {e}")))?;
     let bad = |what: String| Error::failed(format!("weights {shown}: not a usable gaze-detr weight file: {what}"));
     let mut bytes = Vec::new();

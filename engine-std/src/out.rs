@@ -5,7 +5,7 @@
 //! dropped quietly and the run goes on: its files are still written and its
 //! exit status is what it would have been. The crate denies
 //! `clippy::print_stdout` / `print_stderr` so every message comes through
-//! [`outln!`](crate::outln), [`out!`](crate::out) and [`errln!`](crate::errln).
+//! [`outln!`](crate::outln), [`out!`](macro@crate::out) and [`errln!`](crate::errln).
 
 use std::fmt;
 use std::io::Write;
@@ -34,20 +34,20 @@ pub fn stderr(args: fmt::Arguments<'_>) {
     let _ = e.write_fmt(args).and_then(|()| e.write_all(b"\n"));
 }
 
-/// `println!` that survives a closed stdout (see [`crate::out`]).
+/// `println!` that survives a closed stdout (see [`mod@crate::out`]).
 #[macro_export]
 macro_rules! outln {
     () => { $crate::out::stdout(format_args!(""), true) };
     ($($t:tt)*) => { $crate::out::stdout(format_args!($($t)*), true) };
 }
 
-/// `print!` that survives a closed stdout (see [`crate::out`]).
+/// `print!` that survives a closed stdout (see [`mod@crate::out`]).
 #[macro_export]
 macro_rules! out {
     ($($t:tt)*) => { $crate::out::stdout(format_args!($($t)*), false) };
 }
 
-/// `eprintln!` that survives a closed stderr (see [`crate::out`]).
+/// `eprintln!` that survives a closed stderr (see [`mod@crate::out`]).
 #[macro_export]
 macro_rules! errln {
     ($($t:tt)*) => { $crate::out::stderr(format_args!($($t)*)) };

@@ -196,6 +196,9 @@ fn unwritable_outputs_fail_before_any_frame_runs() {
     assert!(!r.stderr.contains("warning") && !r.stdout.contains("frame(s) done"), "{}\n{}", r.stderr, r.stdout);
     let r = detect(&["--out-dir".into(), s(&d.join("out")), "--json".into(), s(&blocker.join("dets.json"))]).fails(1, "cannot");
     assert!(!r.stderr.contains("warning") && !d.join("out/frames.json").exists(), "{}", r.stderr);
+    // No frame ran: --draw would have written its pictures.
+    let pictures: Vec<_> = std::fs::read_dir(d.join("out")).unwrap().collect();
+    assert!(pictures.is_empty(), "{pictures:?}");
     // A read-only folder (only where this user cannot write into it: root can).
     let ro = d.join("readonly");
     std::fs::create_dir_all(&ro).unwrap();
