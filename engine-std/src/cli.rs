@@ -145,7 +145,7 @@ fn parallel_frames(p: &Parsed) -> Result<usize> {
 
 /// The weight file of `--weights` (or `path`), with `--allow-special-weights`.
 fn weights_arg(p: &Parsed, path: PathBuf) -> Weights {
-    Weights { path, allow_special: p.has("--allow-special-weights") }
+    Weights { path, allow_special: p.has(ALLOW_SPECIAL) }
 }
 
 fn window(p: &Parsed) -> Result<Option<Window>> {
@@ -214,14 +214,14 @@ fn dispatch(args: &[String]) -> Result<u8> {
     }
 }
 
-/// Switch every command that reads a weight file accepts.
-const WEIGHT_SWITCHES: [&str; 1] = ["--allow-special-weights"];
+/// The switch every command that reads a weight file accepts.
+const ALLOW_SPECIAL: &str = "--allow-special-weights";
 
 fn run_detect(rest: &[String]) -> Result<u8> {
     let p = parse(
         rest,
         &["--weights", "--out-dir", "--threshold", "--threads", "--parallel-frames", "--json", "--window", "--annotations"],
-        &["--draw", "--priority-map", "--no-winograd", WEIGHT_SWITCHES[0]],
+        &["--draw", "--priority-map", "--no-winograd", ALLOW_SPECIAL],
         "detect",
     )?;
     let args = DetectArgs {
@@ -248,7 +248,7 @@ fn run_bench(rest: &[String]) -> Result<u8> {
     let p = parse(
         rest,
         &["--weights", "--threads", "--iters", "--kernels", "--image"],
-        &["--json", "--no-winograd", WEIGHT_SWITCHES[0]],
+        &["--json", "--no-winograd", ALLOW_SPECIAL],
         "bench",
     )?;
     let iters = match p.value("--iters") {
@@ -269,7 +269,7 @@ fn run_bench(rest: &[String]) -> Result<u8> {
 }
 
 fn run_dump(rest: &[String]) -> Result<u8> {
-    let p = parse(rest, &["--weights", "--out", "--window"], &WEIGHT_SWITCHES, "dump")?;
+    let p = parse(rest, &["--weights", "--out", "--window"], &[ALLOW_SPECIAL], "dump")?;
     let image = match p.positional.as_slice() {
         [one] => PathBuf::from(one),
         [] => return Err(Error::usage("`dump` needs an IMAGE (see `gaze-detr dump --help`)")),
@@ -301,7 +301,7 @@ fn run_eval(rest: &[String]) -> Result<u8> {
             "--parallel-frames",
             "--window",
         ],
-        &WEIGHT_SWITCHES,
+        &[ALLOW_SPECIAL],
         "eval",
     )?;
     if let Some(x) = p.positional.first() {
@@ -333,7 +333,7 @@ fn run_eval(rest: &[String]) -> Result<u8> {
 }
 
 fn run_info(rest: &[String]) -> Result<u8> {
-    let p = parse(rest, &["--weights"], &WEIGHT_SWITCHES, "info")?;
+    let p = parse(rest, &["--weights"], &[ALLOW_SPECIAL], "info")?;
     let w = match (p.positional.as_slice(), p.path("--weights")) {
         ([one], None) => PathBuf::from(one),
         ([], Some(w)) => w,

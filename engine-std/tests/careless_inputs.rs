@@ -199,6 +199,13 @@ fn unwritable_outputs_fail_before_any_frame_runs() {
     // No frame ran: --draw would have written its pictures.
     let pictures: Vec<_> = std::fs::read_dir(d.join("out")).unwrap().collect();
     assert!(pictures.is_empty(), "{pictures:?}");
+    // A write that fails only at the end (a full disk: /dev/full opens, every
+    // write fails): the summary is printed anyway, then the error.
+    if Path::new("/dev/full").exists() {
+        let r = detect(&["--out-dir".into(), s(&d.join("out_full")), "--json".into(), "/dev/full".into()]).fails(1, "cannot write /dev/full");
+        assert!(r.stdout.contains("3 frame(s) done, 0 skipped"), "{}", r.stdout);
+        assert!(d.join("out_full/frames.json").exists());
+    }
     // A read-only folder (only where this user cannot write into it: root can).
     let ro = d.join("readonly");
     std::fs::create_dir_all(&ro).unwrap();
