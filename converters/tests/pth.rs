@@ -218,6 +218,13 @@ fn pickle_protocol_4() {
 }
 
 #[test]
+fn a_checkpoint_rezipped_with_deflate_reads_as_the_stored_one() {
+    // deflated.pth: plain_f32.pth re-zipped by Python's zipfile (zlib).
+    assert_matches(&read("deflated.pth", Select::Auto).unwrap(), "plain_f32.pth", "");
+    assert_eq!(read("deflated.pth", Select::Auto).unwrap(), read("plain_f32.pth", Select::Auto).unwrap());
+}
+
+#[test]
 fn legacy_format_is_a_typed_error() {
     assert_eq!(
         read("legacy.pth", Select::Auto).unwrap_err(),

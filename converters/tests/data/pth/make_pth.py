@@ -253,6 +253,14 @@ def main():
     # 12. A whole nn.Module pickled under 'model' (not a state dict).
     save_path({"model": nn.Linear(2, 2)}, "whole_module")
 
+    # 13. plain_f32 re-zipped with deflate (as `zip -r` or Python's
+    #     ZIP_DEFLATED do): torch.load reads it, so must the reader.
+    with zipfile.ZipFile(OUT / "plain_f32.pth") as src, zipfile.ZipFile(
+        OUT / "deflated.pth", "w", compression=zipfile.ZIP_DEFLATED, compresslevel=9
+    ) as out:
+        for info in src.infolist():
+            out.writestr(info.filename, src.read(info.filename))
+
     (OUT / "manifest.json").write_text(json.dumps(manifest, indent=1) + "\n")
     total = sum(p.stat().st_size for p in OUT.iterdir() if p.suffix in (".pth", ".safetensors", ".json"))
     print(f"wrote {len(list(OUT.glob('*.pth')))} fixtures, {total} bytes")
