@@ -218,11 +218,21 @@ fn pickle_protocol_4() {
 }
 
 #[test]
+fn a_checkpoint_rezipped_with_deflate_reads_as_the_stored_one() {
+    // deflated.pth: plain_f32.pth re-zipped by Python's zipfile (zlib).
+    assert_matches(&read("deflated.pth", Select::Auto).unwrap(), "plain_f32.pth", "");
+    assert_eq!(read("deflated.pth", Select::Auto).unwrap(), read("plain_f32.pth", Select::Auto).unwrap());
+}
+
+#[test]
 fn legacy_format_is_a_typed_error() {
     assert_eq!(
         read("legacy.pth", Select::Auto).unwrap_err(),
         PthError::LegacyFormat
     );
+    // Current torch still writes it on request: the message says so.
+    let text = PthError::LegacyFormat.to_string();
+    assert!(text.contains("_use_new_zipfile_serialization=False") && !text.contains("pre-1.6"), "{text}");
     assert_eq!(
         read_state_dict(b"hello", Select::Auto, &PthLimits::default()).unwrap_err(),
         PthError::NotAZip
