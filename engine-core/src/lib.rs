@@ -16,8 +16,10 @@ pub mod error;
 pub mod format;
 pub mod kernels;
 pub mod model;
+pub mod tracker;
 
 pub use error::{InferError, LoadError};
+pub use tracker::{Observation, Tracker, TrackerConfig};
 pub use kernels::{CpuFeatures, KernelMode, Parallel, Sequential};
 pub use model::{
     infer, infer_with, Detection, Frame, GateStats, InferOptions, LoadOptions, Model, Output, Peak, Pixels, Stage, StageSink, StageTimer, Workspace,

@@ -57,3 +57,20 @@ pub unsafe extern "C" fn gaze_detr_check_load(ptr: *const u8, len: usize) -> i32
         Err(_) => 1,
     }
 }
+
+/// Track one detection box for `frames` frames with the warning-mode
+/// tracker; returns the number of alarms raised (1 once `frames >= 3`).
+#[no_mangle]
+pub extern "C" fn gaze_detr_check_track(frames: u32) -> u32 {
+    let mut t = match engine_core::Tracker::<8>::new(engine_core::TrackerConfig::default()) {
+        Ok(t) => t,
+        Err(_) => return u32::MAX,
+    };
+    let mut alarms = 0;
+    for i in 0..frames {
+        let x = i as f32;
+        let o = engine_core::Observation { bbox: [x, 10.0, x + 3.0, 13.0], score: 0.5 };
+        t.update(&[o], 1.0, 640.0, 512.0, |e| alarms += u32::from(e.kind == engine_core::tracker::EventKind::Alarm));
+    }
+    alarms
+}
