@@ -22,6 +22,7 @@ usage:
   gaze-detr dump   --weights W IMAGE --out stages.safetensors
   gaze-detr info   W
   gaze-detr bench  --weights W [--threads N] [--iters N] [--json]
+  gaze-detr watch  --weights W SOURCE --events FILE.jsonl [--raw WxH] [--fps F] [--realtime] [--draw DIR]
 
 `gaze-detr COMMAND --help` describes a command. Weight files are written by
 `gaze-detr-convert convert CHECKPOINT OUT`.";
@@ -152,6 +153,7 @@ fn dispatch(args: &[String]) -> Result<u8> {
         "dump" => crate::dump::USAGE,
         "info" => crate::info::USAGE,
         "bench" => crate::bench::USAGE,
+        "watch" => crate::watch::USAGE,
         "help" | "--help" | "-h" => {
             println!("{USAGE}");
             return Ok(0);
@@ -191,6 +193,48 @@ fn dispatch(args: &[String]) -> Result<u8> {
                 return Err(Error::usage("`detect` needs at least one IMAGE or DIR (see `gaze-detr detect --help`)"));
             }
             Ok(crate::detect::detect(&args)?.exit_code())
+        }
+        "watch" => {
+            let p = parse(
+                rest,
+                &["--weights", "--events", "--raw", "--fps", "--draw", "--threads", "--threshold", "--window", "--annotations", "--report"],
+                &["--realtime"],
+                "watch",
+            )?;
+            let source = match p.positional.as_slice() {
+                [one] => one.clone(),
+                [] => return Err(Error::usage("`watch` needs a SOURCE (see `gaze-detr watch --help`)")),
+                _ => return Err(Error::usage("`watch` takes one SOURCE (a folder, a quoted glob, a file or -)")),
+            };
+            let fps = match p.value("--fps") {
+                None => None,
+                Some(v) => match v.trim().parse::<f64>() {
+                    Ok(f) if f.is_finite() && f > 0.0 && f <= 10000.0 => Some(f),
+                    _ => return Err(Error::usage(format!("--fps: `{v}` is not a frame rate in (0, 10000]"))),
+                },
+            };
+            let threshold = threshold(&p)?;
+            // --threads: threads within one frame; default all cores.
+            let threads = match p.value("--threads") {
+                None => std::thread::available_parallelism().map_or(1, |n| n.get()),
+                Some(_) => threads(&p)?,
+            };
+            let args = crate::watch::WatchArgs {
+                weights: require(&p, "--weights", "watch")?,
+                source,
+                raw: p.value("--raw").map(crate::frame_source::parse_size).transpose()?,
+                events: require(&p, "--events", "watch")?,
+                fps,
+                realtime: p.has("--realtime"),
+                draw: p.path("--draw"),
+                threads,
+                threshold,
+                window: window(&p)?,
+                annotations: p.path("--annotations"),
+                report: p.path("--report"),
+                tracker: engine_core::TrackerConfig { min_score: threshold, birth_score: threshold, ..Default::default() },
+            };
+            Ok(crate::watch::watch(&args)?.exit_code())
         }
         "bench" => {
             let p = parse(rest, &["--weights", "--threads", "--iters", "--kernels", "--image"], &["--json", "--no-winograd"], "bench")?;

@@ -10,8 +10,12 @@
 //! * [`info`]: what a weight file holds.
 //! * [`bench`](mod@bench): latency per frame and per stage; [`threads`]: CPU feature
 //!   detection and the thread pool behind `--threads` within a frame.
+//! * [`watch`]: the warning mode: a frame stream ([`frame_source`]) through
+//!   the engine and the tracker, alarm events; [`alarm_eval`] scores it on
+//!   annotated sequences ([`synth_sequences`] makes some).
 //! * [`cli`]: the argument parsing behind `src/bin/gaze-detr.rs`.
 
+pub mod alarm_eval;
 pub mod bench;
 pub mod cli;
 pub mod detect;
@@ -19,6 +23,7 @@ pub mod draw;
 pub mod dump;
 pub mod error;
 pub mod eval;
+pub mod frame_source;
 pub mod frames;
 pub mod info;
 pub mod json;
@@ -26,7 +31,9 @@ pub mod model_file;
 pub mod plot;
 pub mod progress;
 pub mod runner;
+pub mod synth_sequences;
 pub mod threads;
 pub mod visual;
+pub mod watch;
 
 pub use error::{Error, Result};

@@ -364,3 +364,71 @@ pub fn check_output(model: &Model, out: &Output<'_>, finite: bool) {
         }
     }
 }
+
+/// Tracks of at most this many slots in the `tracker` target (small, so
+/// that random streams fill it and exercise refused births).
+pub const TRACKER_FUZZ_CAPACITY: usize = 6;
+
+/// Fuzz target `tracker`: the bytes are a stream of frames for
+/// [`engine_core::Tracker`]. Per frame: one byte `n` (detections, `n % 16`),
+/// one byte for `dt` (`0` gives 0.0, `255` NaN, else `b / 16`), then `n`
+/// detections of five little-endian f32 each (x0, y0, x1, y1, score: any
+/// bit pattern, NaN and infinities included). The frame is 640 x 512; every
+/// 7th frame is 0 x 0 (everything outside). Checks: never panics, at most
+/// [`TRACKER_FUZZ_CAPACITY`] tracks, events only for confirmed tracks
+/// (alarm once per id, updates and lost only after the alarm, nothing
+/// after lost), finite event boxes and scores within 0..=1.
+pub fn tracker(data: &[u8]) {
+    use engine_core::tracker::EventKind;
+    use engine_core::{Observation, Tracker, TrackerConfig};
+    use std::collections::{HashMap, HashSet};
+    let Ok(mut t) = Tracker::<TRACKER_FUZZ_CAPACITY>::new(TrackerConfig::default()) else {
+        panic!("default tracker config refused");
+    };
+    let mut rest = data;
+    let mut frame = 0usize;
+    let mut alarmed: HashMap<u32, bool> = HashMap::new(); // id -> still live
+    let mut lost: HashSet<u32> = HashSet::new();
+    while let Some((&[n, dtb], tail)) = rest.split_first_chunk::<2>() {
+        rest = tail;
+        let mut dets = Vec::new();
+        for _ in 0..usize::from(n % 16) {
+            let Some((d, tail)) = rest.split_first_chunk::<20>() else { break };
+            rest = tail;
+            let f = |i: usize| f32::from_le_bytes([d[4 * i], d[4 * i + 1], d[4 * i + 2], d[4 * i + 3]]);
+            dets.push(Observation { bbox: [f(0), f(1), f(2), f(3)], score: f(4) });
+        }
+        let dt = match dtb {
+            0 => 0.0,
+            255 => f32::NAN,
+            b => f32::from(b) / 16.0,
+        };
+        let (w, h) = if frame % 7 == 6 { (0.0, 0.0) } else { (640.0, 512.0) };
+        let mut events = Vec::new();
+        t.update(&dets, dt, w, h, |e| events.push(e));
+        assert!(t.tracks().len() <= TRACKER_FUZZ_CAPACITY);
+        assert!(events.len() <= 2 * TRACKER_FUZZ_CAPACITY);
+        for e in &events {
+            assert!(e.bbox.iter().all(|v| v.is_finite()), "event box {:?}", e.bbox);
+            assert!((0.0..=1.0).contains(&e.score), "event score {}", e.score);
+            assert!(!lost.contains(&e.track), "event after lost: {e:?}");
+            match e.kind {
+                EventKind::Alarm => assert!(alarmed.insert(e.track, true).is_none(), "second alarm: {e:?}"),
+                EventKind::Update => assert_eq!(alarmed.get(&e.track), Some(&true), "update before alarm: {e:?}"),
+                EventKind::Lost => {
+                    assert_eq!(alarmed.insert(e.track, false), Some(true), "lost before alarm: {e:?}");
+                    lost.insert(e.track);
+                }
+            }
+        }
+        // Every live confirmed track produced an event this frame.
+        for tr in t.tracks().iter().filter(|tr| tr.confirmed()) {
+            assert!(events.iter().any(|e| e.track == tr.id()), "confirmed track {} silent", tr.id());
+        }
+        frame += 1;
+    }
+    let mut ended = Vec::new();
+    t.finish(|e| ended.push(e));
+    assert!(t.tracks().is_empty());
+    assert!(ended.iter().all(|e| e.kind == EventKind::Lost && alarmed.get(&e.track) == Some(&true)));
+}

@@ -43,6 +43,9 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
+/// The counter is global: tests that count run one at a time.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn case(name: &str) -> Case {
     list_cases(Suite::Tiny).unwrap().into_iter().find(|c| c.name == name).unwrap()
 }
@@ -83,6 +86,7 @@ fn allocations_of_infer(model: &Model, frame: &str) -> (usize, Option<bool>) {
 
 #[test]
 fn inference_performs_no_heap_allocation() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     // Sanity check that the counter works at all.
     COUNTING.store(true, Ordering::SeqCst);
     let v: Vec<u8> = Vec::with_capacity(16);
@@ -103,4 +107,51 @@ fn inference_performs_no_heap_allocation() {
     assert!(model.winograd_bytes() > 0, "the full-size model should have Winograd filters");
     let (n, _) = allocations_of_infer(&model, "thermal8");
     assert_eq!(n, 0, "full-size M4 (Winograd convolutions): allocations during infer");
+}
+
+#[test]
+fn tracker_performs_no_heap_allocation() {
+    use engine_core::tracker::EventKind;
+    use engine_core::{Observation, Tracker, TrackerConfig};
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    // 120 frames: two crossing targets, one vanishing for two frames, one
+    // leaving the frame, clutter once every 7 frames and more detections
+    // than slots in frame 50 (refused births); prepared before counting.
+    let frames: Vec<Vec<Observation>> = (0..120)
+        .map(|i| {
+            let f = i as f32;
+            let b = |cx: f32, cy: f32, s: f32| Observation { bbox: [cx - 2.0, cy - 2.0, cx + 2.0, cy + 2.0], score: s };
+            let mut v = Vec::with_capacity(40);
+            v.push(b(10.0 + 3.0 * f, 100.0, 0.6));
+            if !(40..42).contains(&i) {
+                v.push(b(400.0 - 3.0 * f, 104.0, 0.5));
+            }
+            if i % 7 == 3 {
+                v.push(b(500.0 - 2.0 * f, 400.0, 0.9));
+            }
+            if i == 50 {
+                v.extend((0..30).map(|k| b(20.0 * k as f32, 300.0, 0.4)));
+            }
+            v
+        })
+        .collect();
+    let mut t = Tracker::<8>::new(TrackerConfig::default()).unwrap();
+    let mut kinds = [0usize; 3];
+    COUNTING.store(true, Ordering::SeqCst);
+    ALLOCS.store(0, Ordering::SeqCst);
+    for d in &frames {
+        t.update(d, 1.0, 640.0, 512.0, |e| {
+            kinds[match e.kind {
+                EventKind::Alarm => 0,
+                EventKind::Update => 1,
+                EventKind::Lost => 2,
+            }] += 1;
+        });
+    }
+    t.finish(|_| {});
+    COUNTING.store(false, Ordering::SeqCst);
+    assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "allocations during tracker updates");
+    // The stream did exercise the tracker: alarms, updates, losses, refused births.
+    assert!(kinds.iter().all(|&k| k > 0), "events {kinds:?}");
+    assert!(t.stats().births_refused > 0);
 }
