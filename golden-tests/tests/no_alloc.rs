@@ -115,7 +115,7 @@ fn tracker_performs_no_heap_allocation() {
     use engine_core::{Observation, Tracker, TrackerConfig};
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     // 120 frames: two crossing targets, one vanishing for two frames, one
-    // leaving the frame, clutter once every 7 frames and more detections
+    // leaving the frame at frame 100, clutter once every 7 frames and more detections
     // than slots in frame 50 (refused births); prepared before counting.
     let frames: Vec<Vec<Observation>> = (0..120)
         .map(|i| {
@@ -123,8 +123,8 @@ fn tracker_performs_no_heap_allocation() {
             let b = |cx: f32, cy: f32, s: f32| Observation { bbox: [cx - 2.0, cy - 2.0, cx + 2.0, cy + 2.0], score: s };
             let mut v = Vec::with_capacity(40);
             v.push(b(10.0 + 3.0 * f, 100.0, 0.6));
-            if !(40..42).contains(&i) {
-                v.push(b(400.0 - 3.0 * f, 104.0, 0.5));
+            if !(40..42).contains(&i) && 300.0 - 3.0 * f >= 0.0 {
+                v.push(b(300.0 - 3.0 * f, 104.0, 0.5));
             }
             if i % 7 == 3 {
                 v.push(b(500.0 - 2.0 * f, 400.0, 0.9));
