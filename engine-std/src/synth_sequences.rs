@@ -188,7 +188,7 @@ impl Sequence {
         for _ in 0..(rng.next_u64() % 4) {
             let (cx, r, amp) = (rng.uniform(0.0, w), rng.uniform(1.5, 4.0), rng.uniform(0.15, 0.35));
             let cy = rng.uniform((hfrac * h + 15.0).min(h - 5.0), h - 5.0);
-            stamp(&mut base, width, height, cy, cx, r, r, amp);
+            stamp(&mut base, width, height, (cy, cx), (r, r), amp);
         }
         let frames_f = frames as f64;
         let cloud_v = rng.uniform(-1.5, 1.5);
@@ -228,7 +228,7 @@ impl Sequence {
         let mut truth = Vec::new();
         for (k, tg) in self.targets.iter().enumerate() {
             let Some(&(cx, cy)) = tg.path.get(t) else { continue };
-            if let Some(bbox) = stamp(&mut scene, w, h, cy, cx, tg.ry, tg.rx, tg.amp) {
+            if let Some(bbox) = stamp(&mut scene, w, h, (cy, cx), (tg.ry, tg.rx), tg.amp) {
                 truth.push(TruthBox { target: k as u32, bbox });
             }
         }
@@ -245,10 +245,10 @@ impl Sequence {
     }
 }
 
-/// Add `amp * bump` at (cy, cx); the box of the pixels whose blob value
+/// Add `amp * bump` at centre (cy, cx) with radii (ry, rx); the box of the pixels whose blob value
 /// exceeds 0.02 (the Python generators' visibility rule), clipped to the
 /// frame, or None when no such pixel is in the frame.
-fn stamp(scene: &mut [f64], w: usize, h: usize, cy: f64, cx: f64, ry: f64, rx: f64, amp: f64) -> Option<[f64; 4]> {
+fn stamp(scene: &mut [f64], w: usize, h: usize, (cy, cx): (f64, f64), (ry, rx): (f64, f64), amp: f64) -> Option<[f64; 4]> {
     let x0 = ((cx - rx).floor() as i64 - 1).max(0);
     let x1 = ((cx + rx).ceil() as i64 + 2).min(w as i64);
     let y0 = ((cy - ry).floor() as i64 - 1).max(0);
@@ -320,7 +320,7 @@ mod tests {
         // 0.02, i.e. d^2 < 1 - sqrt(0.02) = 0.8586, |d| < 0.9266 radii =
         // 1.853 px: x in 19..=22, y in 9..=12.
         let mut sc = vec![0.0; 64 * 64];
-        let bb = stamp(&mut sc, 64, 64, 10.5, 20.5, 2.0, 2.0, 1.0);
+        let bb = stamp(&mut sc, 64, 64, (10.5, 20.5), (2.0, 2.0), 1.0);
         assert_eq!(bb, Some([19.0, 9.0, 23.0, 13.0]));
     }
 }
