@@ -74,6 +74,9 @@ pub struct WatchSummary {
     pub infer_s: Vec<f64>,
     pub wall_s: f64,
     pub report: Option<AlarmReport>,
+    /// The tracker's counters (tracks born, births refused for lack of a
+    /// slot, detections rejected as unusable).
+    pub tracker: engine_core::tracker::TrackerStats,
 }
 
 impl WatchSummary {
@@ -279,6 +282,7 @@ pub fn watch(args: &WatchArgs) -> Result<WatchSummary> {
         infer_s: Vec::new(),
         wall_s: 0.0,
         report: None,
+        tracker: engine_core::tracker::TrackerStats::default(),
     };
     let mut records: Vec<(FrameRecord, Option<&TruthFrame>)> = Vec::new();
     let mut trails: BTreeMap<u32, VecDeque<[f32; 2]>> = BTreeMap::new();
@@ -413,6 +417,7 @@ pub fn watch(args: &WatchArgs) -> Result<WatchSummary> {
         s.frames_failed += g.s.failed.len();
     }
     s.wall_s = t0.elapsed().as_secs_f64();
+    s.tracker = tracker.stats();
     if truth.is_some() {
         s.report = Some(evaluate(&records));
     }
@@ -499,6 +504,10 @@ fn print_summary(args: &WatchArgs, lm: &crate::model_file::LoadedModel, s: &Watc
         s.frames_processed as f64 / s.wall_s.max(1e-9)
     );
     println!("events: {} alarm(s), {} update(s), {} lost -> {}", s.alarms, s.updates, s.lost, args.events.display());
+    println!(
+        "tracks: {} born, {} birth(s) refused ({DEFAULT_CAPACITY} slots full), {} unusable detection(s) ignored",
+        s.tracker.born, s.tracker.births_refused, s.tracker.rejected
+    );
     println!("inference ms: {}", latency_line(&s.infer_s));
     println!("latency ms (arrival to events written): {}", latency_line(&s.latency_s));
     if let Some(r) = &s.report {
@@ -546,6 +555,8 @@ fn summary_json(args: &WatchArgs, s: &WatchSummary) -> Value {
         "alarms": s.alarms,
         "updates": s.updates,
         "lost": s.lost,
+        "tracks_born": s.tracker.born,
+        "births_refused": s.tracker.births_refused,
         "inference_ms": ms(&s.infer_s),
         "latency_ms": ms(&s.latency_s),
         "wall_s": s.wall_s,
