@@ -24,12 +24,14 @@ pub mod kernels;
 mod kernels;
 mod mem;
 pub mod model;
+pub mod tracker;
 
 pub use error::{InferError, LoadError};
 pub use kernels::{CpuFeatures, KernelError, KernelMode, Parallel, Path, Sequential, SLOT_FLOATS};
 pub use mem::ALIGN;
 #[cfg(feature = "test-hooks")]
 pub use model::infer_ranked;
+pub use tracker::{Observation, Tracker, TrackerConfig};
 pub use model::{
     infer, infer_with, Detection, Frame, GateStats, InferOptions, LoadOptions, Model, Output, Peak, Pixels, Stage, StageSink, StageTimer, Workspace,
 };

@@ -25,6 +25,8 @@ usage:
   gaze-detr dump   --weights W IMAGE --out stages.safetensors
   gaze-detr info   W
   gaze-detr bench  --weights W [--threads N] [--iters N] [--json]
+  gaze-detr watch  --weights W SOURCE --events FILE.jsonl [--raw WxH] [--fps F] [--realtime]
+                   [--draw DIR] [--threads N] [--annotations GT.json] [--report FILE.json]
 
 --threads N is the threads working within one frame (default: one per core);
 --parallel-frames N runs N frames at once, each with --threads threads (1).
@@ -187,6 +189,7 @@ const COMMANDS: &[Command] = &[
     Command { name: "dump", usage: crate::dump::USAGE, run: run_dump },
     Command { name: "info", usage: crate::info::USAGE, run: run_info },
     Command { name: "bench", usage: crate::bench::USAGE, run: run_bench },
+    Command { name: "watch", usage: crate::watch::USAGE, run: run_watch },
 ];
 
 fn dispatch(args: &[String]) -> Result<u8> {
@@ -342,4 +345,49 @@ fn run_info(rest: &[String]) -> Result<u8> {
     };
     crate::info::info(&weights_arg(&p, w))?;
     Ok(0)
+}
+
+fn run_watch(rest: &[String]) -> Result<u8> {
+    let valued = [
+        "--weights",
+        "--events",
+        "--raw",
+        "--fps",
+        "--draw",
+        "--threads",
+        "--threshold",
+        "--window",
+        "--annotations",
+        "--report",
+    ];
+    let p = parse(rest, &valued, &["--realtime", ALLOW_SPECIAL], "watch")?;
+    let source = match p.positional.as_slice() {
+        [one] => one.clone(),
+        [] => return Err(Error::usage("`watch` needs a SOURCE (see `gaze-detr watch --help`)")),
+        _ => return Err(Error::usage("`watch` takes one SOURCE (a folder, a quoted glob, a file or -)")),
+    };
+    let fps = match p.value("--fps") {
+        None => None,
+        Some(v) => match v.trim().parse::<f64>() {
+            Ok(f) if f.is_finite() && f > 0.0 && f <= 10000.0 => Some(f),
+            _ => return Err(Error::usage(format!("--fps: `{v}` is not a frame rate in (0, 10000]"))),
+        },
+    };
+    let threshold = threshold(&p)?;
+    let args = crate::watch::WatchArgs {
+        weights: weights_arg(&p, require(&p, "--weights", "watch")?),
+        source,
+        raw: p.value("--raw").map(crate::frame_source::parse_size).transpose()?,
+        events: require(&p, "--events", "watch")?,
+        fps,
+        realtime: p.has("--realtime"),
+        draw: p.path("--draw"),
+        threads: threads(&p)?,
+        threshold,
+        window: window(&p)?,
+        annotations: p.path("--annotations"),
+        report: p.path("--report"),
+        tracker: engine_core::TrackerConfig { min_score: threshold, birth_score: threshold, ..Default::default() },
+    };
+    Ok(crate::watch::watch(&args)?.exit_code())
 }

@@ -10,11 +10,15 @@
 //! * [`info`]: what a weight file holds.
 //! * [`bench`](mod@bench): latency per frame and per stage; [`threads`]: CPU feature
 //!   detection and the thread pool behind `--threads` within a frame.
+//! * [`watch`]: the warning mode: a frame stream ([`frame_source`]) through
+//!   the engine and the tracker, alarm events; [`alarm_eval`] scores it on
+//!   annotated sequences ([`synth_sequences`] makes some).
 //! * [`cli`]: the argument parsing behind `src/bin/gaze-detr.rs`.
 
 // Every message goes through `out` (a closed stdout must not panic).
 #![deny(clippy::print_stdout, clippy::print_stderr)]
 
+pub mod alarm_eval;
 pub mod bench;
 pub mod cli;
 pub mod coco;
@@ -23,6 +27,7 @@ pub mod draw;
 pub mod dump;
 pub mod error;
 pub mod eval;
+pub mod frame_source;
 pub mod frames;
 pub mod info;
 pub mod json;
@@ -33,8 +38,10 @@ pub mod pr_curve;
 pub mod progress;
 pub mod runner;
 pub mod safetensors_header;
+pub mod synth_sequences;
 pub mod threads;
 pub mod visual;
+pub mod watch;
 pub mod writable;
 
 pub use error::{Error, Result};

@@ -34,6 +34,13 @@ pub fn stderr(args: fmt::Arguments<'_>) {
     let _ = e.write_fmt(args).and_then(|()| e.write_all(b"\n"));
 }
 
+/// Write `args` to stderr without a newline (a progress line redrawn in
+/// place), ignoring a closed stderr.
+pub fn stderr_part(args: fmt::Arguments<'_>) {
+    let mut e = std::io::stderr().lock();
+    let _ = e.write_fmt(args).and_then(|()| e.flush());
+}
+
 /// `println!` that survives a closed stdout (see [`mod@crate::out`]).
 #[macro_export]
 macro_rules! outln {
@@ -51,4 +58,10 @@ macro_rules! out {
 #[macro_export]
 macro_rules! errln {
     ($($t:tt)*) => { $crate::out::stderr(format_args!($($t)*)) };
+}
+
+/// `eprint!` that survives a closed stderr (see [`mod@crate::out`]).
+#[macro_export]
+macro_rules! errpart {
+    ($($t:tt)*) => { $crate::out::stderr_part(format_args!($($t)*)) };
 }

@@ -21,7 +21,7 @@ mod harness;
 type Target = fn(&[u8]);
 
 /// Every fuzz target and its harness entry point (`fuzz/fuzz_targets/*.rs`).
-const TARGETS: [(&str, Target); 5] = [
+const TARGETS: [(&str, Target); 6] = [
     ("load_model", harness::model_bytes),
     ("safetensors_convert", harness::safetensors),
     ("pth_reader", harness::pth),
@@ -29,6 +29,7 @@ const TARGETS: [(&str, Target); 5] = [
         harness::pth_pickle(d);
     }),
     ("frames", harness::frame),
+    ("tracker", harness::tracker),
 ];
 
 fn files_in(dir: &Path) -> Vec<PathBuf> {

@@ -7,7 +7,8 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // tests: a failure should stop with its message
 
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::cell::Cell;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use engine_core::{infer, Model, Workspace};
 use golden_tests::engine_check::{convert_case, write_full_source, FramePixels};
@@ -15,13 +16,28 @@ use golden_tests::fixtures::{list_cases, Case, Suite};
 
 struct Counting;
 
-static COUNTING: AtomicBool = AtomicBool::new(false);
+thread_local! {
+    /// Whether this thread's allocations are counted: only the test's own
+    /// thread, so libtest's threads (its "running for over 60 seconds"
+    /// notice allocates) never count. Const-initialised: reading it
+    /// allocates nothing.
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Count (or stop counting) this thread's allocations.
+fn counting(on: bool) {
+    COUNTING.with(|c| c.set(on));
+}
+
+fn counted() -> bool {
+    COUNTING.try_with(Cell::get).unwrap_or(false)
+}
 static ALLOCS: AtomicUsize = AtomicUsize::new(0);
 
 // SAFETY: forwards every call unchanged to the system allocator; only counts.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.load(Ordering::SeqCst) {
+        if counted() {
             ALLOCS.fetch_add(1, Ordering::SeqCst);
         }
         // SAFETY: same contract as the caller's.
@@ -32,7 +48,7 @@ unsafe impl GlobalAlloc for Counting {
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.load(Ordering::SeqCst) {
+        if counted() {
             ALLOCS.fetch_add(1, Ordering::SeqCst);
         }
         // SAFETY: same contract as the caller's.
@@ -42,6 +58,9 @@ unsafe impl GlobalAlloc for Counting {
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
+
+/// The counter is global: tests that count run one at a time.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn case(name: &str) -> Case {
     list_cases(Suite::Tiny).unwrap().into_iter().find(|c| c.name == name).unwrap()
@@ -72,21 +91,22 @@ fn allocations_of_infer(model: &Model, frame: &str) -> (usize, Option<bool>) {
     // but this keeps the measurement about steady state too).
     infer(model, &mut ws, &f).unwrap();
     ALLOCS.store(0, Ordering::SeqCst);
-    COUNTING.store(true, Ordering::SeqCst);
+    counting(true);
     let gate = {
         let out = infer(model, &mut ws, &f).unwrap();
         out.gate.map(|g| g.accepted)
     };
-    COUNTING.store(false, Ordering::SeqCst);
+    counting(false);
     (ALLOCS.load(Ordering::SeqCst), gate)
 }
 
 #[test]
 fn inference_performs_no_heap_allocation() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     // Sanity check that the counter works at all.
-    COUNTING.store(true, Ordering::SeqCst);
+    counting(true);
     let v: Vec<u8> = Vec::with_capacity(16);
-    COUNTING.store(false, Ordering::SeqCst);
+    counting(false);
     drop(v);
     assert!(ALLOCS.load(Ordering::SeqCst) >= 1, "the counting allocator does not count");
 
@@ -121,16 +141,63 @@ fn caller_memory_workspace_allocates_nothing(model: &Model) {
     // One spare byte, used to start the workspace off the 64-byte grid.
     let mut buf = vec![0xa5u8; need + 1];
     ALLOCS.store(0, Ordering::SeqCst);
-    COUNTING.store(true, Ordering::SeqCst);
+    counting(true);
     let got = {
         let mut ws = Workspace::in_buffer(model, 2, &mut buf[1..]).unwrap();
         let out = infer(model, &mut ws, &f).unwrap();
         // Stop counting before the test's own Vec.
-        COUNTING.store(false, Ordering::SeqCst);
+        counting(false);
         out.detections.iter().map(|d| (d.score.to_bits(), d.bbox.map(f32::to_bits), d.label)).collect::<Vec<_>>()
     };
     assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "Workspace::in_buffer + infer allocated");
     assert_eq!(got, want, "caller-memory workspace: detections differ from an allocated workspace's");
     let e = Workspace::in_buffer(model, 2, &mut buf[..need - 64]).unwrap_err();
     assert_eq!(e, engine_core::LoadError::BufferTooSmall { needed: need, found: need - 64 });
+}
+
+#[test]
+fn tracker_performs_no_heap_allocation() {
+    use engine_core::tracker::EventKind;
+    use engine_core::{Observation, Tracker, TrackerConfig};
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    // 120 frames: two crossing targets, one vanishing for two frames, one
+    // leaving the frame at frame 100, clutter once every 7 frames and more detections
+    // than slots in frame 50 (refused births); prepared before counting.
+    let frames: Vec<Vec<Observation>> = (0..120)
+        .map(|i| {
+            let f = i as f32;
+            let b = |cx: f32, cy: f32, s: f32| Observation { bbox: [cx - 2.0, cy - 2.0, cx + 2.0, cy + 2.0], score: s };
+            let mut v = Vec::with_capacity(40);
+            v.push(b(10.0 + 3.0 * f, 100.0, 0.6));
+            if !(40..42).contains(&i) && 300.0 - 3.0 * f >= 0.0 {
+                v.push(b(300.0 - 3.0 * f, 104.0, 0.5));
+            }
+            if i % 7 == 3 {
+                v.push(b(500.0 - 2.0 * f, 400.0, 0.9));
+            }
+            if i == 50 {
+                v.extend((0..30).map(|k| b(20.0 * k as f32, 300.0, 0.4)));
+            }
+            v
+        })
+        .collect();
+    let mut t = Tracker::<8>::new(TrackerConfig::default()).unwrap();
+    let mut kinds = [0usize; 3];
+    counting(true);
+    ALLOCS.store(0, Ordering::SeqCst);
+    for d in &frames {
+        t.update(d, 1.0, 640.0, 512.0, |e| {
+            kinds[match e.kind {
+                EventKind::Alarm => 0,
+                EventKind::Update => 1,
+                EventKind::Lost => 2,
+            }] += 1;
+        });
+    }
+    t.finish(|_| {});
+    counting(false);
+    assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "allocations during tracker updates");
+    // The stream did exercise the tracker: alarms, updates, losses, refused births.
+    assert!(kinds.iter().all(|&k| k > 0), "events {kinds:?}");
+    assert!(t.stats().births_refused > 0);
 }
