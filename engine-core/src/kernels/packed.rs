@@ -81,13 +81,15 @@ impl Store {
             Store::F16 { bits, scales } => bits.len() * 2 + scales.len() * 4,
         }
     }
-    /// Element `i` of the packed layout, scaled by `scales[si]`.
+    /// Element `i` of the packed layout, scaled by `scales[si]`. Only the
+    /// reference loop reads single elements, after `gemm` checked the
+    /// operand's rows and depth against the call: every `i` it forms lies
+    /// inside the packing (which covers whole panels) and `si` inside the
+    /// scales, as in the plain-slice operands it indexes beside this one.
     fn get(&self, i: usize, si: usize) -> f32 {
         match self {
-            Store::F32(a) => a.as_slice().get(i).copied().unwrap_or(0.0),
-            Store::F16 { bits, scales } => {
-                bits.get(i).map_or(0.0, |&b| half::f16::from_bits(b).to_f32()) * scales.get(si).copied().unwrap_or(0.0)
-            }
+            Store::F32(a) => a.as_slice()[i],
+            Store::F16 { bits, scales } => half::f16::from_bits(bits[i]).to_f32() * scales[si],
         }
     }
     /// `len` elements from `start`, with the scales `sc` (a range of
