@@ -35,6 +35,11 @@ fn host() -> CpuFeatures {
             cpu = unsafe { cpu.with_avx512f() };
         }
     }
+    #[cfg(target_arch = "aarch64")]
+    if std::arch::is_aarch64_feature_detected!("neon") {
+        // SAFETY: detected just now.
+        cpu = unsafe { cpu.with_neon() };
+    }
     cpu
 }
 
@@ -660,6 +665,25 @@ fn modes_and_features_resolve_as_documented() {
         assert_eq!(Path::select(KernelMode::Auto, only512), Path::Portable);
     }
     assert_eq!(Path::select(KernelMode::Avx2, CpuFeatures::none()), Path::Portable);
+    // NEON: chosen by Auto on AArch64 (in the baseline there, so also by
+    // the compiled features); claimed elsewhere it changes nothing.
+    // SAFETY: on x86-64 the claim is ignored; on AArch64 NEON is checked
+    // below before anything runs with it (only `select` reads it here).
+    let neon = unsafe { CpuFeatures::none().with_neon() };
+    #[cfg(target_arch = "aarch64")]
+    {
+        assert!(std::arch::is_aarch64_feature_detected!("neon"));
+        assert!(neon.neon() && CpuFeatures::compiled().neon());
+        assert_eq!(Path::select(KernelMode::Auto, host()), Path::Neon);
+        assert_eq!(Path::select(KernelMode::Auto, neon), Path::Neon);
+        assert_eq!(Path::select(KernelMode::Avx2, host()), Path::Portable);
+        assert_eq!(Path::select(KernelMode::Portable, host()), Path::Portable);
+    }
+    #[cfg(not(target_arch = "aarch64"))]
+    {
+        assert!(!neon.neon() && !CpuFeatures::compiled().neon());
+        assert_eq!(Path::select(KernelMode::Auto, neon), Path::Portable);
+    }
     let mut s = Scratch::new(0);
     assert_eq!(s.slots(), 1);
     let ex = Exec::new(KernelMode::Auto, host(), &Threads(8), &mut s);
@@ -1045,7 +1069,9 @@ fn winograd_matches_the_direct_convolution() {
                         e <= 2e-6,
                         "{c_in}->{c_out} {h}x{w} epi {ei} {mode:?}: rel err {e}"
                     );
-                    if mode != KernelMode::Portable {
+                    // Modes that resolve to one SIMD path give one set of
+                    // bits (on AArch64 `Avx2` is the portable path).
+                    if Path::select(mode, cpu) != Path::Portable {
                         let b = bits(&got);
                         match &first {
                             None => first = Some(b),
@@ -1314,4 +1340,368 @@ fn add_into_is_elementwise_on_any_threads() {
         assert!(add_into(&ex, &a[1..], &b, &mut out).is_err());
         assert!(add_into(&ex, &a, &b[1..], &mut out).is_err());
     }
+}
+
+// ------------------------------------------- FMA order: x86 SIMD == NEON --
+
+/// The fast path `Auto` resolves to when it is one of the explicit-SIMD
+/// FMA paths (AVX2, AVX-512, NEON); `None` (and a note that `test` checks
+/// nothing) on the portable path.
+fn simd_host(test: &str) -> Option<(CpuFeatures, Path)> {
+    let cpu = host();
+    match Path::select(KernelMode::Auto, cpu) {
+        p @ (Path::Avx2Fma | Path::Avx512 | Path::Neon) => Some((cpu, p)),
+        p => {
+            eprintln!("{p:?} here (no AVX2 / NEON): {test} checks nothing");
+            None
+        }
+    }
+}
+
+/// The GEMM of the SIMD paths, element by element: the initial value (bias
+/// or 0), one fused multiply-add per `p` in increasing order, `+
+/// residual`, `x < 0 ? 0 : x`. Written with `f32::mul_add` (a correctly
+/// rounded FMA in std on every target), it is the operation order the
+/// AVX2 / AVX-512 tiles document and the NEON tile promises to repeat;
+/// the test below holds each of them to it, bit for bit, so the x86 and
+/// the AArch64 kernels give the same bits (checked on x86-64 against AVX2,
+/// under qemu against NEON, .ci/aarch64).
+#[allow(clippy::too_many_arguments)]
+fn gemm_fma_chain(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &dyn Fn(usize, usize) -> f32,
+    b: &dyn Fn(usize, usize) -> f32,
+    bias: &dyn Fn(usize, usize) -> f32,
+    res: Option<(&[f32], usize)>,
+    relu: bool,
+    ldc: usize,
+    out: &mut [f32],
+) {
+    for i in 0..m {
+        for j in 0..n {
+            let mut acc = bias(i, j);
+            for p in 0..k {
+                acc = a(i, p).mul_add(b(p, j), acc);
+            }
+            if let Some((r, ld)) = res {
+                acc += r[i * ld + j];
+            }
+            if relu && acc < 0.0 {
+                acc = 0.0;
+            }
+            out[i * ldc + j] = acc;
+        }
+    }
+}
+
+/// Every operand kind (row-major A read in place, packed A, f16-stored A;
+/// prepacked, f16-stored, `n x k`, `k x n` and panel B; convolution
+/// patches), every epilogue, strided output, sizes with partial tiles and
+/// several `KC` slabs, one thread and two: the SIMD path's bits are the FMA
+/// chain's. Also: the padding of a strided C stays untouched.
+#[test]
+fn simd_gemm_gives_the_fma_chain_bits() {
+    let Some((cpu, path)) = simd_host("simd_gemm_gives_the_fma_chain_bits") else {
+        return;
+    };
+    let sizes: Vec<(usize, usize, usize)> = SIZES
+        .iter()
+        .copied()
+        .chain([(6, 32, 40), (12, 48, 256), (19, 64, 300), (71, 95, 129)])
+        .collect();
+    let mut checked = 0;
+    for (t, &(m, n, k)) in sizes.iter().enumerate() {
+        let seed = 1900 + 10 * t as u64;
+        // A and B hold halves times powers of two, so the f16-stored
+        // copies hold the same values.
+        let h = |v: Vec<f32>, e: i32| -> Vec<f32> {
+            v.into_iter().map(|x| half::f16::from_f32(x * 2f32.powi(e)).to_f32() / 2f32.powi(e)).collect()
+        };
+        let a = h(rand_vec(m * k, seed), -2);
+        let w = h(rand_vec(n * k, seed + 1), 3); // [n, k]
+        let wt: Vec<f32> = (0..k * n).map(|i| w[(i % n) * k + i / n]).collect(); // [k, n]
+        let bias_c = rand_vec(n, seed + 2);
+        let bias_r = rand_vec(m, seed + 3);
+        let ldc = n + 3;
+        let res = rand_vec(m * ldc, seed + 4);
+        let pb = PackedB::from_nk(&w, n, k).unwrap();
+        let pb16 = pb.clone().into_f16(3);
+        let pa = PackedA::from_rows(&a, m, k).unwrap();
+        let pa16 = pa.clone().into_f16(-2);
+        let mut panels = vec![f32::NAN; n.div_ceil(16) * 16 * k];
+        panels_from_nk(&w, k, n, k, &mut panels).unwrap();
+        let aops = [AOp::Rows { a: &a, lda: k }, AOp::Packed(&pa), AOp::Packed(&pa16)];
+        let bops = [
+            BOp::Packed(&pb),
+            BOp::Packed(&pb16),
+            BOp::Nk { b: &w, ldb: k },
+            BOp::Kn { b: &wt, ldb: n },
+            BOp::Panels { b: &panels, stride: 16 * k },
+        ];
+        type Bias<'b> = &'b dyn Fn(usize, usize) -> f32;
+        let (zero, cols, rows): (Bias<'_>, Bias<'_>, Bias<'_>) =
+            (&|_, _| 0.0, &|_, j| bias_c[j], &|i, _| bias_r[i]);
+        let epis = [
+            (Epilogue::NONE, zero, None, false),
+            (Epilogue::cols(&bias_c).relu(true), cols, None, true),
+            (Epilogue::rows(&bias_r), rows, None, false),
+            (Epilogue::cols(&bias_c).residual(&res, ldc).relu(true), cols, Some((&res[..], ldc)), true),
+        ];
+        for (ei, (epi, bias, r, relu)) in epis.into_iter().enumerate() {
+            let mut want = vec![7.0f32; m * ldc];
+            gemm_fma_chain(m, n, k, &|i, p| a[i * k + p], &|p, j| w[j * k + p], bias, r, relu, ldc, &mut want);
+            for (ai, aop) in aops.iter().copied().enumerate() {
+                for (bi, bop) in bops.iter().copied().enumerate() {
+                    for threads in [1, 2] {
+                        let mut scratch = Scratch::new(threads);
+                        let par = Threads(threads);
+                        let ex = Exec::new(KernelMode::Auto, cpu, &par, &mut scratch);
+                        assert_eq!(ex.path(), path);
+                        let mut got = vec![7.0f32; m * ldc];
+                        gemm(&ex, m, n, k, aop, bop, &mut got, ldc, epi).unwrap();
+                        assert!(
+                            bits(&got) == bits(&want),
+                            "{path:?} {m}x{n}x{k} a{ai} b{bi} epi {ei} threads {threads}: not the FMA chain's bits"
+                        );
+                        checked += 1;
+                    }
+                }
+            }
+        }
+    }
+    assert_eq!(checked, sizes.len() * 4 * 3 * 5 * 2);
+    // Convolutions: the patch matrix packed from the image, row bias,
+    // residual and ReLU.
+    for (t, &(ci, hh, ww, co, kk, s, p)) in [(3, 19, 21, 7, 7, 2, 3), (17, 13, 40, 9, 3, 1, 1), (65, 6, 6, 17, 3, 1, 1)]
+        .iter()
+        .enumerate()
+    {
+        let (oh, ow) = conv2d_out_dims(hh, ww, kk, kk, s, p).unwrap();
+        let x = rand_vec(ci * hh * ww, 2100 + t as u64);
+        let wts = rand_vec(co * ci * kk * kk, 2200 + t as u64);
+        let b = rand_vec(co, 2300 + t as u64);
+        let npix = oh * ow;
+        let res = rand_vec(co * npix, 2400 + t as u64);
+        let kdim = ci * kk * kk;
+        // Patch element (p, j): input channel p / (kk*kk) at the tap's
+        // offset from output pixel j, 0 in the padding.
+        let patch = |q: usize, j: usize| -> f32 {
+            let (c, dy, dx) = (q / (kk * kk), q / kk % kk, q % kk);
+            let (y, xx) = ((j / ow * s + dy) as isize - p as isize, (j % ow * s + dx) as isize - p as isize);
+            if y < 0 || xx < 0 || y >= hh as isize || xx >= ww as isize {
+                0.0
+            } else {
+                x[(c * hh + y as usize) * ww + xx as usize]
+            }
+        };
+        let mut want = vec![0.0f32; co * npix];
+        gemm_fma_chain(co, npix, kdim, &|i, q| wts[i * kdim + q], &patch, &|i, _| b[i], Some((&res, npix)), true, npix, &mut want);
+        let pa = PackedA::from_rows(&wts, co, kdim).unwrap();
+        let g = Patches { input: &x, c_in: ci, h: hh, w: ww, kh: kk, kw: kk, stride: s, pad: p, h_out: oh, w_out: ow };
+        let mut scratch = Scratch::new(2);
+        let ex = Exec::new(KernelMode::Auto, cpu, &Threads(2), &mut scratch);
+        let mut got = vec![f32::NAN; co * npix];
+        let epi = Epilogue::rows(&b).residual(&res, npix).relu(true);
+        gemm(&ex, co, npix, kdim, AOp::Packed(&pa), BOp::Patches(g), &mut got, npix, epi).unwrap();
+        assert!(bits(&got) == bits(&want), "{path:?} conv case {t}: not the FMA chain's bits");
+    }
+}
+
+/// The SIMD paths' sampling, as scalar code: each sample's corners with
+/// the `grid_sample(align_corners=False)` formula of `sample_sum`, then
+/// `out = fma(a * w_corner, v, out)` for the samples in order and the four
+/// corners of each in order (x0,y0), (x1,y0), (x0,y1), (x1,y1).
+#[allow(clippy::too_many_arguments)]
+fn sample_fma_chain(value: &[f32], ld: usize, ch0: usize, levels: &[Level], points: usize, locs: &[f32], weights: &[f32], out: &mut [f32]) {
+    let rows = value.len() / ld;
+    out.fill(0.0);
+    for (i, &a) in weights.iter().enumerate() {
+        let lv = levels[i / points];
+        let (w, h) = (lv.w as f32, lv.h as f32);
+        let x = ((2.0 * locs[2 * i] - 1.0 + 1.0) * w - 1.0) / 2.0;
+        let y = ((2.0 * locs[2 * i + 1] - 1.0 + 1.0) * h - 1.0) / 2.0;
+        if !(x.is_finite() && y.is_finite()) {
+            continue;
+        }
+        let (x0, y0) = (x.floor(), y.floor());
+        let (x1, y1) = (x0 + 1.0, y0 + 1.0);
+        for (cx, cy, f) in [
+            (x0, y0, (x1 - x) * (y1 - y)),
+            (x1, y0, (x - x0) * (y1 - y)),
+            (x0, y1, (x1 - x) * (y - y0)),
+            (x1, y1, (x - x0) * (y - y0)),
+        ] {
+            if cx < 0.0 || cy < 0.0 || cx >= w || cy >= h {
+                continue;
+            }
+            let tok = lv.start + cy as usize * lv.w + cx as usize;
+            if tok >= rows {
+                continue;
+            }
+            let f = a * f;
+            for (c, o) in out.iter_mut().enumerate() {
+                *o = f.mul_add(value[tok * ld + ch0 + c], *o);
+            }
+        }
+    }
+}
+
+/// Inside, border, outside and non-finite locations, levels whose rows run
+/// past the value matrix, every channel width the SIMD paths take (AVX2:
+/// multiples of 8; NEON: of 4): the FMA chain's bits.
+#[test]
+fn simd_sampling_gives_the_fma_chain_bits() {
+    let Some((cpu, path)) = simd_host("simd_sampling_gives_the_fma_chain_bits") else {
+        return;
+    };
+    let levels = [
+        Level { start: 0, h: 13, w: 17 },
+        Level { start: 221, h: 7, w: 9 },
+        Level { start: 284, h: 4, w: 5 },
+        // Its last row (306) is past the value matrix: read as zero.
+        Level { start: 304, h: 1, w: 3 },
+    ];
+    let rows = 306;
+    let widths: &[usize] = if path == Path::Neon { &[4, 12, 16, 20, 32, 64, 8, 24] } else { &[8, 16, 24, 32, 64] };
+    let mut checked = 0;
+    for &hd in widths {
+        let ld = hd * 4 + 3;
+        let value = rand_vec(rows * ld, 140 + hd as u64);
+        for points in [1usize, 3, 4, 5] {
+            for nlev in [1usize, 3, 4] {
+                let n = nlev * points;
+                let mut locs = rand_vec(2 * n, 170 + (points * nlev) as u64);
+                for (i, l) in locs.iter_mut().enumerate() {
+                    *l = match i % 13 {
+                        2 => -0.3,
+                        4 => 1.2,
+                        6 => 0.0,
+                        8 => 1.0,
+                        10 if i < 13 => f32::NAN,
+                        11 if i < 13 => f32::NEG_INFINITY,
+                        _ => 0.5 + 0.55 * *l,
+                    };
+                }
+                let weights = rand_vec(n, 15 + n as u64);
+                for ch0 in [0, hd, ld - hd] {
+                    let mut want = vec![f32::NAN; hd];
+                    sample_fma_chain(&value, ld, ch0, &levels[..nlev], points, &locs, &weights, &mut want);
+                    let mut got = vec![f32::NAN; hd];
+                    sample_sum(Path::select(KernelMode::Auto, cpu), &value, ld, ch0, &levels[..nlev], points, &locs, &weights, &mut got).unwrap();
+                    assert!(
+                        bits(&got) == bits(&want),
+                        "{path:?} hd {hd} points {points} levels {nlev} ch0 {ch0}: {:?} vs {:?}",
+                        &got[..4],
+                        &want[..4]
+                    );
+                    checked += 1;
+                }
+            }
+        }
+    }
+    assert_eq!(checked, widths.len() * 4 * 3 * 3);
+}
+
+/// The fast `exp` of the SIMD paths as scalar code: the Cephes reduction
+/// and polynomial of `exp_fast`, with the AVX2 `exp8`'s fused steps (the
+/// constants are `softmax.rs`'s).
+fn exp_fma(x: f32) -> f32 {
+    const LO: f32 = -87.336_54;
+    const HI: f32 = 88.0;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    const P: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5];
+    if x.is_nan() {
+        return x;
+    }
+    if x < LO {
+        return 0.0;
+    }
+    if x > HI {
+        return f32::INFINITY;
+    }
+    let n = x.mul_add(std::f32::consts::LOG2_E, 0.5).floor();
+    let r = (-n).mul_add(LN2_HI, x);
+    let r = (-n).mul_add(LN2_LO, r);
+    let mut p = P[0];
+    for &c in &P[1..] {
+        p = p.mul_add(r, c);
+    }
+    let y = p.mul_add(r * r, r) + 1.0;
+    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+}
+
+/// The SIMD paths' softmax as scalar code: the maximum (NaN ignored), `e =
+/// exp_fma(x - max)`, the sum as eight lanes over the whole blocks of 8
+/// (lane `l` adds elements `8c + l` in order), then the tail and the eight
+/// lanes added to 0 in order, `e * (1 / sum)`; a NaN sum makes the row NaN.
+fn softmax_fma_model(x: &[f32]) -> Vec<f32> {
+    let n = x.len();
+    if n == 0 {
+        return vec![];
+    }
+    let m = x.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+    let e: Vec<f32> = x.iter().map(|&v| exp_fma(v - m)).collect();
+    let full = n / 8 * 8;
+    let mut lanes = [0.0f32; 8];
+    for ch in e[..full].chunks_exact(8) {
+        for (l, &v) in lanes.iter_mut().zip(ch) {
+            *l += v;
+        }
+    }
+    let mut sum = 0.0f32;
+    for &v in e[full..].iter().chain(&lanes) {
+        sum += v;
+    }
+    if sum.is_nan() {
+        return vec![f32::NAN; n];
+    }
+    let inv = 1.0 / sum;
+    e.iter().map(|&v| v * inv).collect()
+}
+
+/// Every length from 0 to 70 plus the decoder's 900 / 901 (the 16-value
+/// body included), ordinary values, values beyond `exp`'s clamps, +-0,
+/// -inf, +inf and NaN: the model's bits (a NaN row only as NaN: which
+/// payload survives a sum is not specified).
+#[test]
+fn simd_softmax_gives_the_fma_model_bits() {
+    let Some((_, path)) = simd_host("simd_softmax_gives_the_fma_model_bits") else {
+        return;
+    };
+    let mut checked = 0;
+    for len in (0..=70).chain([900, 901]) {
+        for kind in 0..7 {
+            let mut row: Vec<f32> = rand_vec(len, 3000 + len as u64 * 7 + kind)
+                .iter()
+                .map(|&v| match kind {
+                    0 => v,
+                    1 => 40.0 * v,
+                    2 => 200.0 * v,
+                    _ => 5.0 * v,
+                })
+                .collect();
+            if len > 3 {
+                match kind {
+                    3 => {
+                        row[1] = -0.0;
+                        row[len - 1] = 0.0;
+                    }
+                    4 => row[len / 2] = f32::NEG_INFINITY,
+                    5 => row[len - 2] = if len % 2 == 0 { f32::NAN } else { f32::INFINITY },
+                    6 => row.iter_mut().for_each(|v| *v = (*v * 2.0).round() * 0.5),
+                    _ => {}
+                }
+            }
+            let want = softmax_fma_model(&row);
+            let mut got = row.clone();
+            softmax_with(path, &mut got);
+            let same = got.iter().zip(&want).all(|(g, w)| if w.is_nan() { g.is_nan() } else { g.to_bits() == w.to_bits() });
+            assert!(same && got.len() == want.len(), "{path:?} len {len} kind {kind}: not the model's bits");
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 73 * 7);
 }

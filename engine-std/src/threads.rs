@@ -20,7 +20,7 @@ use std::thread::JoinHandle;
 use engine_core::{CpuFeatures, InferOptions, KernelMode, Parallel};
 
 /// The CPU features of the machine this runs on (AVX2 + FMA + F16C, and
-/// AVX-512F, on x86-64 when present).
+/// AVX-512F, on x86-64 when present; NEON on AArch64).
 pub fn host_cpu() -> CpuFeatures {
     #[allow(unused_mut)]
     let mut cpu = CpuFeatures::compiled();
@@ -35,6 +35,13 @@ pub fn host_cpu() -> CpuFeatures {
             cpu = unsafe { cpu.with_avx512f() };
         }
     }
+    #[cfg(target_arch = "aarch64")]
+    if std::arch::is_aarch64_feature_detected!("neon") {
+        // SAFETY: Advanced SIMD was just detected on this CPU (already in
+        // the baseline of every aarch64 Linux target, so this states
+        // nothing new there).
+        cpu = unsafe { cpu.with_neon() };
+    }
     cpu
 }
 
@@ -43,6 +50,7 @@ pub fn kernels_name(mode: KernelMode) -> &'static str {
     match engine_core::kernels::Path::select(mode, host_cpu()) {
         engine_core::kernels::Path::Avx2Fma => "avx2+fma",
         engine_core::kernels::Path::Avx512 => "avx512f+avx2+fma",
+        engine_core::kernels::Path::Neon => "neon",
         engine_core::kernels::Path::Portable => "portable",
         engine_core::kernels::Path::Reference => "reference",
     }

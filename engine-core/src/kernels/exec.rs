@@ -6,7 +6,8 @@
 //!
 //! The core is `no_std` and does not probe the CPU. The host states what
 //! the CPU can do: `engine-std` detects it at run time
-//! (`is_x86_feature_detected!`) and firmware knows its part. The fast
+//! (`is_x86_feature_detected!`, `is_aarch64_feature_detected!`) and
+//! firmware knows its part. The fast
 //! kernels are compiled with `#[target_feature(enable = "avx2,fma")]` (and
 //! F16C for f16 weights; `avx512f` for the AVX-512 GEMM, sampling and
 //! softmax), so one binary built for baseline x86-64 serves CPUs with and
@@ -17,12 +18,20 @@
 //! constructors never claim more than the compiler was told
 //! ([`CpuFeatures::compiled`]).
 //!
+//! On AArch64, NEON (Advanced SIMD, with fused multiply-add and the
+//! half-to-single `fcvtl`) is part of the base architecture for every
+//! `aarch64-*-linux` / `-android` / `-darwin` target, so
+//! [`CpuFeatures::compiled`] already states it there and the NEON kernels
+//! ([`Path::Neon`]) run by default; [`CpuFeatures::with_neon`] is for
+//! targets built without it (`aarch64-unknown-none-softfloat` and the
+//! like, whose host knows better).
+//!
 //! # Kernel modes
 //!
 //! * [`KernelMode::Auto`] (default): the fastest path the stated features
 //!   allow (the AVX-512F GEMM with AVX2 + FMA elsewhere when both are
-//!   stated, AVX2 + FMA microkernels when only those are; otherwise the
-//!   portable path).
+//!   stated, AVX2 + FMA microkernels when only those are; NEON on
+//!   AArch64; otherwise the portable path).
 //! * [`KernelMode::Portable`]: the same packed, blocked algorithms with plain
 //!   Rust microkernels that LLVM vectorises for the compile target (no
 //!   `unsafe` SIMD, no FMA contraction).
@@ -57,6 +66,7 @@ use core::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 pub struct CpuFeatures {
     avx2_fma: bool,
     avx512f: bool,
+    neon: bool,
 }
 
 impl CpuFeatures {
@@ -65,6 +75,7 @@ impl CpuFeatures {
         Self {
             avx2_fma: false,
             avx512f: false,
+            neon: false,
         }
     }
 
@@ -85,6 +96,7 @@ impl CpuFeatures {
                 target_feature = "f16c",
                 target_feature = "avx512f"
             )),
+            neon: cfg!(all(target_arch = "aarch64", target_feature = "neon")),
         }
     }
 
@@ -101,6 +113,7 @@ impl CpuFeatures {
         Self {
             avx2_fma: cfg!(target_arch = "x86_64"),
             avx512f: self.avx512f,
+            neon: self.neon,
         }
     }
 
@@ -119,6 +132,27 @@ impl CpuFeatures {
         Self {
             avx2_fma: self.avx2_fma,
             avx512f: cfg!(target_arch = "x86_64"),
+            neon: self.neon,
+        }
+    }
+
+    /// Also claim NEON (AArch64 Advanced SIMD; ignored on other
+    /// architectures): the GEMM microkernel, the f16 widening (`fcvtl`),
+    /// the sampling and the softmax then run as 128-bit vector code with
+    /// fused multiply-adds, giving the AVX2 path's bits (see
+    /// [`Path::Neon`]). Already stated by [`compiled`](Self::compiled) on
+    /// every AArch64 target that has NEON in its baseline.
+    ///
+    /// # Safety
+    /// The CPU that runs inference with this feature must implement
+    /// Advanced SIMD and floating point (and the OS must enable them), e.g.
+    /// as reported by `is_aarch64_feature_detected!("neon")`.
+    #[must_use]
+    pub const unsafe fn with_neon(self) -> Self {
+        Self {
+            avx2_fma: self.avx2_fma,
+            avx512f: self.avx512f,
+            neon: cfg!(target_arch = "aarch64"),
         }
     }
 
@@ -131,6 +165,11 @@ impl CpuFeatures {
     /// stated).
     pub const fn avx512f(&self) -> bool {
         self.avx512f && self.avx2_fma
+    }
+
+    /// Whether the NEON kernels may be used (AArch64).
+    pub const fn neon(&self) -> bool {
+        self.neon
     }
 }
 
@@ -146,6 +185,7 @@ impl fmt::Debug for CpuFeatures {
         f.debug_struct("CpuFeatures")
             .field("avx2_fma", &self.avx2_fma)
             .field("avx512f", &self.avx512f)
+            .field("neon", &self.neon)
             .finish()
     }
 }
@@ -176,6 +216,14 @@ pub enum Path {
     /// the same order (the GEMM's FMA chains, the softmax's eight-lane sum),
     /// only more of them per instruction.
     Avx512,
+    /// AArch64 NEON: the 6 x 16 GEMM tile in 24 Q-register accumulators,
+    /// f16 weights widened with `fcvtl`, 4-lane sampling and softmax. Every
+    /// output element gets the operations of the AVX2 path in its order
+    /// (the GEMM's and the sampling's FMA chains, the softmax's `exp` with
+    /// its FMAs and its eight-lane sum), so the same bits as
+    /// [`Path::Avx2Fma`] on x86-64; not the bits of [`Path::Portable`],
+    /// which multiplies and adds separately (the difference is rounding).
+    Neon,
     /// Plain-Rust microkernels.
     Portable,
     /// Naive loops.
@@ -192,8 +240,16 @@ impl Path {
             KernelMode::Avx2 => Self::Portable,
             KernelMode::Auto if cpu.avx512f() => Self::Avx512,
             KernelMode::Auto if cpu.avx2_fma() => Self::Avx2Fma,
+            KernelMode::Auto if cpu.neon() => Self::Neon,
             KernelMode::Auto => Self::Portable,
         }
+    }
+
+    /// Whether the GEMM runs an explicit-SIMD FMA microkernel (AVX2,
+    /// AVX-512 or NEON), which reads a row-major `A` in place; the
+    /// portable one reads it packed.
+    pub(crate) const fn simd_gemm(self) -> bool {
+        matches!(self, Self::Avx2Fma | Self::Avx512 | Self::Neon)
     }
 
     /// Whether the AVX2 + FMA (+ F16C) kernels may run: [`Path::Avx2Fma`]

@@ -9,12 +9,16 @@
 //!   12 ZMM accumulators, two `B` loads and six broadcasts per `p`. Every
 //!   element is the same FMA chain as in the AVX2 tile, so both give the
 //!   same bits.
+//! * [`neon`]: the 6 x 16 tile on AArch64 in 24 of the 32 Q registers
+//!   (four per row), four `B` loads and one 6-float `A` load per `p`
+//!   (`fmla` by element), the AVX2 tile's FMA chain per element, so the
+//!   same bits.
 //! * [`portable`]: the same tile as two 6 x 8 halves in plain Rust (12
 //!   vectors of 4 on baseline SSE2, fits its 16 registers), separate
 //!   multiply and add.
 //!
-//! [`tile`] is the driver's entry: full tiles of the AVX2 path go straight
-//! to `C`; partial tiles (and every portable tile) go through a 6 x 16 local
+//! [`tile`] is the driver's entry: full tiles of the AVX2 and NEON paths
+//! go straight to `C`; partial tiles (and every portable tile) go through a 6 x 16 local
 //! tile, with the same arithmetic, so an element's bits do not depend on
 //! where the tile boundaries fall.
 
@@ -73,6 +77,7 @@ impl APanel<'_> {
     }
     /// Row base pointers and the step between consecutive depths. Rows past
     /// `rows` repeat the last row (read, computed, never stored).
+    #[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
     fn pointers(&self, rows: usize) -> ([*const f32; MR], usize) {
         match *self {
             APanel::Packed(a) => {
@@ -138,6 +143,20 @@ pub(crate) unsafe fn tile(
         unsafe { avx2::kernel(kc, &ap, step, b.as_ptr(), c, ldc, init, fin) };
         return;
     }
+    #[cfg(target_arch = "aarch64")]
+    if path == Path::Neon
+        && full
+        && bias_fits(init, rows, cols)
+        && residual_fits(fin, rows, cols)
+    {
+        // SAFETY: Path::Neon is only selected when NEON was stated (or is
+        // in the compile target's baseline); `a`/`b` lengths are checked
+        // above; `c` covers the full 6 x 16 tile (contract); bias and
+        // residual lengths are checked by `bias_fits` / `residual_fits`.
+        let (ap, step) = a.pointers(rows);
+        unsafe { neon::kernel(kc, &ap, step, b.as_ptr(), c, ldc, init, fin) };
+        return;
+    }
     let _ = full;
     // Local tile: the same arithmetic, then a masked store.
     let mut t = [[0.0f32; NR]; MR];
@@ -171,6 +190,23 @@ pub(crate) unsafe fn tile(
             // SAFETY: as above; the local tile is 6 x 16 with stride 16.
             unsafe {
                 avx2::kernel(
+                    kc,
+                    &ap,
+                    step,
+                    b.as_ptr(),
+                    t.as_mut_ptr().cast(),
+                    NR,
+                    Init::Load,
+                    Fin::NONE,
+                )
+            }
+        }
+        #[cfg(target_arch = "aarch64")]
+        Path::Neon => {
+            let (ap, step) = a.pointers(rows);
+            // SAFETY: as above; the local tile is 6 x 16 with stride 16.
+            unsafe {
+                neon::kernel(
                     kc,
                     &ap,
                     step,
@@ -280,6 +316,7 @@ pub(crate) unsafe fn tile_pair(
     }
 }
 
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 fn bias_fits(init: Init<'_>, rows: usize, cols: usize) -> bool {
     match init {
         Init::Zero | Init::Load => true,
@@ -288,6 +325,7 @@ fn bias_fits(init: Init<'_>, rows: usize, cols: usize) -> bool {
     }
 }
 
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 fn residual_fits(fin: Fin<'_>, rows: usize, cols: usize) -> bool {
     match fin.residual {
         None => true,
@@ -547,6 +585,137 @@ pub(crate) mod avx512 {
             unsafe {
                 _mm512_storeu_ps(c.add(r * ldc), row[0]);
                 _mm512_storeu_ps(c.add(r * ldc + NR), row[1]);
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "aarch64")]
+pub(crate) mod neon {
+    use super::{Fin, Init, MR, NR};
+    use core::arch::aarch64::*;
+
+    /// Q registers per tile row (16 columns of 4 lanes).
+    const QR: usize = NR / 4;
+
+    /// The 6 x 16 NEON tile, stored to `c` (row stride `ldc`). Row `r` of
+    /// `A` at depth `p` is `*a[r].add(p * step)`. Per element: the initial
+    /// value, `fma(a, b, acc)` for `p` in order, `+ residual`, ReLU (`x <
+    /// 0 ? 0 : x`, so NaN and -0.0 pass as in the scalar epilogue): the
+    /// AVX2 tile's sequence.
+    ///
+    /// A packed panel (`step == 6`, rows at `a[0] + r`) is read as one
+    /// 4-float and one 2-float load per `p` and multiplied by element
+    /// (`fmla v.4s, v.4s, v.s[i]`): 24 FMAs for 6 loads, 30 of the 32
+    /// registers live. A row-major `A` read in place broadcasts each row's
+    /// value instead (`ld1r`): the same arithmetic.
+    ///
+    /// # Safety
+    /// The CPU supports NEON; `a[r].add(p * step)` is readable for `r <
+    /// 6`, `p < kc`; `b` holds `kc * 16` floats; `c` is valid for reads
+    /// (when `init` is `Load`) and writes of a full 6 x 16 tile with stride
+    /// `ldc`; a `Cols` bias holds 16 floats, a `Rows` bias 6; a residual
+    /// covers a full tile with its stride.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "neon")]
+    pub(crate) unsafe fn kernel(
+        kc: usize,
+        a: &[*const f32; MR],
+        step: usize,
+        b: *const f32,
+        c: *mut f32,
+        ldc: usize,
+        init: Init<'_>,
+        fin: Fin<'_>,
+    ) {
+        let z = vdupq_n_f32(0.0);
+        let mut acc = [[z; QR]; MR];
+        match init {
+            Init::Zero => {}
+            Init::Load => {
+                for (r, row) in acc.iter_mut().enumerate() {
+                    for (q, v) in row.iter_mut().enumerate() {
+                        // SAFETY: full tile readable (contract).
+                        *v = unsafe { vld1q_f32(c.add(r * ldc + 4 * q)) };
+                    }
+                }
+            }
+            Init::Cols(bias) => {
+                // SAFETY: 16 bias values (contract).
+                let bv: [float32x4_t; QR] =
+                    core::array::from_fn(|q| unsafe { vld1q_f32(bias.as_ptr().add(4 * q)) });
+                for row in acc.iter_mut() {
+                    *row = bv;
+                }
+            }
+            Init::Rows(bias) => {
+                for (row, &v) in acc.iter_mut().zip(bias) {
+                    *row = [vdupq_n_f32(v); QR];
+                }
+            }
+        }
+        let packed = step == MR && (0..MR).all(|r| a[r] == a[0].wrapping_add(r));
+        let mut bp = b;
+        if packed {
+            let mut ap = a[0];
+            for _ in 0..kc {
+                // SAFETY: p < kc: the panel's 6 floats at ap and its 16 B
+                // values at bp are in bounds (contract); both advance by
+                // one panel row.
+                unsafe {
+                    let a03 = vld1q_f32(ap);
+                    let a45 = vld1_f32(ap.add(4));
+                    let bv: [float32x4_t; QR] = core::array::from_fn(|q| vld1q_f32(bp.add(4 * q)));
+                    for q in 0..QR {
+                        acc[0][q] = vfmaq_laneq_f32::<0>(acc[0][q], bv[q], a03);
+                        acc[1][q] = vfmaq_laneq_f32::<1>(acc[1][q], bv[q], a03);
+                        acc[2][q] = vfmaq_laneq_f32::<2>(acc[2][q], bv[q], a03);
+                        acc[3][q] = vfmaq_laneq_f32::<3>(acc[3][q], bv[q], a03);
+                        acc[4][q] = vfmaq_lane_f32::<0>(acc[4][q], bv[q], a45);
+                        acc[5][q] = vfmaq_lane_f32::<1>(acc[5][q], bv[q], a45);
+                    }
+                    ap = ap.add(MR);
+                    bp = bp.add(NR);
+                }
+            }
+        } else {
+            let mut off = 0;
+            for _ in 0..kc {
+                // SAFETY: p < kc: a[r] + p*step and b[p*16 .. p*16+16] are
+                // in bounds (contract); `bp` advances by one panel row.
+                unsafe {
+                    let bv: [float32x4_t; QR] = core::array::from_fn(|q| vld1q_f32(bp.add(4 * q)));
+                    for (row, &ar) in acc.iter_mut().zip(a) {
+                        let x = vld1q_dup_f32(ar.add(off));
+                        for (v, &bq) in row.iter_mut().zip(&bv) {
+                            *v = vfmaq_f32(*v, bq, x);
+                        }
+                    }
+                    off += step;
+                    bp = bp.add(NR);
+                }
+            }
+        }
+        if let Some((res, ldr)) = fin.residual {
+            let rp = res.as_ptr();
+            for (r, row) in acc.iter_mut().enumerate() {
+                for (q, v) in row.iter_mut().enumerate() {
+                    // SAFETY: the residual covers a full tile (contract).
+                    *v = vaddq_f32(*v, unsafe { vld1q_f32(rp.add(r * ldr + 4 * q)) });
+                }
+            }
+        }
+        if fin.relu {
+            for v in acc.iter_mut().flatten() {
+                // x < 0 ? 0 : x: NaN (compare false) and -0.0 pass, as in
+                // the scalar epilogue and the AVX2 `max(0, x)`.
+                *v = vbslq_f32(vcltq_f32(*v, z), z, *v);
+            }
+        }
+        for (r, row) in acc.iter().enumerate() {
+            for (q, v) in row.iter().enumerate() {
+                // SAFETY: full tile writable (contract).
+                unsafe { vst1q_f32(c.add(r * ldc + 4 * q), *v) };
             }
         }
     }

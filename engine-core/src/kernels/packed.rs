@@ -791,9 +791,9 @@ pub(crate) fn block(
                         }
                     }
                 }
-                // The AVX2 kernel reads a row-major A in place; the
-                // portable one reads it packed.
-                let pack = !path.avx2();
+                // The AVX2 and NEON kernels read a row-major A in place;
+                // the portable one reads it packed.
+                let pack = !path.simd_gemm();
                 if let (AOp::Rows { a, lda }, true) = (a, pack) {
                     pack_a(a, *lda, ib, mb, pc, kc, &mut abuf[..mpan * kc * MR]);
                 }

@@ -14,7 +14,10 @@
 //! and gathers each corner's channels with vector loads and FMAs; the
 //! AVX-512 path does the same with 16-wide corner tables and ZMM
 //! accumulators, in the same order with the same operations (the same
-//! bits); the other paths add `(a * w_corner) * v` in scalar order.
+//! bits); the NEON path computes each sample's corners with the scalar
+//! formula (the AVX2 table's arithmetic) and accumulates the channel group
+//! in Q registers with the same FMAs in the same order (the same bits
+//! again); the other paths add `(a * w_corner) * v` in scalar order.
 
 use super::exec::Path;
 use super::{exact, KernelError};
@@ -128,6 +131,23 @@ pub fn sample_sum(
         }
         return Ok(());
     }
+    #[cfg(target_arch = "aarch64")]
+    if path == Path::Neon && hd.is_multiple_of(4) && hd > 0 {
+        // SAFETY: Path::Neon is only selected when NEON was stated or is
+        // in the compile target's baseline. Every row read is checked
+        // against `rows` (so `tok * ld + ch0 + hd <= value.len()`, with
+        // ch0 + hd <= ld).
+        unsafe {
+            match hd {
+                32 => neon::sample::<8>(value, ld, ch0, rows, levels, points, locs, weights, out),
+                16 => neon::sample::<4>(value, ld, ch0, rows, levels, points, locs, weights, out),
+                64 => neon::sample::<16>(value, ld, ch0, rows, levels, points, locs, weights, out),
+                _ => neon::sample_any(value, ld, ch0, rows, levels, points, locs, weights, out),
+            }
+        }
+        return Ok(());
+    }
+    let _ = path;
     out.fill(0.0);
     for (i, (&a, loc)) in weights.iter().zip(locs.chunks_exact(2)).enumerate() {
         let Some(lv) = levels.get(i / points.max(1)) else {
@@ -150,6 +170,112 @@ pub fn sample_sum(
         }
     }
     Ok(())
+}
+
+#[cfg(target_arch = "aarch64")]
+mod neon {
+    use super::{corners, Level};
+    use core::arch::aarch64::*;
+
+    /// Channel group of `4 * NV` floats in `NV` Q accumulators (16 at most,
+    /// half the register file); per sample the scalar corners, per valid
+    /// corner one broadcast weight and `NV` loads and FMAs, in the AVX2
+    /// path's order.
+    ///
+    /// # Safety
+    /// NEON available; `out.len() == 4 * NV`; `ch0 + out.len() <= ld`;
+    /// `rows * ld <= value.len()`.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "neon")]
+    pub(super) unsafe fn sample<const NV: usize>(
+        value: &[f32],
+        ld: usize,
+        ch0: usize,
+        rows: usize,
+        levels: &[Level],
+        points: usize,
+        locs: &[f32],
+        weights: &[f32],
+        out: &mut [f32],
+    ) {
+        let mut acc = [vdupq_n_f32(0.0); NV];
+        let vp = value.as_ptr();
+        for (i, (&a, loc)) in weights.iter().zip(locs.chunks_exact(2)).enumerate() {
+            let Some(lv) = levels.get(i / points.max(1)) else {
+                break;
+            };
+            let Some(cs) = corners(lv, loc[0], loc[1], a) else {
+                continue;
+            };
+            for (&tok, &f) in cs.tok.iter().zip(&cs.f) {
+                if tok >= rows {
+                    continue;
+                }
+                let fv = vdupq_n_f32(f);
+                let base = tok * ld + ch0;
+                for (v, a) in acc.iter_mut().enumerate() {
+                    // SAFETY: tok < rows, ch0 + 4*NV <= ld: the 4 floats at
+                    // base + 4v lie inside `value`.
+                    let x = unsafe { vld1q_f32(vp.add(base + 4 * v)) };
+                    *a = vfmaq_f32(*a, fv, x);
+                }
+            }
+        }
+        for (v, a) in acc.iter().enumerate() {
+            if let Some(dst) = out.get_mut(4 * v..4 * v + 4) {
+                // SAFETY: `dst` holds 4 floats.
+                unsafe { vst1q_f32(dst.as_mut_ptr(), *a) };
+            }
+        }
+    }
+
+    /// Any multiple of 4 channels, accumulating in `out` (the AVX2
+    /// `sample_any` order).
+    ///
+    /// # Safety
+    /// As [`sample`], with `out.len() % 4 == 0`.
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "neon")]
+    pub(super) unsafe fn sample_any(
+        value: &[f32],
+        ld: usize,
+        ch0: usize,
+        rows: usize,
+        levels: &[Level],
+        points: usize,
+        locs: &[f32],
+        weights: &[f32],
+        out: &mut [f32],
+    ) {
+        out.fill(0.0);
+        let vp = value.as_ptr();
+        let hd = out.len();
+        for (i, (&a, loc)) in weights.iter().zip(locs.chunks_exact(2)).enumerate() {
+            let Some(lv) = levels.get(i / points.max(1)) else {
+                break;
+            };
+            let Some(cs) = corners(lv, loc[0], loc[1], a) else {
+                continue;
+            };
+            for (&tok, &f) in cs.tok.iter().zip(&cs.f) {
+                if tok >= rows {
+                    continue;
+                }
+                let fv = vdupq_n_f32(f);
+                let mut c = 0;
+                while c + 4 <= hd {
+                    // SAFETY: tok < rows and ch0 + hd <= ld keep the load in
+                    // `value`; c + 4 <= hd keeps the store in `out`.
+                    unsafe {
+                        let x = vld1q_f32(vp.add(tok * ld + ch0 + c));
+                        let o = out.as_mut_ptr().add(c);
+                        vst1q_f32(o, vfmaq_f32(vld1q_f32(o), fv, x));
+                    }
+                    c += 4;
+                }
+            }
+        }
+    }
 }
 
 /// The per-sample inputs of `N` SIMD lanes (samples `i0 .. i0 + cnt`,

@@ -144,6 +144,15 @@ pub fn softmax_with(path: Path, x: &mut [f32]) {
                 Err(_) => avx512::softmax(x),
             }
         },
+        #[cfg(target_arch = "aarch64")]
+        // SAFETY: Path::Neon is only selected when NEON was stated or is in
+        // the compile target's baseline.
+        Path::Neon => unsafe {
+            match <&mut [f32; 16]>::try_from(&mut *x) {
+                Ok(x16) => neon::softmax16(x16),
+                Err(_) => neon::softmax(x),
+            }
+        },
         _ => softmax_portable(x),
     }
 }
@@ -167,10 +176,10 @@ pub fn softmax_rows_with(
 }
 
 /// A NaN sum (a NaN or +inf in the row, or -inf everywhere) makes every
-/// output `1 / sum`, one NaN, on the x86 paths: which of two NaN operands
-/// a multiply returns is the compiler's choice, so it is not left to it.
-/// Whether it did.
-#[cfg(target_arch = "x86_64")]
+/// output `1 / sum`, one NaN, on the x86 and NEON paths: which of two NaN
+/// operands a multiply returns is the compiler's choice, so it is not left
+/// to it. Whether it did.
+#[cfg(any(target_arch = "x86_64", target_arch = "aarch64"))]
 fn nan_sum(x: &mut [f32], sum: f32) -> bool {
     if sum.is_nan() {
         x.fill(1.0 / sum);
@@ -537,7 +546,185 @@ mod avx512 {
     }
 }
 
-#[cfg(all(test, target_arch = "x86_64"))]
+/// The AVX2 softmax on AArch64 NEON: each AVX2 8-lane vector is a pair of
+/// Q registers (lanes 0-3, 4-7), and every element gets the operations of
+/// [`avx2::exp8`] in its order (FMA where it has FMA: `vfmaq` / `vfmsq`
+/// are fused too), the eight-lane sum keeps its lanes and order, the tail
+/// and the horizontal steps are the same scalar code. So the results are
+/// the AVX2 path's bits. The maximum uses `v > m ? v : m` (x86 `maxps`
+/// semantics, NaN lanes fall to the running maximum) rather than `fmax`
+/// / `fmaxnm`, which treat NaN and the zeros differently.
+#[cfg(target_arch = "aarch64")]
+mod neon {
+    use super::{nan_sum, EXP_HI, EXP_LO, LN2_HI, LN2_LO, LOG2E, P};
+    use core::arch::aarch64::*;
+
+    /// Four [`super::exp_fast`]s with the FMAs of the AVX2 `exp8`.
+    #[inline]
+    #[target_feature(enable = "neon")]
+    fn exp4(x: float32x4_t) -> float32x4_t {
+        let lo = vdupq_n_f32(EXP_LO);
+        let hi = vdupq_n_f32(EXP_HI);
+        // Clamp (NaN lanes stay NaN here and are replaced at the end).
+        let xc = vminq_f32(hi, vmaxq_f32(lo, x));
+        let n = vrndmq_f32(vfmaq_f32(vdupq_n_f32(0.5), xc, vdupq_n_f32(LOG2E)));
+        let r = vfmsq_f32(xc, n, vdupq_n_f32(LN2_HI));
+        let r = vfmsq_f32(r, n, vdupq_n_f32(LN2_LO));
+        let mut p = vdupq_n_f32(P[0]);
+        for &c in &P[1..] {
+            p = vfmaq_f32(vdupq_n_f32(c), p, r);
+        }
+        let r2 = vmulq_f32(r, r);
+        let y = vaddq_f32(vfmaq_f32(r, p, r2), vdupq_n_f32(1.0));
+        // n is an integer in [-126, 127]: truncation is exact.
+        let e = vshlq_n_s32::<23>(vaddq_s32(vcvtq_s32_f32(n), vdupq_n_s32(127)));
+        let y = vmulq_f32(y, vreinterpretq_f32_s32(e));
+        // x < lo -> +0, x > hi -> inf, NaN in -> the same NaN out.
+        let y = vbslq_f32(vcltq_f32(x, lo), vdupq_n_f32(0.0), y);
+        let y = vbslq_f32(vcgtq_f32(x, hi), vdupq_n_f32(f32::INFINITY), y);
+        vbslq_f32(vceqq_f32(x, x), y, x)
+    }
+
+    /// `v > m ? v : m` per lane (x86 `maxps v, m`).
+    #[inline]
+    #[target_feature(enable = "neon")]
+    fn max_x86(v: float32x4_t, m: float32x4_t) -> float32x4_t {
+        vbslq_f32(vcgtq_f32(v, m), v, m)
+    }
+
+    #[inline]
+    #[target_feature(enable = "neon")]
+    fn lanes(v: [float32x4_t; 2]) -> [f32; 8] {
+        let mut o = [0.0f32; 8];
+        // SAFETY: `o` holds 8 floats.
+        unsafe {
+            vst1q_f32(o.as_mut_ptr(), v[0]);
+            vst1q_f32(o.as_mut_ptr().add(4), v[1]);
+        }
+        o
+    }
+
+    /// The AVX2 `softmax`.
+    ///
+    /// # Safety
+    /// NEON available.
+    #[target_feature(enable = "neon")]
+    pub(super) unsafe fn softmax(x: &mut [f32]) {
+        if x.is_empty() {
+            return;
+        }
+        let n = x.len();
+        let full = n / 8 * 8;
+        let ninf = vdupq_n_f32(f32::NEG_INFINITY);
+        let mut mv = [ninf, ninf];
+        let mut c = 0;
+        while c < full {
+            // SAFETY: c + 8 <= n.
+            unsafe {
+                let p = x.as_ptr().add(c);
+                mv[0] = max_x86(vld1q_f32(p), mv[0]);
+                mv[1] = max_x86(vld1q_f32(p.add(4)), mv[1]);
+            }
+            c += 8;
+        }
+        let mut m = f32::NEG_INFINITY;
+        for v in lanes(mv).into_iter().chain(x[full..].iter().copied()) {
+            m = m.max(v);
+        }
+        let mb = vdupq_n_f32(m);
+        let z = vdupq_n_f32(0.0);
+        let mut sv = [z, z];
+        let mut c = 0;
+        while c < full {
+            // SAFETY: c + 8 <= n.
+            unsafe {
+                let p = x.as_mut_ptr().add(c);
+                let e0 = exp4(vsubq_f32(vld1q_f32(p), mb));
+                let e1 = exp4(vsubq_f32(vld1q_f32(p.add(4)), mb));
+                vst1q_f32(p, e0);
+                vst1q_f32(p.add(4), e1);
+                sv[0] = vaddq_f32(sv[0], e0);
+                sv[1] = vaddq_f32(sv[1], e1);
+            }
+            c += 8;
+        }
+        let mut sum = 0.0f32;
+        if full < n {
+            let mut t = [f32::NEG_INFINITY; 8];
+            t[..n - full].copy_from_slice(&x[full..]);
+            // SAFETY: `t` holds 8 floats.
+            let e = unsafe {
+                [
+                    exp4(vsubq_f32(vld1q_f32(t.as_ptr()), mb)),
+                    exp4(vsubq_f32(vld1q_f32(t.as_ptr().add(4)), mb)),
+                ]
+            };
+            for (o, v) in x[full..].iter_mut().zip(lanes(e)) {
+                *o = v;
+                sum += v;
+            }
+        }
+        for v in lanes(sv) {
+            sum += v;
+        }
+        if nan_sum(x, sum) {
+            return;
+        }
+        let inv = vdupq_n_f32(1.0 / sum);
+        let mut c = 0;
+        while c < full {
+            // SAFETY: c + 8 <= n.
+            unsafe {
+                let p = x.as_mut_ptr().add(c);
+                vst1q_f32(p, vmulq_f32(vld1q_f32(p), inv));
+                vst1q_f32(p.add(4), vmulq_f32(vld1q_f32(p.add(4)), inv));
+            }
+            c += 8;
+        }
+        let inv = 1.0 / sum;
+        for v in &mut x[full..] {
+            *v *= inv;
+        }
+    }
+
+    /// The AVX2 `softmax16`: the same operations on every element in the
+    /// same order as [`softmax`] (so its bits), the maximum reduced with
+    /// `fmaxv` after the NaN lanes fell to `-inf` (the maximum of values
+    /// without NaN does not depend on the order, up to the sign of a zero,
+    /// which gives the same `exp`).
+    ///
+    /// # Safety
+    /// NEON available.
+    #[target_feature(enable = "neon")]
+    pub(super) unsafe fn softmax16(x: &mut [f32; 16]) {
+        let p = x.as_ptr();
+        // SAFETY: 16 floats.
+        let v: [float32x4_t; 4] = core::array::from_fn(|q| unsafe { vld1q_f32(p.add(4 * q)) });
+        let ninf = vdupq_n_f32(f32::NEG_INFINITY);
+        let m0 = max_x86(v[2], max_x86(v[0], ninf));
+        let m1 = max_x86(v[3], max_x86(v[1], ninf));
+        let mb = vdupq_n_f32(vmaxvq_f32(vmaxq_f32(m0, m1)));
+        let e: [float32x4_t; 4] = core::array::from_fn(|q| exp4(vsubq_f32(v[q], mb)));
+        // The AVX2 lanes: (0 + e[l]) + e[8 + l].
+        let z = vdupq_n_f32(0.0);
+        let sv = [vaddq_f32(vaddq_f32(z, e[0]), e[2]), vaddq_f32(vaddq_f32(z, e[1]), e[3])];
+        let mut sum = 0.0f32;
+        for v in lanes(sv) {
+            sum += v;
+        }
+        if nan_sum(x, sum) {
+            return;
+        }
+        let inv = vdupq_n_f32(1.0 / sum);
+        let p = x.as_mut_ptr();
+        for (q, eq) in e.iter().enumerate() {
+            // SAFETY: 16 floats.
+            unsafe { vst1q_f32(p.add(4 * q), vmulq_f32(*eq, inv)) };
+        }
+    }
+}
+
+#[cfg(all(test, any(target_arch = "x86_64", target_arch = "aarch64")))]
 mod tests {
     use super::*;
 
@@ -570,8 +757,32 @@ mod tests {
         })
     }
 
+    /// The NEON 16-value path gives the NEON general path's bits, NaN
+    /// payloads included, on the same 4000 rows (under qemu in CI).
+    #[cfg(target_arch = "aarch64")]
+    #[test]
+    fn neon_softmax16_gives_the_general_bits() {
+        if !std::arch::is_aarch64_feature_detected!("neon") {
+            std::eprintln!("neon_softmax16_gives_the_general_bits: no NEON here, skipped");
+            return;
+        }
+        let mut checked = 0;
+        for row in rows16() {
+            let (mut a, mut b) = (row, row);
+            // SAFETY: NEON detected above.
+            unsafe {
+                neon::softmax(&mut a);
+                neon::softmax16(&mut b);
+            }
+            assert_eq!(a.map(f32::to_bits), b.map(f32::to_bits), "NEON, row {row:?}");
+            checked += 1;
+        }
+        assert_eq!(checked, 4000);
+    }
+
     /// The 16-value paths give the general paths' bits, NaN payloads
     /// included, on 4000 rows of every kind.
+    #[cfg(target_arch = "x86_64")]
     #[test]
     fn softmax16_gives_the_general_bits() {
         let avx2 = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
