@@ -120,14 +120,40 @@ fn best_gflops(flops: u64, run: impl Fn() -> f32) -> f64 {
 const PEAK_ITERS: u64 = 4_000_000;
 
 /// The machine's single-thread FMA peak in GFLOP/s: 12 independent chains
-/// of 8-wide FMAs (AVX2), best of 20 short runs; 0 without AVX2 + FMA.
+/// of 8-wide FMAs (AVX2; on AArch64 24 chains of 4-wide NEON FMAs, the
+/// NEON GEMM tile's accumulator count), best of 20 short runs; 0 without
+/// AVX2 + FMA or NEON.
 pub fn fma_peak_gflops() -> f64 {
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
         // SAFETY: AVX2 and FMA were just detected.
         return best_gflops(PEAK_ITERS * 12 * 16, || unsafe { fma_loop(PEAK_ITERS) });
     }
+    #[cfg(target_arch = "aarch64")]
+    if std::arch::is_aarch64_feature_detected!("neon") {
+        // SAFETY: NEON was just detected.
+        return best_gflops(PEAK_ITERS * 24 * 8, || unsafe { fma_neon_loop(PEAK_ITERS) });
+    }
     0.0
+}
+
+#[cfg(target_arch = "aarch64")]
+#[target_feature(enable = "neon")]
+fn fma_neon_loop(iters: u64) -> f32 {
+    use std::arch::aarch64::*;
+    let mut acc = [vdupq_n_f32(0.0); 24];
+    let a = vdupq_n_f32(0.999_999);
+    let b = vdupq_n_f32(1e-7);
+    for _ in 0..iters {
+        for r in acc.iter_mut() {
+            *r = vfmaq_f32(b, *r, a);
+        }
+    }
+    let mut s = vdupq_n_f32(0.0);
+    for r in acc {
+        s = vaddq_f32(s, r);
+    }
+    vaddvq_f32(s)
 }
 
 /// The single-thread AVX-512F FMA peak in GFLOP/s (12 chains of 16-wide

@@ -1400,7 +1400,7 @@ fn gemm_fma_chain(
 /// prepacked, f16-stored, `n x k`, `k x n` and panel B; convolution
 /// patches), every epilogue, strided output, sizes with partial tiles and
 /// several `KC` slabs, one thread and two: the SIMD path's bits are the FMA
-/// chain's. Also: the padding of a strided C stays untouched.
+/// chain's (the padding of the strided C is part of the compared bits).
 #[test]
 fn simd_gemm_gives_the_fma_chain_bits() {
     let Some((cpu, path)) = simd_host("simd_gemm_gives_the_fma_chain_bits") else {
@@ -1412,11 +1412,17 @@ fn simd_gemm_gives_the_fma_chain_bits() {
         .chain([(6, 32, 40), (12, 48, 256), (19, 64, 300), (71, 95, 129)])
         .collect();
     let mut checked = 0;
+    // Full-precision operands (products round: a fused and an unfused
+    // multiply-add differ), then values that are halves times powers of
+    // two (products of two halves are exact in f32, so these only check
+    // the f16-stored operands' widening and the sums).
+    for halves in [false, true] {
     for (t, &(m, n, k)) in sizes.iter().enumerate() {
         let seed = 1900 + 10 * t as u64;
-        // A and B hold halves times powers of two, so the f16-stored
-        // copies hold the same values.
         let h = |v: Vec<f32>, e: i32| -> Vec<f32> {
+            if !halves {
+                return v;
+            }
             v.into_iter().map(|x| half::f16::from_f32(x * 2f32.powi(e)).to_f32() / 2f32.powi(e)).collect()
         };
         let a = h(rand_vec(m * k, seed), -2);
@@ -1432,14 +1438,16 @@ fn simd_gemm_gives_the_fma_chain_bits() {
         let pa16 = pa.clone().into_f16(-2);
         let mut panels = vec![f32::NAN; n.div_ceil(16) * 16 * k];
         panels_from_nk(&w, k, n, k, &mut panels).unwrap();
-        let aops = [AOp::Rows { a: &a, lda: k }, AOp::Packed(&pa), AOp::Packed(&pa16)];
-        let bops = [
-            BOp::Packed(&pb),
-            BOp::Packed(&pb16),
-            BOp::Nk { b: &w, ldb: k },
-            BOp::Kn { b: &wt, ldb: n },
-            BOp::Panels { b: &panels, stride: 16 * k },
-        ];
+        let aops: Vec<AOp<'_>> = if halves {
+            vec![AOp::Packed(&pa16)]
+        } else {
+            vec![AOp::Rows { a: &a, lda: k }, AOp::Packed(&pa)]
+        };
+        let bops: Vec<BOp<'_>> = if halves {
+            vec![BOp::Packed(&pb16), BOp::Nk { b: &w, ldb: k }]
+        } else {
+            vec![BOp::Packed(&pb), BOp::Nk { b: &w, ldb: k }, BOp::Kn { b: &wt, ldb: n }, BOp::Panels { b: &panels, stride: 16 * k }]
+        };
         type Bias<'b> = &'b dyn Fn(usize, usize) -> f32;
         let (zero, cols, rows): (Bias<'_>, Bias<'_>, Bias<'_>) =
             (&|_, _| 0.0, &|_, j| bias_c[j], &|i, _| bias_r[i]);
@@ -1463,7 +1471,7 @@ fn simd_gemm_gives_the_fma_chain_bits() {
                         gemm(&ex, m, n, k, aop, bop, &mut got, ldc, epi).unwrap();
                         assert!(
                             bits(&got) == bits(&want),
-                            "{path:?} {m}x{n}x{k} a{ai} b{bi} epi {ei} threads {threads}: not the FMA chain's bits"
+                            "{path:?} {m}x{n}x{k} halves {halves} a{ai} b{bi} epi {ei} threads {threads}: not the FMA chain's bits"
                         );
                         checked += 1;
                     }
@@ -1471,7 +1479,8 @@ fn simd_gemm_gives_the_fma_chain_bits() {
             }
         }
     }
-    assert_eq!(checked, sizes.len() * 4 * 3 * 5 * 2);
+    }
+    assert_eq!(checked, sizes.len() * 4 * (2 * 4 + 1 * 2) * 2);
     // Convolutions: the patch matrix packed from the image, row bias,
     // residual and ReLU.
     for (t, &(ci, hh, ww, co, kk, s, p)) in [(3, 19, 21, 7, 7, 2, 3), (17, 13, 40, 9, 3, 1, 1), (65, 6, 6, 17, 3, 1, 1)]

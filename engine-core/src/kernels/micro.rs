@@ -604,10 +604,10 @@ pub(crate) mod neon {
     /// 0 ? 0 : x`, so NaN and -0.0 pass as in the scalar epilogue): the
     /// AVX2 tile's sequence.
     ///
-    /// A packed panel (`step == 6`, rows at `a[0] + r`) is read as one
-    /// 4-float and one 2-float load per `p` and multiplied by element
-    /// (`fmla v.4s, v.4s, v.s[i]`): 24 FMAs for 6 loads, 30 of the 32
-    /// registers live. A row-major `A` read in place broadcasts each row's
+    /// A packed panel (`step == 6`, rows at `a[0] + r`) is read as three
+    /// Q loads per two depths and multiplied by element (`fmla v.4s, v.4s,
+    /// v.s[i]`): 48 FMAs for 11 loads, at most 31 of the 32 registers
+    /// live. A row-major `A` read in place broadcasts each row's
     /// value instead (`ld1r`): the same arithmetic.
     ///
     /// # Safety
@@ -649,33 +649,77 @@ pub(crate) mod neon {
                 }
             }
             Init::Rows(bias) => {
-                for (row, &v) in acc.iter_mut().zip(bias) {
-                    *row = [vdupq_n_f32(v); QR];
+                // Six rows whatever `bias.len()` (6 by contract): a fixed
+                // trip count keeps every accumulator in a register (with
+                // `zip` the count is dynamic, the tile an array in memory
+                // stored back on every `p`).
+                for (r, row) in acc.iter_mut().enumerate() {
+                    if let Some(&v) = bias.get(r) {
+                        *row = [vdupq_n_f32(v); QR];
+                    }
                 }
             }
         }
         let packed = step == MR && (0..MR).all(|r| a[r] == a[0].wrapping_add(r));
         let mut bp = b;
+        // The k loop works on its own copy, indexed only by constants, so
+        // it lives in 24 registers for the whole loop.
+        let mut t = acc;
         if packed {
             let mut ap = a[0];
-            for _ in 0..kc {
-                // SAFETY: p < kc: the panel's 6 floats at ap and its 16 B
-                // values at bp are in bounds (contract); both advance by
-                // one panel row.
+            let mut left = kc;
+            // Two depths at a time: their 12 A floats in three Q loads
+            // (rows 0-3 of p in a0, 4-5 in a1[0..2]; rows 0-1 of p+1 in
+            // a1[2..4], 2-5 in a2), so per 48 FMAs 11 loads and one loop
+            // step (LLVM's Neoverse N1 model is then FMA-bound, not
+            // dispatch-bound; benches/README.md). Per element the same
+            // FMAs in the same order.
+            while left >= 2 {
+                // SAFETY: p + 1 < kc: the panel's 12 floats at ap and its
+                // 32 B values at bp are in bounds (contract); both advance
+                // by two panel rows.
+                unsafe {
+                    let a0 = vld1q_f32(ap);
+                    let a1 = vld1q_f32(ap.add(4));
+                    let a2 = vld1q_f32(ap.add(8));
+                    let bv: [float32x4_t; QR] = core::array::from_fn(|q| vld1q_f32(bp.add(4 * q)));
+                    for q in 0..QR {
+                        t[0][q] = vfmaq_laneq_f32::<0>(t[0][q], bv[q], a0);
+                        t[1][q] = vfmaq_laneq_f32::<1>(t[1][q], bv[q], a0);
+                        t[2][q] = vfmaq_laneq_f32::<2>(t[2][q], bv[q], a0);
+                        t[3][q] = vfmaq_laneq_f32::<3>(t[3][q], bv[q], a0);
+                        t[4][q] = vfmaq_laneq_f32::<0>(t[4][q], bv[q], a1);
+                        t[5][q] = vfmaq_laneq_f32::<1>(t[5][q], bv[q], a1);
+                    }
+                    let bv: [float32x4_t; QR] = core::array::from_fn(|q| vld1q_f32(bp.add(NR + 4 * q)));
+                    for q in 0..QR {
+                        t[0][q] = vfmaq_laneq_f32::<2>(t[0][q], bv[q], a1);
+                        t[1][q] = vfmaq_laneq_f32::<3>(t[1][q], bv[q], a1);
+                        t[2][q] = vfmaq_laneq_f32::<0>(t[2][q], bv[q], a2);
+                        t[3][q] = vfmaq_laneq_f32::<1>(t[3][q], bv[q], a2);
+                        t[4][q] = vfmaq_laneq_f32::<2>(t[4][q], bv[q], a2);
+                        t[5][q] = vfmaq_laneq_f32::<3>(t[5][q], bv[q], a2);
+                    }
+                    ap = ap.add(2 * MR);
+                    bp = bp.add(2 * NR);
+                }
+                left -= 2;
+            }
+            if left == 1 {
+                // SAFETY: the last depth: the panel's 6 floats at ap and
+                // its 16 B values at bp are in bounds (contract).
                 unsafe {
                     let a03 = vld1q_f32(ap);
                     let a45 = vld1_f32(ap.add(4));
                     let bv: [float32x4_t; QR] = core::array::from_fn(|q| vld1q_f32(bp.add(4 * q)));
                     for q in 0..QR {
-                        acc[0][q] = vfmaq_laneq_f32::<0>(acc[0][q], bv[q], a03);
-                        acc[1][q] = vfmaq_laneq_f32::<1>(acc[1][q], bv[q], a03);
-                        acc[2][q] = vfmaq_laneq_f32::<2>(acc[2][q], bv[q], a03);
-                        acc[3][q] = vfmaq_laneq_f32::<3>(acc[3][q], bv[q], a03);
-                        acc[4][q] = vfmaq_lane_f32::<0>(acc[4][q], bv[q], a45);
-                        acc[5][q] = vfmaq_lane_f32::<1>(acc[5][q], bv[q], a45);
+                        t[0][q] = vfmaq_laneq_f32::<0>(t[0][q], bv[q], a03);
+                        t[1][q] = vfmaq_laneq_f32::<1>(t[1][q], bv[q], a03);
+                        t[2][q] = vfmaq_laneq_f32::<2>(t[2][q], bv[q], a03);
+                        t[3][q] = vfmaq_laneq_f32::<3>(t[3][q], bv[q], a03);
+                        t[4][q] = vfmaq_lane_f32::<0>(t[4][q], bv[q], a45);
+                        t[5][q] = vfmaq_lane_f32::<1>(t[5][q], bv[q], a45);
                     }
-                    ap = ap.add(MR);
-                    bp = bp.add(NR);
                 }
             }
         } else {
@@ -685,7 +729,7 @@ pub(crate) mod neon {
                 // in bounds (contract); `bp` advances by one panel row.
                 unsafe {
                     let bv: [float32x4_t; QR] = core::array::from_fn(|q| vld1q_f32(bp.add(4 * q)));
-                    for (row, &ar) in acc.iter_mut().zip(a) {
+                    for (row, &ar) in t.iter_mut().zip(a) {
                         let x = vld1q_dup_f32(ar.add(off));
                         for (v, &bq) in row.iter_mut().zip(&bv) {
                             *v = vfmaq_f32(*v, bq, x);
@@ -696,6 +740,7 @@ pub(crate) mod neon {
                 }
             }
         }
+        acc = t;
         if let Some((res, ldr)) = fin.residual {
             let rp = res.as_ptr();
             for (r, row) in acc.iter_mut().enumerate() {
@@ -706,10 +751,12 @@ pub(crate) mod neon {
             }
         }
         if fin.relu {
-            for v in acc.iter_mut().flatten() {
-                // x < 0 ? 0 : x: NaN (compare false) and -0.0 pass, as in
-                // the scalar epilogue and the AVX2 `max(0, x)`.
-                *v = vbslq_f32(vcltq_f32(*v, z), z, *v);
+            for row in acc.iter_mut() {
+                for v in row.iter_mut() {
+                    // x < 0 ? 0 : x: NaN (compare false) and -0.0 pass, as
+                    // in the scalar epilogue and the AVX2 `max(0, x)`.
+                    *v = vbslq_f32(vcltq_f32(*v, z), z, *v);
+                }
             }
         }
         for (r, row) in acc.iter().enumerate() {
