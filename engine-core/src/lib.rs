@@ -14,10 +14,9 @@ extern crate std;
 
 pub mod error;
 pub mod format;
-/// The compute kernels (GEMM, convolution, norms, softmax, sampling,
-/// resize), public with the `internals` feature only: for the engine's own
-/// tests, benchmarks and reference oracles. A firmware uses the model API
-/// re-exported below; the kernels are not a stable interface.
+// The compute kernels, public with the `internals` feature only (the engine's
+// own tests, benchmarks and reference oracles; see kernels/mod.rs). A
+// firmware uses the model API re-exported below.
 #[cfg(feature = "internals")]
 pub mod kernels;
 #[cfg(not(feature = "internals"))]

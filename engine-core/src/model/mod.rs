@@ -191,7 +191,7 @@ pub struct LoadOptions {
     /// Winograd F(2x2, 3x3) filters for the 128- and 256-channel 3x3
     /// stride-1 convolutions of f32 files (default: on). They take 16/9 of
     /// those filters' bytes on top of the direct ones and
-    /// [`layers::WINOGRAD_SCRATCH_FLOATS`] floats of workspace, and run
+    /// 4 MiB of workspace scratch, and run
     /// those convolutions faster (benches/README.md); off, every
     /// convolution is direct (the memory of a board that cannot spare it).
     pub winograd: bool,
