@@ -5,9 +5,10 @@
  *
  * Contract
  * - Every function that can fail returns a gd_status (GD_OK = 0). Outputs are
- *   written only on success; handle outputs are set to NULL on failure. Every
- *   pointer is checked for NULL, every handle for its type tag, every size and
- *   enumerated value for its range before anything is used.
+ *   written only on success, except that handle outputs are set to NULL on
+ *   failure and gd_priority_map reports its grid with GD_ERR_BUFFER_TOO_SMALL.
+ *   Every pointer is checked for NULL, every handle for its type tag, every
+ *   size and enumerated value for its range before anything is used.
  * - gd_last_error() describes the last failed call of the calling thread
  *   (per thread, fixed buffer of GD_ERROR_CAPACITY bytes, no allocation);
  *   successful calls leave it unchanged.

@@ -20,35 +20,40 @@ pub(crate) fn guard(f: impl FnOnce() -> Result<(), gd_status>) -> gd_status {
     }
 }
 
-/// The tag at the start of every handle, checked on every use: catches a
-/// pointer to something else and a released workspace (a freed model or
-/// pool is undefined behaviour all the same: the memory is gone).
-pub(crate) trait Tagged {
+/// A handle type of the header (opaque there) and the struct it stands
+/// for. `Inner` is `#[repr(C)]` with a `u64` tag as its first field, checked
+/// on every use: that catches a pointer to something else and a released
+/// workspace (a freed model or pool is undefined behaviour all the same:
+/// its memory is gone).
+pub(crate) trait Opaque {
+    type Inner;
     const TAG: u64;
     const NAME: &'static str;
-    fn tag(&self) -> u64;
 }
 
-/// `*p`, after checking it is not NULL, is aligned for `T` and carries
-/// `T`'s tag.
+/// The struct behind `p`, after checking it is not NULL, is aligned and
+/// carries the handle type's tag.
 ///
 /// # Safety
-/// `p` is NULL or points to readable memory of at least `size_of::<T>()`
-/// bytes (a handle this library returned, or caller memory).
-pub(crate) unsafe fn handle<'a, T: Tagged>(p: *const T, what: &str) -> Result<&'a T, gd_status> {
+/// `p` is NULL or points to at least 8 readable bytes, and to a live
+/// `O::Inner` when those bytes are its tag (a handle this library returned,
+/// or caller memory).
+pub(crate) unsafe fn handle<'a, O: Opaque>(p: *const O, what: &str) -> Result<&'a O::Inner, gd_status> {
     if p.is_null() {
         return Err(fail!(GD_ERR_NULL_POINTER, "{what} is NULL"));
     }
-    if !p.is_aligned() {
-        return Err(fail!(GD_ERR_BAD_HANDLE, "{what} is not a {} (misaligned pointer)", T::NAME));
+    let inner = p.cast::<O::Inner>();
+    if !inner.is_aligned() {
+        return Err(fail!(GD_ERR_BAD_HANDLE, "{what} is not a {} (misaligned pointer)", O::NAME));
     }
-    // SAFETY: non-NULL, aligned, readable by the caller's contract; the tag
-    // says whether it is a live T.
-    let h = unsafe { &*p };
-    if h.tag() != T::TAG {
-        return Err(fail!(GD_ERR_BAD_HANDLE, "{what} is not a live {}", T::NAME));
+    // SAFETY: non-NULL, aligned (Inner's alignment is at least u64's: its
+    // first field is the u64 tag) and 8 bytes readable by the contract.
+    let tag = unsafe { p.cast::<u64>().read() };
+    if tag != O::TAG {
+        return Err(fail!(GD_ERR_BAD_HANDLE, "{what} is not a live {}", O::NAME));
     }
-    Ok(h)
+    // SAFETY: the tag says it is a live Inner (the contract's other half).
+    Ok(unsafe { &*inner })
 }
 
 /// [`handle`], mutable.
@@ -56,11 +61,11 @@ pub(crate) unsafe fn handle<'a, T: Tagged>(p: *const T, what: &str) -> Result<&'
 /// # Safety
 /// As [`handle`], and no other reference to `*p` is in use (one thread at a
 /// time per handle).
-pub(crate) unsafe fn handle_mut<'a, T: Tagged>(p: *mut T, what: &str) -> Result<&'a mut T, gd_status> {
+pub(crate) unsafe fn handle_mut<'a, O: Opaque>(p: *mut O, what: &str) -> Result<&'a mut O::Inner, gd_status> {
     // SAFETY: forwarded contract.
     unsafe { handle(p.cast_const(), what) }?;
     // SAFETY: checked just now; exclusive by the caller's contract.
-    Ok(unsafe { &mut *p })
+    Ok(unsafe { &mut *p.cast::<O::Inner>() })
 }
 
 /// `*p` for a plain input struct, NULL-checked.

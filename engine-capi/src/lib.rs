@@ -6,9 +6,10 @@
 //!
 //! * **Status codes.** Every function that can fail returns a
 //!   [`gd_status`]; `GD_OK` is 0. Outputs are written only on success
-//!   (handles are set to NULL on failure). Every pointer is checked for NULL,
-//!   every handle for its type tag, every size and enumerated value for its
-//!   range before anything is read.
+//!   (except that handle outputs are set to NULL on failure and
+//!   `gd_priority_map` reports its grid with `GD_ERR_BUFFER_TOO_SMALL`).
+//!   Every pointer is checked for NULL, every handle for its type tag,
+//!   every size and enumerated value for its range before anything is read.
 //! * **Errors as text.** The failing call leaves a message in a
 //!   *per-thread* buffer, read with [`gd_last_error`]; successful calls leave
 //!   it as it was. No allocation: the text is truncated at

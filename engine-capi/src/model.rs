@@ -3,23 +3,28 @@
 
 use engine_core::{LoadError, LoadOptions, Model};
 
-use crate::entry::{guard, handle, input, output, span, Tagged};
+use crate::entry::{guard, handle, input, output, span, Opaque};
 use crate::error::{fail, gd_status};
 
 /// A loaded model (opaque). Read-only once open: one model may serve
 /// several workspaces and threads at once.
 #[derive(Debug)]
 pub struct gd_model {
+    _opaque: [u8; 0],
+}
+
+/// What a `gd_model` pointer points to.
+#[repr(C)]
+#[derive(Debug)]
+pub(crate) struct ModelHandle {
     tag: u64,
     pub(crate) model: Model,
 }
 
-impl Tagged for gd_model {
+impl Opaque for gd_model {
+    type Inner = ModelHandle;
     const TAG: u64 = u64::from_le_bytes(*b"gd_model");
     const NAME: &'static str = "gd_model";
-    fn tag(&self) -> u64 {
-        self.tag
-    }
 }
 
 /// Choices made at load (`NULL` options: the defaults).
@@ -117,9 +122,9 @@ pub unsafe extern "C" fn gd_model_open(bytes: *const u8, len: usize, opts: *cons
             unsafe { core::slice::from_raw_parts(bytes, len) }
         };
         let model = Model::from_bytes_with(data, &load).map_err(|e| load_error(&e))?;
-        let h = Box::new(gd_model { tag: gd_model::TAG, model });
+        let h = Box::new(ModelHandle { tag: gd_model::TAG, model });
         // SAFETY: checked writable above.
-        unsafe { out.write(Box::into_raw(h)) };
+        unsafe { out.write(Box::into_raw(h).cast::<gd_model>()) };
         Ok(())
     })
 }
@@ -151,7 +156,7 @@ pub unsafe extern "C" fn gd_model_free(model: *mut gd_model) -> gd_status {
         unsafe { handle(model.cast_const(), "model") }?;
         // SAFETY: it came from Box::into_raw in gd_model_open; the tag is
         // cleared so a second free of memory not yet reused is caught.
-        let mut b = unsafe { Box::from_raw(model) };
+        let mut b = unsafe { Box::from_raw(model.cast::<ModelHandle>()) };
         b.tag = 0;
         drop(b);
         Ok(())
@@ -173,3 +178,9 @@ pub unsafe extern "C" fn gd_model_query(model: *const gd_model, info: *mut gd_mo
         Ok(())
     })
 }
+
+/// The header lets threads share a model: it must be `Sync`.
+const _: () = {
+    const fn shared<T: Sync>() {}
+    shared::<Model>();
+};

@@ -4,7 +4,7 @@
 
 use engine_std::threads::Pool;
 
-use crate::entry::{guard, handle, output, Tagged};
+use crate::entry::{guard, handle, output, Opaque};
 use crate::error::{fail, gd_status};
 use crate::workspace::GD_MAX_THREADS;
 
@@ -12,16 +12,21 @@ use crate::workspace::GD_MAX_THREADS;
 /// on one pool take turns.
 #[derive(Debug)]
 pub struct gd_pool {
+    _opaque: [u8; 0],
+}
+
+/// What a `gd_pool` pointer points to.
+#[repr(C)]
+#[derive(Debug)]
+pub(crate) struct PoolHandle {
     tag: u64,
     pub(crate) pool: Pool,
 }
 
-impl Tagged for gd_pool {
+impl Opaque for gd_pool {
+    type Inner = PoolHandle;
     const TAG: u64 = u64::from_le_bytes(*b"gd_pool\0");
     const NAME: &'static str = "gd_pool";
-    fn tag(&self) -> u64 {
-        self.tag
-    }
 }
 
 /// Start a pool of `threads` threads in all (1..=GD_MAX_THREADS; the
@@ -40,9 +45,9 @@ pub unsafe extern "C" fn gd_pool_new(threads: usize, out: *mut *mut gd_pool) -> 
         if !(1..=GD_MAX_THREADS).contains(&threads) {
             return Err(fail!(GD_ERR_INVALID_ARGUMENT, "threads = {threads}: must be within 1..={GD_MAX_THREADS}"));
         }
-        let h = Box::new(gd_pool { tag: gd_pool::TAG, pool: Pool::new(threads) });
+        let h = Box::new(PoolHandle { tag: gd_pool::TAG, pool: Pool::new(threads) });
         // SAFETY: checked writable above.
-        unsafe { out.write(Box::into_raw(h)) };
+        unsafe { out.write(Box::into_raw(h).cast::<gd_pool>()) };
         Ok(())
     })
 }
@@ -77,9 +82,15 @@ pub unsafe extern "C" fn gd_pool_free(pool: *mut gd_pool) -> gd_status {
         // SAFETY: a live pool by the contract (tag checked).
         unsafe { handle(pool.cast_const(), "pool") }?;
         // SAFETY: it came from Box::into_raw in gd_pool_new.
-        let mut b = unsafe { Box::from_raw(pool) };
+        let mut b = unsafe { Box::from_raw(pool.cast::<PoolHandle>()) };
         b.tag = 0;
         drop(b);
         Ok(())
     })
 }
+
+/// The header lets threads share a pool: it must be `Sync`.
+const _: () = {
+    const fn shared<T: Sync>() {}
+    shared::<Pool>();
+};

@@ -5,7 +5,7 @@ use core::mem::{align_of, size_of};
 
 use engine_core::{Detection, GateStats, Peak, Workspace};
 
-use crate::entry::{guard, handle, handle_mut, output, span, Tagged};
+use crate::entry::{guard, handle, handle_mut, output, span, Opaque};
 use crate::error::{fail, gd_status};
 use crate::model::{gd_model, load_error};
 
@@ -15,18 +15,23 @@ pub const GD_MAX_THREADS: usize = 256;
 /// A workspace (opaque), living at the start of the caller's memory.
 #[derive(Debug)]
 pub struct gd_workspace {
+    _opaque: [u8; 0],
+}
+
+/// What a `gd_workspace` pointer points to (in the caller's memory).
+#[repr(C)]
+#[derive(Debug)]
+pub(crate) struct WorkspaceHandle {
     tag: u64,
     pub(crate) ws: Workspace<'static>,
     /// What the last successful `gd_infer` produced.
     pub(crate) last: Option<Results>,
 }
 
-impl Tagged for gd_workspace {
+impl Opaque for gd_workspace {
+    type Inner = WorkspaceHandle;
     const TAG: u64 = u64::from_le_bytes(*b"gd_wkspc");
     const NAME: &'static str = "gd_workspace";
-    fn tag(&self) -> u64 {
-        self.tag
-    }
 }
 
 /// The outputs of the last frame, pointing into the workspace buffers (in
@@ -73,7 +78,7 @@ fn check_threads(threads: usize) -> Result<(), gd_status> {
 /// Bytes of caller memory the workspace needs, handle and alignment slack
 /// included.
 fn bytes_for(model: &engine_core::Model, threads: usize) -> usize {
-    (size_of::<gd_workspace>() + align_of::<gd_workspace>() - 1).saturating_add(Workspace::required_bytes(model, threads))
+    (size_of::<WorkspaceHandle>() + align_of::<WorkspaceHandle>() - 1).saturating_add(Workspace::required_bytes(model, threads))
 }
 
 /// `*bytes` = the bytes of memory `gd_workspace_init` needs for `model`
@@ -123,8 +128,8 @@ pub unsafe extern "C" fn gd_workspace_init(model: *const gd_model, threads: usiz
         if mem.is_null() || len < needed {
             return Err(fail!(GD_ERR_BUFFER_TOO_SMALL, "workspace memory holds {len} bytes, the model needs {needed} (gd_workspace_bytes)"));
         }
-        let skip = mem.align_offset(align_of::<gd_workspace>());
-        let head = skip + size_of::<gd_workspace>();
+        let skip = mem.align_offset(align_of::<WorkspaceHandle>());
+        let head = skip + size_of::<WorkspaceHandle>();
         if head > len {
             return Err(fail!(GD_ERR_BUFFER_TOO_SMALL, "workspace memory holds {len} bytes, the model needs {needed}"));
         }
@@ -135,14 +140,14 @@ pub unsafe extern "C" fn gd_workspace_init(model: *const gd_model, threads: usiz
         // does not overlap the handle, which lies before `mem + head`.
         let rest: &'static mut [u8] = unsafe { core::slice::from_raw_parts_mut(mem.add(head), len - head) };
         let ws = Workspace::in_buffer(&m.model, threads, rest).map_err(|e| load_error(&e))?;
-        // SAFETY: `mem + skip` is aligned for gd_workspace and the
-        // `size_of::<gd_workspace>()` bytes after it are inside the buffer
+        // SAFETY: `mem + skip` is aligned for WorkspaceHandle and the
+        // `size_of::<WorkspaceHandle>()` bytes after it are inside the buffer
         // (`head <= len`) and disjoint from `rest`.
-        let h = unsafe { mem.add(skip) }.cast::<gd_workspace>();
+        let h = unsafe { mem.add(skip) }.cast::<WorkspaceHandle>();
         // SAFETY: as above; `write` does not read or drop what was there.
-        unsafe { h.write(gd_workspace { tag: gd_workspace::TAG, ws, last: None }) };
+        unsafe { h.write(WorkspaceHandle { tag: gd_workspace::TAG, ws, last: None }) };
         // SAFETY: checked writable above.
-        unsafe { out.write(h) };
+        unsafe { out.write(h.cast::<gd_workspace>()) };
         Ok(())
     })
 }
@@ -164,10 +169,10 @@ pub unsafe extern "C" fn gd_workspace_release(ws: *mut gd_workspace) -> gd_statu
         let h = unsafe { handle_mut(ws, "ws") }?;
         h.tag = 0;
         h.last = None;
-        // SAFETY: `ws` holds an initialised gd_workspace (tag was live) that
+        // SAFETY: `ws` holds an initialised WorkspaceHandle (tag was live) that
         // nothing uses after this: dropping it ends the borrow of the
         // caller's memory (its buffers are borrowed, so nothing is freed).
-        unsafe { core::ptr::drop_in_place(ws) };
+        unsafe { core::ptr::drop_in_place(ws.cast::<WorkspaceHandle>()) };
         Ok(())
     })
 }
