@@ -183,7 +183,7 @@ fn infer_error(e: &InferError) -> gd_status {
 
 /// Run one frame of `model` in `ws`; the results are read from `ws`
 /// afterwards (`gd_detection_*`, `gd_priority_map`, `gd_peaks_copy`,
-/// `gd_gate`) and stay valid until the next `gd_infer` on `ws` or its
+/// `gd_gate_stats`) and stay valid until the next `gd_infer` on `ws` or its
 /// release. On failure `ws` holds no result. Allocates nothing.
 ///
 /// `opts` may be NULL (the defaults). The pixels are read during the call

@@ -24,7 +24,7 @@
 //!   to the workspace until [`gd_workspace_release`]. One thread at a time
 //!   per workspace; a model and a pool may be shared by threads.
 //! * **Results.** What [`gd_infer`] produced is read from the workspace
-//!   (`gd_detection_*`, `gd_priority_map`, `gd_peaks_copy`, `gd_gate`) and
+//!   (`gd_detection_*`, `gd_priority_map`, `gd_peaks_copy`, `gd_gate_stats`) and
 //!   stays valid until the next `gd_infer` on it or its release.
 
 #![allow(non_camel_case_types)] // C names: gd_model, gd_status, ...
