@@ -314,3 +314,47 @@ fn a_pool_gives_the_same_bits() {
     }
     assert_eq!(results[0], results[1]);
 }
+
+/// `golden-tests/data/tiny/tiny_m0` (no priority head, no RPFM, no PAQI)
+/// converted, with the options its fixture needs.
+fn tiny_m0() -> Vec<u8> {
+    let src = concat!(env!("CARGO_MANIFEST_DIR"), "/../golden-tests/data/tiny/tiny_m0/model.safetensors");
+    let opts = converters::ConvertOptions { nheads: Some(4), input_size: [128, 128], num_select: 40, ..Default::default() };
+    converters::convert(&std::fs::read(src).unwrap(), converters::InputKind::Safetensors, &opts).unwrap().bytes
+}
+
+#[test]
+fn a_workspace_fits_only_its_model_and_absent_modules_have_no_result() {
+    let (wd, wt) = (weights(), tiny_m0());
+    let (demo, tiny) = (open(&wd), open(&wt));
+    let px = frame8(64, 48);
+    let frame = gray8(&px, 64, 48);
+    // SAFETY: live handles, valid pointers, memory ours until release.
+    unsafe {
+        let mut info = gd_model_info::default();
+        assert_eq!(gd_model_query(tiny, &mut info), gd_status::GD_OK);
+        assert_eq!((info.input_width, info.input_height, info.max_detections), (128, 128, 40));
+        assert_eq!((info.has_priority_head, info.has_paqi, info.priority_width, info.max_peaks), (0, 0, 0, 0));
+        let mut bytes = 0;
+        assert_eq!(gd_workspace_bytes(tiny, 1, &mut bytes), gd_status::GD_OK);
+        let mut mem = vec![0u8; bytes];
+        let mut ws = null_mut();
+        assert_eq!(gd_workspace_init(tiny, 1, mem.as_mut_ptr(), mem.len(), &mut ws), gd_status::GD_OK);
+        assert_eq!(gd_infer(demo, ws, &frame, null()), gd_status::GD_ERR_WORKSPACE_MISMATCH);
+        assert!(last_error().contains("different model"), "{}", last_error());
+        assert_eq!(gd_infer(tiny, ws, &frame, null()), gd_status::GD_OK, "{}", last_error());
+        let mut n = 0;
+        assert_eq!(gd_detection_count(ws, &mut n), gd_status::GD_OK);
+        assert_eq!(n, 40);
+        let (mut gw, mut gh) = (1, 1);
+        assert_eq!(gd_priority_map(ws, null_mut(), 0, &mut gw, &mut gh), gd_status::GD_ERR_NO_RESULT);
+        assert!(last_error().contains("no priority head"), "{}", last_error());
+        let mut g = gd_gate::default();
+        assert_eq!(gd_gate_stats(ws, &mut g), gd_status::GD_ERR_NO_RESULT);
+        assert_eq!(gd_peaks_copy(ws, null_mut(), 0, &mut n), gd_status::GD_OK);
+        assert_eq!(n, 0);
+        assert_eq!(gd_workspace_release(ws), gd_status::GD_OK);
+        assert_eq!(gd_model_free(demo), gd_status::GD_OK);
+        assert_eq!(gd_model_free(tiny), gd_status::GD_OK);
+    }
+}
