@@ -246,6 +246,22 @@ fn c_example_matches_the_cli() {
 }
 
 #[test]
+fn c_example_reports_errors_from_the_library() {
+    let s = setup();
+    // A PGM is not a weight file: the status name and gd_last_error's text
+    // reach C.
+    let out = Command::new(&s.exe).arg(&s.pgms[0]).arg(&s.pgms[0]).output().unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("gd_model_open") && err.contains("GD_ERR_MODEL: weight file rejected"), "{err}");
+    // Zero threads: rejected by gd_workspace_bytes.
+    let out = Command::new(&s.exe).args(["--threads", "0"]).arg(model()).arg(&s.pgms[0]).output().unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("GD_ERR_INVALID_ARGUMENT: threads = 0"), "{err}");
+}
+
+#[test]
 fn c_example_is_valgrind_clean() {
     let have = Command::new("valgrind").arg("--version").output().is_ok_and(|o| o.status.success());
     if !have {
