@@ -3,9 +3,11 @@
 //! peak printed first for the ratio. `cargo bench -p benches --bench gemm`.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a benchmark: fail loudly
 
-use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use engine_core::kernels::{gemm, AOp, BOp, Epilogue, Exec, KernelMode, PackedA, PackedB, Patches, Scratch, Sequential};
 use benches::rand_vec;
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use engine_core::kernels::{
+    gemm, AOp, BOp, Epilogue, Exec, KernelMode, PackedA, PackedB, Patches, Scratch, Sequential,
+};
 use engine_std::threads::host_cpu;
 
 /// M x N x K: (rows, columns, depth) of the linear layers (A = activations,
@@ -23,7 +25,9 @@ fn gemms(c: &mut Criterion) {
     let cpu = host_cpu();
     let mut scratch = Scratch::new(1);
     let mut g = c.benchmark_group("gemm");
-    g.sample_size(10).warm_up_time(std::time::Duration::from_millis(300)).measurement_time(std::time::Duration::from_secs(3));
+    g.sample_size(10)
+        .warm_up_time(std::time::Duration::from_millis(300))
+        .measurement_time(std::time::Duration::from_secs(3));
     for (m, n, k, what) in LINEAR {
         let a = rand_vec(m * k, 1);
         let w = PackedB::from_nk(&rand_vec(n * k, 2), n, k).unwrap();
@@ -33,7 +37,8 @@ fn gemms(c: &mut Criterion) {
         g.bench_function(format!("{m}x{n}x{k} ({what})"), |b| {
             b.iter(|| {
                 let ex = Exec::new(KernelMode::Auto, cpu, &Sequential, &mut scratch);
-                gemm(&ex, m, n, k, AOp::Rows { a: &a, lda: k }, BOp::Packed(&w), &mut out, n, Epilogue::cols(&bias)).unwrap();
+                gemm(&ex, m, n, k, AOp::Rows { a: &a, lda: k }, BOp::Packed(&w), &mut out, n, Epilogue::cols(&bias))
+                    .unwrap();
             })
         });
     }
@@ -49,8 +54,10 @@ fn gemms(c: &mut Criterion) {
     g.bench_function("4096x2304x256 (conv 3x3 256->256 on 64x64)", |b| {
         b.iter(|| {
             let ex = Exec::new(KernelMode::Auto, cpu, &Sequential, &mut scratch);
-            let p = Patches { input: &x, c_in: ci, h: hw, w: hw, kh: 3, kw: 3, stride: 1, pad: 1, h_out: hw, w_out: hw };
-            gemm(&ex, co, hw * hw, ci * 9, AOp::Packed(&wt), BOp::Patches(p), &mut out, hw * hw, Epilogue::rows(&bias)).unwrap();
+            let p =
+                Patches { input: &x, c_in: ci, h: hw, w: hw, kh: 3, kw: 3, stride: 1, pad: 1, h_out: hw, w_out: hw };
+            gemm(&ex, co, hw * hw, ci * 9, AOp::Packed(&wt), BOp::Patches(p), &mut out, hw * hw, Epilogue::rows(&bias))
+                .unwrap();
         })
     });
     g.finish();

@@ -24,7 +24,8 @@ fn stages(c: &mut Criterion) {
     let frame = Frame { width: w, height: h, pixels: Pixels::Gray16(&px) };
     let mut ws = Workspace::new(&model);
     let mut recorded: Vec<Vec<Duration>> = Vec::new();
-    let list = [Stage::Backbone, Stage::Neck, Stage::Encoder, Stage::Sampling, Stage::TwoStage, Stage::Decoder, Stage::Post];
+    let list =
+        [Stage::Backbone, Stage::Neck, Stage::Encoder, Stage::Sampling, Stage::TwoStage, Stage::Decoder, Stage::Post];
     infer_with(&model, &mut ws, &frame, &host_options(None), None).unwrap(); // warm-up
     for _ in 0..FRAMES {
         let clock = benches::StageClock::default();

@@ -57,7 +57,8 @@ pub fn full_model_as(dtype: engine_core::format::WeightDtype) -> Result<engine_c
         engine_core::format::WeightDtype::F16 => {
             let w16 = cache_dir().join("full_m4.gaze-f16.safetensors");
             if !w16.is_file() {
-                let bytes = golden_tests::engine_check::convert_case_as(&full_case()?, &src, dtype).map_err(|e| format!("convert: {e}"))?;
+                let bytes = golden_tests::engine_check::convert_case_as(&full_case()?, &src, dtype)
+                    .map_err(|e| format!("convert: {e}"))?;
                 std::fs::write(&w16, &bytes).map_err(|e| format!("{}: {e}", w16.display()))?;
             }
             w16

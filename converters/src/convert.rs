@@ -8,7 +8,8 @@ use std::fmt;
 use std::io::Write;
 
 use engine_core::format::{
-    self, names, tensor_specs, ModelConfig, Modules, PaqiConfig, TensorSpec, WeightDtype, FORMAT_NAME, META_CONFIG, META_FORMAT,
+    self, names, tensor_specs, ModelConfig, Modules, PaqiConfig, TensorSpec, WeightDtype, FORMAT_NAME, META_CONFIG,
+    META_FORMAT,
 };
 
 use crate::origin::{origin, Origin, BN_EPS};
@@ -210,10 +211,15 @@ pub fn convert(input: &[u8], kind: InputKind, opts: &ConvertOptions) -> Result<C
 /// Converts an already read state dict (lets a caller free the input bytes
 /// of a `.pth` before the output is built). `source_sha256` is the hex
 /// SHA-256 of the input file.
-pub fn convert_state_dict(sd: StateDict<'_>, source_sha256: String, opts: &ConvertOptions) -> Result<Converted, ConvertError> {
+pub fn convert_state_dict(
+    sd: StateDict<'_>,
+    source_sha256: String,
+    opts: &ConvertOptions,
+) -> Result<Converted, ConvertError> {
     let (config, report, bytes) = convert_with(sd, source_sha256, opts, |total| {
         let mut v = Vec::new();
-        v.try_reserve_exact(total).map_err(|_| ConvertError::Io { reason: format!("cannot allocate {total} bytes for the output") })?;
+        v.try_reserve_exact(total)
+            .map_err(|_| ConvertError::Io { reason: format!("cannot allocate {total} bytes for the output") })?;
         Ok(v)
     })?;
     // Cheap self-check of what was written (header, names, shapes, dtypes).
@@ -270,7 +276,9 @@ fn convert_with<W: Write>(
         WeightDtype::F16 => {
             let mut scratch = Report::default();
             plan.iter()
-                .map(|step| Ok(format::f16_exponent(values(step, &mut scratch)?.iter().fold(0.0f64, |m, v| m.max(v.abs())))))
+                .map(|step| {
+                    Ok(format::f16_exponent(values(step, &mut scratch)?.iter().fold(0.0f64, |m, v| m.max(v.abs()))))
+                })
                 .collect::<Result<Vec<i32>, ConvertError>>()?
         }
     };
@@ -430,7 +438,8 @@ pub fn derive_config(sd: &StateDict<'_>, opts: &ConvertOptions) -> Result<ModelC
     } else {
         dims(sd, "transformer.decoder.layers.0.linear1.weight", 2)?[0]
     };
-    let dec_points = points(sd, "transformer.decoder.layers.0.cross_attn.attention_weights.weight", nheads, num_levels)?;
+    let dec_points =
+        points(sd, "transformer.decoder.layers.0.cross_attn.attention_weights.weight", nheads, num_levels)?;
     let enc_points = if enc_layers > 0 {
         points(sd, "transformer.encoder.layers.0.self_attn.attention_weights.weight", nheads, num_levels)?
     } else {
@@ -602,7 +611,11 @@ fn plan<'s, 'a>(
                 let aliases: Vec<_> = present.collect();
                 for a in &aliases {
                     if a.shape != src.shape {
-                        return Err(ConvertError::Shape { name: a.name.clone(), expected: src.shape.clone(), found: a.shape.clone() });
+                        return Err(ConvertError::Shape {
+                            name: a.name.clone(),
+                            expected: src.shape.clone(),
+                            found: a.shape.clone(),
+                        });
                     }
                     used.insert(&a.name);
                 }
@@ -695,7 +708,8 @@ fn encode(name: &str, values: &[f64], dtype: WeightDtype, out: &mut Vec<u8>) -> 
         }
         WeightDtype::F16 => {
             for &v in values {
-                let bits = f64_to_f16_bits(v).ok_or_else(|| ConvertError::F16Overflow { name: name.to_owned(), value: v })?;
+                let bits =
+                    f64_to_f16_bits(v).ok_or_else(|| ConvertError::F16Overflow { name: name.to_owned(), value: v })?;
                 out.extend_from_slice(&bits.to_le_bytes());
             }
         }
@@ -775,7 +789,13 @@ fn values(step: &Step<'_, '_>, report: &mut Report) -> Result<Vec<f64>, ConvertE
 }
 
 /// The safetensors JSON header (tensors in spec order), padded to 8 bytes.
-fn header(cfg: &ModelConfig, specs: &[TensorSpec], exps: &[i32], opts: &ConvertOptions, report: &Report) -> Result<Vec<u8>, ConvertError> {
+fn header(
+    cfg: &ModelConfig,
+    specs: &[TensorSpec],
+    exps: &[i32],
+    opts: &ConvertOptions,
+    report: &Report,
+) -> Result<Vec<u8>, ConvertError> {
     let (tag, esize) = dtype_tag(cfg.dtype);
     let mut meta = BTreeMap::new();
     meta.insert(META_FORMAT.to_owned(), FORMAT_NAME.to_owned());
@@ -786,7 +806,8 @@ fn header(cfg: &ModelConfig, specs: &[TensorSpec], exps: &[i32], opts: &ConvertO
     }
     meta.insert(META_DROPPED.to_owned(), report.dropped.iter().map(|d| d.name.as_str()).collect::<Vec<_>>().join(","));
     if cfg.dtype == WeightDtype::F16 {
-        let json = serde_json::to_string(exps).map_err(|e| ConvertError::Io { reason: format!("serializing the header: {e}") })?;
+        let json = serde_json::to_string(exps)
+            .map_err(|e| ConvertError::Io { reason: format!("serializing the header: {e}") })?;
         meta.insert(format::META_F16_EXPONENTS.to_owned(), json);
     }
 
@@ -796,7 +817,10 @@ fn header(cfg: &ModelConfig, specs: &[TensorSpec], exps: &[i32], opts: &ConvertO
     let mut offset = 0usize;
     for spec in specs {
         let end = offset + spec.numel() * esize;
-        header.insert(spec.name.clone(), serde_json::json!({ "dtype": tag, "shape": spec.shape, "data_offsets": [offset, end] }));
+        header.insert(
+            spec.name.clone(),
+            serde_json::json!({ "dtype": tag, "shape": spec.shape, "data_offsets": [offset, end] }),
+        );
         offset = end;
     }
     let mut head = serde_json::to_vec(&serde_json::Value::Object(header)).map_err(json_err)?;
@@ -824,7 +848,11 @@ fn write_data<W: Write>(
     for (i, (spec, step)) in specs.iter().zip(plan).enumerate() {
         let mut v = values(step, report)?;
         if v.len() != spec.numel() {
-            return Err(ConvertError::Shape { name: spec.name.clone(), expected: spec.shape.clone(), found: vec![v.len()] });
+            return Err(ConvertError::Shape {
+                name: spec.name.clone(),
+                expected: spec.shape.clone(),
+                found: vec![v.len()],
+            });
         }
         if let Some(&e) = exps.get(i) {
             // Exact in f64: a power of two within +-2^40.
@@ -875,4 +903,3 @@ mod tests {
         assert_eq!(f64_to_f16_bits(-0.0), Some(0x8000));
     }
 }
-

@@ -68,7 +68,10 @@ impl Inspection {
 }
 
 fn infos(sd: &StateDict<'_>) -> Vec<TensorInfo> {
-    sd.tensors().iter().map(|t| TensorInfo { name: t.name.clone(), shape: t.shape.clone(), dtype: t.dtype.to_string() }).collect()
+    sd.tensors()
+        .iter()
+        .map(|t| TensorInfo { name: t.name.clone(), shape: t.shape.clone(), dtype: t.dtype.to_string() })
+        .collect()
 }
 
 /// Inspects a file held in memory.
@@ -124,10 +127,12 @@ pub fn inspect(bytes: &[u8], kind: InputKind, opts: &ConvertOptions) -> Result<I
     let (config, convertible, dropped) = match crate::convert::derive_config(&sd, opts) {
         Err(e) => (Err(crate::convert::explain_missing(e, &sd)), None, Vec::new()),
         // The key map is applied already.
-        Ok(cfg) => match check_state_dict(sd, &ConvertOptions { key_map: crate::keymap::KeyMap::default(), ..opts.clone() }) {
-            Ok((_, report)) => (Ok(cfg), Some(Ok(())), report.dropped),
-            Err(e) => (Ok(cfg), Some(Err(e)), Vec::new()),
-        },
+        Ok(cfg) => {
+            match check_state_dict(sd, &ConvertOptions { key_map: crate::keymap::KeyMap::default(), ..opts.clone() }) {
+                Ok((_, report)) => (Ok(cfg), Some(Ok(())), report.dropped),
+                Err(e) => (Ok(cfg), Some(Err(e)), Vec::new()),
+            }
+        }
     };
     Ok(Inspection {
         kind: file_kind,
@@ -224,7 +229,9 @@ impl fmt::Display for Inspection {
             None => {}
         }
         match &self.validation {
-            Some(Ok(())) => writeln!(f, "validation: ok (metadata, configuration, tensor names, shapes, dtypes, finite values)")?,
+            Some(Ok(())) => {
+                writeln!(f, "validation: ok (metadata, configuration, tensor names, shapes, dtypes, finite values)")?
+            }
             Some(Err(e)) => writeln!(f, "validation: FAILED: {e}")?,
             None => {}
         }

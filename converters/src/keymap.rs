@@ -57,14 +57,17 @@ impl KeyMap {
     pub fn parse(text: &str) -> Result<Self, ConvertError> {
         let trimmed = text.trim_start();
         if trimmed.starts_with('{') {
-            let v: serde_json::Value =
-                serde_json::from_str(text).map_err(|e| ConvertError::KeyMap { line: e.line(), reason: format!("invalid JSON: {e}") })?;
-            let obj = v.as_object().ok_or_else(|| ConvertError::KeyMap { line: 1, reason: "JSON key map must be an object".into() })?;
+            let v: serde_json::Value = serde_json::from_str(text)
+                .map_err(|e| ConvertError::KeyMap { line: e.line(), reason: format!("invalid JSON: {e}") })?;
+            let obj = v
+                .as_object()
+                .ok_or_else(|| ConvertError::KeyMap { line: 1, reason: "JSON key map must be an object".into() })?;
             let mut m = KeyMap::default();
             for (k, v) in obj {
-                let to = v
-                    .as_str()
-                    .ok_or_else(|| ConvertError::KeyMap { line: 1, reason: format!("value for `{k}` is not a string") })?;
+                let to = v.as_str().ok_or_else(|| ConvertError::KeyMap {
+                    line: 1,
+                    reason: format!("value for `{k}` is not a string"),
+                })?;
                 m.push(1, k.clone(), to.to_owned())?;
             }
             m.sort();
@@ -77,10 +80,9 @@ impl KeyMap {
             if content.is_empty() {
                 continue;
             }
-            let (from, to) = content
-                .split_once("->")
-                .or_else(|| content.split_once('='))
-                .ok_or_else(|| ConvertError::KeyMap { line, reason: format!("expected `from -> to` or `from=to`, found `{content}`") })?;
+            let (from, to) = content.split_once("->").or_else(|| content.split_once('=')).ok_or_else(|| {
+                ConvertError::KeyMap { line, reason: format!("expected `from -> to` or `from=to`, found `{content}`") }
+            })?;
             let (from, to) = (from.trim(), to.trim());
             if from.contains(char::is_whitespace) || to.contains(char::is_whitespace) {
                 return Err(ConvertError::KeyMap { line, reason: "a prefix may not contain spaces".into() });

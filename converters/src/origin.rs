@@ -50,7 +50,13 @@ pub fn origin(spec: &TensorSpec, cfg: &ModelConfig) -> Origin {
     // Layer i's heads: one module shared by all layers (DINO's default)
     // or one per layer; each registered as `X.{k}` and
     // `transformer.decoder.X.{k}` for every layer k using it.
-    let users = |i: usize| -> Vec<usize> { if cfg.shared_heads { (0..n).collect() } else { vec![i] } };
+    let users = |i: usize| -> Vec<usize> {
+        if cfg.shared_heads {
+            (0..n).collect()
+        } else {
+            vec![i]
+        }
+    };
     let aliases = |head: &str, i: usize, tail: &str| -> Vec<String> {
         let mut v = Vec::new();
         for k in users(i) {
@@ -103,7 +109,10 @@ mod tests {
             o("backbone.0.body.conv1.weight"),
             Origin::FoldedConvWeight { conv: "backbone.0.body.conv1".into(), bn: "backbone.0.body.bn1".into() }
         );
-        assert_eq!(o("backbone.0.body.layer3.5.conv2.bias"), Origin::FoldedConvBias { bn: "backbone.0.body.layer3.5.bn2".into() });
+        assert_eq!(
+            o("backbone.0.body.layer3.5.conv2.bias"),
+            Origin::FoldedConvBias { bn: "backbone.0.body.layer3.5.bn2".into() }
+        );
         assert_eq!(
             o("backbone.0.body.layer1.0.downsample.0.weight"),
             Origin::FoldedConvWeight {
@@ -117,7 +126,9 @@ mod tests {
     fn shared_heads_list_every_alias_dino_registers() {
         let mut cfg = ModelConfig::paper(Modules::default());
         cfg.dec_layers = 3;
-        let Origin::Copy { aliases, .. } = origin(&spec("bbox_embed.0.layers.2.bias"), &cfg) else { panic!("not a copy") };
+        let Origin::Copy { aliases, .. } = origin(&spec("bbox_embed.0.layers.2.bias"), &cfg) else {
+            panic!("not a copy")
+        };
         let want = [
             "transformer.decoder.bbox_embed.0.layers.2.bias",
             "bbox_embed.1.layers.2.bias",
@@ -129,6 +140,9 @@ mod tests {
         cfg.shared_heads = false;
         let Origin::Copy { aliases, .. } = origin(&spec("class_embed.2.weight"), &cfg) else { panic!("not a copy") };
         assert_eq!(aliases, ["transformer.decoder.class_embed.2.weight"]);
-        assert_eq!(origin(&spec("transformer.level_embed"), &cfg), Origin::Copy { name: "transformer.level_embed".into(), aliases: vec![] });
+        assert_eq!(
+            origin(&spec("transformer.level_embed"), &cfg),
+            Origin::Copy { name: "transformer.level_embed".into(), aliases: vec![] }
+        );
     }
 }

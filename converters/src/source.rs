@@ -123,13 +123,24 @@ impl SrcTensor<'_> {
             .ok_or_else(|| ConvertError::Dtype { name: self.name.clone(), dtype: self.dtype.to_string() })?;
         if Some(self.data.len()) != self.numel().checked_mul(size) {
             return Err(ConvertError::Source {
-                reason: format!("tensor `{}`: {} bytes do not hold {:?} {}", self.name, self.data.len(), self.shape, self.dtype),
+                reason: format!(
+                    "tensor `{}`: {} bytes do not hold {:?} {}",
+                    self.name,
+                    self.data.len(),
+                    self.shape,
+                    self.dtype
+                ),
             });
         }
         let d = &self.data;
         let v: Vec<f64> = match self.dtype {
-            SrcDtype::F64 => d.chunks_exact(8).map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]])).collect(),
-            SrcDtype::F32 => d.chunks_exact(4).map(|c| f64::from(f32::from_le_bytes([c[0], c[1], c[2], c[3]]))).collect(),
+            SrcDtype::F64 => d
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+                .collect(),
+            SrcDtype::F32 => {
+                d.chunks_exact(4).map(|c| f64::from(f32::from_le_bytes([c[0], c[1], c[2], c[3]]))).collect()
+            }
             SrcDtype::F16 => d.chunks_exact(2).map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f64()).collect(),
             SrcDtype::BF16 => d.chunks_exact(2).map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f64()).collect(),
             SrcDtype::Other(_) => Vec::new(),
@@ -286,7 +297,9 @@ pub const EMA_KEYS: [&str; 3] = ["ema_model", "model_ema", "ema"];
 pub fn read_pth(bytes: &[u8], select: &SourceSelect, limits: &PthLimits) -> Result<StateDict<'static>, ConvertError> {
     let (tensors, selected) = match select {
         SourceSelect::Auto => (pth::read_state_dict(bytes, Select::Auto, limits)?, None),
-        SourceSelect::Model => (pth::read_state_dict(bytes, Select::Key("model".into()), limits)?, Some("model".to_owned())),
+        SourceSelect::Model => {
+            (pth::read_state_dict(bytes, Select::Key("model".into()), limits)?, Some("model".to_owned()))
+        }
         SourceSelect::Key(k) if k.contains('/') => {
             let path: Vec<String> = k.split('/').map(str::to_owned).collect();
             (pth::read_state_dict(bytes, Select::Path(path), limits)?, Some(k.clone()))
@@ -309,7 +322,9 @@ pub fn read_pth(bytes: &[u8], select: &SourceSelect, limits: &PthLimits) -> Resu
                 (Some(f), _) => f,
                 (None, Some(pth::PthError::SelectKeyMissing { available, .. })) => {
                     return Err(ConvertError::Source {
-                        reason: format!("no EMA weights: none of the keys {EMA_KEYS:?} is in the checkpoint (keys: {available:?})"),
+                        reason: format!(
+                            "no EMA weights: none of the keys {EMA_KEYS:?} is in the checkpoint (keys: {available:?})"
+                        ),
                     })
                 }
                 (None, _) => return Err(ConvertError::Source { reason: "no EMA weights in the checkpoint".into() }),
@@ -355,14 +370,21 @@ fn st_dtype(d: Dtype) -> SrcDtype {
 /// `inspect`); tensor data stays borrowed from `bytes`. Common wrapper
 /// prefixes ([`WRAPPER_PREFIXES`]) are stripped.
 pub fn read_safetensors(bytes: &[u8]) -> Result<StateDict<'_>, ConvertError> {
-    let st = SafeTensors::deserialize(bytes).map_err(|e| ConvertError::Source { reason: format!("not a valid safetensors file: {e}") })?;
-    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| ConvertError::Source { reason: format!("not a valid safetensors file: {e}") })?;
+    let st = SafeTensors::deserialize(bytes)
+        .map_err(|e| ConvertError::Source { reason: format!("not a valid safetensors file: {e}") })?;
+    let (_, meta) = SafeTensors::read_metadata(bytes)
+        .map_err(|e| ConvertError::Source { reason: format!("not a valid safetensors file: {e}") })?;
     // File order (by data offset), so reports list tensors as stored.
     let mut views: Vec<_> = st.iter().collect();
     views.sort_by_key(|(_, v)| v.data().as_ptr() as usize);
     let tensors = views
         .into_iter()
-        .map(|(name, v)| SrcTensor { name: name.to_owned(), dtype: st_dtype(v.dtype()), shape: v.shape().to_vec(), data: Cow::Borrowed(v.data()) })
+        .map(|(name, v)| SrcTensor {
+            name: name.to_owned(),
+            dtype: st_dtype(v.dtype()),
+            shape: v.shape().to_vec(),
+            data: Cow::Borrowed(v.data()),
+        })
         .collect();
     let mut sd = StateDict::new(tensors)?;
     sd.kind = Some(InputKind::Safetensors);

@@ -56,7 +56,8 @@ fn check(bytes: &[u8], values: bool) -> Result<ConvertedFile, ConvertError> {
         return Err(invalid(format!("header of {header_len} bytes exceeds the limit of {}", limits::MAX_HEADER_BYTES)));
     }
     let st = SafeTensors::deserialize(bytes).map_err(|e| invalid(format!("not a valid safetensors file: {e}")))?;
-    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| invalid(format!("not a valid safetensors file: {e}")))?;
+    let (_, meta) =
+        SafeTensors::read_metadata(bytes).map_err(|e| invalid(format!("not a valid safetensors file: {e}")))?;
     let metadata: BTreeMap<String, String> =
         meta.metadata().as_ref().map(|m| m.iter().map(|(k, v)| (k.clone(), v.clone())).collect()).unwrap_or_default();
     match metadata.get(META_FORMAT) {
@@ -88,15 +89,29 @@ fn check(bytes: &[u8], values: bool) -> Result<ConvertedFile, ConvertError> {
     for spec in &specs {
         let v = st.tensor(&spec.name).map_err(|e| invalid(format!("tensor `{}`: {e}", spec.name)))?;
         if v.shape() != spec.shape.as_slice() {
-            return Err(invalid(format!("tensor `{}` has shape {:?}, expected {:?}", spec.name, v.shape(), spec.shape)));
+            return Err(invalid(format!(
+                "tensor `{}` has shape {:?}, expected {:?}",
+                spec.name,
+                v.shape(),
+                spec.shape
+            )));
         }
         if v.dtype() != want {
-            return Err(invalid(format!("tensor `{}` has dtype {:?}, the file declares {:?}", spec.name, v.dtype(), config.dtype)));
+            return Err(invalid(format!(
+                "tensor `{}` has dtype {:?}, the file declares {:?}",
+                spec.name,
+                v.dtype(),
+                config.dtype
+            )));
         }
         if values {
             let finite = match config.dtype {
-                WeightDtype::F32 => v.data().chunks_exact(4).all(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]).is_finite()),
-                WeightDtype::F16 => v.data().chunks_exact(2).all(|c| half::f16::from_le_bytes([c[0], c[1]]).is_finite()),
+                WeightDtype::F32 => {
+                    v.data().chunks_exact(4).all(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]).is_finite())
+                }
+                WeightDtype::F16 => {
+                    v.data().chunks_exact(2).all(|c| half::f16::from_le_bytes([c[0], c[1]]).is_finite())
+                }
             };
             if !finite {
                 return Err(invalid(format!("tensor `{}` holds NaN or infinite values", spec.name)));
@@ -104,7 +119,11 @@ fn check(bytes: &[u8], values: bool) -> Result<ConvertedFile, ConvertError> {
         }
         tensors.push((
             v.data().as_ptr() as usize,
-            TensorInfo { name: spec.name.clone(), shape: spec.shape.clone(), dtype: format!("{:?}", v.dtype()).to_lowercase() },
+            TensorInfo {
+                name: spec.name.clone(),
+                shape: spec.shape.clone(),
+                dtype: format!("{:?}", v.dtype()).to_lowercase(),
+            },
         ));
     }
     tensors.sort_by_key(|(p, _)| *p);

@@ -12,7 +12,8 @@ use std::process::Command;
 use std::time::Instant;
 
 use converters::{
-    check_converted, convert, inspect, ConvertError, ConvertOptions, Converted, FileKind, InputKind, KeyMap, SourceSelect,
+    check_converted, convert, inspect, ConvertError, ConvertOptions, Converted, FileKind, InputKind, KeyMap,
+    SourceSelect,
 };
 use engine_core::format::{self, tensor_specs, ModelConfig, WeightDtype, FORMAT_NAME, META_CONFIG, META_FORMAT};
 
@@ -206,9 +207,11 @@ fn every_tiny_fixture_converts_from_pth_and_safetensors_identically() {
         assert_eq!(cfg.num_queries, u(&c, "num_queries"), "{ctx}");
         assert_eq!(cfg.num_classes, u(&c, "num_classes"), "{ctx}");
         assert_eq!(cfg.backbone_width, u(&c, "backbone_width"), "{ctx}");
-        let blocks: Vec<usize> = c["backbone_blocks"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as usize).collect();
+        let blocks: Vec<usize> =
+            c["backbone_blocks"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as usize).collect();
         assert_eq!(cfg.backbone_blocks.to_vec(), blocks, "{ctx}");
-        let chans: Vec<usize> = c["backbone_channels"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as usize).collect();
+        let chans: Vec<usize> =
+            c["backbone_channels"].as_array().unwrap().iter().map(|x| x.as_u64().unwrap() as usize).collect();
         assert_eq!(cfg.backbone_channels().to_vec(), chans, "{ctx}");
         let m = &c["modules"];
         assert_eq!(cfg.modules.priority_head, m["priority_head"].as_bool().unwrap(), "{ctx}");
@@ -249,7 +252,8 @@ fn every_tiny_fixture_converts_from_pth_and_safetensors_identically() {
 fn outputs_are_the_f64_folded_source_values() {
     for name in ["tiny_m0", "tiny_m4"] {
         let case = tiny(name);
-        let src: BTreeMap<String, T> = load_st(&read(&case.model_safetensors_path())).into_iter().map(|t| (t.name.clone(), t)).collect();
+        let src: BTreeMap<String, T> =
+            load_st(&read(&case.model_safetensors_path())).into_iter().map(|t| (t.name.clone(), t)).collect();
         let out = conv_st(&read(&case.model_safetensors_path()), &opts_for(&case)).unwrap();
         let got = out_tensors(&out.bytes);
         let mut folded = 0;
@@ -307,7 +311,8 @@ fn conv2d(x: &[f64], w: &[f64], g: Geom) -> (Vec<f64>, usize, usize) {
                 for c in 0..cin {
                     for a in 0..k {
                         for b in 0..k {
-                            let (yy, xx) = ((i * stride + a) as isize - pad as isize, (j * stride + b) as isize - pad as isize);
+                            let (yy, xx) =
+                                ((i * stride + a) as isize - pad as isize, (j * stride + b) as isize - pad as isize);
                             if yy < 0 || xx < 0 || yy >= h as isize || xx >= wd as isize {
                                 continue;
                             }
@@ -341,7 +346,8 @@ fn batchnorm_folding_matches_conv_then_frozen_bn() {
     let bytes = read(&case.model_pth_path());
     let out = convert(&bytes, InputKind::Pth, &opts_for(&case)).unwrap();
     let got = out_tensors(&out.bytes);
-    let src: BTreeMap<String, T> = load_st(&read(&case.model_safetensors_path())).into_iter().map(|t| (t.name.clone(), t)).collect();
+    let src: BTreeMap<String, T> =
+        load_st(&read(&case.model_safetensors_path())).into_iter().map(|t| (t.name.clone(), t)).collect();
     let body = "backbone.0.body";
     // (conv, bn, kernel, stride, pad)
     let convs = [
@@ -361,10 +367,16 @@ fn batchnorm_folding_matches_conv_then_frozen_bn() {
         let beta = src[&format!("{bn}.bias")].f64s();
         let mean = src[&format!("{bn}.running_mean")].f64s();
         let var = src[&format!("{bn}.running_var")].f64s();
-        assert!(var.iter().any(|v| (v - 1.0).abs() > 1e-3) && mean.iter().any(|m| m.abs() > 1e-3), "{bn}: trivial BN statistics");
+        assert!(
+            var.iter().any(|v| (v - 1.0).abs() > 1e-3) && mean.iter().any(|m| m.abs() > 1e-3),
+            "{bn}: trivial BN statistics"
+        );
         let plane = oh * ow;
-        let reference: Vec<f64> =
-            y.iter().enumerate().map(|(i, v)| (v - mean[i / plane]) / (var[i / plane] + BN_EPS).sqrt() * gam[i / plane] + beta[i / plane]).collect();
+        let reference: Vec<f64> = y
+            .iter()
+            .enumerate()
+            .map(|(i, v)| (v - mean[i / plane]) / (var[i / plane] + BN_EPS).sqrt() * gam[i / plane] + beta[i / plane])
+            .collect();
 
         let wf = got[&format!("{conv}.weight")].f64s();
         let bf = got[&format!("{conv}.bias")].f64s();
@@ -384,7 +396,11 @@ fn perturbed_alias_copy_is_rejected_naming_the_key() {
     let case = tiny("tiny_m0");
     let opts = opts_for(&case);
     let base = load_st(&read(&case.model_safetensors_path()));
-    for key in ["transformer.decoder.bbox_embed.1.layers.0.weight", "bbox_embed.1.layers.2.bias", "transformer.decoder.class_embed.0.weight"] {
+    for key in [
+        "transformer.decoder.bbox_embed.1.layers.0.weight",
+        "bbox_embed.1.layers.2.bias",
+        "transformer.decoder.class_embed.0.weight",
+    ] {
         let mut ts = base.clone();
         let t = find(&mut ts, key);
         let mut v = t.f32s();
@@ -413,7 +429,9 @@ fn per_layer_heads_are_kept_when_not_shared() {
     assert!(got.contains_key("bbox_embed.0.layers.0.weight"));
     assert!(got.contains_key("class_embed.1.weight") && !got.contains_key("class_embed.0.weight"));
     let dropped: Vec<&str> = out.report.dropped.iter().map(|d| d.name.as_str()).collect();
-    for n in ["class_embed.0.weight", "class_embed.0.bias", "transformer.decoder.class_embed.0.weight", "label_enc.weight"] {
+    for n in
+        ["class_embed.0.weight", "class_embed.0.bias", "transformer.decoder.class_embed.0.weight", "label_enc.weight"]
+    {
         assert!(dropped.contains(&n), "{n} not reported dropped: {dropped:?}");
     }
 }
@@ -441,7 +459,12 @@ fn unknown_tensor_is_an_error_unless_allowed() {
     let case = tiny("tiny_m2");
     let mut ts = load_st(&read(&case.model_safetensors_path()));
     ts.push(T { name: "extra.head.weight".into(), dtype: Dtype::F32, shape: vec![2], data: vec![0; 8] });
-    ts.push(T { name: "transformer.encoder.layers.0.bogus".into(), dtype: Dtype::I64, shape: vec![1], data: vec![0; 8] });
+    ts.push(T {
+        name: "transformer.encoder.layers.0.bogus".into(),
+        dtype: Dtype::I64,
+        shape: vec![1],
+        data: vec![0; 8],
+    });
     let bytes = save_st(&ts);
     let mut opts = opts_for(&case);
     let err = conv_st(&bytes, &opts).unwrap_err();
@@ -459,7 +482,12 @@ fn unknown_tensor_is_an_error_unless_allowed() {
 fn missing_tensor_is_an_error_naming_it() {
     let case = tiny("tiny_m3");
     let opts = opts_for(&case);
-    for key in ["transformer.encoder.layers.1.norm2.bias", "backbone.0.body.layer2.1.bn2.running_var", "paqi.type_embed.weight", "input_proj.3.0.weight"] {
+    for key in [
+        "transformer.encoder.layers.1.norm2.bias",
+        "backbone.0.body.layer2.1.bn2.running_var",
+        "paqi.type_embed.weight",
+        "input_proj.3.0.weight",
+    ] {
         let ts: Vec<T> = load_st(&read(&case.model_safetensors_path())).into_iter().filter(|t| t.name != key).collect();
         let err = conv_st(&save_st(&ts), &opts).unwrap_err();
         let ConvertError::Missing { names, .. } = &err else { panic!("{key}: {err}") };
@@ -467,7 +495,10 @@ fn missing_tensor_is_an_error_naming_it() {
         assert!(err.to_string().contains(key));
     }
     // A tensor a size is derived from.
-    let ts: Vec<T> = load_st(&read(&case.model_safetensors_path())).into_iter().filter(|t| t.name != "transformer.tgt_embed.weight").collect();
+    let ts: Vec<T> = load_st(&read(&case.model_safetensors_path()))
+        .into_iter()
+        .filter(|t| t.name != "transformer.tgt_embed.weight")
+        .collect();
     let err = conv_st(&save_st(&ts), &opts).unwrap_err();
     assert!(err.to_string().contains("transformer.tgt_embed.weight"), "{err}");
 }
@@ -483,7 +514,11 @@ fn wrong_shape_is_an_error_naming_tensor_and_shapes() {
     let err = conv_st(&save_st(&ts), &opts).unwrap_err();
     assert_eq!(
         err,
-        ConvertError::Shape { name: "transformer.decoder.layers.1.linear1.bias".into(), expected: vec![64], found: vec![65] }
+        ConvertError::Shape {
+            name: "transformer.decoder.layers.1.linear1.bias".into(),
+            expected: vec![64],
+            found: vec![65]
+        }
     );
     // A BN statistic.
     let mut ts = load_st(&read(&case.model_safetensors_path()));
@@ -542,7 +577,9 @@ fn converted_file_and_garbage_are_not_inputs() {
     assert_eq!(InputKind::detect(&out.bytes), Some(InputKind::Safetensors));
     assert_eq!(InputKind::detect(b"hello world, not a model"), None);
     // Truncated inputs of both kinds: typed errors, no panic.
-    for (bytes, kind) in [(read(&case.model_safetensors_path()), InputKind::Safetensors), (read(&case.model_pth_path()), InputKind::Pth)] {
+    for (bytes, kind) in
+        [(read(&case.model_safetensors_path()), InputKind::Safetensors), (read(&case.model_pth_path()), InputKind::Pth)]
+    {
         for cut in [9, 100, bytes.len() / 2, bytes.len() - 1] {
             let err = convert(&bytes[..cut], kind, &opts).unwrap_err();
             assert!(matches!(err, ConvertError::Source { .. } | ConvertError::Pth(_)), "{kind:?} cut at {cut}: {err}");
@@ -606,7 +643,8 @@ fn f16_exponents(bytes: &[u8]) -> BTreeMap<String, i32> {
     let (_, meta) = SafeTensors::read_metadata(bytes).unwrap();
     let md = meta.metadata().clone().unwrap();
     let cfg = format::parse_config(md.get(META_CONFIG).unwrap()).unwrap();
-    let exps: Vec<i32> = serde_json::from_str(md.get(format::META_F16_EXPONENTS).expect("f16 file without exponents")).unwrap();
+    let exps: Vec<i32> =
+        serde_json::from_str(md.get(format::META_F16_EXPONENTS).expect("f16 file without exponents")).unwrap();
     let specs = tensor_specs(&cfg);
     assert_eq!(exps.len(), specs.len());
     specs.into_iter().map(|s| s.name).zip(exps).collect()
@@ -645,7 +683,8 @@ fn f16_output_is_half_the_size_and_within_f16_rounding() {
             // scaled back; half of it is the rounding error, plus the f32
             // rounding of the f32 file's value.
             let ps = p.abs() * 2f64.powi(e);
-            let spacing = if ps < 6.103515625e-5 { 2f64.powi(-24) } else { 2f64.powi(ps.log2().floor() as i32 - 10) } * 2f64.powi(-e);
+            let spacing = if ps < 6.103515625e-5 { 2f64.powi(-24) } else { 2f64.powi(ps.log2().floor() as i32 - 10) }
+                * 2f64.powi(-e);
             assert!((h - p).abs() <= 0.5 * spacing + p.abs() * 2f64.powi(-23), "{n}: f16 {h} vs f32 {p}");
         }
     }
@@ -663,8 +702,17 @@ fn f16_keeps_small_weights_precise() {
     let out = conv_st(&save_st(&ts), &ConvertOptions { dtype: WeightDtype::F16, ..opts_for(&case) }).unwrap();
     let e = f16_exponents(&out.bytes)["transformer.enc_output.weight"];
     assert!(e > 14, "exponent {e}");
-    let got = out_tensors(&out.bytes)["transformer.enc_output.weight"].data.chunks_exact(2).map(|q| f64::from(half::f16::from_le_bytes([q[0], q[1]]).to_f32()) * 2f64.powi(-e)).collect::<Vec<_>>();
-    let worst = got.iter().zip(&small).filter(|(_, s)| s.abs() > 1e-7).map(|(g, s)| (g - f64::from(*s)).abs() / f64::from(s.abs())).fold(0.0, f64::max);
+    let got = out_tensors(&out.bytes)["transformer.enc_output.weight"]
+        .data
+        .chunks_exact(2)
+        .map(|q| f64::from(half::f16::from_le_bytes([q[0], q[1]]).to_f32()) * 2f64.powi(-e))
+        .collect::<Vec<_>>();
+    let worst = got
+        .iter()
+        .zip(&small)
+        .filter(|(_, s)| s.abs() > 1e-7)
+        .map(|(g, s)| (g - f64::from(*s)).abs() / f64::from(s.abs()))
+        .fold(0.0, f64::max);
     // Relative rounding of a normal half (2^-11), not of a subnormal one.
     assert!(worst <= 2f64.powi(-11) * 1.01, "worst relative error {worst:e}");
 }
@@ -710,7 +758,10 @@ fn key_map_renames_back() {
     let bytes = save_st(&renamed);
     let err = conv_st(&bytes, &opts).unwrap_err();
     assert!(err.to_string().contains("transformer.tgt_embed.weight"), "{err}");
-    for text in ["# our names\ndetr.tfm. -> transformer.\n\ndetr.=   # the rest\n", r#"{"detr.": "", "detr.tfm.": "transformer."}"#] {
+    for text in [
+        "# our names\ndetr.tfm. -> transformer.\n\ndetr.=   # the rest\n",
+        r#"{"detr.": "", "detr.tfm.": "transformer."}"#,
+    ] {
         let map = KeyMap::parse(text).unwrap();
         assert_eq!(map.len(), 2);
         let out = conv_st(&bytes, &ConvertOptions { key_map: map, ..opts.clone() }).unwrap();
@@ -725,7 +776,10 @@ fn key_map_renames_back() {
     let err = conv_st(&save_st(&base), &ConvertOptions { key_map: map, ..opts.clone() }).unwrap_err();
     assert!(matches!(err, ConvertError::KeyMapCollision { .. }), "{err}");
     // Malformed rules name the line.
-    assert_eq!(KeyMap::parse("a -> b\nnonsense\n").unwrap_err(), ConvertError::KeyMap { line: 2, reason: "expected `from -> to` or `from=to`, found `nonsense`".into() });
+    assert_eq!(
+        KeyMap::parse("a -> b\nnonsense\n").unwrap_err(),
+        ConvertError::KeyMap { line: 2, reason: "expected `from -> to` or `from=to`, found `nonsense`".into() }
+    );
     assert!(KeyMap::parse("a=b\na=c").is_err());
 }
 
@@ -835,7 +889,11 @@ fn inspect_reports_all_three_kinds() {
     let pth = read(&case.model_pth_path());
     let st = read(&case.model_safetensors_path());
     let conv = convert(&pth, InputKind::Pth, &opts).unwrap().bytes;
-    for (bytes, kind, fk) in [(&pth, InputKind::Pth, FileKind::Pth), (&st, InputKind::Safetensors, FileKind::StateDict), (&conv, InputKind::Safetensors, FileKind::Converted)] {
+    for (bytes, kind, fk) in [
+        (&pth, InputKind::Pth, FileKind::Pth),
+        (&st, InputKind::Safetensors, FileKind::StateDict),
+        (&conv, InputKind::Safetensors, FileKind::Converted),
+    ] {
         let r = inspect(bytes, kind, &opts).unwrap();
         assert_eq!(r.kind, fk);
         assert_eq!(r.module_set(), Some("M4"));
@@ -983,8 +1041,16 @@ fn inspect_says_convertible_exactly_when_convert_succeeds() {
         ("NaN weight", edit("transformer.level_embed", &nan), opts.clone()),
         ("int64 tensor", edit("rpfm.gamma", &int64), opts.clone()),
         ("aliases that differ", edit("transformer.decoder.bbox_embed.1.layers.0.weight", &bump), opts.clone()),
-        ("negative running_var", edit("backbone.0.body.layer1.1.bn2.running_var", &|t: &mut T| t.set_f32s(&vec![-1.0; t.shape[0]])), opts.clone()),
-        ("beyond f16", edit("transformer.level_embed", &huge), ConvertOptions { dtype: WeightDtype::F16, ..opts.clone() }),
+        (
+            "negative running_var",
+            edit("backbone.0.body.layer1.1.bn2.running_var", &|t: &mut T| t.set_f32s(&vec![-1.0; t.shape[0]])),
+            opts.clone(),
+        ),
+        (
+            "beyond f16",
+            edit("transformer.level_embed", &huge),
+            ConvertOptions { dtype: WeightDtype::F16, ..opts.clone() },
+        ),
     ];
     for (what, bytes, o) in rejected {
         let convert_err = conv_st(&bytes, &o).unwrap_err();
@@ -1009,7 +1075,8 @@ fn stored_entries(zip: &[u8]) -> Vec<(String, Vec<u8>)> {
     for _ in 0..n {
         assert_eq!(le32(at), 0x0201_4b50);
         assert_eq!(le16(at + 10), 0, "a stored entry");
-        let (size, name_len, extra_len, comment_len, local) = (le32(at + 20), le16(at + 28), le16(at + 30), le16(at + 32), le32(at + 42));
+        let (size, name_len, extra_len, comment_len, local) =
+            (le32(at + 20), le16(at + 28), le16(at + 30), le16(at + 32), le32(at + 42));
         let name = String::from_utf8(zip[at + 46..at + 46 + name_len].to_vec()).unwrap();
         let start = local + 30 + le16(local + 26) + le16(local + 28);
         out.push((name, zip[start..start + size].to_vec()));
@@ -1070,7 +1137,11 @@ fn a_deflated_checkpoint_converts_to_the_same_tensors() {
         let opts = opts_for(&case);
         let stored = read(&case.model_pth_path());
         let entries = stored_entries(&stored);
-        assert!(entries.iter().any(|(n, _)| n.ends_with("/data.pkl")), "{name}: {:?}", entries.iter().map(|e| &e.0).collect::<Vec<_>>());
+        assert!(
+            entries.iter().any(|(n, _)| n.ends_with("/data.pkl")),
+            "{name}: {:?}",
+            entries.iter().map(|e| &e.0).collect::<Vec<_>>()
+        );
         let deflated = deflated_zip(&entries);
         assert!(deflated.len() < stored.len(), "{name}: deflate shrinks the checkpoint");
         let a = out_tensors(&convert(&stored, InputKind::Pth, &opts).unwrap().bytes);
@@ -1112,7 +1183,17 @@ fn the_converter_cli_ends_quietly_on_a_closed_stdout() {
     std::fs::create_dir_all(&dir).unwrap();
     let out = dir.join("m.safetensors");
     let _ = std::fs::remove_file(&out);
-    let (code, err) = convert_cli_into_closed_pipe(&["convert", &src.to_string_lossy(), &out.to_string_lossy(), "--nheads", "4", "--input-size", "128x128", "--num-select", "40"]);
+    let (code, err) = convert_cli_into_closed_pipe(&[
+        "convert",
+        &src.to_string_lossy(),
+        &out.to_string_lossy(),
+        "--nheads",
+        "4",
+        "--input-size",
+        "128x128",
+        "--num-select",
+        "40",
+    ]);
     assert_eq!(code, 0, "{err}");
     assert!(check_converted(&std::fs::read(&out).unwrap()).is_ok());
 }

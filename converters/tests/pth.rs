@@ -25,12 +25,7 @@ fn read(name: &str, select: Select) -> Result<Vec<PthTensor>, PthError> {
 
 fn manifest_order(pth: &str) -> Vec<String> {
     let m: serde_json::Value = serde_json::from_slice(&fixture("manifest.json")).unwrap();
-    m[pth]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_str().unwrap().to_owned())
-        .collect()
+    m[pth].as_array().unwrap().iter().map(|v| v.as_str().unwrap().to_owned()).collect()
 }
 
 fn dtype_of(d: Dtype) -> DType {
@@ -55,22 +50,15 @@ fn assert_matches(got: &[PthTensor], pth: &str, prefix: &str) {
     let stem = pth.strip_suffix(".pth").unwrap();
     let bytes = fixture(&format!("{stem}.expected.safetensors"));
     let st = SafeTensors::deserialize(&bytes).unwrap();
-    let order: Vec<String> = manifest_order(pth)
-        .into_iter()
-        .filter_map(|k| k.strip_prefix(prefix).map(str::to_owned))
-        .collect();
+    let order: Vec<String> =
+        manifest_order(pth).into_iter().filter_map(|k| k.strip_prefix(prefix).map(str::to_owned)).collect();
     let names: Vec<&str> = got.iter().map(|t| t.name.as_str()).collect();
     assert_eq!(names, order, "{pth}: names or order differ");
     for t in got {
         let want = st.tensor(&format!("{prefix}{}", t.name)).unwrap();
         assert_eq!(t.dtype, dtype_of(want.dtype()), "{pth}: {} dtype", t.name);
         assert_eq!(t.shape, want.shape(), "{pth}: {} shape", t.name);
-        assert_eq!(
-            t.data.len(),
-            t.numel() * t.dtype.size(),
-            "{pth}: {} length",
-            t.name
-        );
+        assert_eq!(t.data.len(), t.numel() * t.dtype.size(), "{pth}: {} length", t.name);
         assert!(t.data == want.data(), "{pth}: {} data differs", t.name);
     }
 }
@@ -79,10 +67,7 @@ fn assert_matches(got: &[PthTensor], pth: &str, prefix: &str) {
 fn plain_state_dict_matches_torch() {
     let got = read("plain_f32.pth", Select::Auto).unwrap();
     assert_matches(&got, "plain_f32.pth", "");
-    let nbt = got
-        .iter()
-        .find(|t| t.name == "bn.num_batches_tracked")
-        .unwrap();
+    let nbt = got.iter().find(|t| t.name == "bn.num_batches_tracked").unwrap();
     assert_eq!((nbt.dtype, nbt.shape.as_slice()), (DType::I64, &[][..]));
 }
 
@@ -104,19 +89,13 @@ fn optimizer_storages_are_never_read() {
 #[test]
 fn corrupted_model_storage_fails_its_crc() {
     let err = read("plain_f32_badcrc.pth", Select::Auto).unwrap_err();
-    assert!(
-        matches!(&err, PthError::CrcMismatch { name } if name == "plain_f32/data/0"),
-        "{err}"
-    );
+    assert!(matches!(&err, PthError::CrcMismatch { name } if name == "plain_f32/data/0"), "{err}");
     let mut lax = PthLimits::default();
     lax.verify_crc32 = false;
     let got = read_state_dict(&fixture("plain_f32_badcrc.pth"), Select::Auto, &lax).unwrap();
     let good = read("plain_f32.pth", Select::Auto).unwrap();
-    let diff: usize = got
-        .iter()
-        .zip(&good)
-        .map(|(a, b)| a.data.iter().zip(&b.data).filter(|(x, y)| x != y).count())
-        .sum();
+    let diff: usize =
+        got.iter().zip(&good).map(|(a, b)| a.data.iter().zip(&b.data).filter(|(x, y)| x != y).count()).sum();
     assert_eq!(diff, 1, "exactly the flipped byte differs");
 }
 
@@ -126,10 +105,7 @@ fn dtypes_scalars_and_empty_tensors() {
     assert_matches(&got, "dtypes.pth", "");
     let dtypes: Vec<DType> = got.iter().map(|t| t.dtype).collect();
     use DType::*;
-    assert_eq!(
-        dtypes,
-        [F16, BF16, F64, I64, I32, I16, I8, U8, Bool, F32, F32]
-    );
+    assert_eq!(dtypes, [F16, BF16, F64, I64, I32, I16, I8, U8, Bool, F32, F32]);
     let empty = got.iter().find(|t| t.name == "empty").unwrap();
     assert_eq!((empty.shape.as_slice(), empty.data.len()), (&[0, 3][..], 0));
 }
@@ -140,12 +116,7 @@ fn strided_views_are_materialised_contiguous() {
     assert_matches(&got, "views.pth", "");
     let t = got.iter().find(|t| t.name == "transposed").unwrap();
     assert_eq!(t.shape, [6, 4]);
-    let first_row: Vec<f32> = t
-        .data
-        .chunks(4)
-        .take(4)
-        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-        .collect();
+    let first_row: Vec<f32> = t.data.chunks(4).take(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
     assert_eq!(first_row, [0.0, 6.0, 12.0, 18.0]);
 }
 
@@ -153,14 +124,8 @@ fn strided_views_are_materialised_contiguous() {
 fn keys_sharing_one_storage_each_get_the_data() {
     let got = read("shared.pth", Select::Auto).unwrap();
     assert_matches(&got, "shared.pth", "");
-    let a = got
-        .iter()
-        .find(|t| t.name == "bbox_embed.0.weight")
-        .unwrap();
-    let b = got
-        .iter()
-        .find(|t| t.name == "decoder.bbox_embed.0.weight")
-        .unwrap();
+    let a = got.iter().find(|t| t.name == "bbox_embed.0.weight").unwrap();
+    let b = got.iter().find(|t| t.name == "decoder.bbox_embed.0.weight").unwrap();
     assert_eq!(a.data, b.data);
 }
 
@@ -173,17 +138,9 @@ fn dataparallel_module_prefix_is_stripped() {
 #[test]
 fn ema_keys_are_selectable() {
     assert_matches(&read("ema.pth", Select::Auto).unwrap(), "ema.pth", "model/");
-    assert_matches(
-        &read("ema.pth", Select::Key("ema".into())).unwrap(),
-        "ema.pth",
-        "ema/",
-    );
+    assert_matches(&read("ema.pth", Select::Key("ema".into())).unwrap(), "ema.pth", "ema/");
     // {'module': state_dict} is unwrapped once.
-    assert_matches(
-        &read("ema.pth", Select::Key("model_ema".into())).unwrap(),
-        "ema.pth",
-        "model_ema/",
-    );
+    assert_matches(&read("ema.pth", Select::Key("model_ema".into())).unwrap(), "ema.pth", "model_ema/");
     let path = Select::Path(vec!["model_ema".into(), "module".into()]);
     assert_matches(&read("ema.pth", path).unwrap(), "ema.pth", "model_ema/");
 }
@@ -199,11 +156,7 @@ fn selecting_a_missing_or_non_dict_key_is_a_typed_error() {
     }
     let err = read("ema.pth", Select::Key("epoch".into())).unwrap_err();
     assert!(matches!(err, PthError::NotAStateDict { .. }), "{err}");
-    let err = read(
-        "ema.pth",
-        Select::Path(vec!["model_ema".into(), "nope".into()]),
-    )
-    .unwrap_err();
+    let err = read("ema.pth", Select::Path(vec!["model_ema".into(), "nope".into()])).unwrap_err();
     assert!(matches!(err, PthError::SelectKeyMissing { .. }), "{err}");
 }
 
@@ -226,17 +179,11 @@ fn a_checkpoint_rezipped_with_deflate_reads_as_the_stored_one() {
 
 #[test]
 fn legacy_format_is_a_typed_error() {
-    assert_eq!(
-        read("legacy.pth", Select::Auto).unwrap_err(),
-        PthError::LegacyFormat
-    );
+    assert_eq!(read("legacy.pth", Select::Auto).unwrap_err(), PthError::LegacyFormat);
     // Current torch still writes it on request: the message says so.
     let text = PthError::LegacyFormat.to_string();
     assert!(text.contains("_use_new_zipfile_serialization=False") && !text.contains("pre-1.6"), "{text}");
-    assert_eq!(
-        read_state_dict(b"hello", Select::Auto, &PthLimits::default()).unwrap_err(),
-        PthError::NotAZip
-    );
+    assert_eq!(read_state_dict(b"hello", Select::Auto, &PthLimits::default()).unwrap_err(), PthError::NotAZip);
 }
 
 const PWNED_MARKER: &str = "/tmp/gaze_pth_pwned_marker";
@@ -248,22 +195,13 @@ fn os_system_in_a_state_dict_is_inert() {
     match &err {
         PthError::BadTensor { name, reason } => {
             assert_eq!(name, "evil");
-            assert!(
-                reason.contains("posix.system") && reason.contains("never executed"),
-                "{reason}"
-            );
+            assert!(reason.contains("posix.system") && reason.contains("never executed"), "{reason}");
         }
         e => panic!("{e}"),
     }
     let err = read("evil_top.pth", Select::Auto).unwrap_err();
-    assert!(
-        matches!(&err, PthError::NotAStateDict { reason } if reason.contains("posix.system")),
-        "{err}"
-    );
-    assert!(
-        !std::path::Path::new(PWNED_MARKER).exists(),
-        "the pickle's command ran"
-    );
+    assert!(matches!(&err, PthError::NotAStateDict { reason } if reason.contains("posix.system")), "{err}");
+    assert!(!std::path::Path::new(PWNED_MARKER).exists(), "the pickle's command ran");
 }
 
 #[test]
@@ -330,10 +268,7 @@ fn real_checkpoint_from_env() {
     let got = read_state_dict(&bytes, select, &limits).unwrap_or_else(|e| panic!("{path}: {e}"));
     let secs = start.elapsed().as_secs_f64();
     let total: usize = got.iter().map(|t| t.data.len()).sum();
-    println!(
-        "{path}: {} tensors, {total} bytes in {secs:.3} s",
-        got.len()
-    );
+    println!("{path}: {} tensors, {total} bytes in {secs:.3} s", got.len());
     for t in got.iter().take(5) {
         println!("  {} {} {:?}", t.name, t.dtype, t.shape);
     }
@@ -343,12 +278,7 @@ fn real_checkpoint_from_env() {
         assert_eq!(st.len(), got.len());
         for t in &got {
             let want = st.tensor(&t.name).unwrap();
-            assert_eq!(
-                (t.dtype, t.shape.as_slice()),
-                (dtype_of(want.dtype()), want.shape()),
-                "{}",
-                t.name
-            );
+            assert_eq!((t.dtype, t.shape.as_slice()), (dtype_of(want.dtype()), want.shape()), "{}", t.name);
             assert!(t.data == want.data(), "{} differs", t.name);
         }
         println!("  all {} tensors match", got.len());

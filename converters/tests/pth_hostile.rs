@@ -34,22 +34,12 @@ struct Entry<'a> {
 }
 
 fn e<'a>(name: &'a str, data: &'a [u8]) -> Entry<'a> {
-    Entry {
-        name,
-        data,
-        method: 0,
-        declared: None,
-    }
+    Entry { name, data, method: 0, declared: None }
 }
 
 /// A deflated entry (optionally declaring another inflated size).
 fn deflated<'a>(name: &'a str, data: &'a [u8], declared: Option<u32>) -> Entry<'a> {
-    Entry {
-        name,
-        data,
-        method: 8,
-        declared,
-    }
+    Entry { name, data, method: 8, declared }
 }
 
 fn put16(v: &mut Vec<u8>, x: u16) {
@@ -69,11 +59,7 @@ fn zip(entries: &[Entry<'_>], o: ZipOpts) -> Vec<u8> {
     for en in entries {
         let offset = out.len() as u64;
         let crc = crc32fast::hash(en.data);
-        let body = if en.method == 8 {
-            miniz_oxide::deflate::compress_to_vec(en.data, 6)
-        } else {
-            en.data.to_vec()
-        };
+        let body = if en.method == 8 { miniz_oxide::deflate::compress_to_vec(en.data, 6) } else { en.data.to_vec() };
         let (csize, usize_) = (body.len() as u32, en.declared.unwrap_or(en.data.len() as u32));
         let base = out.len() + 30 + en.name.len() + 4;
         let pad = (64 - base % 64) % 64;
@@ -102,11 +88,8 @@ fn zip(entries: &[Entry<'_>], o: ZipOpts) -> Vec<u8> {
         put16(&mut central, 0);
         put16(&mut central, 0);
         put32(&mut central, crc);
-        let (csize32, usize32, off32) = if o.zip64_extra {
-            (u32::MAX, u32::MAX, u32::MAX)
-        } else {
-            (csize, usize_, offset as u32)
-        };
+        let (csize32, usize32, off32) =
+            if o.zip64_extra { (u32::MAX, u32::MAX, u32::MAX) } else { (csize, usize_, offset as u32) };
         put32(&mut central, csize32);
         put32(&mut central, usize32);
         put16(&mut central, en.name.len() as u16);
@@ -228,10 +211,7 @@ impl P {
     }
     fn global(&mut self, module: &str, name: &str) -> &mut Self {
         self.op(b'c');
-        self.raw(module.as_bytes())
-            .op(b'\n')
-            .raw(name.as_bytes())
-            .op(b'\n')
+        self.raw(module.as_bytes()).op(b'\n').raw(name.as_bytes()).op(b'\n')
     }
     fn put(&mut self, i: u32) -> &mut Self {
         self.op(b'r');
@@ -249,28 +229,11 @@ impl P {
         self.tuple()
     }
     /// `_rebuild_tensor_v2(('storage', torch.<class>, key, 'cpu', numel), offset, size, stride, False, OrderedDict())`
-    fn tensor(
-        &mut self,
-        class: &str,
-        key: &str,
-        numel: i64,
-        offset: i64,
-        size: &[i64],
-        stride: &[i64],
-    ) -> &mut Self {
+    fn tensor(&mut self, class: &str, key: &str, numel: i64, offset: i64, size: &[i64], stride: &[i64]) -> &mut Self {
         self.global("torch._utils", "_rebuild_tensor_v2").mark();
-        self.mark()
-            .str("storage")
-            .global("torch", class)
-            .str(key)
-            .str("cpu")
-            .int(numel)
-            .tuple()
-            .persid();
+        self.mark().str("storage").global("torch", class).str(key).str("cpu").int(numel).tuple().persid();
         self.int(offset).ints(size).ints(stride).newfalse();
-        self.global("collections", "OrderedDict")
-            .empty_tuple()
-            .reduce();
+        self.global("collections", "OrderedDict").empty_tuple().reduce();
         self.tuple().reduce()
     }
     fn bytes(&self) -> Vec<u8> {
@@ -292,8 +255,7 @@ fn sd_pickle(ts: &[T<'_>]) -> Vec<u8> {
     let mut p = P::new();
     p.dict().mark();
     for t in ts {
-        p.str(t.name)
-            .tensor("FloatStorage", t.key, t.numel, t.offset, t.size, t.stride);
+        p.str(t.name).tensor("FloatStorage", t.key, t.numel, t.offset, t.size, t.stride);
     }
     p.setitems().stop();
     p.bytes()
@@ -305,20 +267,14 @@ fn f32s(v: &[f32]) -> Vec<u8> {
 
 fn as_f32(t: &PthTensor) -> Vec<f32> {
     assert_eq!(t.dtype, DType::F32);
-    t.data
-        .chunks(4)
-        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-        .collect()
+    t.data.chunks(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()
 }
 
 /// A checkpoint with folder `prefix`, pickle `pkl` and f32 storages.
 fn ckpt(prefix: &str, pkl: &[u8], storages: &[(&str, Vec<u8>)], o: ZipOpts) -> Vec<u8> {
     let pkl_name = format!("{prefix}/data.pkl");
     let order_name = format!("{prefix}/byteorder");
-    let names: Vec<String> = storages
-        .iter()
-        .map(|(k, _)| format!("{prefix}/data/{k}"))
-        .collect();
+    let names: Vec<String> = storages.iter().map(|(k, _)| format!("{prefix}/data/{k}")).collect();
     let mut entries = vec![e(&pkl_name, pkl), e(&order_name, b"little")];
     for ((_, d), n) in storages.iter().zip(&names) {
         entries.push(e(n, d));
@@ -332,16 +288,7 @@ fn read(bytes: &[u8]) -> Result<Vec<PthTensor>, PthError> {
 
 /// A pickle alone in an otherwise valid checkpoint, read with `limits`.
 fn read_pickle_with(pkl: &[u8], limits: &PthLimits) -> Result<Vec<PthTensor>, PthError> {
-    read_state_dict(
-        &ckpt(
-            "archive",
-            pkl,
-            &[("0", f32s(&[1.0; 12]))],
-            ZipOpts::default(),
-        ),
-        Select::Auto,
-        limits,
-    )
+    read_state_dict(&ckpt("archive", pkl, &[("0", f32s(&[1.0; 12]))], ZipOpts::default()), Select::Auto, limits)
 }
 
 fn read_pickle(pkl: &[u8]) -> Result<Vec<PthTensor>, PthError> {
@@ -352,11 +299,7 @@ fn read_pickle(pkl: &[u8]) -> Result<Vec<PthTensor>, PthError> {
 fn quick<R>(what: &str, f: impl FnOnce() -> R) -> R {
     let start = Instant::now();
     let r = f();
-    assert!(
-        start.elapsed() < Duration::from_secs(5),
-        "{what} took {:?}",
-        start.elapsed()
-    );
+    assert!(start.elapsed() < Duration::from_secs(5), "{what} took {:?}", start.elapsed());
     r
 }
 
@@ -366,22 +309,8 @@ fn grid() -> Vec<u8> {
 
 fn two_tensors() -> Vec<u8> {
     sd_pickle(&[
-        T {
-            name: "a",
-            key: "0",
-            numel: 12,
-            offset: 0,
-            size: &[3, 4],
-            stride: &[4, 1],
-        },
-        T {
-            name: "b",
-            key: "0",
-            numel: 12,
-            offset: 1,
-            size: &[2, 2],
-            stride: &[1, 4],
-        },
+        T { name: "a", key: "0", numel: 12, offset: 0, size: &[3, 4], stride: &[4, 1] },
+        T { name: "b", key: "0", numel: 12, offset: 1, size: &[2, 2], stride: &[1, 4] },
     ])
 }
 
@@ -389,71 +318,33 @@ fn two_tensors() -> Vec<u8> {
 
 #[test]
 fn handmade_checkpoint_any_folder_name() {
-    let bytes = ckpt(
-        "my_ckpt_0011",
-        &two_tensors(),
-        &[("0", grid())],
-        ZipOpts::default(),
-    );
+    let bytes = ckpt("my_ckpt_0011", &two_tensors(), &[("0", grid())], ZipOpts::default());
     let got = read(&bytes).unwrap();
     assert_eq!(got[0].shape, [3, 4]);
-    assert_eq!(
-        as_f32(&got[0]),
-        (0..12).map(|i| i as f32).collect::<Vec<_>>()
-    );
+    assert_eq!(as_f32(&got[0]), (0..12).map(|i| i as f32).collect::<Vec<_>>());
     // b = storage[1:] viewed (2,2) with strides (1,4): [[1,5],[2,6]].
-    assert_eq!(
-        (got[1].shape.as_slice(), as_f32(&got[1])),
-        (&[2, 2][..], vec![1.0, 5.0, 2.0, 6.0])
-    );
+    assert_eq!((got[1].shape.as_slice(), as_f32(&got[1])), (&[2, 2][..], vec![1.0, 5.0, 2.0, 6.0]));
 }
 
 #[test]
 fn zip64_records_and_extra_fields() {
-    let plain = read(&ckpt(
-        "archive",
-        &two_tensors(),
-        &[("0", grid())],
-        ZipOpts::default(),
-    ))
-    .unwrap();
+    let plain = read(&ckpt("archive", &two_tensors(), &[("0", grid())], ZipOpts::default())).unwrap();
     for o in [
-        ZipOpts {
-            zip64_end: true,
-            ..ZipOpts::default()
-        },
-        ZipOpts {
-            zip64_end: true,
-            zip64_extra: true,
-            ..ZipOpts::default()
-        },
-        ZipOpts {
-            zip64_end: true,
-            comment: b"a trailing comment",
-            ..ZipOpts::default()
-        },
+        ZipOpts { zip64_end: true, ..ZipOpts::default() },
+        ZipOpts { zip64_end: true, zip64_extra: true, ..ZipOpts::default() },
+        ZipOpts { zip64_end: true, comment: b"a trailing comment", ..ZipOpts::default() },
     ] {
         let got = read(&ckpt("archive", &two_tensors(), &[("0", grid())], o)).unwrap();
         assert_eq!(got, plain);
     }
     // ZIP64 extras without any ZIP64 end record: offsets are still resolved.
-    let o = ZipOpts {
-        zip64_extra: true,
-        ..ZipOpts::default()
-    };
-    assert_eq!(
-        read(&ckpt("archive", &two_tensors(), &[("0", grid())], o)).unwrap(),
-        plain
-    );
+    let o = ZipOpts { zip64_extra: true, ..ZipOpts::default() };
+    assert_eq!(read(&ckpt("archive", &two_tensors(), &[("0", grid())], o)).unwrap(), plain);
 }
 
 #[test]
 fn zip64_record_disagreeing_with_the_classic_one_is_rejected() {
-    let o = ZipOpts {
-        zip64_end: true,
-        disagree: true,
-        ..ZipOpts::default()
-    };
+    let o = ZipOpts { zip64_end: true, disagree: true, ..ZipOpts::default() };
     let err = read(&ckpt("archive", &two_tensors(), &[("0", grid())], o)).unwrap_err();
     assert!(matches!(err, PthError::BadZip { .. }), "{err}");
 }
@@ -477,7 +368,10 @@ fn deflate_faults_and_zip_bombs_are_refused_within_their_caps() {
     // Declared sizes that the stream does not inflate to.
     for declared in [g.len() as u32 - 4, g.len() as u32 + 4] {
         let err = read(&with(deflated("archive/data/0", &g, Some(declared)))).unwrap_err();
-        assert!(matches!(&err, PthError::BadEntry { name, reason } if name == "archive/data/0" && reason.contains("declares")), "{err}");
+        assert!(
+            matches!(&err, PthError::BadEntry { name, reason } if name == "archive/data/0" && reason.contains("declares")),
+            "{err}"
+        );
     }
     // A corrupt stream: the CRC of what it inflates to is checked too.
     let mut bad = zip(&[e("archive/data.pkl", &pkl), deflated("archive/data/0", &g, None)], ZipOpts::default());
@@ -519,7 +413,8 @@ fn other_compression_methods_are_a_typed_error() {
     let err = read(&zip(&[e("archive/data.pkl", &pkl), bzip2("archive/data/0", &g)], ZipOpts::default())).unwrap_err();
     assert!(matches!(err, PthError::UnsupportedCompression { .. }), "{err}");
     // ...but one that is never referenced is never looked at.
-    let bytes = zip(&[e("archive/data.pkl", &pkl), e("archive/data/0", &g), bzip2("archive/data/9", &g)], ZipOpts::default());
+    let bytes =
+        zip(&[e("archive/data.pkl", &pkl), e("archive/data/0", &g), bzip2("archive/data/9", &g)], ZipOpts::default());
     assert!(read(&bytes).is_ok());
 }
 
@@ -543,51 +438,19 @@ fn lightning_and_compile_wrappers_are_stripped() {
 fn archive_structure_errors() {
     let pkl = two_tensors();
     let g = grid();
-    let dup = zip(
-        &[
-            e("archive/data.pkl", &pkl),
-            e("archive/data/0", &g),
-            e("archive/data/0", &g),
-        ],
-        ZipOpts::default(),
-    );
+    let dup = zip(&[e("archive/data.pkl", &pkl), e("archive/data/0", &g), e("archive/data/0", &g)], ZipOpts::default());
     assert!(matches!(read(&dup).unwrap_err(), PthError::BadEntry { .. }));
-    let two = zip(
-        &[
-            e("a/data.pkl", &pkl),
-            e("b/data.pkl", &pkl),
-            e("a/data/0", &g),
-        ],
-        ZipOpts::default(),
-    );
+    let two = zip(&[e("a/data.pkl", &pkl), e("b/data.pkl", &pkl), e("a/data/0", &g)], ZipOpts::default());
     assert!(matches!(read(&two).unwrap_err(), PthError::BadZip { .. }));
-    let none = zip(
-        &[e("archive/data/0", &g), e("data.pkl", &pkl)],
-        ZipOpts::default(),
-    );
-    assert!(matches!(
-        read(&none).unwrap_err(),
-        PthError::MissingEntry { .. }
-    ));
+    let none = zip(&[e("archive/data/0", &g), e("data.pkl", &pkl)], ZipOpts::default());
+    assert!(matches!(read(&none).unwrap_err(), PthError::MissingEntry { .. }));
     let big = zip(
-        &[
-            e("archive/data.pkl", &pkl),
-            e("archive/byteorder", b"big"),
-            e("archive/data/0", &g),
-        ],
+        &[e("archive/data.pkl", &pkl), e("archive/byteorder", b"big"), e("archive/data/0", &g)],
         ZipOpts::default(),
     );
-    assert_eq!(
-        read(&big).unwrap_err(),
-        PthError::UnsupportedByteOrder {
-            found: "big".into()
-        }
-    );
+    assert_eq!(read(&big).unwrap_err(), PthError::UnsupportedByteOrder { found: "big".into() });
     let missing = zip(&[e("archive/data.pkl", &pkl)], ZipOpts::default());
-    assert_eq!(
-        read(&missing).unwrap_err(),
-        PthError::MissingStorage { key: "0".into() }
-    );
+    assert_eq!(read(&missing).unwrap_err(), PthError::MissingStorage { key: "0".into() });
     assert_eq!(read(b"").unwrap_err(), PthError::NotAZip);
 }
 
@@ -598,12 +461,7 @@ fn eocd(bytes: &[u8]) -> usize {
 
 #[test]
 fn lying_end_records_are_rejected_without_allocating() {
-    let good = ckpt(
-        "archive",
-        &two_tensors(),
-        &[("0", grid())],
-        ZipOpts::default(),
-    );
+    let good = ckpt("archive", &two_tensors(), &[("0", grid())], ZipOpts::default());
     let at = eocd(&good);
     let patch = |field: usize, v: &[u8]| {
         let mut b = good.clone();
@@ -612,10 +470,7 @@ fn lying_end_records_are_rejected_without_allocating() {
     };
     for (what, bytes) in [
         ("entry count 0xFFFF", patch(8, &[0xFF, 0xFF, 0xFF, 0xFF])),
-        (
-            "cd offset past the file",
-            patch(16, &u32::MAX.to_le_bytes()),
-        ),
+        ("cd offset past the file", patch(16, &u32::MAX.to_le_bytes())),
         ("cd size past the file", patch(12, &u32::MAX.to_le_bytes())),
         ("multi-disk", patch(4, &[1, 0])),
     ] {
@@ -625,22 +480,12 @@ fn lying_end_records_are_rejected_without_allocating() {
     let mut limits = PthLimits::default();
     limits.max_file_entries = 2;
     let err = read_state_dict(&good, Select::Auto, &limits).unwrap_err();
-    assert_eq!(
-        err,
-        PthError::LimitExceeded {
-            what: "max_file_entries",
-            limit: 2
-        }
-    );
+    assert_eq!(err, PthError::LimitExceeded { what: "max_file_entries", limit: 2 });
 }
 
 #[test]
 fn every_truncation_and_corruption_of_a_zip64_archive_is_handled() {
-    let o = ZipOpts {
-        zip64_end: true,
-        zip64_extra: true,
-        ..ZipOpts::default()
-    };
+    let o = ZipOpts { zip64_end: true, zip64_extra: true, ..ZipOpts::default() };
     let bytes = ckpt("archive", &two_tensors(), &[("0", grid())], o);
     for cut in 0..bytes.len() {
         assert!(read(&bytes[..cut]).is_err(), "cut at {cut} accepted");
@@ -673,10 +518,7 @@ fn os_system_via_reduce_is_never_called() {
     // the result of a call.
     let mut p = P::new();
     p.dict().str("model").dict().str("w");
-    p.global("posix", "system")
-        .str("touch /tmp/gaze_pth_pwned_marker_2")
-        .op(0x85)
-        .reduce();
+    p.global("posix", "system").str("touch /tmp/gaze_pth_pwned_marker_2").op(0x85).reduce();
     p.setitem().setitem().stop();
     let err = read_pickle(&p.bytes()).unwrap_err();
     assert!(
@@ -685,25 +527,11 @@ fn os_system_via_reduce_is_never_called() {
     );
 
     let mut p = P::new();
-    p.dict()
-        .str("w")
-        .global("torch._utils", "_rebuild_tensor_v2")
-        .mark();
+    p.dict().str("w").global("torch._utils", "_rebuild_tensor_v2").mark();
     p.global("os", "system").str("true").op(0x85).reduce();
-    p.int(0)
-        .ints(&[1])
-        .ints(&[1])
-        .newfalse()
-        .dict()
-        .tuple()
-        .reduce()
-        .setitem()
-        .stop();
+    p.int(0).ints(&[1]).ints(&[1]).newfalse().dict().tuple().reduce().setitem().stop();
     let err = read_pickle(&p.bytes()).unwrap_err();
-    assert!(
-        matches!(&err, PthError::BadTensor { reason, .. } if reason.contains("not a storage")),
-        "{err}"
-    );
+    assert!(matches!(&err, PthError::BadTensor { reason, .. } if reason.contains("not a storage")), "{err}");
     assert!(!std::path::Path::new("/tmp/gaze_pth_pwned_marker_2").exists());
 }
 
@@ -711,20 +539,11 @@ fn os_system_via_reduce_is_never_called() {
 fn opaque_objects_elsewhere_are_inert() {
     // {'args': Namespace() with SETITEMS/APPENDS/BUILD applied, 'model': sd}
     let mut p = P::new();
-    p.dict()
-        .mark()
-        .str("args")
-        .global("argparse", "Namespace")
-        .empty_tuple()
-        .op(0x81);
+    p.dict().mark().str("args").global("argparse", "Namespace").empty_tuple().op(0x81);
     p.mark().str("k").int(1).setitems();
     p.mark().int(1).op(b'e');
     p.dict().str("lr").int(3).setitem().op(b'b');
-    p.str("model")
-        .dict()
-        .str("w")
-        .tensor("FloatStorage", "0", 12, 0, &[12], &[1])
-        .setitem();
+    p.str("model").dict().str("w").tensor("FloatStorage", "0", 12, 0, &[12], &[1]).setitem();
     p.setitems().stop();
     let got = read_pickle(&p.bytes()).unwrap();
     assert_eq!(got.len(), 1);
@@ -734,35 +553,20 @@ fn opaque_objects_elsewhere_are_inert() {
 fn strings_claiming_huge_lengths_fail_fast() {
     let huge = 1u64 << 60;
     let cases: Vec<(&str, Vec<u8>)> = vec![
-        (
-            "BINUNICODE8",
-            [&[0x80, 4, 0x8d][..], &huge.to_le_bytes()].concat(),
-        ),
-        (
-            "BINBYTES8",
-            [&[0x80, 4, 0x8e][..], &huge.to_le_bytes()].concat(),
-        ),
-        (
-            "BYTEARRAY8",
-            [&[0x80, 5, 0x96][..], &u64::MAX.to_le_bytes()].concat(),
-        ),
+        ("BINUNICODE8", [&[0x80, 4, 0x8d][..], &huge.to_le_bytes()].concat()),
+        ("BINBYTES8", [&[0x80, 4, 0x8e][..], &huge.to_le_bytes()].concat()),
+        ("BYTEARRAY8", [&[0x80, 5, 0x96][..], &u64::MAX.to_le_bytes()].concat()),
         ("BINUNICODE", vec![0x80, 2, b'X', 0xFF, 0xFF, 0xFF, 0xFF]),
         ("BINBYTES", vec![0x80, 3, b'B', 0xFF, 0xFF, 0xFF, 0x7F]),
         ("LONG4", vec![0x80, 2, 0x8b, 0xFF, 0xFF, 0xFF, 0x7F]),
-        (
-            "FRAME",
-            [&[0x80, 4, 0x95][..], &huge.to_le_bytes()].concat(),
-        ),
+        ("FRAME", [&[0x80, 4, 0x95][..], &huge.to_le_bytes()].concat()),
     ];
     for (what, pkl) in cases {
         let err = quick(what, || read_pickle(&pkl)).unwrap_err();
         assert!(matches!(err, PthError::Truncated { .. }), "{what}: {err}");
     }
     let err = read_pickle(&[0x80, 2, 0x8b, 0xFF, 0xFF, 0xFF, 0xFF]).unwrap_err();
-    assert!(
-        matches!(err, PthError::Pickle { .. }),
-        "negative LONG4: {err}"
-    );
+    assert!(matches!(err, PthError::Pickle { .. }), "negative LONG4: {err}");
 }
 
 #[test]
@@ -772,26 +576,14 @@ fn deep_nesting_on_the_stack_hits_a_limit() {
         p.list();
     }
     let err = quick("1M nested lists", || read_pickle(&p.bytes())).unwrap_err();
-    assert_eq!(
-        err,
-        PthError::LimitExceeded {
-            what: "max_stack_depth",
-            limit: 1 << 16
-        }
-    );
+    assert_eq!(err, PthError::LimitExceeded { what: "max_stack_depth", limit: 1 << 16 });
 
     let mut p = P::new();
     for _ in 0..1_000_000 {
         p.mark();
     }
     let err = quick("1M marks", || read_pickle(&p.bytes())).unwrap_err();
-    assert_eq!(
-        err,
-        PthError::LimitExceeded {
-            what: "max_mark_depth",
-            limit: 1 << 10
-        }
-    );
+    assert_eq!(err, PthError::LimitExceeded { what: "max_mark_depth", limit: 1 << 10 });
 
     // Nested tuples closed as they go: ((((...)))) a million deep.
     let mut p = P::new();
@@ -814,32 +606,13 @@ fn deep_nesting_through_the_memo_neither_recurses_nor_overflows() {
         p.op(b'0').list().get(i).op(b'a').put(i + 1);
     }
     p.op(b'0');
-    p.dict()
-        .str("model")
-        .dict()
-        .str("w")
-        .get(1_000_000)
-        .setitem()
-        .setitem();
+    p.dict().str("model").dict().str("w").get(1_000_000).setitem().setitem();
     p.stop();
     let err = quick("1M deep via memo", || read_pickle(&p.bytes())).unwrap_err();
-    assert!(
-        matches!(&err, PthError::BadTensor { name, .. } if name == "w"),
-        "{err}"
-    );
+    assert!(matches!(&err, PthError::BadTensor { name, .. } if name == "w"), "{err}");
 
     let mut p = P::new();
-    p.dict()
-        .str("model")
-        .dict()
-        .str("w")
-        .list()
-        .put(0)
-        .get(0)
-        .op(b'a')
-        .setitem()
-        .setitem()
-        .stop();
+    p.dict().str("model").dict().str("w").list().put(0).get(0).op(b'a').setitem().setitem().stop();
     let err = read_pickle(&p.bytes()).unwrap_err();
     assert!(matches!(err, PthError::BadTensor { .. }), "cycle: {err}");
 
@@ -847,13 +620,7 @@ fn deep_nesting_through_the_memo_neither_recurses_nor_overflows() {
     let mut p = P::new();
     p.dict().put(0).str("model").get(0).setitem().stop();
     let err = read_pickle(&p.bytes()).unwrap_err();
-    assert!(
-        matches!(
-            err,
-            PthError::NotAStateDict { .. } | PthError::BadTensor { .. }
-        ),
-        "{err}"
-    );
+    assert!(matches!(err, PthError::NotAStateDict { .. } | PthError::BadTensor { .. }), "{err}");
 }
 
 #[test]
@@ -867,22 +634,10 @@ fn memo_abuse() {
     limits.max_memo = 50;
     assert_eq!(
         read_pickle_with(&p.bytes(), &limits).unwrap_err(),
-        PthError::LimitExceeded {
-            what: "max_memo",
-            limit: 50
-        }
+        PthError::LimitExceeded { what: "max_memo", limit: 50 }
     );
     let err = read_pickle(&P::new().get(7).stop().bytes()).unwrap_err();
-    assert!(
-        matches!(
-            err,
-            PthError::Pickle {
-                reason: "memo index not defined",
-                ..
-            }
-        ),
-        "{err}"
-    );
+    assert!(matches!(err, PthError::Pickle { reason: "memo index not defined", .. }), "{err}");
     // Re-putting one index many times is not new memo entries.
     let mut p = P::new();
     p.int(1);
@@ -890,60 +645,27 @@ fn memo_abuse() {
         p.put(u32::MAX);
     }
     p.stop();
-    assert!(matches!(
-        read_pickle_with(&p.bytes(), &limits).unwrap_err(),
-        PthError::NotAStateDict { .. }
-    ));
+    assert!(matches!(read_pickle_with(&p.bytes(), &limits).unwrap_err(), PthError::NotAStateDict { .. }));
 }
 
 #[test]
 fn unsupported_and_malformed_opcodes() {
-    for (op, code) in [
-        ("EXT1", 0x82u8),
-        ("INST", b'i'),
-        ("OBJ", b'o'),
-        ("PERSID", b'P'),
-        ("NEXT_BUFFER", 0x97),
-        ("bogus", 0xFE),
-    ] {
+    for (op, code) in
+        [("EXT1", 0x82u8), ("INST", b'i'), ("OBJ", b'o'), ("PERSID", b'P'), ("NEXT_BUFFER", 0x97), ("bogus", 0xFE)]
+    {
         let mut p = P::new();
         p.dict().op(code).raw(b"xx\nyy\n").stop();
         let err = read_pickle(&p.bytes()).unwrap_err();
-        assert_eq!(
-            err,
-            PthError::PickleOpcode {
-                op: code,
-                offset: 3
-            },
-            "{op}"
-        );
+        assert_eq!(err, PthError::PickleOpcode { op: code, offset: 3 }, "{op}");
     }
     for (what, pkl) in [
         ("REDUCE on an empty stack", P::new().reduce().stop().bytes()),
-        (
-            "pop below a MARK",
-            P::new().int(1).mark().op(0x85).stop().bytes(),
-        ),
-        (
-            "SETITEMS without MARK",
-            P::new().dict().setitems().stop().bytes(),
-        ),
-        (
-            "odd SETITEMS",
-            P::new().dict().mark().int(1).setitems().stop().bytes(),
-        ),
-        (
-            "SETITEM on a list",
-            P::new().list().int(1).int(2).setitem().stop().bytes(),
-        ),
-        (
-            "APPEND to a dict",
-            P::new().dict().int(1).op(b'a').stop().bytes(),
-        ),
-        (
-            "STACK_GLOBAL on ints",
-            P::new().int(1).int(2).op(0x93).stop().bytes(),
-        ),
+        ("pop below a MARK", P::new().int(1).mark().op(0x85).stop().bytes()),
+        ("SETITEMS without MARK", P::new().dict().setitems().stop().bytes()),
+        ("odd SETITEMS", P::new().dict().mark().int(1).setitems().stop().bytes()),
+        ("SETITEM on a list", P::new().list().int(1).int(2).setitem().stop().bytes()),
+        ("APPEND to a dict", P::new().dict().int(1).op(b'a').stop().bytes()),
+        ("STACK_GLOBAL on ints", P::new().int(1).int(2).op(0x93).stop().bytes()),
         ("protocol 9", vec![0x80, 9, b'.']),
         ("STOP on empty stack", P::new().stop().bytes()),
     ] {
@@ -959,97 +681,49 @@ fn value_and_size_caps() {
     let mut limits = PthLimits::default();
     limits.max_values = 10;
     let err = read_pickle_with(&two_tensors(), &limits).unwrap_err();
-    assert_eq!(
-        err,
-        PthError::LimitExceeded {
-            what: "max_values",
-            limit: 10
-        }
-    );
+    assert_eq!(err, PthError::LimitExceeded { what: "max_values", limit: 10 });
 
     let mut limits = PthLimits::default();
     limits.max_pickle_bytes = 16;
     let err = read_pickle_with(&two_tensors(), &limits).unwrap_err();
-    assert_eq!(
-        err,
-        PthError::LimitExceeded {
-            what: "max_pickle_bytes",
-            limit: 16
-        }
-    );
+    assert_eq!(err, PthError::LimitExceeded { what: "max_pickle_bytes", limit: 16 });
 
     let mut limits = PthLimits::default();
     limits.max_tensors = 1;
     let err = read_pickle_with(&two_tensors(), &limits).unwrap_err();
-    assert_eq!(
-        err,
-        PthError::LimitExceeded {
-            what: "max_tensors",
-            limit: 1
-        }
-    );
+    assert_eq!(err, PthError::LimitExceeded { what: "max_tensors", limit: 1 });
 
     let mut limits = PthLimits::default();
     limits.max_total_bytes = 60;
     let err = read_pickle_with(&two_tensors(), &limits).unwrap_err();
-    assert_eq!(
-        err,
-        PthError::LimitExceeded {
-            what: "max_total_bytes",
-            limit: 60
-        }
-    );
+    assert_eq!(err, PthError::LimitExceeded { what: "max_total_bytes", limit: 60 });
 }
 
 // --------------------------------------------------------------- tensor views
 
-fn one_tensor(
-    numel: i64,
-    offset: i64,
-    size: &[i64],
-    stride: &[i64],
-) -> Result<Vec<PthTensor>, PthError> {
-    read_pickle(&sd_pickle(&[T {
-        name: "w",
-        key: "0",
-        numel,
-        offset,
-        size,
-        stride,
-    }]))
+fn one_tensor(numel: i64, offset: i64, size: &[i64], stride: &[i64]) -> Result<Vec<PthTensor>, PthError> {
+    read_pickle(&sd_pickle(&[T { name: "w", key: "0", numel, offset, size, stride }]))
 }
 
 #[test]
 fn views_escaping_their_storage_are_rejected() {
     for (what, r) in [
         ("offset past the end", one_tensor(12, 12, &[1], &[1])),
-        (
-            "last element past the end",
-            one_tensor(12, 1, &[3, 4], &[4, 1]),
-        ),
+        ("last element past the end", one_tensor(12, 1, &[3, 4], &[4, 1])),
         ("stride past the end", one_tensor(12, 0, &[2], &[12])),
         ("stride overflow", one_tensor(12, 0, &[3], &[1 << 62])),
         ("negative stride", one_tensor(12, 0, &[2], &[-1])),
         ("negative offset", one_tensor(12, -1, &[2], &[1])),
         ("rank mismatch", one_tensor(12, 0, &[2, 2], &[1])),
-        (
-            "numel overflow",
-            one_tensor(12, 0, &[1 << 40, 1 << 40, 1 << 40], &[0, 0, 0]),
-        ),
-        (
-            "numel disagrees with the entry",
-            one_tensor(10, 0, &[2], &[1]),
-        ),
+        ("numel overflow", one_tensor(12, 0, &[1 << 40, 1 << 40, 1 << 40], &[0, 0, 0])),
+        ("numel disagrees with the entry", one_tensor(10, 0, &[2], &[1])),
         ("numel huge", one_tensor(1 << 61, 0, &[2], &[1])),
     ] {
         let err = r.unwrap_err();
         assert!(matches!(err, PthError::BadTensor { .. }), "{what}: {err}");
     }
     // Empty views may sit at the very end; 0-d tensors take one element.
-    assert_eq!(
-        one_tensor(12, 12, &[0, 5], &[5, 1]).unwrap()[0].data.len(),
-        0
-    );
+    assert_eq!(one_tensor(12, 12, &[0, 5], &[5, 1]).unwrap()[0].data.len(), 0);
     assert_eq!(as_f32(&one_tensor(12, 11, &[], &[]).unwrap()[0]), [1.0]);
 }
 
@@ -1057,52 +731,23 @@ fn views_escaping_their_storage_are_rejected() {
 fn expanded_views_are_capped_before_allocation() {
     // 2^33 elements of stride 0 over one float: 32 GiB if materialised.
     let err = quick("huge expand", || one_tensor(12, 0, &[1 << 33], &[0])).unwrap_err();
-    assert_eq!(
-        err,
-        PthError::LimitExceeded {
-            what: "max_tensor_bytes",
-            limit: 4 << 30
-        }
-    );
+    assert_eq!(err, PthError::LimitExceeded { what: "max_tensor_bytes", limit: 4 << 30 });
     // A small expand is fine.
-    assert_eq!(
-        as_f32(&one_tensor(12, 3, &[2, 2], &[0, 1]).unwrap()[0]),
-        [1.0; 4]
-    );
+    assert_eq!(as_f32(&one_tensor(12, 3, &[2, 2], &[0, 1]).unwrap()[0]), [1.0; 4]);
 }
 
 #[test]
 fn storage_types_and_state_dict_shapes() {
     // Unknown storage class in the state dict: typed error.
     let mut p = P::new();
-    p.dict()
-        .str("w")
-        .tensor("ComplexFloatStorage", "0", 6, 0, &[6], &[1])
-        .setitem()
-        .stop();
+    p.dict().str("w").tensor("ComplexFloatStorage", "0", 6, 0, &[6], &[1]).setitem().stop();
     let err = read_pickle(&p.bytes()).unwrap_err();
-    assert_eq!(
-        err,
-        PthError::UnsupportedDtype {
-            name: "w".into(),
-            dtype: "torch.ComplexFloatStorage".into()
-        }
-    );
+    assert_eq!(err, PthError::UnsupportedDtype { name: "w".into(), dtype: "torch.ComplexFloatStorage".into() });
 
     // ...but fine outside it (e.g. in optimizer state).
     let mut p = P::new();
-    p.dict()
-        .mark()
-        .str("model")
-        .dict()
-        .str("w")
-        .tensor("FloatStorage", "0", 12, 0, &[12], &[1])
-        .setitem();
-    p.str("optimizer")
-        .dict()
-        .str("x")
-        .tensor("QInt8Storage", "1", 6, 0, &[6], &[1])
-        .setitem();
+    p.dict().mark().str("model").dict().str("w").tensor("FloatStorage", "0", 12, 0, &[12], &[1]).setitem();
+    p.str("optimizer").dict().str("x").tensor("QInt8Storage", "1", 6, 0, &[6], &[1]).setitem();
     p.setitems().stop();
     assert_eq!(read_pickle(&p.bytes()).unwrap().len(), 1);
 
@@ -1112,97 +757,46 @@ fn storage_types_and_state_dict_shapes() {
     p.str("w").tensor("FloatStorage", "0", 12, 0, &[1], &[1]);
     p.str("w").tensor("FloatStorage", "0", 12, 1, &[1], &[1]);
     p.setitems().stop();
-    assert_eq!(
-        read_pickle(&p.bytes()).unwrap_err(),
-        PthError::DuplicateKey { key: "w".into() }
-    );
+    assert_eq!(read_pickle(&p.bytes()).unwrap_err(), PthError::DuplicateKey { key: "w".into() });
 
     let mut p = P::new();
-    p.dict()
-        .str("model")
-        .dict()
-        .int(5)
-        .tensor("FloatStorage", "0", 12, 0, &[1], &[1])
-        .setitem()
-        .setitem()
-        .stop();
-    assert!(matches!(
-        read_pickle(&p.bytes()).unwrap_err(),
-        PthError::NotAStateDict { .. }
-    ));
+    p.dict().str("model").dict().int(5).tensor("FloatStorage", "0", 12, 0, &[1], &[1]).setitem().setitem().stop();
+    assert!(matches!(read_pickle(&p.bytes()).unwrap_err(), PthError::NotAStateDict { .. }));
 
     let mut p = P::new();
     p.dict().mark();
-    p.str("module.w")
-        .tensor("FloatStorage", "0", 12, 0, &[1], &[1]);
+    p.str("module.w").tensor("FloatStorage", "0", 12, 0, &[1], &[1]);
     p.str("module.blk._extra_state").dict();
     p.setitems().stop();
     let got = read_pickle(&p.bytes()).unwrap();
-    assert_eq!(
-        got.iter().map(|t| t.name.as_str()).collect::<Vec<_>>(),
-        ["w"]
-    );
+    assert_eq!(got.iter().map(|t| t.name.as_str()).collect::<Vec<_>>(), ["w"]);
 }
 
 #[test]
 fn tensor_subclass_wrapper_and_parameters() {
     // torch._tensor._rebuild_from_type_v2(_rebuild_tensor_v2, torch.Tensor, args, state)
     let mut p = P::new();
-    p.dict()
-        .str("w")
-        .global("torch._tensor", "_rebuild_from_type_v2")
-        .mark();
-    p.global("torch._utils", "_rebuild_tensor_v2")
-        .global("torch", "Tensor")
-        .mark();
-    p.mark()
-        .str("storage")
-        .global("torch", "FloatStorage")
-        .str("0")
-        .str("cpu")
-        .int(12)
-        .tuple()
-        .persid();
+    p.dict().str("w").global("torch._tensor", "_rebuild_from_type_v2").mark();
+    p.global("torch._utils", "_rebuild_tensor_v2").global("torch", "Tensor").mark();
+    p.mark().str("storage").global("torch", "FloatStorage").str("0").str("cpu").int(12).tuple().persid();
     p.int(2).ints(&[2]).ints(&[1]).newfalse().dict().tuple();
     p.dict().tuple().reduce().setitem().stop();
     assert_eq!(as_f32(&read_pickle(&p.bytes()).unwrap()[0]), [1.0, 1.0]);
 
     // ...with an unknown subclass: opaque.
     let mut p = P::new();
-    p.dict()
-        .str("w")
-        .global("torch._tensor", "_rebuild_from_type_v2")
-        .mark();
-    p.global("torch._utils", "_rebuild_tensor_v2")
-        .global("evil", "Tensor")
-        .mark();
-    p.mark()
-        .str("storage")
-        .global("torch", "FloatStorage")
-        .str("0")
-        .str("cpu")
-        .int(12)
-        .tuple()
-        .persid();
+    p.dict().str("w").global("torch._tensor", "_rebuild_from_type_v2").mark();
+    p.global("torch._utils", "_rebuild_tensor_v2").global("evil", "Tensor").mark();
+    p.mark().str("storage").global("torch", "FloatStorage").str("0").str("cpu").int(12).tuple().persid();
     p.int(2).ints(&[2]).ints(&[1]).newfalse().dict().tuple();
     p.dict().tuple().reduce().setitem().stop();
     let err = read_pickle(&p.bytes()).unwrap_err();
-    assert!(
-        matches!(&err, PthError::BadTensor { reason, .. } if reason.contains("evil.Tensor")),
-        "{err}"
-    );
+    assert!(matches!(&err, PthError::BadTensor { reason, .. } if reason.contains("evil.Tensor")), "{err}");
 
     // _rebuild_parameter(tensor, requires_grad, hooks)
     let mut p = P::new();
-    p.dict()
-        .str("w")
-        .global("torch._utils", "_rebuild_parameter")
-        .mark();
-    p.tensor("FloatStorage", "0", 12, 4, &[3], &[2])
-        .newfalse()
-        .dict()
-        .tuple()
-        .reduce();
+    p.dict().str("w").global("torch._utils", "_rebuild_parameter").mark();
+    p.tensor("FloatStorage", "0", 12, 4, &[3], &[2]).newfalse().dict().tuple().reduce();
     p.setitem().stop();
     assert_eq!(as_f32(&read_pickle(&p.bytes()).unwrap()[0]), [1.0; 3]);
 }
@@ -1213,38 +807,15 @@ fn memo_replays_cannot_amplify_memory() {
     // through BINGETs (8 pickle bytes per tensor of 1 KiB of shape data).
     let dims = vec![1i64; 64];
     let mut p = P::new();
-    p.global("torch._utils", "_rebuild_tensor_v2")
-        .put(0)
-        .op(b'0');
-    p.mark()
-        .mark()
-        .str("storage")
-        .global("torch", "FloatStorage")
-        .str("0")
-        .str("cpu")
-        .int(12)
-        .tuple()
-        .persid();
-    p.int(0)
-        .ints(&dims)
-        .ints(&dims)
-        .newfalse()
-        .dict()
-        .tuple()
-        .put(1)
-        .op(b'0');
+    p.global("torch._utils", "_rebuild_tensor_v2").put(0).op(b'0');
+    p.mark().mark().str("storage").global("torch", "FloatStorage").str("0").str("cpu").int(12).tuple().persid();
+    p.int(0).ints(&dims).ints(&dims).newfalse().dict().tuple().put(1).op(b'0');
     for _ in 0..2_000_000 {
         p.get(0).get(1).reduce().op(b'0');
     }
     p.dict().stop();
     let err = quick("memo replay", || read_pickle(&p.bytes())).unwrap_err();
-    assert_eq!(
-        err,
-        PthError::LimitExceeded {
-            what: "max_values",
-            limit: 1 << 22
-        }
-    );
+    assert_eq!(err, PthError::LimitExceeded { what: "max_values", limit: 1 << 22 });
 }
 
 #[test]
@@ -1257,8 +828,7 @@ fn error_messages_do_not_copy_huge_keys() {
     }
     p.stop();
     let bytes = ckpt("archive", &p.bytes(), &[], ZipOpts::default());
-    match read_state_dict(&bytes, Select::Key("teacher".into()), &PthLimits::default()).unwrap_err()
-    {
+    match read_state_dict(&bytes, Select::Key("teacher".into()), &PthLimits::default()).unwrap_err() {
         PthError::SelectKeyMissing { available, .. } => {
             assert_eq!(available.len(), 64);
             assert!(available.iter().all(|k| k.len() <= 203), "keys are clipped");

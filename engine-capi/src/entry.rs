@@ -14,7 +14,11 @@ pub(crate) fn guard(f: impl FnOnce() -> Result<(), gd_status>) -> gd_status {
         Ok(Ok(())) => gd_status::GD_OK,
         Ok(Err(s)) => s,
         Err(payload) => {
-            let msg = payload.downcast_ref::<&str>().copied().or_else(|| payload.downcast_ref::<String>().map(String::as_str)).unwrap_or("");
+            let msg = payload
+                .downcast_ref::<&str>()
+                .copied()
+                .or_else(|| payload.downcast_ref::<String>().map(String::as_str))
+                .unwrap_or("");
             fail!(GD_ERR_INTERNAL, "internal error (a panic in the engine, please report it): {msg}")
         }
     }

@@ -175,7 +175,9 @@ unsafe fn frame<'a>(f: &gd_frame) -> Result<Frame<'a>, gd_status> {
 
 fn infer_error(e: &InferError) -> gd_status {
     match e {
-        InferError::EmptyFrame | InferError::FrameTooLarge { .. } | InferError::FrameSize { .. } => fail!(GD_ERR_FRAME, "{e}"),
+        InferError::EmptyFrame | InferError::FrameTooLarge { .. } | InferError::FrameSize { .. } => {
+            fail!(GD_ERR_FRAME, "{e}")
+        }
         InferError::WorkspaceMismatch => fail!(GD_ERR_WORKSPACE_MISMATCH, "{e}"),
         InferError::Kernel(_) => fail!(GD_ERR_INTERNAL, "{e}"),
     }
@@ -194,7 +196,12 @@ fn infer_error(e: &InferError) -> gd_status {
 /// `frame` a valid `gd_frame` whose pixels are readable, `opts` NULL or a
 /// valid `gd_infer_options` whose pool is NULL or live.
 #[no_mangle]
-pub unsafe extern "C" fn gd_infer(model: *const gd_model, ws: *mut gd_workspace, frame: *const gd_frame, opts: *const gd_infer_options) -> gd_status {
+pub unsafe extern "C" fn gd_infer(
+    model: *const gd_model,
+    ws: *mut gd_workspace,
+    frame: *const gd_frame,
+    opts: *const gd_infer_options,
+) -> gd_status {
     guard(|| {
         // SAFETY: NULL or a live model by the contract.
         let m = unsafe { handle(model, "model") }?;
@@ -222,7 +229,8 @@ pub unsafe extern "C" fn gd_infer(model: *const gd_model, ws: *mut gd_workspace,
             Some(unsafe { handle(o.pool, "opts.pool") }?)
         };
         let parallel = pool.map(|p| &p.pool as &dyn Parallel);
-        let iopts = InferOptions { score_threshold: t, kernels: kernels(o.kernels)?, cpu: cpu(o.cpu)?, parallel, timer: None };
+        let iopts =
+            InferOptions { score_threshold: t, kernels: kernels(o.kernels)?, cpu: cpu(o.cpu)?, parallel, timer: None };
         let cfg = m.model.config();
         let out = engine_core::infer_with(&m.model, &mut h.ws, &frame, &iopts, None).map_err(|e| infer_error(&e))?;
         let [hp, wp] = cfg.priority_grid;

@@ -40,11 +40,15 @@ mod workspace;
 
 pub use error::{gd_last_error, gd_status, gd_status_str, GD_ERROR_CAPACITY};
 pub use infer::{
-    gd_frame, gd_infer, gd_infer_options, gd_infer_options_default, GD_CPU_AVX2_FMA_F16C, GD_CPU_AVX512F, GD_CPU_HOST, GD_CPU_STATED,
-    GD_KERNELS_AUTO, GD_KERNELS_AVX2, GD_KERNELS_PORTABLE, GD_KERNELS_REFERENCE, GD_PIXELS_GRAY16, GD_PIXELS_GRAY8, GD_PIXELS_RGB8,
+    gd_frame, gd_infer, gd_infer_options, gd_infer_options_default, GD_CPU_AVX2_FMA_F16C, GD_CPU_AVX512F, GD_CPU_HOST,
+    GD_CPU_STATED, GD_KERNELS_AUTO, GD_KERNELS_AVX2, GD_KERNELS_PORTABLE, GD_KERNELS_REFERENCE, GD_PIXELS_GRAY16,
+    GD_PIXELS_GRAY8, GD_PIXELS_RGB8,
 };
 pub use model::{gd_load_options, gd_model, gd_model_free, gd_model_info, gd_model_open, gd_model_query};
 pub use pool::{gd_pool, gd_pool_free, gd_pool_new, gd_pool_threads};
-pub use results::{gd_detection, gd_detection_count, gd_detection_get, gd_detections_copy, gd_gate, gd_gate_stats, gd_peak, gd_peaks_copy, gd_priority_map};
+pub use results::{
+    gd_detection, gd_detection_count, gd_detection_get, gd_detections_copy, gd_gate, gd_gate_stats, gd_peak,
+    gd_peaks_copy, gd_priority_map,
+};
 pub use version::{gd_abi_version, gd_spec_version, gd_version, GD_ABI_VERSION};
 pub use workspace::{gd_workspace, gd_workspace_bytes, gd_workspace_init, gd_workspace_release, GD_MAX_THREADS};

@@ -100,7 +100,12 @@ impl gd_model_info {
 /// `bytes` points to `len` readable bytes; `opts` is NULL or a valid
 /// `gd_load_options`; `out` is NULL or writable.
 #[no_mangle]
-pub unsafe extern "C" fn gd_model_open(bytes: *const u8, len: usize, opts: *const gd_load_options, out: *mut *mut gd_model) -> gd_status {
+pub unsafe extern "C" fn gd_model_open(
+    bytes: *const u8,
+    len: usize,
+    opts: *const gd_load_options,
+    out: *mut *mut gd_model,
+) -> gd_status {
     guard(|| {
         let out = output(out, "out")?;
         // SAFETY: checked writable above; cleared first so every failure
@@ -137,7 +142,6 @@ pub(crate) fn load_error(e: &LoadError) -> gd_status {
         _ => fail!(GD_ERR_MODEL, "weight file rejected: {e}"),
     }
 }
-
 
 /// Free a model opened by `gd_model_open` (NULL: nothing). Its workspaces
 /// must not be used with it afterwards; after this returns, the weight bytes

@@ -71,7 +71,9 @@ impl From<GateStats> for gd_gate {
 unsafe fn last<'a>(ws: *const gd_workspace) -> Result<&'a Results, gd_status> {
     // SAFETY: forwarded contract.
     let h = unsafe { handle(ws, "ws") }?;
-    h.last.as_ref().ok_or_else(|| fail!(GD_ERR_NO_RESULT, "no result: no successful gd_infer on this workspace since it was initialised"))
+    h.last.as_ref().ok_or_else(|| {
+        fail!(GD_ERR_NO_RESULT, "no result: no successful gd_infer on this workspace since it was initialised")
+    })
 }
 
 /// `*count` = the detections of the last frame (best first).
@@ -115,7 +117,12 @@ pub unsafe extern "C" fn gd_detection_get(ws: *const gd_workspace, index: usize,
 /// `ws` is a live workspace; `out` points to `capacity` writable
 /// `gd_detection`s; `count` is NULL or writable.
 #[no_mangle]
-pub unsafe extern "C" fn gd_detections_copy(ws: *const gd_workspace, out: *mut gd_detection, capacity: usize, count: *mut usize) -> gd_status {
+pub unsafe extern "C" fn gd_detections_copy(
+    ws: *const gd_workspace,
+    out: *mut gd_detection,
+    capacity: usize,
+    count: *mut usize,
+) -> gd_status {
     guard(|| {
         // SAFETY: forwarded contract.
         let r = unsafe { last(ws) }?;
@@ -144,7 +151,13 @@ pub unsafe extern "C" fn gd_detections_copy(ws: *const gd_workspace, out: *mut g
 /// `ws` is a live workspace; `out` points to `capacity` writable floats;
 /// `width`, `height` are NULL or writable.
 #[no_mangle]
-pub unsafe extern "C" fn gd_priority_map(ws: *const gd_workspace, out: *mut f32, capacity: usize, width: *mut u32, height: *mut u32) -> gd_status {
+pub unsafe extern "C" fn gd_priority_map(
+    ws: *const gd_workspace,
+    out: *mut f32,
+    capacity: usize,
+    width: *mut u32,
+    height: *mut u32,
+) -> gd_status {
     guard(|| {
         // SAFETY: forwarded contract.
         let r = unsafe { last(ws) }?;
@@ -160,7 +173,11 @@ pub unsafe extern "C" fn gd_priority_map(ws: *const gd_workspace, out: *mut f32,
             return Ok(());
         }
         if capacity < map.len() {
-            return Err(fail!(GD_ERR_BUFFER_TOO_SMALL, "the priority map has {} floats, out holds {capacity}", map.len()));
+            return Err(fail!(
+                GD_ERR_BUFFER_TOO_SMALL,
+                "the priority map has {} floats, out holds {capacity}",
+                map.len()
+            ));
         }
         // SAFETY: `span` checked `out` for `capacity >= map.len()` floats,
         // writable by the contract; the map lies in the workspace memory,
@@ -178,7 +195,12 @@ pub unsafe extern "C" fn gd_priority_map(ws: *const gd_workspace, out: *mut f32,
 /// `ws` is a live workspace; `out` points to `capacity` writable
 /// `gd_peak`s; `count` is NULL or writable.
 #[no_mangle]
-pub unsafe extern "C" fn gd_peaks_copy(ws: *const gd_workspace, out: *mut gd_peak, capacity: usize, count: *mut usize) -> gd_status {
+pub unsafe extern "C" fn gd_peaks_copy(
+    ws: *const gd_workspace,
+    out: *mut gd_peak,
+    capacity: usize,
+    count: *mut usize,
+) -> gd_status {
     guard(|| {
         // SAFETY: forwarded contract.
         let r = unsafe { last(ws) }?;

@@ -78,7 +78,8 @@ fn check_threads(threads: usize) -> Result<(), gd_status> {
 /// Bytes of caller memory the workspace needs, handle and alignment slack
 /// included.
 fn bytes_for(model: &engine_core::Model, threads: usize) -> usize {
-    (size_of::<WorkspaceHandle>() + align_of::<WorkspaceHandle>() - 1).saturating_add(Workspace::required_bytes(model, threads))
+    (size_of::<WorkspaceHandle>() + align_of::<WorkspaceHandle>() - 1)
+        .saturating_add(Workspace::required_bytes(model, threads))
 }
 
 /// `*bytes` = the bytes of memory `gd_workspace_init` needs for `model`
@@ -115,7 +116,13 @@ pub unsafe extern "C" fn gd_workspace_bytes(model: *const gd_model, threads: usi
 /// `model` is a live model; `mem` points to `len` writable bytes owned by
 /// nothing else until `gd_workspace_release`; `out` is NULL or writable.
 #[no_mangle]
-pub unsafe extern "C" fn gd_workspace_init(model: *const gd_model, threads: usize, mem: *mut u8, len: usize, out: *mut *mut gd_workspace) -> gd_status {
+pub unsafe extern "C" fn gd_workspace_init(
+    model: *const gd_model,
+    threads: usize,
+    mem: *mut u8,
+    len: usize,
+    out: *mut *mut gd_workspace,
+) -> gd_status {
     guard(|| {
         let out = output(out, "out")?;
         // SAFETY: checked writable above; NULL until success.
@@ -126,7 +133,10 @@ pub unsafe extern "C" fn gd_workspace_init(model: *const gd_model, threads: usiz
         span(mem.cast_const(), len, "mem")?;
         let needed = bytes_for(&m.model, threads);
         if mem.is_null() || len < needed {
-            return Err(fail!(GD_ERR_BUFFER_TOO_SMALL, "workspace memory holds {len} bytes, the model needs {needed} (gd_workspace_bytes)"));
+            return Err(fail!(
+                GD_ERR_BUFFER_TOO_SMALL,
+                "workspace memory holds {len} bytes, the model needs {needed} (gd_workspace_bytes)"
+            ));
         }
         let skip = mem.align_offset(align_of::<WorkspaceHandle>());
         let head = skip + size_of::<WorkspaceHandle>();

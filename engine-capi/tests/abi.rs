@@ -50,13 +50,19 @@ fn last_error() -> String {
 }
 
 fn weights() -> Vec<u8> {
-    std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../engine-std/assets/demo/gaze-detr-demo-m4.safetensors")).unwrap()
+    std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../engine-std/assets/demo/gaze-detr-demo-m4.safetensors"))
+        .unwrap()
 }
 
 fn open(bytes: &[u8]) -> *mut gd_model {
     let mut m = null_mut();
     // SAFETY: a valid buffer and out pointer.
-    assert_eq!(unsafe { gd_model_open(bytes.as_ptr(), bytes.len(), null(), &mut m) }, gd_status::GD_OK, "{}", last_error());
+    assert_eq!(
+        unsafe { gd_model_open(bytes.as_ptr(), bytes.len(), null(), &mut m) },
+        gd_status::GD_OK,
+        "{}",
+        last_error()
+    );
     m
 }
 
@@ -86,7 +92,11 @@ fn open_rejects_bad_input_with_a_status_and_a_message() {
         assert_eq!(gd_model_open(b"nonsense".as_ptr(), 8, null(), null_mut()), gd_status::GD_ERR_NULL_POINTER);
         assert_eq!(gd_model_open(b"nonsense".as_ptr(), 8, null(), &mut m), gd_status::GD_ERR_MODEL);
         assert!(m.is_null());
-        assert!(last_error().starts_with("weight file rejected: ") && last_error().contains("safetensors"), "{}", last_error());
+        assert!(
+            last_error().starts_with("weight file rejected: ") && last_error().contains("safetensors"),
+            "{}",
+            last_error()
+        );
         // A truncated real file.
         let w = weights();
         assert_eq!(gd_model_open(w.as_ptr(), w.len() / 2, null(), &mut m), gd_status::GD_ERR_MODEL);
@@ -133,7 +143,11 @@ fn workspace_in_caller_memory_at_any_alignment_allocates_nothing_and_matches_the
     let opts = engine_core::InferOptions { cpu: engine_std::threads::host_cpu(), ..Default::default() };
     let f = engine_core::Frame { width: fw, height: fh, pixels: engine_core::Pixels::Gray8(&px) };
     let want = engine_core::infer_with(&model, &mut ws_ref, &f, &opts, None).unwrap();
-    let want_dets: Vec<gd_detection> = want.detections.iter().map(|d| gd_detection { score: d.score, label: d.label, query: d.query, bbox: d.bbox }).collect();
+    let want_dets: Vec<gd_detection> = want
+        .detections
+        .iter()
+        .map(|d| gd_detection { score: d.score, label: d.label, query: d.query, bbox: d.bbox })
+        .collect();
     let want_map = want.priority_map.unwrap().to_vec();
     let want_gate = want.gate.unwrap();
     assert_eq!(want_dets.len(), 50, "threshold 0 keeps num_select");
@@ -151,8 +165,16 @@ fn workspace_in_caller_memory_at_any_alignment_allocates_nothing_and_matches_the
         // SAFETY: `region` is ours for the workspace's life; all other
         // pointers are valid.
         unsafe {
-            assert_eq!(gd_workspace_init(m, 1, region.as_mut_ptr(), region.len(), &mut ws), gd_status::GD_OK, "{}", last_error());
-            assert!(ws.cast::<u8>() >= region.as_mut_ptr() && ws.cast::<u8>() < region.as_mut_ptr().add(region.len()), "the handle lies in caller memory");
+            assert_eq!(
+                gd_workspace_init(m, 1, region.as_mut_ptr(), region.len(), &mut ws),
+                gd_status::GD_OK,
+                "{}",
+                last_error()
+            );
+            assert!(
+                ws.cast::<u8>() >= region.as_mut_ptr() && ws.cast::<u8>() < region.as_mut_ptr().add(region.len()),
+                "the handle lies in caller memory"
+            );
             assert_eq!(gd_detection_count(ws, &mut n), gd_status::GD_ERR_NO_RESULT);
             assert_eq!(gd_infer(m, ws, &frame, null()), gd_status::GD_OK, "{}", last_error());
             assert_eq!(gd_detections_copy(ws, dets.as_mut_ptr(), dets.len(), &mut n), gd_status::GD_OK);
@@ -163,7 +185,10 @@ fn workspace_in_caller_memory_at_any_alignment_allocates_nothing_and_matches_the
         assert_eq!(&dets[..n], &want_dets[..], "offset {off}");
         assert_eq!(map, want_map);
         assert_eq!(gw as usize * gh as usize, want_map.len());
-        assert_eq!((gate.max, gate.entropy, gate.ratio, gate.accepted == 1), (want_gate.max, want_gate.entropy, want_gate.ratio, want_gate.accepted));
+        assert_eq!(
+            (gate.max, gate.entropy, gate.ratio, gate.accepted == 1),
+            (want_gate.max, want_gate.entropy, want_gate.ratio, want_gate.accepted)
+        );
         // SAFETY: live workspace.
         unsafe {
             let mut d = gd_detection::default();
@@ -224,12 +249,19 @@ fn bad_sizes_frames_and_options_are_errors() {
         assert_eq!(gd_infer(m, ws, null(), null()), gd_status::GD_ERR_NULL_POINTER);
         // 16-bit pixels off their 2-byte boundary.
         let wide = vec![0u16; 64 * 48 + 1];
-        let odd = gd_frame { pixels: wide.as_ptr().cast::<u8>().add(1).cast(), len: 64 * 48 * 2, width: 64, height: 48, format: GD_PIXELS_GRAY16 };
+        let odd = gd_frame {
+            pixels: wide.as_ptr().cast::<u8>().add(1).cast(),
+            len: 64 * 48 * 2,
+            width: 64,
+            height: 48,
+            format: GD_PIXELS_GRAY16,
+        };
         assert_eq!(gd_infer(m, ws, &odd, null()), gd_status::GD_ERR_ALIGNMENT);
         let good16 = gd_frame { pixels: wide.as_ptr().cast(), ..odd };
         assert_eq!(gd_infer(m, ws, &good16, null()), gd_status::GD_OK, "{}", last_error());
         let rgb = vec![90u8; 64 * 48 * 3];
-        let frgb = gd_frame { pixels: rgb.as_ptr().cast(), len: rgb.len(), width: 64, height: 48, format: GD_PIXELS_RGB8 };
+        let frgb =
+            gd_frame { pixels: rgb.as_ptr().cast(), len: rgb.len(), width: 64, height: 48, format: GD_PIXELS_RGB8 };
         assert_eq!(gd_infer(m, ws, &frgb, null()), gd_status::GD_OK, "{}", last_error());
 
         let good = gray8(&px, 64, 48);
@@ -250,7 +282,9 @@ fn bad_sizes_frames_and_options_are_errors() {
         // Stated: no features (the portable kernels) and the reference loops
         // agree with the host's kernels up to rounding.
         let mut runs = Vec::new();
-        for (kernels, cpu) in [(GD_KERNELS_AUTO, GD_CPU_HOST), (GD_KERNELS_AUTO, GD_CPU_STATED), (GD_KERNELS_REFERENCE, GD_CPU_HOST)] {
+        for (kernels, cpu) in
+            [(GD_KERNELS_AUTO, GD_CPU_HOST), (GD_KERNELS_AUTO, GD_CPU_STATED), (GD_KERNELS_REFERENCE, GD_CPU_HOST)]
+        {
             o = gd_infer_options { kernels, cpu, ..Default::default() };
             assert_eq!(gd_infer(m, ws, &good, &o), gd_status::GD_OK, "{}", last_error());
             let mut d = gd_detection::default();
@@ -264,7 +298,10 @@ fn bad_sizes_frames_and_options_are_errors() {
         let (mut gw, mut gh) = (0, 0);
         assert_eq!(gd_priority_map(ws, null_mut(), 0, &mut gw, &mut gh), gd_status::GD_OK);
         let mut small = vec![0f32; (gw * gh) as usize - 1];
-        assert_eq!(gd_priority_map(ws, small.as_mut_ptr(), small.len(), &mut gw, &mut gh), gd_status::GD_ERR_BUFFER_TOO_SMALL);
+        assert_eq!(
+            gd_priority_map(ws, small.as_mut_ptr(), small.len(), &mut gw, &mut gh),
+            gd_status::GD_ERR_BUFFER_TOO_SMALL
+        );
         let mut peaks = [gd_peak::default(); 2];
         assert_eq!(gd_peaks_copy(ws, peaks.as_mut_ptr(), 1, &mut n), gd_status::GD_OK);
         assert!(n >= 1 && peaks[1] == gd_peak::default(), "only capacity peaks are written");
@@ -319,7 +356,8 @@ fn a_pool_gives_the_same_bits() {
 /// converted, with the options its fixture needs.
 fn tiny_m0() -> Vec<u8> {
     let src = concat!(env!("CARGO_MANIFEST_DIR"), "/../golden-tests/data/tiny/tiny_m0/model.safetensors");
-    let opts = converters::ConvertOptions { nheads: Some(4), input_size: [128, 128], num_select: 40, ..Default::default() };
+    let opts =
+        converters::ConvertOptions { nheads: Some(4), input_size: [128, 128], num_select: 40, ..Default::default() };
     converters::convert(&std::fs::read(src).unwrap(), converters::InputKind::Safetensors, &opts).unwrap().bytes
 }
 

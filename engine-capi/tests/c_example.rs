@@ -81,7 +81,8 @@ fn setup() -> &'static Setup {
         let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("capi-example");
         let _ = std::fs::remove_dir_all(&dir);
         std::fs::create_dir_all(&dir).unwrap();
-        let mut pngs: Vec<PathBuf> = std::fs::read_dir(demo().join("frames")).unwrap().map(|e| e.unwrap().path()).collect();
+        let mut pngs: Vec<PathBuf> =
+            std::fs::read_dir(demo().join("frames")).unwrap().map(|e| e.unwrap().path()).collect();
         pngs.retain(|p| p.extension().is_some_and(|e| e == "png"));
         pngs.sort();
         assert_eq!(pngs.len(), 8, "the demo has 8 frames");
@@ -104,7 +105,11 @@ fn setup() -> &'static Setup {
             .arg(&exe)
             .output()
             .unwrap_or_else(|e| panic!("cannot run the C compiler `{cc}`: {e}"));
-        assert!(out.status.success(), "compiling examples/c/detect.c failed:\n{}", String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success(),
+            "compiling examples/c/detect.c failed:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         Setup { exe, pngs, pgms, dir }
     })
 }
@@ -155,12 +160,23 @@ fn parse(stdout: &str) -> Vec<CFrame> {
         let w: Vec<&str> = line.split_whitespace().collect();
         match w.first().copied() {
             Some("frame") => {
-                frames.push(CFrame { width: int(w[2]), height: int(w[3]), format: w[4].to_string(), ..CFrame::default() });
+                frames.push(CFrame {
+                    width: int(w[2]),
+                    height: int(w[3]),
+                    format: w[4].to_string(),
+                    ..CFrame::default()
+                });
                 assert_eq!(w.len(), 6, "{line}");
             }
-            Some("det") => frames.last_mut().unwrap().dets.push((num(w[1]), int(w[2]), [num(w[3]), num(w[4]), num(w[5]), num(w[6])])),
+            Some("det") => frames.last_mut().unwrap().dets.push((
+                num(w[1]),
+                int(w[2]),
+                [num(w[3]), num(w[4]), num(w[5]), num(w[6])],
+            )),
             Some("gate") => frames.last_mut().unwrap().gate = Some((int(w[1]), [num(w[2]), num(w[3]), num(w[4])])),
-            Some("peak") => frames.last_mut().unwrap().peaks.push((int(w[1]), int(w[2]), [num(w[3]), num(w[4]), num(w[5])])),
+            Some("peak") => {
+                frames.last_mut().unwrap().peaks.push((int(w[1]), int(w[2]), [num(w[3]), num(w[4]), num(w[5])]))
+            }
             Some("prio") => frames.last_mut().unwrap().prio = Some((int(w[1]), int(w[2]), num(w[3]))),
             _ => {}
         }
@@ -265,7 +281,10 @@ fn c_example_reports_errors_from_the_library() {
 fn c_example_is_valgrind_clean() {
     let have = Command::new("valgrind").arg("--version").output().is_ok_and(|o| o.status.success());
     if !have {
-        assert!(std::env::var_os("GD_REQUIRE_VALGRIND").is_none(), "GD_REQUIRE_VALGRIND is set but valgrind is not installed");
+        assert!(
+            std::env::var_os("GD_REQUIRE_VALGRIND").is_none(),
+            "GD_REQUIRE_VALGRIND is set but valgrind is not installed"
+        );
         eprintln!("valgrind not installed: skipping the memory check (.ci/capi installs it and runs this test)");
         return;
     }
@@ -273,7 +292,8 @@ fn c_example_is_valgrind_clean() {
     // One frame (valgrind runs the engine some hundred times slower), with
     // the pool: threads started, used and joined, the workspace in malloc'd
     // memory, the model opened and freed.
-    let vg: &[&str] = &["valgrind", "-q", "--error-exitcode=1", "--leak-check=full", "--errors-for-leak-kinds=definite,indirect"];
+    let vg: &[&str] =
+        &["valgrind", "-q", "--error-exitcode=1", "--leak-check=full", "--errors-for-leak-kinds=definite,indirect"];
     let out = parse(&run_example(Some(vg), "2", &s.pgms[..1]));
     assert_eq!(out.len(), 1, "the frame ran under valgrind");
 }

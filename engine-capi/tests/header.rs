@@ -39,7 +39,11 @@ fn header_matches() {
     }
     let committed = std::fs::read_to_string(&path).unwrap_or_default();
     if committed != generated {
-        let first = committed.lines().zip(generated.lines()).position(|(a, b)| a != b).unwrap_or(committed.lines().count().min(generated.lines().count()));
+        let first = committed
+            .lines()
+            .zip(generated.lines())
+            .position(|(a, b)| a != b)
+            .unwrap_or(committed.lines().count().min(generated.lines().count()));
         panic!(
             "{} differs from the Rust declarations (first at line {}: committed {:?}, generated {:?}); \
              rerun with GD_BLESS_HEADER=1 after a deliberate interface change",
@@ -50,7 +54,16 @@ fn header_matches() {
         );
     }
     // The header is C: every declaration the library exports is in it.
-    for f in ["gd_model_open", "gd_workspace_init", "gd_infer", "gd_detections_copy", "gd_priority_map", "gd_gate_stats", "gd_last_error", "gd_spec_version"] {
+    for f in [
+        "gd_model_open",
+        "gd_workspace_init",
+        "gd_infer",
+        "gd_detections_copy",
+        "gd_priority_map",
+        "gd_gate_stats",
+        "gd_last_error",
+        "gd_spec_version",
+    ] {
         assert!(generated.contains(&format!("{f}(")), "{f} missing from the header");
     }
 }

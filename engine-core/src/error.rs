@@ -80,7 +80,9 @@ impl fmt::Display for LoadError {
             Self::Shape { name, expected, found } => {
                 write!(f, "tensor `{name}` has shape {found:?}, expected {expected:?}")
             }
-            Self::DType { name, expected, found } => write!(f, "tensor `{name}` has dtype {found}, expected {expected}"),
+            Self::DType { name, expected, found } => {
+                write!(f, "tensor `{name}` has dtype {found}, expected {expected}")
+            }
             Self::NonFinite { name } => write!(f, "tensor `{name}` holds NaN or infinite values"),
             Self::Kernel(e) => write!(f, "internal shape error while planning: {e}"),
             Self::BufferTooSmall { needed, found } => {

@@ -74,7 +74,8 @@ pub fn f16_exponent(max_abs: f64) -> i32 {
 /// Parse [`META_F16_EXPONENTS`] for a file of `n` tensors: `n` integers,
 /// each within `+-F16_EXP_MAX`.
 pub fn parse_f16_exponents(json: &str, n: usize) -> Result<Vec<i32>, LoadError> {
-    let v: Vec<i64> = serde_json::from_str(json).map_err(|_| LoadError::Metadata { what: "gaze_detr.f16_exponents is not an array of integers" })?;
+    let v: Vec<i64> = serde_json::from_str(json)
+        .map_err(|_| LoadError::Metadata { what: "gaze_detr.f16_exponents is not an array of integers" })?;
     if v.len() != n {
         return Err(LoadError::Metadata { what: "gaze_detr.f16_exponents: not one exponent per tensor" });
     }
@@ -579,7 +580,8 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
 
 /// Parse the config JSON stored in a file's metadata.
 pub fn parse_config(json: &str) -> Result<ModelConfig, LoadError> {
-    let cfg: ModelConfig = serde_json::from_str(json).map_err(|_| LoadError::Metadata { what: "config JSON does not parse" })?;
+    let cfg: ModelConfig =
+        serde_json::from_str(json).map_err(|_| LoadError::Metadata { what: "config JSON does not parse" })?;
     cfg.validate()?;
     Ok(cfg)
 }

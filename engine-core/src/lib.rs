@@ -30,10 +30,11 @@ pub use kernels::{CpuFeatures, KernelError, KernelMode, Parallel, Path, Sequenti
 pub use mem::ALIGN;
 #[cfg(feature = "test-hooks")]
 pub use model::infer_ranked;
-pub use tracker::{Observation, Tracker, TrackerConfig};
 pub use model::{
-    infer, infer_with, Detection, Frame, GateStats, InferOptions, LoadOptions, Model, Output, Peak, Pixels, Stage, StageSink, StageTimer, Workspace,
+    infer, infer_with, Detection, Frame, GateStats, InferOptions, LoadOptions, Model, Output, Peak, Pixels, Stage,
+    StageSink, StageTimer, Workspace,
 };
+pub use tracker::{Observation, Tracker, TrackerConfig};
 
 /// Spec version of the inference contract this crate implements.
 pub const SPEC_VERSION: &str = "gaze-detr-inference/1";

@@ -133,7 +133,11 @@ impl TrackerConfig {
     /// and finite, `1 <= confirm_hits <= confirm_window <= 32`,
     /// `max_misses >= 1`.
     pub fn validate(&self) -> Result<(), TrackerConfigError> {
-        if self.confirm_window == 0 || self.confirm_window > 32 || self.confirm_hits == 0 || self.confirm_hits > self.confirm_window {
+        if self.confirm_window == 0
+            || self.confirm_window > 32
+            || self.confirm_hits == 0
+            || self.confirm_hits > self.confirm_window
+        {
             return Err(TrackerConfigError::Confirmation);
         }
         if self.max_misses == 0 {
@@ -508,7 +512,8 @@ impl<const N: usize> Tracker<N> {
 
         // Misses, confirmation, deletion and the events, in track order.
         let window = if cfg.confirm_window >= 32 { u32::MAX } else { (1u32 << cfg.confirm_window) - 1 };
-        let (w, h) = (if width.is_finite() { width } else { f32::MAX }, if height.is_finite() { height } else { f32::MAX });
+        let (w, h) =
+            (if width.is_finite() { width } else { f32::MAX }, if height.is_finite() { height } else { f32::MAX });
         self.tracks.retain_mut(|t| {
             if !t.matched {
                 t.misses = t.misses.saturating_add(1);
@@ -538,12 +543,23 @@ impl<const N: usize> Tracker<N> {
 
         // Births from the unassigned usable detections, in their order.
         for (di, o) in dets.iter().enumerate() {
-            if o.score >= cfg.birth_score && usable(o) && !taken.contains(&Some(di)) && self.birth(o) && cfg.confirm_hits == 1 {
+            if o.score >= cfg.birth_score
+                && usable(o)
+                && !taken.contains(&Some(di))
+                && self.birth(o)
+                && cfg.confirm_hits == 1
+            {
                 // k = 1: a detection is its own confirmation.
                 if let Some(t) = self.tracks.last_mut() {
                     t.confirmed = true;
                     self.stats.confirmed += 1;
-                    on_event(Event { kind: EventKind::Alarm, track: t.id, bbox: t.bbox(), score: t.score(), matched: true });
+                    on_event(Event {
+                        kind: EventKind::Alarm,
+                        track: t.id,
+                        bbox: t.bbox(),
+                        score: t.score(),
+                        matched: true,
+                    });
                 }
             }
         }
@@ -613,11 +629,20 @@ mod tests {
     #[test]
     fn steady_target_alarms_on_its_third_frame_and_is_lost_three_frames_after_it_goes() {
         // 3 px target at 2 px per frame for 6 frames, then nothing.
-        let mut frames: Vec<Vec<Observation>> = (0..6).map(|i| vec![det(20.0 + 2.0 * i as f32, 30.0, 3.0, 0.5)]).collect();
+        let mut frames: Vec<Vec<Observation>> =
+            (0..6).map(|i| vec![det(20.0 + 2.0 * i as f32, 30.0, 3.0, 0.5)]).collect();
         frames.extend((0..4).map(|_| Vec::new()));
         let ev = run(&frames);
         use EventKind::*;
-        let want = [(2, Alarm, 1), (3, Update, 1), (4, Update, 1), (5, Update, 1), (6, Update, 1), (7, Update, 1), (8, Lost, 1)];
+        let want = [
+            (2, Alarm, 1),
+            (3, Update, 1),
+            (4, Update, 1),
+            (5, Update, 1),
+            (6, Update, 1),
+            (7, Update, 1),
+            (8, Lost, 1),
+        ];
         assert_eq!(ev, want);
     }
 
@@ -625,8 +650,9 @@ mod tests {
     fn target_vanishing_for_two_frames_keeps_its_track() {
         // 4 px/frame (boxes of 3 px never overlap between frames: IoU 0);
         // frames 4 and 5 have no detection.
-        let frames: Vec<Vec<Observation>> =
-            (0..10).map(|i| if i == 4 || i == 5 { vec![] } else { vec![det(10.0 + 4.0 * i as f32, 40.0, 3.0, 0.6)] }).collect();
+        let frames: Vec<Vec<Observation>> = (0..10)
+            .map(|i| if i == 4 || i == 5 { vec![] } else { vec![det(10.0 + 4.0 * i as f32, 40.0, 3.0, 0.6)] })
+            .collect();
         let mut t = tracker();
         let mut ev = Vec::new();
         for (i, d) in frames.iter().enumerate() {
@@ -653,7 +679,8 @@ mod tests {
         let b = |i: usize| det(46.0 - 3.0 * i as f32, 24.0, 4.0, 0.5);
         // B is listed first from frame 6 on, so a greedy-by-order
         // association would swap them.
-        let frames: Vec<Vec<Observation>> = (0..12).map(|i| if i < 6 { vec![a(i), b(i)] } else { vec![b(i), a(i)] }).collect();
+        let frames: Vec<Vec<Observation>> =
+            (0..12).map(|i| if i < 6 { vec![a(i), b(i)] } else { vec![b(i), a(i)] }).collect();
         let mut t = tracker();
         for d in &frames {
             t.update(d, 1.0, 100.0, 80.0, |_| {});
@@ -743,7 +770,10 @@ mod tests {
         assert_eq!(TrackerConfig { confirm_hits: 6, ..d }.validate(), Err(TrackerConfigError::Confirmation));
         assert_eq!(TrackerConfig { confirm_window: 33, ..d }.validate(), Err(TrackerConfigError::Confirmation));
         assert_eq!(TrackerConfig { max_misses: 0, ..d }.validate(), Err(TrackerConfigError::Misses));
-        assert_eq!(TrackerConfig { gate_chi2: f32::NAN, ..d }.validate(), Err(TrackerConfigError::Parameter("gate_chi2")));
+        assert_eq!(
+            TrackerConfig { gate_chi2: f32::NAN, ..d }.validate(),
+            Err(TrackerConfigError::Parameter("gate_chi2"))
+        );
         assert_eq!(TrackerConfig { min_score: 1.5, ..d }.validate(), Err(TrackerConfigError::Parameter("min_score")));
         assert!(Tracker::<2>::new(TrackerConfig { size_smoothing: 0.0, ..d }).is_err());
     }

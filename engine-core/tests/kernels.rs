@@ -22,9 +22,7 @@ use engine_core::kernels::*;
 
 /// `float32(o + s * sin(a * i + b))`, as `gen` in gen_kernels.py.
 fn gen(n: usize, a: f64, b: f64, s: f64, o: f64) -> Vec<f32> {
-    (0..n)
-        .map(|i| (o + s * (a * i as f64 + b).sin()) as f32)
-        .collect()
+    (0..n).map(|i| (o + s * (a * i as f64 + b).sin()) as f32).collect()
 }
 
 fn x_gen(n: usize) -> Vec<f32> {
@@ -33,10 +31,7 @@ fn x_gen(n: usize) -> Vec<f32> {
 
 fn floats(bytes: &[u8]) -> Vec<f32> {
     assert_eq!(bytes.len() % 4, 0);
-    bytes
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect()
+    bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 
 macro_rules! torch_data {
@@ -47,9 +42,7 @@ macro_rules! torch_data {
 
 /// Deterministic uniform values in [-1, 1).
 fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed
-        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
-        .wrapping_add(0x2545_F491_4F6C_DD1D);
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(0x2545_F491_4F6C_DD1D);
     (0..n)
         .map(|_| {
             s ^= s << 13;
@@ -63,11 +56,7 @@ fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
 /// Distance in units in the last place (NaNs compare equal to NaNs only).
 fn ulps(a: f32, b: f32) -> u64 {
     if a.is_nan() || b.is_nan() {
-        return if a.is_nan() && b.is_nan() {
-            0
-        } else {
-            u64::MAX
-        };
+        return if a.is_nan() && b.is_nan() { 0 } else { u64::MAX };
     }
     let key = |x: f32| {
         let i = x.to_bits() as i32;
@@ -82,11 +71,7 @@ fn ulps(a: f32, b: f32) -> u64 {
 
 fn max_ulps(got: &[f32], want: &[f32]) -> u64 {
     assert_eq!(got.len(), want.len());
-    got.iter()
-        .zip(want)
-        .map(|(&g, &w)| ulps(g, w))
-        .max()
-        .unwrap_or(0)
+    got.iter().zip(want).map(|(&g, &w)| ulps(g, w)).max().unwrap_or(0)
 }
 
 /// |got - want| <= rel * scale + abs, element-wise.
@@ -95,10 +80,7 @@ fn assert_close(what: &str, got: &[f32], want: &[f32], scale: &[f32], rel: f32, 
     assert_eq!(got.len(), scale.len(), "{what}: length of scale");
     for (i, ((&g, &w), &s)) in got.iter().zip(want).zip(scale).enumerate() {
         let tol = rel * s + abs;
-        assert!(
-            (g - w).abs() <= tol,
-            "{what}[{i}]: got {g}, want {w} (tol {tol})"
-        );
+        assert!((g - w).abs() <= tol, "{what}[{i}]: got {g}, want {w} (tol {tol})");
     }
 }
 
@@ -133,30 +115,14 @@ fn gemm_nt_matches_reference() {
         let bias = rand_vec(n, 3 * t as u64 + 2);
         // Error scale: sum_p |a||b| + |bias|.
         let mut scale = vec![0.0; m * n];
-        gemm_nt_reference(
-            m,
-            n,
-            k,
-            &abs_vec(&a),
-            &abs_vec(&b),
-            Some(&abs_vec(&bias)),
-            &mut scale,
-        )
-        .unwrap();
+        gemm_nt_reference(m, n, k, &abs_vec(&a), &abs_vec(&b), Some(&abs_vec(&bias)), &mut scale).unwrap();
         for with_bias in [false, true] {
             let bias = with_bias.then_some(bias.as_slice());
             let mut want = vec![f32::NAN; m * n];
             let mut got = vec![f32::NAN; m * n];
             gemm_nt_reference(m, n, k, &a, &b, bias, &mut want).unwrap();
             gemm_nt(m, n, k, &a, &b, bias, &mut got).unwrap();
-            assert_close(
-                &format!("gemm_nt {m}x{n}x{k} bias={with_bias}"),
-                &got,
-                &want,
-                &scale,
-                1e-5,
-                1e-30,
-            );
+            assert_close(&format!("gemm_nt {m}x{n}x{k} bias={with_bias}"), &got, &want, &scale, 1e-5, 1e-30);
             let mut lin = vec![f32::NAN; m * n];
             linear(&a, m, k, &b, bias, n, &mut lin).unwrap();
             assert_eq!(lin, got, "linear is gemm_nt");
@@ -171,30 +137,14 @@ fn gemm_nn_matches_reference() {
         let b = rand_vec(k * n, 101 + 3 * t as u64);
         let bias = rand_vec(m, 102 + 3 * t as u64);
         let mut scale = vec![0.0; m * n];
-        gemm_nn_reference(
-            m,
-            n,
-            k,
-            &abs_vec(&a),
-            &abs_vec(&b),
-            Some(&abs_vec(&bias)),
-            &mut scale,
-        )
-        .unwrap();
+        gemm_nn_reference(m, n, k, &abs_vec(&a), &abs_vec(&b), Some(&abs_vec(&bias)), &mut scale).unwrap();
         for with_bias in [false, true] {
             let bias = with_bias.then_some(bias.as_slice());
             let mut want = vec![f32::NAN; m * n];
             let mut got = vec![f32::NAN; m * n];
             gemm_nn_reference(m, n, k, &a, &b, bias, &mut want).unwrap();
             gemm_nn(m, n, k, &a, &b, bias, &mut got).unwrap();
-            assert_close(
-                &format!("gemm_nn {m}x{n}x{k} bias={with_bias}"),
-                &got,
-                &want,
-                &scale,
-                1e-5,
-                1e-30,
-            );
+            assert_close(&format!("gemm_nn {m}x{n}x{k} bias={with_bias}"), &got, &want, &scale, 1e-5, 1e-30);
         }
     }
 }
@@ -320,16 +270,7 @@ fn conv2d_matches_reference() {
         (3, 64, 64, 4, 7, 7, 2, 3),
     ];
     for (t, &(c_in, h, w, c_out, kh, kw, stride, pad)) in cases.iter().enumerate() {
-        let cc = ConvCase {
-            c_in,
-            h,
-            w,
-            c_out,
-            kh,
-            kw,
-            stride,
-            pad,
-        };
+        let cc = ConvCase { c_in, h, w, c_out, kh, kw, stride, pad };
         let x = rand_vec(c_in * h * w, 1000 + 3 * t as u64);
         let wt = rand_vec(c_out * cc.kdim(), 1001 + 3 * t as u64);
         let b = rand_vec(c_out, 1002 + 3 * t as u64);
@@ -363,25 +304,11 @@ fn conv2d_matches_torch() {
         let b = gen(cc.c_out, 1.3, 0.2, 0.1, 0.0);
         let scale = cc.reference(&abs_vec(&x), &abs_vec(&wt), Some(&abs_vec(&b)));
         let reference = cc.reference(&x, &wt, Some(&b));
-        assert_close(
-            &format!("conv_reference {name} vs torch"),
-            &reference,
-            want,
-            &scale,
-            1e-5,
-            0.0,
-        );
+        assert_close(&format!("conv_reference {name} vs torch"), &reference, want, &scale, 1e-5, 0.0);
         for len in cc.scratch_lens() {
             let mut scratch = vec![f32::NAN; len];
             let got = cc.run(&x, &wt, Some(&b), &mut scratch);
-            assert_close(
-                &format!("conv2d {name} (scratch {len}) vs torch"),
-                &got,
-                want,
-                &scale,
-                1e-5,
-                0.0,
-            );
+            assert_close(&format!("conv2d {name} (scratch {len}) vs torch"), &got, want, &scale, 1e-5, 0.0);
         }
     }
 }
@@ -389,42 +316,15 @@ fn conv2d_matches_torch() {
 #[test]
 fn conv2d_scratch_sizes() {
     // ResNet-50 layer1 3x3 at 512x512 input: 64 ch at 128x128.
-    assert_eq!(
-        conv2d_scratch_len(64, 3, 3, 128, 128),
-        576 * CONV_TILE_PIXELS
-    );
+    assert_eq!(conv2d_scratch_len(64, 3, 3, 128, 128), 576 * CONV_TILE_PIXELS);
     // Small outputs need only the whole image.
     assert_eq!(conv2d_scratch_len(3, 7, 7, 10, 11), 147 * 110);
     assert_eq!(conv2d_scratch_len_for_tile(3, 3, 3, 100, 100, 1), 27 * 16);
     assert_eq!(conv2d_scratch_len(usize::MAX, 3, 3, 10, 10), usize::MAX);
     // A 1x1 stride-1 conv needs no scratch at all.
     let mut out = vec![0.0; 3 * 30];
-    let cc = ConvCase {
-        c_in: 7,
-        h: 5,
-        w: 6,
-        c_out: 3,
-        kh: 1,
-        kw: 1,
-        stride: 1,
-        pad: 0,
-    };
-    conv2d(
-        &x_gen(7 * 30),
-        7,
-        5,
-        6,
-        &x_gen(21),
-        None,
-        3,
-        1,
-        1,
-        1,
-        0,
-        &mut [],
-        &mut out,
-    )
-    .unwrap();
+    let cc = ConvCase { c_in: 7, h: 5, w: 6, c_out: 3, kh: 1, kw: 1, stride: 1, pad: 0 };
+    conv2d(&x_gen(7 * 30), 7, 5, 6, &x_gen(21), None, 3, 1, 1, 1, 0, &mut [], &mut out).unwrap();
     assert_eq!(out, cc.reference(&x_gen(7 * 30), &x_gen(21), None));
 }
 
@@ -432,15 +332,7 @@ fn conv2d_scratch_sizes() {
 
 #[test]
 fn activations() {
-    let mut x = vec![
-        -2.0,
-        -0.0,
-        0.0,
-        3.5,
-        f32::NAN,
-        f32::NEG_INFINITY,
-        f32::INFINITY,
-    ];
+    let mut x = vec![-2.0, -0.0, 0.0, 3.5, f32::NAN, f32::NEG_INFINITY, f32::INFINITY];
     relu_inplace(&mut x);
     assert_eq!(&x[..4], &[0.0, -0.0, 0.0, 3.5]);
     assert!(x[4].is_nan());
@@ -517,37 +409,18 @@ fn group_norm_matches_torch() {
     group_norm(&mut x, 32, 4096, 8, &gamma, &beta, 1e-5).unwrap();
     let got: Vec<f32> = x.iter().step_by(97).copied().collect();
     let want = torch_data!("group_norm_32x4096_g8_every97");
-    assert_close(
-        "group_norm 32x4096",
-        &got,
-        &want,
-        &vec![1.0; want.len()],
-        2e-6,
-        0.0,
-    );
+    assert_close("group_norm 32x4096", &got, &want, &vec![1.0; want.len()], 2e-6, 0.0);
 }
 
 /// f64 GroupNorm of the same f32 input.
-fn group_norm_f64(
-    x: &[f32],
-    c: usize,
-    hw: usize,
-    groups: usize,
-    gamma: &[f32],
-    beta: &[f32],
-    eps: f64,
-) -> Vec<f64> {
+fn group_norm_f64(x: &[f32], c: usize, hw: usize, groups: usize, gamma: &[f32], beta: &[f32], eps: f64) -> Vec<f64> {
     let cpg = c / groups;
     let mut y = vec![0.0; x.len()];
     for g in 0..groups {
         let r = g * cpg * hw..(g + 1) * cpg * hw;
         let n = r.len() as f64;
         let mean = x[r.clone()].iter().map(|&v| f64::from(v)).sum::<f64>() / n;
-        let var = x[r.clone()]
-            .iter()
-            .map(|&v| (f64::from(v) - mean).powi(2))
-            .sum::<f64>()
-            / n;
+        let var = x[r.clone()].iter().map(|&v| (f64::from(v) - mean).powi(2)).sum::<f64>() / n;
         let rstd = 1.0 / (var + eps).sqrt();
         for i in r {
             let ch = i / hw;
@@ -569,15 +442,9 @@ fn group_norm_accuracy_64x64_8_groups() {
         let want = group_norm_f64(&x, c, hw, groups, &gamma, &beta, 1e-5);
         let mut got = x.clone();
         group_norm(&mut got, c, hw, groups, &gamma, &beta, 1e-5).unwrap();
-        let worst = got
-            .iter()
-            .zip(&want)
-            .map(|(&g, &w)| (f64::from(g) - w).abs() / w.abs().max(1.0))
-            .fold(0.0, f64::max);
-        assert!(
-            worst <= 1e-6,
-            "scale {s} offset {o}: relative error {worst}"
-        );
+        let worst =
+            got.iter().zip(&want).map(|(&g, &w)| (f64::from(g) - w).abs() / w.abs().max(1.0)).fold(0.0, f64::max);
+        assert!(worst <= 1e-6, "scale {s} offset {o}: relative error {worst}");
     }
 }
 
@@ -590,14 +457,7 @@ fn layer_norm_matches_torch() {
     let want = torch_data!("layer_norm_7x256");
     let mut y = vec![f32::NAN; rows * d];
     layer_norm_rows_into(&x, &mut y, rows, d, &gamma, &beta, 1e-5).unwrap();
-    assert_close(
-        "layer_norm_rows_into",
-        &y,
-        &want,
-        &vec![1.0; rows * d],
-        2e-6,
-        0.0,
-    );
+    assert_close("layer_norm_rows_into", &y, &want, &vec![1.0; rows * d], 2e-6, 0.0);
     let mut x2 = x.clone();
     layer_norm_rows(&mut x2, rows, d, &gamma, &beta, 1e-5).unwrap();
     assert_eq!(x2, y, "in place == out of place");
@@ -649,35 +509,14 @@ fn softmax_edge_cases() {
 
 #[test]
 fn sigmoid_matches_torch() {
-    let special = [
-        f32::NEG_INFINITY,
-        -100.0,
-        -20.0,
-        -5.0,
-        -1.0,
-        -1e-3,
-        0.0,
-        1e-3,
-        1.0,
-        5.0,
-        20.0,
-        100.0,
-        f32::INFINITY,
-    ];
-    let mut x: Vec<f32> = special
-        .iter()
-        .copied()
-        .chain(gen(64, 0.37, 0.1, 12.0, 0.0))
-        .collect();
+    let special =
+        [f32::NEG_INFINITY, -100.0, -20.0, -5.0, -1.0, -1e-3, 0.0, 1e-3, 1.0, 5.0, 20.0, 100.0, f32::INFINITY];
+    let mut x: Vec<f32> = special.iter().copied().chain(gen(64, 0.37, 0.1, 12.0, 0.0)).collect();
     let want = torch_data!("sigmoid");
     let single: Vec<f32> = x.iter().map(|&v| sigmoid(v)).collect();
     sigmoid_inplace(&mut x);
     assert_eq!(single, x);
-    assert!(
-        max_ulps(&x, &want) <= 2,
-        "sigmoid: {} ulp",
-        max_ulps(&x, &want)
-    );
+    assert!(max_ulps(&x, &want) <= 2, "sigmoid: {} ulp", max_ulps(&x, &want));
     assert_eq!(sigmoid(f32::INFINITY), 1.0);
     assert_eq!(sigmoid(f32::NEG_INFINITY), 0.0);
     assert_eq!(sigmoid(-200.0), 0.0);
@@ -690,36 +529,12 @@ fn sigmoid_matches_torch() {
 #[test]
 fn resize_matches_torch() {
     let cases: [(&str, Vec<f32>, [usize; 5]); 6] = [
-        (
-            "480x640->128x128",
-            torch_data!("resize_1x480x640_to_128x128"),
-            [1, 480, 640, 128, 128],
-        ),
-        (
-            "16x16->64x64",
-            torch_data!("resize_2x16x16_to_64x64"),
-            [2, 16, 16, 64, 64],
-        ),
-        (
-            "64x64->8x8",
-            torch_data!("resize_3x64x64_to_8x8"),
-            [3, 64, 64, 8, 8],
-        ),
-        (
-            "37x23->50x17",
-            torch_data!("resize_2x37x23_to_50x17"),
-            [2, 37, 23, 50, 17],
-        ),
-        (
-            "20x30->70x61",
-            torch_data!("resize_1x20x30_to_70x61"),
-            [1, 20, 30, 70, 61],
-        ),
-        (
-            "12x20->12x7",
-            torch_data!("resize_1x12x20_to_12x7"),
-            [1, 12, 20, 12, 7],
-        ),
+        ("480x640->128x128", torch_data!("resize_1x480x640_to_128x128"), [1, 480, 640, 128, 128]),
+        ("16x16->64x64", torch_data!("resize_2x16x16_to_64x64"), [2, 16, 16, 64, 64]),
+        ("64x64->8x8", torch_data!("resize_3x64x64_to_8x8"), [3, 64, 64, 8, 8]),
+        ("37x23->50x17", torch_data!("resize_2x37x23_to_50x17"), [2, 37, 23, 50, 17]),
+        ("20x30->70x61", torch_data!("resize_1x20x30_to_70x61"), [1, 20, 30, 70, 61]),
+        ("12x20->12x7", torch_data!("resize_1x12x20_to_12x7"), [1, 12, 20, 12, 7]),
     ];
     for (name, want, [c, h, w, oh, ow]) in cases {
         let x = x_gen(c * h * w);
@@ -729,10 +544,7 @@ fn resize_matches_torch() {
         // builds differ by a few ulp where they fuse multiply-adds).
         assert_eq!(max_ulps(&got, &want), 0, "resize {name}");
         let plan = ResizePlan::new(h, w, oh, ow).unwrap();
-        assert_eq!(
-            (plan.in_h(), plan.in_w(), plan.out_h(), plan.out_w()),
-            (h, w, oh, ow)
-        );
+        assert_eq!((plan.in_h(), plan.in_w(), plan.out_h(), plan.out_w()), (h, w, oh, ow));
         let mut planned = vec![f32::NAN; c * oh * ow];
         resize_bilinear_planned(&plan, &x, c, &mut planned).unwrap();
         assert_eq!(planned, got, "planned == un-planned, {name}");
@@ -771,91 +583,16 @@ fn errors_not_panics() {
     let v = vec![0.5f32; 64];
     let mut o = vec![0.0f32; 64];
     // gemm: a, b, bias, c each one short.
-    assert!(is_shape(gemm_nt(
-        2,
-        3,
-        4,
-        &v[..7],
-        &v[..12],
-        None,
-        &mut o[..6]
-    )));
-    assert!(is_shape(gemm_nt(
-        2,
-        3,
-        4,
-        &v[..8],
-        &v[..11],
-        None,
-        &mut o[..6]
-    )));
-    assert!(is_shape(gemm_nt(
-        2,
-        3,
-        4,
-        &v[..8],
-        &v[..12],
-        Some(&v[..2]),
-        &mut o[..6]
-    )));
-    assert!(is_shape(gemm_nt(
-        2,
-        3,
-        4,
-        &v[..8],
-        &v[..12],
-        None,
-        &mut o[..5]
-    )));
-    assert!(is_shape(gemm_nn(
-        2,
-        3,
-        4,
-        &v[..8],
-        &v[..12],
-        Some(&v[..3]),
-        &mut o[..6]
-    )));
-    assert!(is_shape(gemm_nn(
-        2,
-        3,
-        4,
-        &v[..8],
-        &v[..11],
-        None,
-        &mut o[..6]
-    )));
-    assert!(is_shape(gemm_nt_reference(
-        2,
-        3,
-        4,
-        &v[..7],
-        &v[..12],
-        None,
-        &mut o[..6]
-    )));
-    assert!(is_shape(gemm_nn_reference(
-        2,
-        3,
-        4,
-        &v[..8],
-        &v[..12],
-        None,
-        &mut o[..5]
-    )));
-    assert!(is_shape(linear(
-        &v[..8],
-        2,
-        4,
-        &v[..12],
-        Some(&v[..4]),
-        3,
-        &mut o[..6]
-    )));
-    assert_eq!(
-        gemm_nt(usize::MAX, 2, 2, &v, &v, None, &mut o),
-        Err(KernelError::Overflow { kernel: "gemm_nt" })
-    );
+    assert!(is_shape(gemm_nt(2, 3, 4, &v[..7], &v[..12], None, &mut o[..6])));
+    assert!(is_shape(gemm_nt(2, 3, 4, &v[..8], &v[..11], None, &mut o[..6])));
+    assert!(is_shape(gemm_nt(2, 3, 4, &v[..8], &v[..12], Some(&v[..2]), &mut o[..6])));
+    assert!(is_shape(gemm_nt(2, 3, 4, &v[..8], &v[..12], None, &mut o[..5])));
+    assert!(is_shape(gemm_nn(2, 3, 4, &v[..8], &v[..12], Some(&v[..3]), &mut o[..6])));
+    assert!(is_shape(gemm_nn(2, 3, 4, &v[..8], &v[..11], None, &mut o[..6])));
+    assert!(is_shape(gemm_nt_reference(2, 3, 4, &v[..7], &v[..12], None, &mut o[..6])));
+    assert!(is_shape(gemm_nn_reference(2, 3, 4, &v[..8], &v[..12], None, &mut o[..5])));
+    assert!(is_shape(linear(&v[..8], 2, 4, &v[..12], Some(&v[..4]), 3, &mut o[..6])));
+    assert_eq!(gemm_nt(usize::MAX, 2, 2, &v, &v, None, &mut o), Err(KernelError::Overflow { kernel: "gemm_nt" }));
     assert!(gemm_nn(2, 3, 4, &v[..8], &v[..12], None, &mut o[..6]).is_ok());
 
     // conv2d 2->3, 3x3, 4x4 input, s1 p1 -> 4x4 output; scratch min 18*16.
@@ -863,106 +600,24 @@ fn errors_not_panics() {
     let w = vec![0.5f32; 3 * 18];
     let mut out = vec![0.0f32; 3 * 16];
     let mut s = vec![0.0f32; 18 * 16];
-    let conv =
-        |x: &[f32],
-         w: &[f32],
-         b: Option<&[f32]>,
-         st: usize,
-         k: usize,
-         s: &mut [f32],
-         out: &mut [f32]| { conv2d(x, 2, 4, 4, w, b, 3, k, k, st, 1, s, out) };
+    let conv = |x: &[f32], w: &[f32], b: Option<&[f32]>, st: usize, k: usize, s: &mut [f32], out: &mut [f32]| {
+        conv2d(x, 2, 4, 4, w, b, 3, k, k, st, 1, s, out)
+    };
     assert!(conv(&x, &w, None, 1, 3, &mut s, &mut out).is_ok());
     assert!(is_shape(conv(&x[..31], &w, None, 1, 3, &mut s, &mut out)));
     assert!(is_shape(conv(&x, &w[..53], None, 1, 3, &mut s, &mut out)));
-    assert!(is_shape(conv(
-        &x,
-        &w,
-        Some(&v[..2]),
-        1,
-        3,
-        &mut s,
-        &mut out
-    )));
+    assert!(is_shape(conv(&x, &w, Some(&v[..2]), 1, 3, &mut s, &mut out)));
     assert!(is_shape(conv(&x, &w, None, 1, 3, &mut s, &mut out[..47])));
-    assert!(is_shape(conv(
-        &x,
-        &w,
-        None,
-        1,
-        3,
-        &mut s[..18 * 16 - 1],
-        &mut out
-    )));
+    assert!(is_shape(conv(&x, &w, None, 1, 3, &mut s[..18 * 16 - 1], &mut out)));
+    assert!(is_shape(conv(&x, &w, None, 0, 3, &mut s, &mut out)), "stride 0");
+    assert!(is_shape(conv2d(&x, 2, 4, 4, &[], None, 3, 0, 0, 1, 0, &mut s, &mut [])), "kernel 0");
     assert!(
-        is_shape(conv(&x, &w, None, 0, 3, &mut s, &mut out)),
-        "stride 0"
-    );
-    assert!(
-        is_shape(conv2d(
-            &x,
-            2,
-            4,
-            4,
-            &[],
-            None,
-            3,
-            0,
-            0,
-            1,
-            0,
-            &mut s,
-            &mut []
-        )),
-        "kernel 0"
-    );
-    assert!(
-        is_shape(conv2d(
-            &x,
-            2,
-            4,
-            4,
-            &vec![0.0; 3 * 2 * 49],
-            None,
-            3,
-            7,
-            7,
-            1,
-            1,
-            &mut s,
-            &mut out
-        )),
+        is_shape(conv2d(&x, 2, 4, 4, &vec![0.0; 3 * 2 * 49], None, 3, 7, 7, 1, 1, &mut s, &mut out)),
         "kernel > padded input"
     );
-    assert!(is_shape(conv2d_reference(
-        &x[..31],
-        2,
-        4,
-        4,
-        &w,
-        None,
-        3,
-        3,
-        3,
-        1,
-        1,
-        &mut out
-    )));
+    assert!(is_shape(conv2d_reference(&x[..31], 2, 4, 4, &w, None, 3, 3, 3, 1, 1, &mut out)));
     assert!(matches!(
-        conv2d(
-            &x,
-            usize::MAX,
-            4,
-            4,
-            &w,
-            None,
-            3,
-            3,
-            3,
-            1,
-            1,
-            &mut s,
-            &mut out
-        ),
+        conv2d(&x, usize::MAX, 4, 4, &w, None, 3, 3, 3, 1, 1, &mut s, &mut out),
         Err(KernelError::Overflow { .. })
     ));
     assert!(conv2d_out_dims(4, 4, 3, 3, 0, 1).is_err());
@@ -982,68 +637,16 @@ fn errors_not_panics() {
     let g = vec![1.0f32; 8];
     assert!(group_norm(&mut o[..32], 8, 4, 4, &g, &g, 1e-5).is_ok());
     assert!(is_shape(group_norm(&mut o[..31], 8, 4, 4, &g, &g, 1e-5)));
-    assert!(is_shape(group_norm(
-        &mut o[..32],
-        8,
-        4,
-        4,
-        &g[..7],
-        &g,
-        1e-5
-    )));
-    assert!(is_shape(group_norm(
-        &mut o[..32],
-        8,
-        4,
-        4,
-        &g,
-        &g[..7],
-        1e-5
-    )));
-    assert!(
-        is_shape(group_norm(&mut o[..32], 8, 4, 3, &g, &g, 1e-5)),
-        "groups must divide c"
-    );
-    assert!(
-        is_shape(group_norm(&mut o[..32], 8, 4, 0, &g, &g, 1e-5)),
-        "zero groups"
-    );
+    assert!(is_shape(group_norm(&mut o[..32], 8, 4, 4, &g[..7], &g, 1e-5)));
+    assert!(is_shape(group_norm(&mut o[..32], 8, 4, 4, &g, &g[..7], 1e-5)));
+    assert!(is_shape(group_norm(&mut o[..32], 8, 4, 3, &g, &g, 1e-5)), "groups must divide c");
+    assert!(is_shape(group_norm(&mut o[..32], 8, 4, 0, &g, &g, 1e-5)), "zero groups");
     assert!(is_shape(layer_norm_rows(&mut o[..15], 2, 8, &g, &g, 1e-5)));
-    assert!(is_shape(layer_norm_rows(
-        &mut o[..16],
-        2,
-        8,
-        &g[..7],
-        &g,
-        1e-5
-    )));
-    assert!(is_shape(layer_norm_rows(
-        &mut o[..16],
-        2,
-        8,
-        &g,
-        &g[..7],
-        1e-5
-    )));
+    assert!(is_shape(layer_norm_rows(&mut o[..16], 2, 8, &g[..7], &g, 1e-5)));
+    assert!(is_shape(layer_norm_rows(&mut o[..16], 2, 8, &g, &g[..7], 1e-5)));
     let mut y = vec![0.0; 16];
-    assert!(is_shape(layer_norm_rows_into(
-        &v[..15],
-        &mut y,
-        2,
-        8,
-        &g,
-        &g,
-        1e-5
-    )));
-    assert!(is_shape(layer_norm_rows_into(
-        &v[..16],
-        &mut y[..15],
-        2,
-        8,
-        &g,
-        &g,
-        1e-5
-    )));
+    assert!(is_shape(layer_norm_rows_into(&v[..15], &mut y, 2, 8, &g, &g, 1e-5)));
+    assert!(is_shape(layer_norm_rows_into(&v[..16], &mut y[..15], 2, 8, &g, &g, 1e-5)));
     assert!(matches!(
         layer_norm_rows(&mut o, usize::MAX, 2, &g[..2], &g[..2], 1e-5),
         Err(KernelError::Overflow { .. })
@@ -1054,46 +657,14 @@ fn errors_not_panics() {
 
     // resize: 1x4x4 -> 1x2x3
     assert!(resize_bilinear(&v[..16], 1, 4, 4, &mut o[..6], 2, 3).is_ok());
-    assert!(is_shape(resize_bilinear(
-        &v[..15],
-        1,
-        4,
-        4,
-        &mut o[..6],
-        2,
-        3
-    )));
-    assert!(is_shape(resize_bilinear(
-        &v[..16],
-        1,
-        4,
-        4,
-        &mut o[..5],
-        2,
-        3
-    )));
-    assert!(
-        is_shape(resize_bilinear(&[], 1, 0, 4, &mut o[..6], 2, 3)),
-        "empty input"
-    );
+    assert!(is_shape(resize_bilinear(&v[..15], 1, 4, 4, &mut o[..6], 2, 3)));
+    assert!(is_shape(resize_bilinear(&v[..16], 1, 4, 4, &mut o[..5], 2, 3)));
+    assert!(is_shape(resize_bilinear(&[], 1, 0, 4, &mut o[..6], 2, 3)), "empty input");
     let plan = ResizePlan::new(4, 4, 2, 3).unwrap();
-    assert!(is_shape(resize_bilinear_planned(
-        &plan,
-        &v[..15],
-        1,
-        &mut o[..6]
-    )));
-    assert!(is_shape(resize_bilinear_planned(
-        &plan,
-        &v[..16],
-        1,
-        &mut o[..7]
-    )));
+    assert!(is_shape(resize_bilinear_planned(&plan, &v[..15], 1, &mut o[..6])));
+    assert!(is_shape(resize_bilinear_planned(&plan, &v[..16], 1, &mut o[..7])));
     assert!(is_shape(ResizePlan::new(0, 4, 2, 3)));
-    assert!(matches!(
-        ResizeAxis::new(1 << 40, 2),
-        Err(KernelError::Overflow { .. })
-    ));
+    assert!(matches!(ResizeAxis::new(1 << 40, 2), Err(KernelError::Overflow { .. })));
 
     // Display names the kernel and the numbers.
     let e = gemm_nt(2, 3, 4, &v[..7], &v[..12], None, &mut o[..6]).unwrap_err();

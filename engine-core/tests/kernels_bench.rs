@@ -6,8 +6,7 @@
 use std::time::Instant;
 
 use engine_core::kernels::{
-    conv2d, conv2d_reference, conv2d_scratch_len, gemm_nn, gemm_nn_reference, gemm_nt,
-    gemm_nt_reference,
+    conv2d, conv2d_reference, conv2d_scratch_len, gemm_nn, gemm_nn_reference, gemm_nt, gemm_nt_reference,
 };
 
 fn data(n: usize, seed: u32) -> Vec<f32> {
@@ -44,38 +43,14 @@ fn gemm_512_gflops() {
     let mut c = vec![0.0; m * n];
     let flop = 2.0 * (m * n * k) as f64;
     let r = |t: f64| flop / t / 1e9;
-    let t = best(2, || {
-        gemm_nt_reference(m, n, k, &a, &b, Some(&bias), &mut c).unwrap_or(())
-    });
-    println!(
-        "gemm_nt_reference 512^3: {:.2} GFLOP/s ({:.1} ms)",
-        r(t),
-        t * 1e3
-    );
-    let t = best(5, || {
-        gemm_nt(m, n, k, &a, &b, Some(&bias), &mut c).unwrap_or(())
-    });
-    println!(
-        "gemm_nt           512^3: {:.2} GFLOP/s ({:.1} ms)",
-        r(t),
-        t * 1e3
-    );
-    let t = best(2, || {
-        gemm_nn_reference(m, n, k, &a, &b, Some(&bias), &mut c).unwrap_or(())
-    });
-    println!(
-        "gemm_nn_reference 512^3: {:.2} GFLOP/s ({:.1} ms)",
-        r(t),
-        t * 1e3
-    );
-    let t = best(5, || {
-        gemm_nn(m, n, k, &a, &b, Some(&bias), &mut c).unwrap_or(())
-    });
-    println!(
-        "gemm_nn           512^3: {:.2} GFLOP/s ({:.1} ms)",
-        r(t),
-        t * 1e3
-    );
+    let t = best(2, || gemm_nt_reference(m, n, k, &a, &b, Some(&bias), &mut c).unwrap_or(()));
+    println!("gemm_nt_reference 512^3: {:.2} GFLOP/s ({:.1} ms)", r(t), t * 1e3);
+    let t = best(5, || gemm_nt(m, n, k, &a, &b, Some(&bias), &mut c).unwrap_or(()));
+    println!("gemm_nt           512^3: {:.2} GFLOP/s ({:.1} ms)", r(t), t * 1e3);
+    let t = best(2, || gemm_nn_reference(m, n, k, &a, &b, Some(&bias), &mut c).unwrap_or(()));
+    println!("gemm_nn_reference 512^3: {:.2} GFLOP/s ({:.1} ms)", r(t), t * 1e3);
+    let t = best(5, || gemm_nn(m, n, k, &a, &b, Some(&bias), &mut c).unwrap_or(()));
+    println!("gemm_nn           512^3: {:.2} GFLOP/s ({:.1} ms)", r(t), t * 1e3);
 }
 
 #[test]
@@ -89,51 +64,11 @@ fn conv_256_3x3_64x64_gflops() {
     let mut scratch = vec![0.0; conv2d_scratch_len(c_in, k, k, h, w)];
     let flop = 2.0 * (c_out * c_in * k * k * h * w) as f64;
     let r = |t: f64| flop / t / 1e9;
-    let t = best(3, || {
-        conv2d(
-            &x,
-            c_in,
-            h,
-            w,
-            &wt,
-            Some(&bias),
-            c_out,
-            k,
-            k,
-            1,
-            1,
-            &mut scratch,
-            &mut out,
-        )
-        .unwrap_or(())
-    });
-    println!(
-        "conv2d 256->256 3x3 s1 p1 64x64: {:.2} GFLOP/s ({:.1} ms)",
-        r(t),
-        t * 1e3
-    );
-    let t = best(1, || {
-        conv2d_reference(
-            &x,
-            c_in,
-            h,
-            w,
-            &wt,
-            Some(&bias),
-            c_out,
-            k,
-            k,
-            1,
-            1,
-            &mut out,
-        )
-        .unwrap_or(())
-    });
-    println!(
-        "conv2d_reference same:           {:.2} GFLOP/s ({:.1} ms)",
-        r(t),
-        t * 1e3
-    );
+    let t =
+        best(3, || conv2d(&x, c_in, h, w, &wt, Some(&bias), c_out, k, k, 1, 1, &mut scratch, &mut out).unwrap_or(()));
+    println!("conv2d 256->256 3x3 s1 p1 64x64: {:.2} GFLOP/s ({:.1} ms)", r(t), t * 1e3);
+    let t = best(1, || conv2d_reference(&x, c_in, h, w, &wt, Some(&bias), c_out, k, k, 1, 1, &mut out).unwrap_or(()));
+    println!("conv2d_reference same:           {:.2} GFLOP/s ({:.1} ms)", r(t), t * 1e3);
 }
 
 #[test]
@@ -156,27 +91,8 @@ fn conv_resnet_shapes_gflops() {
         let mut scratch = vec![0.0; conv2d_scratch_len(c_in, k, k, oh, ow)];
         let flop = 2.0 * (c_out * c_in * k * k * oh * ow) as f64;
         let t = best(2, || {
-            conv2d(
-                &x,
-                c_in,
-                h,
-                w,
-                &wt,
-                Some(&bias),
-                c_out,
-                k,
-                k,
-                s,
-                p,
-                &mut scratch,
-                &mut out,
-            )
-            .unwrap_or(())
+            conv2d(&x, c_in, h, w, &wt, Some(&bias), c_out, k, k, s, p, &mut scratch, &mut out).unwrap_or(())
         });
-        println!(
-            "conv2d {c_in}->{c_out} {k}x{k} s{s} p{p} {h}x{w}: {:.2} GFLOP/s ({:.1} ms)",
-            flop / t / 1e9,
-            t * 1e3
-        );
+        println!("conv2d {c_in}->{c_out} {k}x{k} s{s} p{p} {h}x{w}: {:.2} GFLOP/s ({:.1} ms)", flop / t / 1e9, t * 1e3);
     }
 }

@@ -9,9 +9,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use engine_core::kernels::*;
 
 fn rand_vec(n: usize, seed: u64) -> Vec<f32> {
-    let mut s = seed
-        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
-        .wrapping_add(0x2545_F491_4F6C_DD1D);
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(0x2545_F491_4F6C_DD1D);
     (0..n)
         .map(|_| {
             s ^= s << 13;
@@ -27,7 +25,10 @@ fn host() -> CpuFeatures {
     #[allow(unused_mut)]
     let mut cpu = CpuFeatures::compiled();
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") && std::is_x86_feature_detected!("f16c") {
+    if std::is_x86_feature_detected!("avx2")
+        && std::is_x86_feature_detected!("fma")
+        && std::is_x86_feature_detected!("f16c")
+    {
         // SAFETY: detected just now.
         cpu = unsafe { cpu.with_avx2_fma_f16c() };
         if std::is_x86_feature_detected!("avx512f") {
@@ -102,11 +103,7 @@ fn bits(v: &[f32]) -> Vec<u32> {
 }
 
 fn max_rel(got: &[f32], want: &[f32], scale: &[f32]) -> f32 {
-    got.iter()
-        .zip(want)
-        .zip(scale)
-        .map(|((g, w), s)| (g - w).abs() / (s + 1e-30))
-        .fold(0.0, f32::max)
+    got.iter().zip(want).zip(scale).map(|((g, w), s)| (g - w).abs() / (s + 1e-30)).fold(0.0, f32::max)
 }
 
 const SIZES: &[(usize, usize, usize)] = &[
@@ -177,10 +174,7 @@ fn gemm_every_operand_and_epilogue_matches_reference() {
                         let mut got = vec![f32::NAN; m * n];
                         gemm(&ex, m, n, k, *aop, *bop, &mut got, n, epi).unwrap();
                         let e = max_rel(&got, &want, &scale);
-                        assert!(
-                            e <= 1e-5,
-                            "{m}x{n}x{k} a{ai} b{bi} {mode:?} {epi:?}: rel err {e}"
-                        );
+                        assert!(e <= 1e-5, "{m}x{n}x{k} a{ai} b{bi} {mode:?} {epi:?}: rel err {e}");
                     }
                 }
             }
@@ -196,30 +190,12 @@ fn gemm_strided_output_leaves_other_columns_alone() {
     let w = rand_vec(n * k, 2);
     let pb = PackedB::from_nk(&w, n, k).unwrap();
     let mut scratch = Scratch::new(1);
-    for mode in [
-        KernelMode::Reference,
-        KernelMode::Portable,
-        KernelMode::Auto,
-    ] {
+    for mode in [KernelMode::Reference, KernelMode::Portable, KernelMode::Auto] {
         let mut c = vec![7.0f32; (m - 1) * ldc + n];
         let ex = Exec::new(mode, cpu, &Sequential, &mut scratch);
-        gemm(
-            &ex,
-            m,
-            n,
-            k,
-            AOp::Rows { a: &a, lda: k },
-            BOp::Packed(&pb),
-            &mut c,
-            ldc,
-            Epilogue::NONE,
-        )
-        .unwrap();
+        gemm(&ex, m, n, k, AOp::Rows { a: &a, lda: k }, BOp::Packed(&pb), &mut c, ldc, Epilogue::NONE).unwrap();
         for i in 0..m - 1 {
-            assert!(
-                c[i * ldc + n..(i + 1) * ldc].iter().all(|&v| v == 7.0),
-                "{mode:?} row {i} padding touched"
-            );
+            assert!(c[i * ldc + n..(i + 1) * ldc].iter().all(|&v| v == 7.0), "{mode:?} row {i} padding touched");
         }
     }
 }
@@ -261,39 +237,15 @@ fn bit_identical_for_any_thread_count(m: usize, n: usize, k: usize) {
             )
             .unwrap();
             let mut c2 = vec![0.0f32; n * m];
-            gemm(
-                &ex,
-                n,
-                m,
-                k,
-                AOp::Packed(&pa),
-                BOp::Kn { b: &bt, ldb: m },
-                &mut c2,
-                m,
-                Epilogue::NONE,
-            )
-            .unwrap();
+            gemm(&ex, n, m, k, AOp::Packed(&pa), BOp::Kn { b: &bt, ldb: m }, &mut c2, m, Epilogue::NONE).unwrap();
             let mut c3 = vec![0.0f32; m * n];
-            gemm(
-                &ex,
-                m,
-                n,
-                k,
-                AOp::Rows { a: &a, lda: k },
-                BOp::Nk { b: &w, ldb: k },
-                &mut c3,
-                n,
-                Epilogue::NONE,
-            )
-            .unwrap();
+            gemm(&ex, m, n, k, AOp::Rows { a: &a, lda: k }, BOp::Nk { b: &w, ldb: k }, &mut c3, n, Epilogue::NONE)
+                .unwrap();
             (c1, c2, c3)
         };
         let one = run(&Sequential, 1);
         for threads in [2, 3, 8] {
-            assert!(
-                run(&Threads(threads), threads) == one,
-                "{mode:?}: {threads} threads differ from 1"
-            );
+            assert!(run(&Threads(threads), threads) == one, "{mode:?}: {threads} threads differ from 1");
         }
         // Fewer slots than host threads, a host that runs nothing, and one
         // that runs every index three times: still the same bits.
@@ -340,29 +292,10 @@ fn conv_patches_match_conv2d_reference() {
         for (sv, r) in scale.iter_mut().zip(&res) {
             *sv += r.abs();
         }
-        let want_fused: Vec<f32> = want
-            .iter()
-            .zip(&res)
-            .map(|(v, r)| (v + r).max(0.0))
-            .collect();
+        let want_fused: Vec<f32> = want.iter().zip(&res).map(|(v, r)| (v + r).max(0.0)).collect();
         let pa = PackedA::from_rows(&wt, co, ci * kk * kk).unwrap();
-        let g = Patches {
-            input: &x,
-            c_in: ci,
-            h,
-            w,
-            kh: kk,
-            kw: kk,
-            stride: s,
-            pad: p,
-            h_out: oh,
-            w_out: ow,
-        };
-        for mode in [
-            KernelMode::Reference,
-            KernelMode::Portable,
-            KernelMode::Auto,
-        ] {
+        let g = Patches { input: &x, c_in: ci, h, w, kh: kk, kw: kk, stride: s, pad: p, h_out: oh, w_out: ow };
+        for mode in [KernelMode::Reference, KernelMode::Portable, KernelMode::Auto] {
             for threads in [1, 3] {
                 let mut scratch = Scratch::new(threads);
                 let par = Threads(threads);
@@ -370,23 +303,9 @@ fn conv_patches_match_conv2d_reference() {
                 let mut got = vec![f32::NAN; co * oh * ow];
                 let npix = oh * ow;
                 let epi = Epilogue::rows(&b).residual(&res, npix).relu(true);
-                gemm(
-                    &ex,
-                    co,
-                    npix,
-                    ci * kk * kk,
-                    AOp::Packed(&pa),
-                    BOp::Patches(g),
-                    &mut got,
-                    npix,
-                    epi,
-                )
-                .unwrap();
+                gemm(&ex, co, npix, ci * kk * kk, AOp::Packed(&pa), BOp::Patches(g), &mut got, npix, epi).unwrap();
                 let e = max_rel(&got, &want_fused, &scale);
-                assert!(
-                    e <= 1e-5,
-                    "conv case {t} {mode:?} threads {threads}: rel err {e}"
-                );
+                assert!(e <= 1e-5, "conv case {t} {mode:?} threads {threads}: rel err {e}");
             }
         }
     }
@@ -401,80 +320,16 @@ fn gemm_rejects_bad_shapes() {
     let pb = PackedB::from_nk(&[0.0; 8], 2, 4).unwrap();
     let mut c = vec![0.0f32; 6];
     // m * k > a.len()
-    assert!(gemm(
-        &ex,
-        4,
-        2,
-        4,
-        AOp::Rows { a: &a, lda: 4 },
-        BOp::Packed(&pb),
-        &mut c,
-        2,
-        Epilogue::NONE
-    )
-    .is_err());
+    assert!(gemm(&ex, 4, 2, 4, AOp::Rows { a: &a, lda: 4 }, BOp::Packed(&pb), &mut c, 2, Epilogue::NONE).is_err());
     // packed B of the wrong depth
-    assert!(gemm(
-        &ex,
-        3,
-        2,
-        3,
-        AOp::Rows { a: &a, lda: 4 },
-        BOp::Packed(&pb),
-        &mut c,
-        2,
-        Epilogue::NONE
-    )
-    .is_err());
+    assert!(gemm(&ex, 3, 2, 3, AOp::Rows { a: &a, lda: 4 }, BOp::Packed(&pb), &mut c, 2, Epilogue::NONE).is_err());
     // short C, bias of the wrong length, lda < k
-    assert!(gemm(
-        &ex,
-        3,
-        2,
-        4,
-        AOp::Rows { a: &a, lda: 4 },
-        BOp::Packed(&pb),
-        &mut c[..5],
-        2,
-        Epilogue::NONE
-    )
-    .is_err());
-    assert!(gemm(
-        &ex,
-        3,
-        2,
-        4,
-        AOp::Rows { a: &a, lda: 4 },
-        BOp::Packed(&pb),
-        &mut c,
-        2,
-        Epilogue::cols(&[1.0])
-    )
-    .is_err());
-    assert!(gemm(
-        &ex,
-        3,
-        2,
-        4,
-        AOp::Rows { a: &a, lda: 3 },
-        BOp::Packed(&pb),
-        &mut c,
-        2,
-        Epilogue::NONE
-    )
-    .is_err());
-    assert!(gemm(
-        &ex,
-        3,
-        2,
-        4,
-        AOp::Rows { a: &a, lda: 4 },
-        BOp::Packed(&pb),
-        &mut c,
-        2,
-        Epilogue::NONE
-    )
-    .is_ok());
+    assert!(gemm(&ex, 3, 2, 4, AOp::Rows { a: &a, lda: 4 }, BOp::Packed(&pb), &mut c[..5], 2, Epilogue::NONE).is_err());
+    assert!(
+        gemm(&ex, 3, 2, 4, AOp::Rows { a: &a, lda: 4 }, BOp::Packed(&pb), &mut c, 2, Epilogue::cols(&[1.0])).is_err()
+    );
+    assert!(gemm(&ex, 3, 2, 4, AOp::Rows { a: &a, lda: 3 }, BOp::Packed(&pb), &mut c, 2, Epilogue::NONE).is_err());
+    assert!(gemm(&ex, 3, 2, 4, AOp::Rows { a: &a, lda: 4 }, BOp::Packed(&pb), &mut c, 2, Epilogue::NONE).is_ok());
     assert!(PackedB::from_nk(&[0.0; 7], 2, 4).is_err());
     assert!(PackedA::from_rows(&[0.0; 7], 2, 4).is_err());
 }
@@ -483,26 +338,17 @@ fn gemm_rejects_bad_shapes() {
 fn softmax_fast_paths_are_close_to_libm() {
     let cpu = host();
     let mut scratch = Scratch::new(1);
-    let paths: Vec<Path> = FAST
-        .iter()
-        .map(|&m| Exec::new(m, cpu, &Sequential, &mut scratch).path())
-        .collect();
+    let paths: Vec<Path> = FAST.iter().map(|&m| Exec::new(m, cpu, &Sequential, &mut scratch).path()).collect();
     for len in [1, 7, 8, 9, 16, 31, 906, 1000] {
         for spread in [0.1f32, 5.0, 40.0] {
-            let x: Vec<f32> = rand_vec(len, len as u64)
-                .iter()
-                .map(|v| v * spread)
-                .collect();
+            let x: Vec<f32> = rand_vec(len, len as u64).iter().map(|v| v * spread).collect();
             let mut want = x.clone();
             softmax_inplace(&mut want);
             for &p in &paths {
                 let mut got = x.clone();
                 softmax_with(p, &mut got);
                 for (g, w) in got.iter().zip(&want) {
-                    assert!(
-                        (g - w).abs() <= 2e-6 * w.abs() + 1e-37,
-                        "{p:?} len {len} spread {spread}: {g} vs {w}"
-                    );
+                    assert!((g - w).abs() <= 2e-6 * w.abs() + 1e-37, "{p:?} len {len} spread {spread}: {g} vs {w}");
                 }
             }
         }
@@ -518,20 +364,11 @@ fn softmax_fast_paths_are_close_to_libm() {
         assert!(v.iter().all(|x| x.is_nan()), "{p:?}: NaN poisons the row");
         let mut v = [1.0, f32::NEG_INFINITY, 1.0, -200.0];
         softmax_with(p, &mut v);
-        assert_eq!(
-            v,
-            [0.5, 0.0, 0.5, 0.0],
-            "{p:?}: -inf and underflow give exact zeros"
-        );
+        assert_eq!(v, [0.5, 0.0, 0.5, 0.0], "{p:?}: -inf and underflow give exact zeros");
     }
-    for x in [
-        -100.0f32, -87.0, -10.5, -1.0, -1e-3, 0.0, 1e-3, 0.7, 10.0, 88.0,
-    ] {
+    for x in [-100.0f32, -87.0, -10.5, -1.0, -1e-3, 0.0, 1e-3, 0.7, 10.0, 88.0] {
         let (g, w) = (exp_fast(x), libm::expf(x));
-        assert!(
-            (g - w).abs() <= 3e-7 * w + 1.2e-38,
-            "exp_fast({x}) = {g}, libm {w}"
-        );
+        assert!((g - w).abs() <= 3e-7 * w + 1.2e-38, "exp_fast({x}) = {g}, libm {w}");
     }
     assert!(exp_fast(f32::NAN).is_nan());
     assert_eq!(exp_fast(f32::NEG_INFINITY), 0.0);
@@ -542,23 +379,7 @@ fn softmax_fast_paths_are_close_to_libm() {
 fn sampling_fast_paths_match_reference() {
     let cpu = host();
     let mut scratch = Scratch::new(1);
-    let levels = [
-        Level {
-            start: 0,
-            h: 7,
-            w: 9,
-        },
-        Level {
-            start: 63,
-            h: 4,
-            w: 5,
-        },
-        Level {
-            start: 83,
-            h: 1,
-            w: 1,
-        },
-    ];
+    let levels = [Level { start: 0, h: 7, w: 9 }, Level { start: 63, h: 4, w: 5 }, Level { start: 83, h: 1, w: 1 }];
     let rows = 84;
     for hd in [8usize, 16, 24, 32, 64, 5] {
         let ld = hd * 3 + 1;
@@ -580,38 +401,13 @@ fn sampling_fast_paths_match_reference() {
             let ch0 = hd;
             let mut want = vec![0.0f32; hd];
             let ex = Exec::new(KernelMode::Reference, cpu, &Sequential, &mut scratch);
-            sample_sum(
-                ex.path(),
-                &value,
-                ld,
-                ch0,
-                &levels,
-                points,
-                &locs,
-                &weights,
-                &mut want,
-            )
-            .unwrap();
+            sample_sum(ex.path(), &value, ld, ch0, &levels, points, &locs, &weights, &mut want).unwrap();
             for mode in FAST {
                 let ex = Exec::new(mode, cpu, &Sequential, &mut scratch);
                 let mut got = vec![f32::NAN; hd];
-                sample_sum(
-                    ex.path(),
-                    &value,
-                    ld,
-                    ch0,
-                    &levels,
-                    points,
-                    &locs,
-                    &weights,
-                    &mut got,
-                )
-                .unwrap();
+                sample_sum(ex.path(), &value, ld, ch0, &levels, points, &locs, &weights, &mut got).unwrap();
                 for (g, w) in got.iter().zip(&want) {
-                    assert!(
-                        (g - w).abs() <= 1e-5,
-                        "hd {hd} points {points} {mode:?}: {g} vs {w}"
-                    );
+                    assert!((g - w).abs() <= 1e-5, "hd {hd} points {points} {mode:?}: {g} vs {w}");
                 }
             }
         }
@@ -619,43 +415,21 @@ fn sampling_fast_paths_match_reference() {
     // Bad shapes are errors.
     let v = vec![0.0f32; 10];
     let mut out = [0.0f32; 4];
-    assert!(sample_sum(
-        Path::Reference,
-        &v,
-        4,
-        1,
-        &levels,
-        1,
-        &[0.5; 6],
-        &[1.0; 3],
-        &mut out
-    )
-    .is_err());
-    assert!(sample_sum(
-        Path::Reference,
-        &v,
-        4,
-        0,
-        &levels,
-        1,
-        &[0.5; 5],
-        &[1.0; 3],
-        &mut out
-    )
-    .is_err());
+    assert!(sample_sum(Path::Reference, &v, 4, 1, &levels, 1, &[0.5; 6], &[1.0; 3], &mut out).is_err());
+    assert!(sample_sum(Path::Reference, &v, 4, 0, &levels, 1, &[0.5; 5], &[1.0; 3], &mut out).is_err());
 }
 
 #[test]
 fn modes_and_features_resolve_as_documented() {
     assert_eq!(Path::select(KernelMode::Reference, host()), Path::Reference);
     assert_eq!(Path::select(KernelMode::Portable, host()), Path::Portable);
-    assert_eq!(
-        Path::select(KernelMode::Auto, CpuFeatures::none()),
-        Path::Portable
-    );
+    assert_eq!(Path::select(KernelMode::Auto, CpuFeatures::none()), Path::Portable);
     assert_eq!(CpuFeatures::default(), CpuFeatures::compiled());
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") && std::is_x86_feature_detected!("f16c") {
+    if std::is_x86_feature_detected!("avx2")
+        && std::is_x86_feature_detected!("fma")
+        && std::is_x86_feature_detected!("f16c")
+    {
         let want = if std::is_x86_feature_detected!("avx512f") { Path::Avx512 } else { Path::Avx2Fma };
         assert_eq!(Path::select(KernelMode::Auto, host()), want);
         assert_eq!(Path::select(KernelMode::Avx2, host()), Path::Avx2Fma);
@@ -798,12 +572,7 @@ fn avx512_gemm_gives_the_avx2_bits() {
         let pa = PackedA::from_rows(&a, m, k).unwrap();
         let pa16 = pa.clone().into_f16(-2);
         let aops = [AOp::Rows { a: &a, lda: k }, AOp::Packed(&pa), AOp::Packed(&pa16)];
-        let bops = [
-            BOp::Packed(&pb),
-            BOp::Packed(&pb16),
-            BOp::Nk { b: &w, ldb: k },
-            BOp::Kn { b: &wt, ldb: n },
-        ];
+        let bops = [BOp::Packed(&pb), BOp::Packed(&pb16), BOp::Nk { b: &w, ldb: k }, BOp::Kn { b: &wt, ldb: n }];
         let epis = [
             Epilogue::NONE,
             Epilogue::cols(&bias_c).relu(true),
@@ -870,7 +639,18 @@ fn avx512_sampling_gives_the_avx2_bits() {
                 for ch0 in [0, hd, ld - hd] {
                     let mut out = [vec![f32::NAN; hd], vec![f32::NAN; hd]];
                     for (mode, o) in [KernelMode::Avx2, KernelMode::Auto].into_iter().zip(out.iter_mut()) {
-                        sample_sum(Path::select(mode, cpu), &value, ld, ch0, &levels[..nlev], points, &locs, &weights, o).unwrap();
+                        sample_sum(
+                            Path::select(mode, cpu),
+                            &value,
+                            ld,
+                            ch0,
+                            &levels[..nlev],
+                            points,
+                            &locs,
+                            &weights,
+                            o,
+                        )
+                        .unwrap();
                     }
                     assert!(
                         out[0].iter().zip(&out[1]).all(|(a, b)| a.to_bits() == b.to_bits()),
@@ -1015,8 +795,7 @@ fn winograd_matches_the_direct_convolution() {
                     for ci in 0..c_in {
                         for dy in 0..3 {
                             for dx in 0..3 {
-                                let (iy, ix) =
-                                    (y as isize + dy as isize - 1, xx as isize + dx as isize - 1);
+                                let (iy, ix) = (y as isize + dy as isize - 1, xx as isize + dx as isize - 1);
                                 if iy < 0 || ix < 0 || iy >= h as isize || ix >= w as isize {
                                     continue;
                                 }
@@ -1032,10 +811,7 @@ fn winograd_matches_the_direct_convolution() {
                 }
             }
         }
-        for (ei, relu_res) in [(false, false), (true, true), (true, false)]
-            .into_iter()
-            .enumerate()
-        {
+        for (ei, relu_res) in [(false, false), (true, true), (true, false)].into_iter().enumerate() {
             let (relu, with_res) = relu_res;
             let mut epi = Epilogue::rows(&bias).relu(relu);
             if with_res {
@@ -1065,20 +841,14 @@ fn winograd_matches_the_direct_convolution() {
                     let ex = Exec::new(mode, cpu, par, &mut scratch);
                     conv3x3_winograd(&ex, &wt, &x, h, w, &mut got, epi, &mut v, &mut m).unwrap();
                     let e = max_rel(&got, &expect, &scale);
-                    assert!(
-                        e <= 2e-6,
-                        "{c_in}->{c_out} {h}x{w} epi {ei} {mode:?}: rel err {e}"
-                    );
+                    assert!(e <= 2e-6, "{c_in}->{c_out} {h}x{w} epi {ei} {mode:?}: rel err {e}");
                     // Modes that resolve to one SIMD path give one set of
                     // bits (on AArch64 `Avx2` is the portable path).
                     if Path::select(mode, cpu) != Path::Portable {
                         let b = bits(&got);
                         match &first {
                             None => first = Some(b),
-                            Some(f) => assert_eq!(
-                                f, &b,
-                                "{c_in}->{c_out} {h}x{w} {mode:?}: bits differ"
-                            ),
+                            Some(f) => assert_eq!(f, &b, "{c_in}->{c_out} {h}x{w} {mode:?}: bits differ"),
                         }
                     }
                 }
@@ -1099,66 +869,11 @@ fn winograd_rejects_bad_lengths() {
     let x = vec![1.0; 3 * 25];
     let mut out = vec![0.0; 2 * 25];
     assert!(conv3x3_winograd(&ex, &wt, &x, 5, 5, &mut out, Epilogue::NONE, &mut v, &mut m).is_ok());
-    assert!(conv3x3_winograd(
-        &ex,
-        &wt,
-        &x[..74],
-        5,
-        5,
-        &mut out,
-        Epilogue::NONE,
-        &mut v,
-        &mut m
-    )
-    .is_err());
-    assert!(conv3x3_winograd(
-        &ex,
-        &wt,
-        &x,
-        5,
-        5,
-        &mut out[..49],
-        Epilogue::NONE,
-        &mut v,
-        &mut m
-    )
-    .is_err());
-    assert!(conv3x3_winograd(
-        &ex,
-        &wt,
-        &x,
-        5,
-        5,
-        &mut out,
-        Epilogue::NONE,
-        &mut v[..vl - 1],
-        &mut m
-    )
-    .is_err());
-    assert!(conv3x3_winograd(
-        &ex,
-        &wt,
-        &x,
-        5,
-        5,
-        &mut out,
-        Epilogue::NONE,
-        &mut v,
-        &mut m[..ml - 1]
-    )
-    .is_err());
-    assert!(conv3x3_winograd(
-        &ex,
-        &wt,
-        &x,
-        5,
-        5,
-        &mut out,
-        Epilogue::rows(&[1.0; 3]),
-        &mut v,
-        &mut m
-    )
-    .is_err());
+    assert!(conv3x3_winograd(&ex, &wt, &x[..74], 5, 5, &mut out, Epilogue::NONE, &mut v, &mut m).is_err());
+    assert!(conv3x3_winograd(&ex, &wt, &x, 5, 5, &mut out[..49], Epilogue::NONE, &mut v, &mut m).is_err());
+    assert!(conv3x3_winograd(&ex, &wt, &x, 5, 5, &mut out, Epilogue::NONE, &mut v[..vl - 1], &mut m).is_err());
+    assert!(conv3x3_winograd(&ex, &wt, &x, 5, 5, &mut out, Epilogue::NONE, &mut v, &mut m[..ml - 1]).is_err());
+    assert!(conv3x3_winograd(&ex, &wt, &x, 5, 5, &mut out, Epilogue::rows(&[1.0; 3]), &mut v, &mut m).is_err());
     assert!(winograd_scratch_lens(usize::MAX, 2, 5, 5, 0).is_err());
 }
 
@@ -1201,7 +916,18 @@ fn panel_packers_give_the_strided_operands_bits() {
                     let ex = Exec::new(mode, cpu, par, &mut scratch);
                     let (mut want, mut got) = (vec![0.0f32; m * n], vec![0.0f32; m * n]);
                     gemm(&ex, m, n, k, AOp::Rows { a: &a, lda: k }, strided, &mut want, n, Epilogue::NONE).unwrap();
-                    gemm(&ex, m, n, k, AOp::Rows { a: &a, lda: k }, BOp::Panels { b: &panels, stride: 16 * k }, &mut got, n, Epilogue::NONE).unwrap();
+                    gemm(
+                        &ex,
+                        m,
+                        n,
+                        k,
+                        AOp::Rows { a: &a, lda: k },
+                        BOp::Panels { b: &panels, stride: 16 * k },
+                        &mut got,
+                        n,
+                        Epilogue::NONE,
+                    )
+                    .unwrap();
                     assert_eq!(bits(&got), bits(&want), "{m}x{n}x{k} transposed {transposed} {mode:?}");
                 }
             }
@@ -1217,7 +943,18 @@ fn panel_packers_give_the_strided_operands_bits() {
         // A panel stride shorter than a panel is refused by the GEMM.
         let ex = Exec::new(KernelMode::Auto, cpu, &Sequential, &mut scratch);
         let mut c = vec![0.0f32; m * n];
-        assert!(gemm(&ex, m, n, k, AOp::Rows { a: &a, lda: k }, BOp::Panels { b: &ok, stride: 16 * k - 1 }, &mut c, n, Epilogue::NONE).is_err());
+        assert!(gemm(
+            &ex,
+            m,
+            n,
+            k,
+            AOp::Rows { a: &a, lda: k },
+            BOp::Panels { b: &ok, stride: 16 * k - 1 },
+            &mut c,
+            n,
+            Epilogue::NONE
+        )
+        .is_err());
     }
 }
 
@@ -1244,7 +981,8 @@ fn attention_matches_unfused_and_f64() {
             let mut out = vec![7.0f32; n * (d + 3)];
             let q = Strided { data: &qk, ld: 2 * d };
             let k = Strided { data: &qk[d..], ld: 2 * d };
-            attention(&ex, n, heads, hd, q, k, Strided { data: &v, ld: d }, &mut panels, &mut scores, &mut out, d + 3).unwrap();
+            attention(&ex, n, heads, hd, q, k, Strided { data: &v, ld: d }, &mut panels, &mut scores, &mut out, d + 3)
+                .unwrap();
             out
         };
         // (1) f64 per head.
@@ -1252,7 +990,11 @@ fn attention_matches_unfused_and_f64() {
         for h in 0..heads {
             for i in 0..n {
                 let s: Vec<f64> = (0..n)
-                    .map(|j| (0..hd).map(|c| f64::from(qk[i * 2 * d + h * hd + c]) * f64::from(qk[j * 2 * d + d + h * hd + c])).sum())
+                    .map(|j| {
+                        (0..hd)
+                            .map(|c| f64::from(qk[i * 2 * d + h * hd + c]) * f64::from(qk[j * 2 * d + d + h * hd + c]))
+                            .sum()
+                    })
                     .collect();
                 let mx = s.iter().cloned().fold(f64::MIN, f64::max);
                 let e: Vec<f64> = s.iter().map(|x| (x - mx).exp()).collect();
@@ -1268,7 +1010,10 @@ fn attention_matches_unfused_and_f64() {
                 assert!(got[i * (d + 3) + d..(i + 1) * (d + 3)].iter().all(|&x| x == 7.0), "{mode:?}: padding written");
                 for c in 0..d {
                     let (g, w) = (f64::from(got[i * (d + 3) + c]), want[i * d + c]);
-                    assert!((g - w).abs() <= 2e-5 * (1.0 + w.abs()), "{mode:?} n {n} heads {heads} hd {hd} ({i},{c}): {g} vs {w}");
+                    assert!(
+                        (g - w).abs() <= 2e-5 * (1.0 + w.abs()),
+                        "{mode:?} n {n} heads {heads} hd {hd} ({i},{c}): {g} vs {w}"
+                    );
                 }
             }
         }
@@ -1297,7 +1042,10 @@ fn attention_matches_unfused_and_f64() {
             }
         }
         if Path::select(KernelMode::Auto, cpu) == Path::Avx512 {
-            assert!(bits(&run(KernelMode::Avx2, 2)) == bits(&run(KernelMode::Auto, 2)), "n {n}: AVX-512 bits differ from AVX2");
+            assert!(
+                bits(&run(KernelMode::Avx2, 2)) == bits(&run(KernelMode::Auto, 2)),
+                "n {n}: AVX-512 bits differ from AVX2"
+            );
         }
     }
     // Lengths: short panels, scores, output, operands: errors, not panics.
@@ -1336,7 +1084,10 @@ fn add_into_is_elementwise_on_any_threads() {
         let ex = Exec::new(KernelMode::Auto, host(), &par, &mut scratch);
         let mut out = vec![0.0f32; n];
         add_into(&ex, &a, &b, &mut out).unwrap();
-        assert!(out.iter().zip(a.iter().zip(&b)).all(|(o, (x, y))| o.to_bits() == (x + y).to_bits()), "{threads} threads");
+        assert!(
+            out.iter().zip(a.iter().zip(&b)).all(|(o, (x, y))| o.to_bits() == (x + y).to_bits()),
+            "{threads} threads"
+        );
         assert!(add_into(&ex, &a[1..], &b, &mut out).is_err());
         assert!(add_into(&ex, &a, &b[1..], &mut out).is_err());
     }
@@ -1406,86 +1157,84 @@ fn simd_gemm_gives_the_fma_chain_bits() {
     let Some((cpu, path)) = simd_host("simd_gemm_gives_the_fma_chain_bits") else {
         return;
     };
-    let sizes: Vec<(usize, usize, usize)> = SIZES
-        .iter()
-        .copied()
-        .chain([(6, 32, 40), (12, 48, 256), (19, 64, 300), (71, 95, 129)])
-        .collect();
+    let sizes: Vec<(usize, usize, usize)> =
+        SIZES.iter().copied().chain([(6, 32, 40), (12, 48, 256), (19, 64, 300), (71, 95, 129)]).collect();
     let mut checked = 0;
     // Full-precision operands (products round: a fused and an unfused
     // multiply-add differ), then values that are halves times powers of
     // two (products of two halves are exact in f32, so these only check
     // the f16-stored operands' widening and the sums).
     for halves in [false, true] {
-    for (t, &(m, n, k)) in sizes.iter().enumerate() {
-        let seed = 1900 + 10 * t as u64;
-        let h = |v: Vec<f32>, e: i32| -> Vec<f32> {
-            if !halves {
-                return v;
-            }
-            v.into_iter().map(|x| half::f16::from_f32(x * 2f32.powi(e)).to_f32() / 2f32.powi(e)).collect()
-        };
-        let a = h(rand_vec(m * k, seed), -2);
-        let w = h(rand_vec(n * k, seed + 1), 3); // [n, k]
-        let wt: Vec<f32> = (0..k * n).map(|i| w[(i % n) * k + i / n]).collect(); // [k, n]
-        let bias_c = rand_vec(n, seed + 2);
-        let bias_r = rand_vec(m, seed + 3);
-        let ldc = n + 3;
-        let res = rand_vec(m * ldc, seed + 4);
-        let pb = PackedB::from_nk(&w, n, k).unwrap();
-        let pb16 = pb.clone().into_f16(3);
-        let pa = PackedA::from_rows(&a, m, k).unwrap();
-        let pa16 = pa.clone().into_f16(-2);
-        let mut panels = vec![f32::NAN; n.div_ceil(16) * 16 * k];
-        panels_from_nk(&w, k, n, k, &mut panels).unwrap();
-        let aops: Vec<AOp<'_>> = if halves {
-            vec![AOp::Packed(&pa16)]
-        } else {
-            vec![AOp::Rows { a: &a, lda: k }, AOp::Packed(&pa)]
-        };
-        let bops: Vec<BOp<'_>> = if halves {
-            vec![BOp::Packed(&pb16), BOp::Nk { b: &w, ldb: k }]
-        } else {
-            vec![BOp::Packed(&pb), BOp::Nk { b: &w, ldb: k }, BOp::Kn { b: &wt, ldb: n }, BOp::Panels { b: &panels, stride: 16 * k }]
-        };
-        type Bias<'b> = &'b dyn Fn(usize, usize) -> f32;
-        let (zero, cols, rows): (Bias<'_>, Bias<'_>, Bias<'_>) =
-            (&|_, _| 0.0, &|_, j| bias_c[j], &|i, _| bias_r[i]);
-        let epis = [
-            (Epilogue::NONE, zero, None, false),
-            (Epilogue::cols(&bias_c).relu(true), cols, None, true),
-            (Epilogue::rows(&bias_r), rows, None, false),
-            (Epilogue::cols(&bias_c).residual(&res, ldc).relu(true), cols, Some((&res[..], ldc)), true),
-        ];
-        for (ei, (epi, bias, r, relu)) in epis.into_iter().enumerate() {
-            let mut want = vec![7.0f32; m * ldc];
-            gemm_fma_chain(m, n, k, &|i, p| a[i * k + p], &|p, j| w[j * k + p], bias, r, relu, ldc, &mut want);
-            for (ai, aop) in aops.iter().copied().enumerate() {
-                for (bi, bop) in bops.iter().copied().enumerate() {
-                    for threads in [1, 2] {
-                        let mut scratch = Scratch::new(threads);
-                        let par = Threads(threads);
-                        let ex = Exec::new(KernelMode::Auto, cpu, &par, &mut scratch);
-                        assert_eq!(ex.path(), path);
-                        let mut got = vec![7.0f32; m * ldc];
-                        gemm(&ex, m, n, k, aop, bop, &mut got, ldc, epi).unwrap();
-                        assert!(
+        for (t, &(m, n, k)) in sizes.iter().enumerate() {
+            let seed = 1900 + 10 * t as u64;
+            let h = |v: Vec<f32>, e: i32| -> Vec<f32> {
+                if !halves {
+                    return v;
+                }
+                v.into_iter().map(|x| half::f16::from_f32(x * 2f32.powi(e)).to_f32() / 2f32.powi(e)).collect()
+            };
+            let a = h(rand_vec(m * k, seed), -2);
+            let w = h(rand_vec(n * k, seed + 1), 3); // [n, k]
+            let wt: Vec<f32> = (0..k * n).map(|i| w[(i % n) * k + i / n]).collect(); // [k, n]
+            let bias_c = rand_vec(n, seed + 2);
+            let bias_r = rand_vec(m, seed + 3);
+            let ldc = n + 3;
+            let res = rand_vec(m * ldc, seed + 4);
+            let pb = PackedB::from_nk(&w, n, k).unwrap();
+            let pb16 = pb.clone().into_f16(3);
+            let pa = PackedA::from_rows(&a, m, k).unwrap();
+            let pa16 = pa.clone().into_f16(-2);
+            let mut panels = vec![f32::NAN; n.div_ceil(16) * 16 * k];
+            panels_from_nk(&w, k, n, k, &mut panels).unwrap();
+            let aops: Vec<AOp<'_>> =
+                if halves { vec![AOp::Packed(&pa16)] } else { vec![AOp::Rows { a: &a, lda: k }, AOp::Packed(&pa)] };
+            let bops: Vec<BOp<'_>> = if halves {
+                vec![BOp::Packed(&pb16), BOp::Nk { b: &w, ldb: k }]
+            } else {
+                vec![
+                    BOp::Packed(&pb),
+                    BOp::Nk { b: &w, ldb: k },
+                    BOp::Kn { b: &wt, ldb: n },
+                    BOp::Panels { b: &panels, stride: 16 * k },
+                ]
+            };
+            type Bias<'b> = &'b dyn Fn(usize, usize) -> f32;
+            let (zero, cols, rows): (Bias<'_>, Bias<'_>, Bias<'_>) =
+                (&|_, _| 0.0, &|_, j| bias_c[j], &|i, _| bias_r[i]);
+            let epis = [
+                (Epilogue::NONE, zero, None, false),
+                (Epilogue::cols(&bias_c).relu(true), cols, None, true),
+                (Epilogue::rows(&bias_r), rows, None, false),
+                (Epilogue::cols(&bias_c).residual(&res, ldc).relu(true), cols, Some((&res[..], ldc)), true),
+            ];
+            for (ei, (epi, bias, r, relu)) in epis.into_iter().enumerate() {
+                let mut want = vec![7.0f32; m * ldc];
+                gemm_fma_chain(m, n, k, &|i, p| a[i * k + p], &|p, j| w[j * k + p], bias, r, relu, ldc, &mut want);
+                for (ai, aop) in aops.iter().copied().enumerate() {
+                    for (bi, bop) in bops.iter().copied().enumerate() {
+                        for threads in [1, 2] {
+                            let mut scratch = Scratch::new(threads);
+                            let par = Threads(threads);
+                            let ex = Exec::new(KernelMode::Auto, cpu, &par, &mut scratch);
+                            assert_eq!(ex.path(), path);
+                            let mut got = vec![7.0f32; m * ldc];
+                            gemm(&ex, m, n, k, aop, bop, &mut got, ldc, epi).unwrap();
+                            assert!(
                             bits(&got) == bits(&want),
                             "{path:?} {m}x{n}x{k} halves {halves} a{ai} b{bi} epi {ei} threads {threads}: not the FMA chain's bits"
                         );
-                        checked += 1;
+                            checked += 1;
+                        }
                     }
                 }
             }
         }
     }
-    }
     assert_eq!(checked, sizes.len() * 4 * (2 * 4 + 2) * 2);
     // Convolutions: the patch matrix packed from the image, row bias,
     // residual and ReLU.
-    for (t, &(ci, hh, ww, co, kk, s, p)) in [(3, 19, 21, 7, 7, 2, 3), (17, 13, 40, 9, 3, 1, 1), (65, 6, 6, 17, 3, 1, 1)]
-        .iter()
-        .enumerate()
+    for (t, &(ci, hh, ww, co, kk, s, p)) in
+        [(3, 19, 21, 7, 7, 2, 3), (17, 13, 40, 9, 3, 1, 1), (65, 6, 6, 17, 3, 1, 1)].iter().enumerate()
     {
         let (oh, ow) = conv2d_out_dims(hh, ww, kk, kk, s, p).unwrap();
         let x = rand_vec(ci * hh * ww, 2100 + t as u64);
@@ -1506,7 +1255,18 @@ fn simd_gemm_gives_the_fma_chain_bits() {
             }
         };
         let mut want = vec![0.0f32; co * npix];
-        gemm_fma_chain(co, npix, kdim, &|i, q| wts[i * kdim + q], &patch, &|i, _| b[i], Some((&res, npix)), true, npix, &mut want);
+        gemm_fma_chain(
+            co,
+            npix,
+            kdim,
+            &|i, q| wts[i * kdim + q],
+            &patch,
+            &|i, _| b[i],
+            Some((&res, npix)),
+            true,
+            npix,
+            &mut want,
+        );
         let pa = PackedA::from_rows(&wts, co, kdim).unwrap();
         let g = Patches { input: &x, c_in: ci, h: hh, w: ww, kh: kk, kw: kk, stride: s, pad: p, h_out: oh, w_out: ow };
         let mut scratch = Scratch::new(2);
@@ -1523,7 +1283,16 @@ fn simd_gemm_gives_the_fma_chain_bits() {
 /// `out = fma(a * w_corner, v, out)` for the samples in order and the four
 /// corners of each in order (x0,y0), (x1,y0), (x0,y1), (x1,y1).
 #[allow(clippy::too_many_arguments)]
-fn sample_fma_chain(value: &[f32], ld: usize, ch0: usize, levels: &[Level], points: usize, locs: &[f32], weights: &[f32], out: &mut [f32]) {
+fn sample_fma_chain(
+    value: &[f32],
+    ld: usize,
+    ch0: usize,
+    levels: &[Level],
+    points: usize,
+    locs: &[f32],
+    weights: &[f32],
+    out: &mut [f32],
+) {
     let rows = value.len() / ld;
     out.fill(0.0);
     for (i, &a) in weights.iter().enumerate() {
@@ -1598,7 +1367,18 @@ fn simd_sampling_gives_the_fma_chain_bits() {
                     let mut want = vec![f32::NAN; hd];
                     sample_fma_chain(&value, ld, ch0, &levels[..nlev], points, &locs, &weights, &mut want);
                     let mut got = vec![f32::NAN; hd];
-                    sample_sum(Path::select(KernelMode::Auto, cpu), &value, ld, ch0, &levels[..nlev], points, &locs, &weights, &mut got).unwrap();
+                    sample_sum(
+                        Path::select(KernelMode::Auto, cpu),
+                        &value,
+                        ld,
+                        ch0,
+                        &levels[..nlev],
+                        points,
+                        &locs,
+                        &weights,
+                        &mut got,
+                    )
+                    .unwrap();
                     assert!(
                         bits(&got) == bits(&want),
                         "{path:?} hd {hd} points {points} levels {nlev} ch0 {ch0}: {:?} vs {:?}",
@@ -1707,7 +1487,8 @@ fn simd_softmax_gives_the_fma_model_bits() {
             let want = softmax_fma_model(&row);
             let mut got = row.clone();
             softmax_with(path, &mut got);
-            let same = got.iter().zip(&want).all(|(g, w)| if w.is_nan() { g.is_nan() } else { g.to_bits() == w.to_bits() });
+            let same =
+                got.iter().zip(&want).all(|(g, w)| if w.is_nan() { g.is_nan() } else { g.to_bits() == w.to_bits() });
             assert!(same && got.len() == want.len(), "{path:?} len {len} kind {kind}: not the model's bits");
             checked += 1;
         }

@@ -27,9 +27,11 @@ fn main() {
 fn run() -> Result<(), String> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let get = |k: &str| args.iter().position(|a| a == k).and_then(|i| args.get(i + 1)).cloned();
-    let num = |k: &str, d: u64| get(k).map_or(Ok(d), |v| v.parse::<u64>().map_err(|_| format!("{k}: `{v}` is not a number")));
+    let num =
+        |k: &str, d: u64| get(k).map_or(Ok(d), |v| v.parse::<u64>().map_err(|_| format!("{k}: `{v}` is not a number")));
     let out = PathBuf::from(get("--out").ok_or("--out DIR is required")?);
-    let (seed, seqs, empty, frames) = (num("--seed", 20261219)?, num("--seqs", 12)?, num("--empty", 4)?, num("--frames", 60)? as usize);
+    let (seed, seqs, empty, frames) =
+        (num("--seed", 20261219)?, num("--seqs", 12)?, num("--empty", 4)?, num("--frames", 60)? as usize);
     let raw = args.iter().any(|a| a == "--raw");
     std::fs::create_dir_all(&out).map_err(|e| format!("{}: {e}", out.display()))?;
     let (mut images, mut anns) = (Vec::new(), Vec::new());
@@ -39,17 +41,22 @@ fn run() -> Result<(), String> {
         for t in 0..frames {
             let f = seq.frame(t);
             let name = format!("s{s:02}_f{t:03}.png");
-            let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(W as u32, H as u32, f.pixels.clone()).ok_or("internal: frame size")?;
+            let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(W as u32, H as u32, f.pixels.clone())
+                .ok_or("internal: frame size")?;
             img.save(out.join(&name)).map_err(|e| format!("{name}: {e}"))?;
             if raw {
                 raw_bytes.extend(f.pixels.iter().flat_map(|v| v.to_le_bytes()));
             }
             let id = images.len() + 1;
-            images.push(json!({"id": id, "file_name": name, "width": W, "height": H, "seq": s, "frame": t, "bit_depth": 16}));
+            images.push(
+                json!({"id": id, "file_name": name, "width": W, "height": H, "seq": s, "frame": t, "bit_depth": 16}),
+            );
             for b in &f.truth {
                 let [x0, y0, x1, y1] = b.bbox;
-                anns.push(json!({"id": anns.len() + 1, "image_id": id, "category_id": 1, "bbox": [x0, y0, x1 - x0, y1 - y0],
-                    "area": (x1 - x0) * (y1 - y0), "iscrowd": 0, "track_id": s * 10 + u64::from(b.target)}));
+                anns.push(
+                    json!({"id": anns.len() + 1, "image_id": id, "category_id": 1, "bbox": [x0, y0, x1 - x0, y1 - y0],
+                    "area": (x1 - x0) * (y1 - y0), "iscrowd": 0, "track_id": s * 10 + u64::from(b.target)}),
+                );
             }
         }
         if raw {

@@ -68,19 +68,31 @@ impl SequenceTruth {
         for (i, im) in images.iter().enumerate() {
             let what = format!("images[{i}]");
             let id = int(im, "id", &what)?;
-            let file = im.get("file_name").and_then(Value::as_str).ok_or_else(|| Error::failed(format!("{what}: no file_name")))?;
+            let file = im
+                .get("file_name")
+                .and_then(Value::as_str)
+                .ok_or_else(|| Error::failed(format!("{what}: no file_name")))?;
             let (seq, frame) = (int(im, "seq", &what)?, int(im, "frame", &what)?);
             by_id.insert(id, file.to_string());
             by_file.insert(file.to_string(), TruthFrame { seq, frame, boxes: Vec::new() });
         }
-        let anns = v.get("annotations").and_then(Value::as_array).ok_or_else(|| Error::failed("no `annotations` array"))?;
+        let anns =
+            v.get("annotations").and_then(Value::as_array).ok_or_else(|| Error::failed("no `annotations` array"))?;
         for (i, a) in anns.iter().enumerate() {
             let what = format!("annotations[{i}]");
             let image = int(a, "image_id", &what)?;
             let track = int(a, "track_id", &what)?;
-            let b: Vec<f64> = a.get("bbox").and_then(Value::as_array).map(|b| b.iter().filter_map(Value::as_f64).collect()).unwrap_or_default();
-            let [x, y, w, h] = b.as_slice() else { return Err(Error::failed(format!("{what}: bbox is not [x, y, w, h]"))) };
-            let file = by_id.get(&image).ok_or_else(|| Error::failed(format!("{what}: image_id {image} is not among the images")))?;
+            let b: Vec<f64> = a
+                .get("bbox")
+                .and_then(Value::as_array)
+                .map(|b| b.iter().filter_map(Value::as_f64).collect())
+                .unwrap_or_default();
+            let [x, y, w, h] = b.as_slice() else {
+                return Err(Error::failed(format!("{what}: bbox is not [x, y, w, h]")));
+            };
+            let file = by_id
+                .get(&image)
+                .ok_or_else(|| Error::failed(format!("{what}: image_id {image} is not among the images")))?;
             if let Some(tf) = by_file.get_mut(file) {
                 tf.boxes.push(((tf.seq, track), [*x, *y, x + w, y + h]));
             }
@@ -303,9 +315,17 @@ mod tests {
         // a track confirmed on it in frame 3 (alarm) and updated in 4, plus
         // a false track confirmed in frame 4.
         let g = |x: f64| [x, 10.0, x + 3.0, 13.0];
-        let tf = |f: i64| TruthFrame { seq: 0, frame: f, boxes: if f >= 1 { vec![((0, 5), g(19.0 + f as f64))] } else { vec![] } };
+        let tf = |f: i64| TruthFrame {
+            seq: 0,
+            frame: f,
+            boxes: if f >= 1 { vec![((0, 5), g(19.0 + f as f64))] } else { vec![] },
+        };
         let truths: Vec<TruthFrame> = (0..5).map(tf).collect();
-        let rec = |i: usize, dets: Vec<([f64; 4], f64)>, tracks: Vec<(u32, [f64; 4], f64, bool)>| FrameRecord { index: i, detections: dets, tracks };
+        let rec = |i: usize, dets: Vec<([f64; 4], f64)>, tracks: Vec<(u32, [f64; 4], f64, bool)>| FrameRecord {
+            index: i,
+            detections: dets,
+            tracks,
+        };
         let recs = vec![
             rec(0, vec![([60.0, 60.0, 63.0, 63.0], 0.4)], vec![]),
             rec(1, vec![(g(20.5), 0.5)], vec![]),

@@ -121,7 +121,8 @@ fn count(p: &Parsed, flag: &str, default: usize) -> Result<usize> {
     match p.value(flag) {
         None => Ok(default),
         Some(v) => {
-            let n: usize = v.trim().parse().map_err(|_| Error::usage(format!("{flag}: `{v}` is not a whole number")))?;
+            let n: usize =
+                v.trim().parse().map_err(|_| Error::usage(format!("{flag}: `{v}` is not a whole number")))?;
             if n == 0 {
                 Ok(all_cores())
             } else if n > MAX_THREADS {
@@ -223,7 +224,16 @@ const ALLOW_SPECIAL: &str = "--allow-special-weights";
 fn run_detect(rest: &[String]) -> Result<u8> {
     let p = parse(
         rest,
-        &["--weights", "--out-dir", "--threshold", "--threads", "--parallel-frames", "--json", "--window", "--annotations"],
+        &[
+            "--weights",
+            "--out-dir",
+            "--threshold",
+            "--threads",
+            "--parallel-frames",
+            "--json",
+            "--window",
+            "--annotations",
+        ],
         &["--draw", "--priority-map", "--no-winograd", ALLOW_SPECIAL],
         "detect",
     )?;

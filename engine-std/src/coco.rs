@@ -152,13 +152,14 @@ impl Annotations {
     pub fn parse(v: &Value, src: &str) -> Result<Self> {
         let obj = v.as_object().ok_or_else(|| malformed(src, "the top level is not an object"))?;
         let imgs = obj.get("images").and_then(Value::as_array).ok_or_else(|| malformed(src, "no `images` list"))?;
-        let anns = obj
-            .get("annotations")
-            .and_then(Value::as_array)
-            .ok_or_else(|| malformed(src, "no `annotations` list"))?;
+        let anns =
+            obj.get("annotations").and_then(Value::as_array).ok_or_else(|| malformed(src, "no `annotations` list"))?;
         let mut images = Vec::with_capacity(imgs.len());
         for (i, im) in imgs.iter().enumerate() {
-            let id = im.get("id").and_then(ImageId::from_value).ok_or_else(|| malformed(src, format!("images[{i}] has no integer or string `id`")))?;
+            let id = im
+                .get("id")
+                .and_then(ImageId::from_value)
+                .ok_or_else(|| malformed(src, format!("images[{i}] has no integer or string `id`")))?;
             let file_name = match im.get("file_name") {
                 None | Some(Value::Null) => None,
                 Some(Value::String(s)) => Some(s.clone()),
@@ -184,10 +185,14 @@ impl Annotations {
         let mut boxes = Vec::with_capacity(anns.len());
         for (i, a) in anns.iter().enumerate() {
             let at = |what: &str| malformed(src, format!("annotations[{i}]: {what}"));
-            let img_id = a.get("image_id").and_then(ImageId::from_value).ok_or_else(|| at("no integer or string `image_id`"))?;
-            let image = *index.get(&img_id).ok_or_else(|| at(&format!("image_id {} is not in `images`", img_id.to_value())))?;
-            let category = a.get("category_id").and_then(Value::as_i64).ok_or_else(|| at("no integer `category_id`"))?;
-            let bbox = bbox4(a.get("bbox")).ok_or_else(|| at("`bbox` is not [x, y, w, h] with finite numbers and w, h >= 0"))?;
+            let img_id =
+                a.get("image_id").and_then(ImageId::from_value).ok_or_else(|| at("no integer or string `image_id`"))?;
+            let image =
+                *index.get(&img_id).ok_or_else(|| at(&format!("image_id {} is not in `images`", img_id.to_value())))?;
+            let category =
+                a.get("category_id").and_then(Value::as_i64).ok_or_else(|| at("no integer `category_id`"))?;
+            let bbox = bbox4(a.get("bbox"))
+                .ok_or_else(|| at("`bbox` is not [x, y, w, h] with finite numbers and w, h >= 0"))?;
             let area = match a.get("area") {
                 None | Some(Value::Null) => bbox[2] * bbox[3],
                 Some(v) => num(v).ok_or_else(|| at("`area` is not a finite number"))?,
@@ -204,7 +209,10 @@ impl Annotations {
         match obj.get("categories") {
             Some(Value::Array(cats)) => {
                 for (i, c) in cats.iter().enumerate() {
-                    let id = c.get("id").and_then(Value::as_i64).ok_or_else(|| malformed(src, format!("categories[{i}] has no integer `id`")))?;
+                    let id = c
+                        .get("id")
+                        .and_then(Value::as_i64)
+                        .ok_or_else(|| malformed(src, format!("categories[{i}] has no integer `id`")))?;
                     let name = c.get("name").and_then(Value::as_str).map_or_else(|| id.to_string(), str::to_string);
                     categories.push((id, name));
                 }
@@ -247,7 +255,6 @@ impl Annotations {
     }
 }
 
-
 /// Parse COCO results (a list of `{image_id, category_id, bbox, score}`)
 /// against the annotations they refer to.
 pub fn parse_results(v: &Value, gt: &Annotations, src: &str) -> Result<Vec<DetBox>> {
@@ -256,11 +263,15 @@ pub fn parse_results(v: &Value, gt: &Annotations, src: &str) -> Result<Vec<DetBo
     let mut out = Vec::with_capacity(list.len());
     for (i, d) in list.iter().enumerate() {
         let idv = d.get("image_id").ok_or_else(|| bad(format!("[{i}] has no `image_id`")))?;
-        let image = gt
-            .resolve(idv)
-            .ok_or_else(|| bad(format!("[{i}]: image_id {idv} is not an image of the annotations (by id or file name)")))?;
-        let category = d.get("category_id").and_then(Value::as_i64).ok_or_else(|| bad(format!("[{i}] has no integer `category_id`")))?;
-        let bbox = bbox4(d.get("bbox")).ok_or_else(|| bad(format!("[{i}]: `bbox` is not [x, y, w, h] with finite numbers and w, h >= 0")))?;
+        let image = gt.resolve(idv).ok_or_else(|| {
+            bad(format!("[{i}]: image_id {idv} is not an image of the annotations (by id or file name)"))
+        })?;
+        let category = d
+            .get("category_id")
+            .and_then(Value::as_i64)
+            .ok_or_else(|| bad(format!("[{i}] has no integer `category_id`")))?;
+        let bbox = bbox4(d.get("bbox"))
+            .ok_or_else(|| bad(format!("[{i}]: `bbox` is not [x, y, w, h] with finite numbers and w, h >= 0")))?;
         let score = d.get("score").and_then(num).ok_or_else(|| bad(format!("[{i}] has no finite `score`")))?;
         out.push(DetBox { image, category, bbox, score });
     }

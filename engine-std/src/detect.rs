@@ -79,7 +79,13 @@ pub struct FrameResult {
 }
 
 /// Decode, run and (optionally) draw one frame on `worker`'s threads.
-pub fn process_frame(model: &Model, worker: &mut Worker, path: &Path, name: &str, opts: &FrameOptions) -> Result<FrameResult> {
+pub fn process_frame(
+    model: &Model,
+    worker: &mut Worker,
+    path: &Path,
+    name: &str,
+    opts: &FrameOptions,
+) -> Result<FrameResult> {
     let mut pixels = FramePixels::load(path)?;
     if let Some(w) = opts.window {
         pixels.apply_window(w, model.config().u16_window);
@@ -88,7 +94,8 @@ pub fn process_frame(model: &Model, worker: &mut Worker, path: &Path, name: &str
     let (ws, host) = worker.split();
     let iopts = InferOptions { score_threshold: opts.threshold, ..host };
     let t0 = Instant::now();
-    let out = infer_with(model, ws, &frame, &iopts, None).map_err(|e| Error::failed(format!("{}: inference failed: {e}", path.display())))?;
+    let out = infer_with(model, ws, &frame, &iopts, None)
+        .map_err(|e| Error::failed(format!("{}: inference failed: {e}", path.display())))?;
     let infer_s = t0.elapsed().as_secs_f64();
     let detections = out.detections.to_vec();
     let peaks = out.peaks.to_vec();
@@ -108,7 +115,8 @@ pub fn process_frame(model: &Model, worker: &mut Worker, path: &Path, name: &str
         if let Some(dir) = &opts.draw_dir {
             let header = format!("{file}: {} DETECTIONS, SCORE >= {}", detections.len(), opts.threshold);
             let k = draw_scale as f32;
-            let shown: Vec<Detection> = detections.iter().map(|d| Detection { bbox: d.bbox.map(|v| v / k), ..*d }).collect();
+            let shown: Vec<Detection> =
+                detections.iter().map(|d| Detection { bbox: d.bbox.map(|v| v / k), ..*d }).collect();
             let pic = render_detections(&base, &shown, &header);
             let p = dir.join(format!("{name}.det.png"));
             pic.save_png(&p)?;
@@ -268,7 +276,11 @@ pub fn detect(args: &DetectArgs) -> Result<DetectSummary> {
             Some(m) => match f.path.file_name().and_then(|n| m.get(&*n.to_string_lossy())) {
                 Some(id) => id.clone(),
                 None => {
-                    crate::errln!("warning: {} is not among the annotations' images; image_id = \"{}\"", f.path.display(), f.name);
+                    crate::errln!(
+                        "warning: {} is not among the annotations' images; image_id = \"{}\"",
+                        f.path.display(),
+                        f.name
+                    );
                     Value::from(f.name.clone())
                 }
             },
@@ -346,7 +358,8 @@ fn print_summary(args: &DetectArgs, lm: &crate::model_file::LoadedModel, s: &Det
     );
     const LIST: usize = 20;
     for f in s.frames.iter().take(LIST) {
-        let best = f.detections.first().map_or_else(String::new, |d| format!(", best {:.3} (label {})", d.score, d.label));
+        let best =
+            f.detections.first().map_or_else(String::new, |d| format!(", best {:.3} (label {})", d.score, d.label));
         let gate = match f.gate {
             Some(g) if g.accepted => ", gate accepted",
             Some(_) => ", gate rejected",

@@ -66,7 +66,8 @@ pub fn write_stages(stages: &[Stage], metadata: HashMap<String, String>, out: &P
         views.push((s.name.clone(), v));
     }
     if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).map_err(|e| Error::failed(format!("cannot create {}: {e}", parent.display())))?;
+        std::fs::create_dir_all(parent)
+            .map_err(|e| Error::failed(format!("cannot create {}: {e}", parent.display())))?;
     }
     safetensors::serialize_to_file(views, Some(metadata), out)
         .map_err(|e| Error::failed(format!("cannot write {}: {e}", out.display())))

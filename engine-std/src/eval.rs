@@ -44,7 +44,8 @@ pub const MIN_SCORE: f64 = 0.001;
 pub const IOU_THRESHOLD: f64 = 0.5;
 /// Area bins: name, description, lower bound, upper bound, whether the
 /// bounds are inclusive.
-pub const AREA_BINS: [(&str, &str); 3] = [("small", "< 100 px^2"), ("medium", "100..400 px^2"), ("large", "> 400 px^2")];
+pub const AREA_BINS: [(&str, &str); 3] =
+    [("small", "< 100 px^2"), ("medium", "100..400 px^2"), ("large", "> 400 px^2")];
 
 fn in_area_bin(bin: usize, a: f64) -> bool {
     match bin {
@@ -266,7 +267,8 @@ pub fn evaluate_subset(gt: &Annotations, dets: &[DetBox], subset: Subset<'_>) ->
     let with_gt: Vec<f64> = ap.iter().flatten().copied().collect();
     let map50 = if with_gt.is_empty() { None } else { Some(with_gt.iter().sum::<f64>() / with_gt.len() as f64) };
     let gt_boxes = m.per_category.iter().map(|c| c.1).sum();
-    let pooled = m.per_category.iter().flat_map(|(v, _)| v.iter().filter(|s| !s.ignored).map(|s| (s.score, s.tp))).collect();
+    let pooled =
+        m.per_category.iter().flat_map(|(v, _)| v.iter().filter(|s| !s.ignored).map(|s| (s.score, s.tp))).collect();
     let curve = Curve::new(pooled, gt_boxes);
     SubsetReport { ap, map50, gt: curve.gt, curve }
 }
@@ -329,7 +331,9 @@ pub fn evaluate(gt: &Annotations, dets: &LoadedDetections, threshold: f64) -> Ev
         .iter()
         .zip(&all.ap)
         .zip(&all_gt_counts(gt))
-        .map(|(((id, name), ap), n)| json!({"id": id, "name": name, "gt": n, "ap50": ap.map_or(Value::Null, f64_value)}))
+        .map(
+            |(((id, name), ap), n)| json!({"id": id, "name": name, "gt": n, "ap50": ap.map_or(Value::Null, f64_value)}),
+        )
         .collect();
     let empty_images = {
         let mut has = vec![false; gt.images.len()];
@@ -396,7 +400,12 @@ pub enum DetSource {
 }
 
 /// Detect on the annotated images (`images[].file_name` under `dir`).
-fn detect_for_eval(gt: &Annotations, weights: &crate::model_file::Weights, dir: &Path, args: &EvalArgs) -> Result<LoadedDetections> {
+fn detect_for_eval(
+    gt: &Annotations,
+    weights: &crate::model_file::Weights,
+    dir: &Path,
+    args: &EvalArgs,
+) -> Result<LoadedDetections> {
     let lm = crate::model_file::load_model(weights)?;
     let mut jobs: Vec<(usize, PathBuf)> = Vec::new();
     let mut missing = Vec::new();
@@ -445,7 +454,12 @@ fn detect_for_eval(gt: &Annotations, weights: &crate::model_file::Weights, dir: 
             let [x0, y0, x1, y1] = d.bbox.map(f64::from);
             let score = f64::from(d.score);
             if score > MIN_SCORE {
-                out.kept.push(DetBox { image: *image, category: i64::from(d.label), bbox: [x0, y0, x1 - x0, y1 - y0], score });
+                out.kept.push(DetBox {
+                    image: *image,
+                    category: i64::from(d.label),
+                    bbox: [x0, y0, x1 - x0, y1 - y0],
+                    score,
+                });
             } else {
                 out.low_score += 1;
             }
@@ -480,7 +494,8 @@ pub fn eval(args: &EvalArgs) -> Result<EvalReport> {
         crate::outln!("report: {}", p.display());
     }
     if let Some(p) = &args.pr_csv {
-        std::fs::write(p, pr_csv(&r.all.curve)).map_err(|e| Error::failed(format!("cannot write {}: {e}", p.display())))?;
+        std::fs::write(p, pr_csv(&r.all.curve))
+            .map_err(|e| Error::failed(format!("cannot write {}: {e}", p.display())))?;
         crate::outln!("PR curve (CSV): {}", p.display());
     }
     if let Some(p) = &args.pr_png {
@@ -523,7 +538,14 @@ fn print_report(gt: &Annotations, r: &EvalReport) {
     }
     let row = |label: &str, v: &Value| {
         let pct = |k: &str| v[k].as_f64().map_or_else(|| String::from("n/a"), |x| format!("{:.2}", 100.0 * x));
-        crate::outln!("  {label:<28} GT {:<6} mAP50 {:<6} P {:<6} R {:<6} F1 {}", v["gt"], pct("map50"), pct("precision"), pct("recall"), pct("f1"));
+        crate::outln!(
+            "  {label:<28} GT {:<6} mAP50 {:<6} P {:<6} R {:<6} F1 {}",
+            v["gt"],
+            pct("map50"),
+            pct("precision"),
+            pct("recall"),
+            pct("f1")
+        );
     };
     crate::outln!("by area (P/R/F1 at the best-F1 threshold):");
     if let Some(m) = rep["by_area"].as_object() {

@@ -66,7 +66,8 @@ pub fn expand_glob(spec: &str) -> Result<Vec<PathBuf>> {
     if dir.to_string_lossy().contains(['*', '?']) {
         return Err(Error::usage(format!("{spec}: wildcards are supported in the file name only")));
     }
-    let rd = std::fs::read_dir(&dir).map_err(|e| Error::failed(format!("{}: cannot list folder: {e}", dir.display())))?;
+    let rd =
+        std::fs::read_dir(&dir).map_err(|e| Error::failed(format!("{}: cannot list folder: {e}", dir.display())))?;
     let mut out = Vec::new();
     for entry in rd {
         let entry = entry.map_err(|e| Error::failed(format!("{}: cannot list folder: {e}", dir.display())))?;
@@ -125,9 +126,12 @@ impl FrameSource {
             return Ok(Self::Raw { reader, width, height, next: 0, name, done: false });
         }
         if spec == "-" {
-            return Err(Error::usage("reading frames from stdin needs --raw WIDTHxHEIGHT (16-bit little-endian frames)"));
+            return Err(Error::usage(
+                "reading frames from stdin needs --raw WIDTHxHEIGHT (16-bit little-endian frames)",
+            ));
         }
-        let paths = if spec.contains(['*', '?']) { expand_glob(spec)? } else { collect_inputs(&[PathBuf::from(spec)])? };
+        let paths =
+            if spec.contains(['*', '?']) { expand_glob(spec)? } else { collect_inputs(&[PathBuf::from(spec)])? };
         Ok(Self::Files { paths, next: 0 })
     }
 
@@ -150,7 +154,8 @@ impl FrameSource {
                 let path = paths.get(*next)?.clone();
                 let index = *next;
                 *next += 1;
-                let name = path.file_stem().map_or_else(|| format!("frame{index}"), |s| s.to_string_lossy().into_owned());
+                let name =
+                    path.file_stem().map_or_else(|| format!("frame{index}"), |s| s.to_string_lossy().into_owned());
                 Some(FramePixels::load(&path).map(|pixels| SourceFrame { index, name, path: Some(path), pixels }))
             }
             Self::Raw { reader, width, height, next, name, done } => {
@@ -214,9 +219,18 @@ mod tests {
     #[test]
     fn raw_frames_are_little_endian_and_a_partial_frame_is_an_error() {
         let bytes: Vec<u8> = vec![1, 0, 0, 1, 0xff, 0xff, 2, 0, 9];
-        let mut s = FrameSource::Raw { reader: Box::new(std::io::Cursor::new(bytes)), width: 3, height: 1, next: 0, name: "t".into(), done: false };
+        let mut s = FrameSource::Raw {
+            reader: Box::new(std::io::Cursor::new(bytes)),
+            width: 3,
+            height: 1,
+            next: 0,
+            name: "t".into(),
+            done: false,
+        };
         match s.next_frame() {
-            Some(Ok(SourceFrame { pixels: FramePixels::Gray16 { data, .. }, index: 0, .. })) => assert_eq!(data, [1, 256, 65535]),
+            Some(Ok(SourceFrame { pixels: FramePixels::Gray16 { data, .. }, index: 0, .. })) => {
+                assert_eq!(data, [1, 256, 65535])
+            }
             other => unreachable!("{other:?}"),
         }
         assert!(matches!(s.next_frame(), Some(Err(_))));

@@ -93,9 +93,13 @@ impl FramePixels {
     /// Borrow as an engine frame.
     pub fn frame(&self) -> Frame<'_> {
         match self {
-            Self::Gray8 { width, height, data } => Frame { width: *width, height: *height, pixels: Pixels::Gray8(data) },
+            Self::Gray8 { width, height, data } => {
+                Frame { width: *width, height: *height, pixels: Pixels::Gray8(data) }
+            }
             Self::Rgb8 { width, height, data } => Frame { width: *width, height: *height, pixels: Pixels::Rgb8(data) },
-            Self::Gray16 { width, height, data } => Frame { width: *width, height: *height, pixels: Pixels::Gray16(data) },
+            Self::Gray16 { width, height, data } => {
+                Frame { width: *width, height: *height, pixels: Pixels::Gray16(data) }
+            }
         }
     }
 
@@ -227,9 +231,7 @@ impl Window {
 }
 
 fn has_image_extension(p: &Path) -> bool {
-    p.extension()
-        .and_then(|e| e.to_str())
-        .is_some_and(|e| IMAGE_EXTENSIONS.iter().any(|x| x.eq_ignore_ascii_case(e)))
+    p.extension().and_then(|e| e.to_str()).is_some_and(|e| IMAGE_EXTENSIONS.iter().any(|x| x.eq_ignore_ascii_case(e)))
 }
 
 /// Natural order: runs of digits compare as numbers ("f2" < "f10").
@@ -275,7 +277,8 @@ pub fn collect_inputs(inputs: &[PathBuf]) -> Result<Vec<PathBuf>, Error> {
     let mut out = Vec::new();
     for p in inputs {
         if p.is_dir() {
-            let rd = std::fs::read_dir(p).map_err(|e| Error::failed(format!("{}: cannot list folder: {e}", p.display())))?;
+            let rd =
+                std::fs::read_dir(p).map_err(|e| Error::failed(format!("{}: cannot list folder: {e}", p.display())))?;
             let mut files: Vec<PathBuf> = Vec::new();
             for entry in rd {
                 let entry = entry.map_err(|e| Error::failed(format!("{}: cannot list folder: {e}", p.display())))?;
@@ -321,7 +324,10 @@ mod tests {
         for (w, h) in [(16384, 16384), (16384, 16383), (10000, 3), (5000, 5000)] {
             let k = draw_scale(w, h);
             assert!(w.div_ceil(k) * h.div_ceil(k) <= MAX_DRAW_PIXELS, "{w}x{h}");
-            assert!(k == 1 || w.div_ceil(k - 1) * h.div_ceil(k - 1) > MAX_DRAW_PIXELS, "{w}x{h}: {k} is not the smallest");
+            assert!(
+                k == 1 || w.div_ceil(k - 1) * h.div_ceil(k - 1) > MAX_DRAW_PIXELS,
+                "{w}x{h}: {k} is not the smallest"
+            );
         }
         // 5x3 gray frame shrunk by 2: blocks [0,1;5,6], [2,3;7,8], [4;9], [10,11], [12,13], [14].
         let f = FramePixels::Gray8 { width: 5, height: 3, data: (0..15).map(|v| v * 10).collect() };

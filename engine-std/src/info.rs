@@ -41,7 +41,8 @@ pub fn describe(lm: &LoadedModel) -> String {
     );
     let wb = lm.model.winograd_bytes();
     if wb > 0 {
-        let _ = writeln!(s, "winograd filters: {} ({wb} bytes), for the 128/256-channel 3x3 convolutions", human_bytes(wb));
+        let _ =
+            writeln!(s, "winograd filters: {} ({wb} bytes), for the 128/256-channel 3x3 convolutions", human_bytes(wb));
     }
     let _ = writeln!(s, "workspace: {} ({} bytes) per concurrent frame", human_bytes(ws.bytes()), ws.bytes());
     let [ih, iw] = cfg.input_size;
@@ -95,7 +96,8 @@ pub fn describe(lm: &LoadedModel) -> String {
     if let Some(h) = &cfg.source_sha256 {
         let _ = writeln!(s, "source sha256: {h}");
     }
-    let mut keys: Vec<&String> = lm.metadata.keys().filter(|k| k.as_str() != engine_core::format::META_CONFIG).collect();
+    let mut keys: Vec<&String> =
+        lm.metadata.keys().filter(|k| k.as_str() != engine_core::format::META_CONFIG).collect();
     keys.sort();
     for k in keys {
         if let Some(v) = lm.metadata.get(k) {

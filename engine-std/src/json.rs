@@ -23,7 +23,8 @@ pub fn f64_value(v: f64) -> Value {
 /// Write `v` pretty-printed, creating the parent folder.
 pub fn write_pretty(path: &Path, v: &Value) -> Result<()> {
     if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).map_err(|e| Error::failed(format!("cannot create {}: {e}", parent.display())))?;
+        std::fs::create_dir_all(parent)
+            .map_err(|e| Error::failed(format!("cannot create {}: {e}", parent.display())))?;
     }
     let mut text = serde_json::to_string_pretty(v).map_err(|e| Error::failed(format!("cannot serialize JSON: {e}")))?;
     text.push('\n');
@@ -32,7 +33,8 @@ pub fn write_pretty(path: &Path, v: &Value) -> Result<()> {
 
 /// Read and parse a JSON file.
 pub fn read(path: &Path, what: &str) -> Result<Value> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::failed(format!("cannot read {what} {}: {e}", path.display())))?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| Error::failed(format!("cannot read {what} {}: {e}", path.display())))?;
     serde_json::from_str(&text).map_err(|e| Error::failed(format!("{what} {}: not valid JSON: {e}", path.display())))
 }
 

@@ -48,7 +48,8 @@ impl Weights {
 
 /// The torch legacy (non-zip) serialization opens with `PROTO 2`, `LONG1
 /// 10` and this magic number (torch/serialization.py `MAGIC_NUMBER`).
-const TORCH_LEGACY_MAGIC: [u8; 14] = [0x80, 0x02, 0x8a, 0x0a, 0x6c, 0xfc, 0x9c, 0x46, 0xf9, 0x20, 0x6a, 0xa8, 0x50, 0x19];
+const TORCH_LEGACY_MAGIC: [u8; 14] =
+    [0x80, 0x02, 0x8a, 0x0a, 0x6c, 0xfc, 0x9c, 0x46, 0xf9, 0x20, 0x6a, 0xa8, 0x50, 0x19];
 
 /// What the first bytes say a file is, when it is not a safetensors file.
 pub fn sniff_foreign(head: &[u8]) -> Option<&'static str> {
@@ -79,11 +80,14 @@ fn convert_hint(path: &Path) -> String {
 
 /// Read the whole of `r` into `buf` up to `len` bytes; fewer is an error.
 fn read_exact_into(r: &mut impl Read, buf: &mut Vec<u8>, len: u64, shown: &dyn std::fmt::Display) -> Result<()> {
-    let want = usize::try_from(len).map_err(|_| Error::failed(format!("weights {shown}: {len} bytes do not fit in memory")))?;
+    let want = usize::try_from(len)
+        .map_err(|_| Error::failed(format!("weights {shown}: {len} bytes do not fit in memory")))?;
     buf.try_reserve_exact(want.saturating_sub(buf.len()))
         .map_err(|_| Error::failed(format!("weights {shown}: cannot allocate {len} bytes")))?;
     let before = buf.len() as u64;
-    r.take(len - before.min(len)).read_to_end(buf).map_err(|e| Error::failed(format!("cannot read weights {shown}: {e}")))?;
+    r.take(len - before.min(len))
+        .read_to_end(buf)
+        .map_err(|e| Error::failed(format!("cannot read weights {shown}: {e}")))?;
     if (buf.len() as u64) < len {
         return Err(Error::failed(format!(
             "weights {shown}: not a usable gaze-detr weight file: the file ends after {} bytes, its header declares {len}",
@@ -116,7 +120,10 @@ pub fn read_weight_bytes(w: &Weights) -> Result<Vec<u8>> {
     let bad = |what: String| Error::failed(format!("weights {shown}: not a usable gaze-detr weight file: {what}"));
     let mut bytes = Vec::new();
     // The 8-byte header length and the first header byte.
-    (&mut f).take(16).read_to_end(&mut bytes).map_err(|e| Error::failed(format!("cannot read weights {shown}: {e}")))?;
+    (&mut f)
+        .take(16)
+        .read_to_end(&mut bytes)
+        .map_err(|e| Error::failed(format!("cannot read weights {shown}: {e}")))?;
     if let Some(what) = sniff_foreign(&bytes) {
         let hint = match what {
             w if w.contains("PyTorch") || w.contains("pickle") => convert_hint(path),

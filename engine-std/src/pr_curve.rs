@@ -100,7 +100,6 @@ impl Curve {
     }
 }
 
-
 /// The PR curve as CSV: one row per distinct score.
 pub fn pr_csv(curve: &Curve) -> String {
     let mut s = String::from("threshold,precision,recall,f1,tp,fp\n");
@@ -117,4 +116,3 @@ pub fn pr_csv(curve: &Curve) -> String {
     }
     s
 }
-

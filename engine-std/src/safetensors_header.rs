@@ -139,13 +139,19 @@ pub fn check(json: &[u8], data_len: Option<u64>) -> Result<Header, HeaderFault> 
         let bad = |what: &str| HeaderFault::BadEntry { name: name.clone(), what: what.to_string() };
         let dtype = v.get("dtype").and_then(Value::as_str).ok_or_else(|| bad("no string `dtype`"))?;
         let shape = u64_list(v.get("shape")).ok_or_else(|| bad("`shape` is not a list of whole numbers"))?;
-        let offsets = u64_list(v.get("data_offsets")).ok_or_else(|| bad("`data_offsets` is not a list of whole numbers"))?;
+        let offsets =
+            u64_list(v.get("data_offsets")).ok_or_else(|| bad("`data_offsets` is not a list of whole numbers"))?;
         let [start, end] = offsets[..] else { return Err(bad("`data_offsets` is not [start, end]")) };
-        let size = dtype_size(dtype).ok_or_else(|| HeaderFault::UnknownDtype { name: name.clone(), dtype: dtype.to_string() })?;
+        let size = dtype_size(dtype)
+            .ok_or_else(|| HeaderFault::UnknownDtype { name: name.clone(), dtype: dtype.to_string() })?;
         let needed = shape.iter().try_fold(size, |a, &d| a.checked_mul(d));
         let declared = end.checked_sub(start);
         if declared.is_none() || declared != needed {
-            return Err(HeaderFault::SizeMismatch { name, declared: declared.unwrap_or(0), needed: declared.and(needed) });
+            return Err(HeaderFault::SizeMismatch {
+                name,
+                declared: declared.unwrap_or(0),
+                needed: declared.and(needed),
+            });
         }
         header.tensors.push(Entry { name, start, end });
     }
@@ -206,13 +212,33 @@ mod tests {
                 Some(12),
                 HeaderFault::Overlap { name: "b".into(), other: "a".into() },
             ),
-            (header(&[entry("a", &[2], 0, 8), entry("b", &[2], 12, 20)]), Some(20), HeaderFault::Hole { name: "b".into(), start: 8, gap: 4 }),
+            (
+                header(&[entry("a", &[2], 0, 8), entry("b", &[2], 12, 20)]),
+                Some(20),
+                HeaderFault::Hole { name: "b".into(), start: 8, gap: 4 },
+            ),
             (header(&[entry("a", &[2], 4, 12)]), Some(12), HeaderFault::Hole { name: "a".into(), start: 0, gap: 4 }),
-            (header(&[entry("a", &[2], 0, 8), entry("b", &[2], 8, 16)]), Some(12), HeaderFault::PastEnd { name: "b".into(), end: 16, data_len: 12 }),
+            (
+                header(&[entry("a", &[2], 0, 8), entry("b", &[2], 8, 16)]),
+                Some(12),
+                HeaderFault::PastEnd { name: "b".into(), end: 16, data_len: 12 },
+            ),
             (header(&[entry("a", &[2], 0, 8)]), Some(10), HeaderFault::Trailing { bytes: 2 }),
-            (header(&[entry("a", &[2], 0, 8), entry("a", &[2], 8, 16)]), Some(16), HeaderFault::DuplicateName { name: "a".into() }),
-            (header(&[entry("a", &[3], 0, 8)]), Some(8), HeaderFault::SizeMismatch { name: "a".into(), declared: 8, needed: Some(12) }),
-            (header(&[entry("a", &[2], 8, 0)]), Some(8), HeaderFault::SizeMismatch { name: "a".into(), declared: 0, needed: None }),
+            (
+                header(&[entry("a", &[2], 0, 8), entry("a", &[2], 8, 16)]),
+                Some(16),
+                HeaderFault::DuplicateName { name: "a".into() },
+            ),
+            (
+                header(&[entry("a", &[3], 0, 8)]),
+                Some(8),
+                HeaderFault::SizeMismatch { name: "a".into(), declared: 8, needed: Some(12) },
+            ),
+            (
+                header(&[entry("a", &[2], 8, 0)]),
+                Some(8),
+                HeaderFault::SizeMismatch { name: "a".into(), declared: 0, needed: None },
+            ),
             (
                 br#"{"a": {"dtype": "Q4", "shape": [2], "data_offsets": [0, 8]}}"#.to_vec(),
                 Some(8),
@@ -228,7 +254,10 @@ mod tests {
             let got = check(&json, len);
             assert_eq!(got.as_ref().err(), Some(&want), "{}", String::from_utf8_lossy(&json));
             let text = want.to_string();
-            if let HeaderFault::Overlap { name, .. } | HeaderFault::Hole { name, .. } | HeaderFault::PastEnd { name, .. } = &want {
+            if let HeaderFault::Overlap { name, .. }
+            | HeaderFault::Hole { name, .. }
+            | HeaderFault::PastEnd { name, .. } = &want
+            {
                 assert!(text.contains(&format!("`{name}`")), "{text}");
             }
         }

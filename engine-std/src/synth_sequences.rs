@@ -85,7 +85,17 @@ struct Fractal(Vec<Noise>);
 
 impl Fractal {
     fn new(rng: &mut Rng, ymax: f64, xmax: f64, octaves: u32) -> Self {
-        Self((0..octaves).map(|o| Noise::new(rng, (ymax * f64::from(1u32 << o)) as usize + 1, (xmax * f64::from(1u32 << o)) as usize + 1)).collect())
+        Self(
+            (0..octaves)
+                .map(|o| {
+                    Noise::new(
+                        rng,
+                        (ymax * f64::from(1u32 << o)) as usize + 1,
+                        (xmax * f64::from(1u32 << o)) as usize + 1,
+                    )
+                })
+                .collect(),
+        )
     }
     fn at(&self, y: f64, x: f64) -> f64 {
         let (mut out, mut amp, mut total, mut f) = (0.0, 1.0, 0.0, 1.0);
@@ -180,7 +190,10 @@ impl Sequence {
                     sky[i] = true;
                 } else {
                     let t = ((yf - hz) / (h - hz).max(1.0)).clamp(0.0, 1.0);
-                    base[i] = gnd0 + 0.16 * t + 0.14 * (ground_noise.at(yf / 8.0, xf / 8.0) - 0.5) + 0.03 * (texture.at(yf / 2.0, xf / 2.0) - 0.5);
+                    base[i] = gnd0
+                        + 0.16 * t
+                        + 0.14 * (ground_noise.at(yf / 8.0, xf / 8.0) - 0.5)
+                        + 0.03 * (texture.at(yf / 2.0, xf / 2.0) - 0.5);
                 }
             }
         }
@@ -205,7 +218,24 @@ impl Sequence {
                 targets.push(make_target(&mut rng, w, hfrac * h, frames));
             }
         }
-        Self { width, height, frames, base, sky, clouds, cloud_amp, cloud_v, cover, cols, gain, offset, tnoise, targets, seed, index }
+        Self {
+            width,
+            height,
+            frames,
+            base,
+            sky,
+            clouds,
+            cloud_amp,
+            cloud_v,
+            cover,
+            cols,
+            gain,
+            offset,
+            tnoise,
+            targets,
+            seed,
+            index,
+        }
     }
 
     /// Render frame `t` (0-based; the temporal noise has its own stream per
@@ -220,7 +250,8 @@ impl Sequence {
                 let i = y * w + x;
                 if self.sky.get(i).copied().unwrap_or(false) {
                     let (yf, xf) = (y as f64, x as f64 + off);
-                    let c = smoothstep(self.cover, self.cover + 0.3, self.clouds.at(yf / 28.0, (xf + 0.6 * yf) / 110.0));
+                    let c =
+                        smoothstep(self.cover, self.cover + 0.3, self.clouds.at(yf / 28.0, (xf + 0.6 * yf) / 110.0));
                     scene[i] += self.cloud_amp * c;
                 }
             }
@@ -248,7 +279,14 @@ impl Sequence {
 /// Add `amp * bump` at centre (cy, cx) with radii (ry, rx); the box of the pixels whose blob value
 /// exceeds 0.02 (the Python generators' visibility rule), clipped to the
 /// frame, or None when no such pixel is in the frame.
-fn stamp(scene: &mut [f64], w: usize, h: usize, (cy, cx): (f64, f64), (ry, rx): (f64, f64), amp: f64) -> Option<[f64; 4]> {
+fn stamp(
+    scene: &mut [f64],
+    w: usize,
+    h: usize,
+    (cy, cx): (f64, f64),
+    (ry, rx): (f64, f64),
+    amp: f64,
+) -> Option<[f64; 4]> {
     let x0 = ((cx - rx).floor() as i64 - 1).max(0);
     let x1 = ((cx + rx).ceil() as i64 + 2).min(w as i64);
     let y0 = ((cy - ry).floor() as i64 - 1).max(0);

@@ -25,7 +25,10 @@ pub fn host_cpu() -> CpuFeatures {
     #[allow(unused_mut)]
     let mut cpu = CpuFeatures::compiled();
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") && std::is_x86_feature_detected!("f16c") {
+    if std::is_x86_feature_detected!("avx2")
+        && std::is_x86_feature_detected!("fma")
+        && std::is_x86_feature_detected!("f16c")
+    {
         // SAFETY: the three features were just detected on this CPU (which also
         // checks that the OS saves the YMM state).
         cpu = unsafe { cpu.with_avx2_fma_f16c() };
@@ -228,7 +231,8 @@ impl Parallel for Pool {
         // pointer only until they decrement `running`, and this function
         // waits for `running == 0` before returning (also when the closure
         // panics: panics are caught on both sides first).
-        let f_static = unsafe { std::mem::transmute::<&(dyn Fn(usize) + Sync), &'static (dyn Fn(usize) + Sync + 'static)>(f) };
+        let f_static =
+            unsafe { std::mem::transmute::<&(dyn Fn(usize) + Sync), &'static (dyn Fn(usize) + Sync + 'static)>(f) };
         {
             let mut st = self.shared.lock();
             st.job = Some(Job { f: f_static, n, next: &next });

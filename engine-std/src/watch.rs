@@ -378,7 +378,13 @@ pub fn watch(args: &WatchArgs) -> Result<WatchSummary> {
             }
         }
         if let Some(dir) = &args.draw {
-            let pic = draw_tracks(&pixels, args.window, &tracker, &trails, &format!("{}: frame {}", frame.name, frame.index))?;
+            let pic = draw_tracks(
+                &pixels,
+                args.window,
+                &tracker,
+                &trails,
+                &format!("{}: frame {}", frame.name, frame.index),
+            )?;
             pic.save_png(&dir.join(format!("{}.track.png", frame.name)))?;
         }
         s.frames_processed += 1;
@@ -389,7 +395,12 @@ pub fn watch(args: &WatchArgs) -> Result<WatchSummary> {
         if tty && total.is_none() && last_line.elapsed() >= Duration::from_secs(1) {
             last_line = Instant::now();
             let fps = s.frames_processed as f64 / t0.elapsed().as_secs_f64().max(1e-9);
-            crate::errpart!("\r\x1b[2K[frame {}] {fps:.2} fps, {} track(s), {} alarm(s)", frame.index, tracker.tracks().len(), s.alarms);
+            crate::errpart!(
+                "\r\x1b[2K[frame {}] {fps:.2} fps, {} track(s), {} alarm(s)",
+                frame.index,
+                tracker.tracks().len(),
+                s.alarms
+            );
         }
     }
     let idx = last_index.unwrap_or(0);
@@ -503,15 +514,28 @@ fn print_summary(args: &WatchArgs, lm: &crate::model_file::LoadedModel, s: &Watc
         s.wall_s,
         s.frames_processed as f64 / s.wall_s.max(1e-9)
     );
-    crate::outln!("events: {} alarm(s), {} update(s), {} lost -> {}", s.alarms, s.updates, s.lost, args.events.display());
+    crate::outln!(
+        "events: {} alarm(s), {} update(s), {} lost -> {}",
+        s.alarms,
+        s.updates,
+        s.lost,
+        args.events.display()
+    );
     crate::outln!(
         "tracks: {} born, {} birth(s) refused ({DEFAULT_CAPACITY} slots full), {} unusable detection(s) ignored",
-        s.tracker.born, s.tracker.births_refused, s.tracker.rejected
+        s.tracker.born,
+        s.tracker.births_refused,
+        s.tracker.rejected
     );
     crate::outln!("inference ms: {}", latency_line(&s.infer_s));
     crate::outln!("latency ms (arrival to events written): {}", latency_line(&s.latency_s));
     if let Some(r) = &s.report {
-        crate::outln!("evaluation over {} annotated frame(s) ({} target-free), {} target(s):", r.frames, r.target_free_frames, r.targets);
+        crate::outln!(
+            "evaluation over {} annotated frame(s) ({} target-free), {} target(s):",
+            r.frames,
+            r.target_free_frames,
+            r.targets
+        );
         crate::outln!(
             "  per frame (score >= {}): P {:.3} R {:.3} F1 {:.3}, {:.1} false alarms / 1000 frames",
             args.threshold,
@@ -605,7 +629,10 @@ mod tests {
     #[test]
     fn event_lines_in_the_documented_shape() {
         let e = Event { kind: EventKind::Alarm, track: 7, bbox: [10.0, 20.5, 13.0, 24.0], score: 0.3, matched: true };
-        assert_eq!(event_line(12, &e), r#"{"frame":12,"event":"alarm","track":7,"bbox":[10.0,20.5,3.0,3.5],"score":0.3}"#);
+        assert_eq!(
+            event_line(12, &e),
+            r#"{"frame":12,"event":"alarm","track":7,"bbox":[10.0,20.5,3.0,3.5],"score":0.3}"#
+        );
         let e = Event { kind: EventKind::Lost, bbox: [f32::NAN, 0.0, 1.0, 1.0], ..e };
         assert_eq!(event_line(0, &e), r#"{"frame":0,"event":"lost","track":7,"bbox":[null,0.0,null,1.0],"score":0.3}"#);
         assert_eq!(percentile(&[1.0, 2.0, 3.0, 4.0, 5.0], 0.5), 3.0);

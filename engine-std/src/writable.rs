@@ -11,7 +11,8 @@ use crate::error::{Error, Result};
 /// probe file is removed again.
 pub fn check_dir(dir: &Path) -> Result<()> {
     let shown = if dir.as_os_str().is_empty() { Path::new(".") } else { dir };
-    std::fs::create_dir_all(shown).map_err(|e| Error::failed(format!("cannot create output folder {}: {e}", shown.display())))?;
+    std::fs::create_dir_all(shown)
+        .map_err(|e| Error::failed(format!("cannot create output folder {}: {e}", shown.display())))?;
     let probe = shown.join(format!(".gaze-detr-write-check-{}", std::process::id()));
     OpenOptions::new()
         .write(true)

@@ -96,7 +96,8 @@ fn bad_weights() {
     detect(&s(&d.join("truncated.safetensors")), &img, &out).fails(1, "not a usable gaze-detr weight file");
     detect(&s(&d), &img, &out).fails(1, "is a folder");
     gaze_detr(&["info", &s(&d.join("random.bin"))]).fails(1, "not a usable gaze-detr weight file");
-    gaze_detr(&["dump", "--weights", &s(&raw), &img[0], "--out", &s(&d.join("x.safetensors"))]).fails(1, "gaze-detr-convert");
+    gaze_detr(&["dump", "--weights", &s(&raw), &img[0], "--out", &s(&d.join("x.safetensors"))])
+        .fails(1, "gaze-detr-convert");
 }
 
 #[test]
@@ -139,16 +140,29 @@ fn malformed_annotations_and_detections() {
         (r#"{"images": []}"#, "no `annotations` list"),
         (r#"{"images": [{"file_name": "a.png"}], "annotations": []}"#, "images[0] has no integer or string `id`"),
         (r#"{"images": [{"id": 1}, {"id": 1}], "annotations": []}"#, "appears twice"),
-        (r#"{"images": [{"id": 1}], "annotations": [{"image_id": 2, "category_id": 0, "bbox": [0, 0, 1, 1]}]}"#, "image_id 2 is not in `images`"),
-        (r#"{"images": [{"id": 1}], "annotations": [{"image_id": 1, "category_id": 0, "bbox": [0, 0, 1]}]}"#, "`bbox` is not [x, y, w, h]"),
-        (r#"{"images": [{"id": 1}], "annotations": [{"image_id": 1, "category_id": "x", "bbox": [0, 0, 1, 1]}]}"#, "no integer `category_id`"),
+        (
+            r#"{"images": [{"id": 1}], "annotations": [{"image_id": 2, "category_id": 0, "bbox": [0, 0, 1, 1]}]}"#,
+            "image_id 2 is not in `images`",
+        ),
+        (
+            r#"{"images": [{"id": 1}], "annotations": [{"image_id": 1, "category_id": 0, "bbox": [0, 0, 1]}]}"#,
+            "`bbox` is not [x, y, w, h]",
+        ),
+        (
+            r#"{"images": [{"id": 1}], "annotations": [{"image_id": 1, "category_id": "x", "bbox": [0, 0, 1, 1]}]}"#,
+            "no integer `category_id`",
+        ),
         (r#"{"images": [{"id": 1, "attributes": 5}], "annotations": []}"#, "`attributes`"),
         (r#"{"images": [], "annotations": [], "categories": {}}"#, "`categories` is not a list"),
     ] {
         std::fs::write(&gt, text).unwrap();
         eval(&gt, &dets).fails(1, needle);
     }
-    std::fs::write(&gt, r#"{"images": [{"id": 1, "file_name": "a.png"}], "annotations": [], "categories": [{"id": 0}]}"#).unwrap();
+    std::fs::write(
+        &gt,
+        r#"{"images": [{"id": 1, "file_name": "a.png"}], "annotations": [], "categories": [{"id": 0}]}"#,
+    )
+    .unwrap();
     for (text, needle) in [
         ("{}", "the top level is not a list"),
         (r#"[{"image_id": 5, "category_id": 0, "bbox": [0, 0, 1, 1], "score": 0.5}]"#, "image_id 5 is not an image"),
@@ -164,14 +178,6 @@ fn malformed_annotations_and_detections() {
     let r = eval(&gt, &dets).ok();
     assert!(r.stdout.contains("mAP50 n/a"), "{}", r.stdout);
     // --images with annotated files that are not there.
-    gaze_detr(&[
-        "eval",
-        "--annotations",
-        &s(&gt),
-        "--weights",
-        &s(&weights("tiny_m4")),
-        "--images",
-        &s(&d),
-    ])
-    .fails(1, "annotated image(s) not found");
+    gaze_detr(&["eval", "--annotations", &s(&gt), "--weights", &s(&weights("tiny_m4")), "--images", &s(&d)])
+        .fails(1, "annotated image(s) not found");
 }

@@ -37,7 +37,14 @@ fn a_closed_stdout_ends_output_quietly() {
     assert_eq!((code, err.as_str()), (0, ""), "--help into a closed pipe");
     // detect still writes its files and exits 0.
     let out = tmp("closed_pipe_detect");
-    let (code, err) = run_into_closed_pipe(&["detect".into(), "--weights".into(), w, s(&frame(THERMAL8)), "--out-dir".into(), s(&out)]);
+    let (code, err) = run_into_closed_pipe(&[
+        "detect".into(),
+        "--weights".into(),
+        w,
+        s(&frame(THERMAL8)),
+        "--out-dir".into(),
+        s(&out),
+    ]);
     assert!(!err.contains("panicked"), "{err}");
     assert_eq!(code, 0, "{err}");
     assert!(read_json(&out.join("detections.json")).is_array());
@@ -60,8 +67,16 @@ fn the_wrong_file_as_weights_is_named_with_the_fix() {
     let pth = tiny.join("model.pth");
     info_fails(&pth, &[], &["PyTorch checkpoint (zip", &format!("gaze-detr-convert convert {}", pth.display())]);
     let legacy = root().join("converters/tests/data/pth/legacy.pth");
-    info_fails(&legacy, &[], &["legacy (non-zip) format", "_use_new_zipfile_serialization=False", "gaze-detr-convert convert"]);
-    info_fails(&tiny.join("model.safetensors"), &[], &["safetensors state dict that was not converted", "gaze-detr-convert convert"]);
+    info_fails(
+        &legacy,
+        &[],
+        &["legacy (non-zip) format", "_use_new_zipfile_serialization=False", "gaze-detr-convert convert"],
+    );
+    info_fails(
+        &tiny.join("model.safetensors"),
+        &[],
+        &["safetensors state dict that was not converted", "gaze-detr-convert convert"],
+    );
     info_fails(&frame(THERMAL8), &[], &["it is a PNG image"]);
     let jpg = d.join("frame.jpg");
     image::open(frame(THERMAL8)).unwrap().save_with_format(&jpg, image::ImageFormat::Jpeg).unwrap();
@@ -69,7 +84,8 @@ fn the_wrong_file_as_weights_is_named_with_the_fix() {
     std::fs::write(d.join("text.txt"), b"hello, these are not weights").unwrap();
     info_fails(&d.join("text.txt"), &[], &["not a safetensors file (it opens with bytes 68 65 6c 6c"]);
     // detect says the same, before looking at any frame.
-    gaze_detr(&["detect", "--weights", &s(&pth), &s(&frame(THERMAL8)), "--out-dir", &s(&d.join("out"))]).fails(1, "gaze-detr-convert convert");
+    gaze_detr(&["detect", "--weights", &s(&pth), &s(&frame(THERMAL8)), "--out-dir", &s(&d.join("out"))])
+        .fails(1, "gaze-detr-convert convert");
 }
 
 #[test]
@@ -81,7 +97,10 @@ fn weights_are_never_read_beyond_what_their_first_bytes_allow() {
     info_fails(Path::new("/dev/zero"), &["--allow-special-weights"], &["not a safetensors file"]);
     // Sparse 64 GiB files: a zip and a safetensors header beyond the cap are
     // rejected from their first bytes (reading them whole would exhaust memory).
-    for (name, head) in [("big.pth", b"PK\x03\x04".to_vec()), ("big.safetensors", [u64::MAX.to_le_bytes().to_vec(), b"{".to_vec()].concat())] {
+    for (name, head) in [
+        ("big.pth", b"PK\x03\x04".to_vec()),
+        ("big.safetensors", [u64::MAX.to_le_bytes().to_vec(), b"{".to_vec()].concat()),
+    ] {
         let p = d.join(name);
         let f = std::fs::File::create(&p).unwrap();
         std::io::Write::write_all(&mut &f, &head).unwrap();
@@ -97,7 +116,10 @@ fn weights_are_never_read_beyond_what_their_first_bytes_allow() {
 }
 
 /// A converted file with its header rewritten by `edit` (the JSON text).
-fn with_header(good: &[u8], edit: impl Fn(&mut serde_json::Map<String, serde_json::Value>) -> Option<String>) -> Vec<u8> {
+fn with_header(
+    good: &[u8],
+    edit: impl Fn(&mut serde_json::Map<String, serde_json::Value>) -> Option<String>,
+) -> Vec<u8> {
     let n = u64::from_le_bytes(good[..8].try_into().unwrap()) as usize;
     let mut h: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(&good[8..8 + n]).unwrap();
     let text = edit(&mut h).unwrap_or_else(|| serde_json::to_string(&h).unwrap());
@@ -175,7 +197,8 @@ fn container_faults_name_the_tensor_and_the_fault() {
     });
     std::fs::write(d.join("past.safetensors"), &moved).unwrap();
     let last = l.last().unwrap();
-    gaze_detr(&["info", &s(&d.join("past.safetensors"))]).fails(1, &format!("tensor `{}`'s data ends at byte {}", last.0, last.2 + 4));
+    gaze_detr(&["info", &s(&d.join("past.safetensors"))])
+        .fails(1, &format!("tensor `{}`'s data ends at byte {}", last.0, last.2 + 4));
 }
 
 #[test]
@@ -194,7 +217,8 @@ fn unwritable_outputs_fail_before_any_frame_runs() {
     // An output folder that cannot be made, a --json that cannot be written.
     let r = detect(&["--out-dir".into(), s(&blocker.join("out"))]).fails(1, "cannot create output folder");
     assert!(!r.stderr.contains("warning") && !r.stdout.contains("frame(s) done"), "{}\n{}", r.stderr, r.stdout);
-    let r = detect(&["--out-dir".into(), s(&d.join("out")), "--json".into(), s(&blocker.join("dets.json"))]).fails(1, "cannot");
+    let r = detect(&["--out-dir".into(), s(&d.join("out")), "--json".into(), s(&blocker.join("dets.json"))])
+        .fails(1, "cannot");
     assert!(!r.stderr.contains("warning") && !d.join("out/frames.json").exists(), "{}", r.stderr);
     // No frame ran: --draw would have written its pictures.
     let pictures: Vec<_> = std::fs::read_dir(d.join("out")).unwrap().collect();
@@ -202,7 +226,8 @@ fn unwritable_outputs_fail_before_any_frame_runs() {
     // A write that fails only at the end (a full disk: /dev/full opens, every
     // write fails): the summary is printed anyway, then the error.
     if Path::new("/dev/full").exists() {
-        let r = detect(&["--out-dir".into(), s(&d.join("out_full")), "--json".into(), "/dev/full".into()]).fails(1, "cannot write /dev/full");
+        let r = detect(&["--out-dir".into(), s(&d.join("out_full")), "--json".into(), "/dev/full".into()])
+            .fails(1, "cannot write /dev/full");
         assert!(r.stdout.contains("3 frame(s) done, 0 skipped"), "{}", r.stdout);
         assert!(d.join("out_full/frames.json").exists());
     }
@@ -220,8 +245,18 @@ fn unwritable_outputs_fail_before_any_frame_runs() {
     std::fs::write(&gt, r#"{"images": [{"id": 1, "file_name": "x.png"}], "annotations": []}"#).unwrap();
     std::fs::copy(frame(THERMAL8), d.join("x.png")).unwrap();
     for flag in ["--report", "--pr-csv", "--pr-png"] {
-        let r = gaze_detr(&["eval", "--annotations", &s(&gt), "--weights", &w, "--images", &s(&d), flag, &s(&blocker.join("f"))])
-            .fails(1, "cannot");
+        let r = gaze_detr(&[
+            "eval",
+            "--annotations",
+            &s(&gt),
+            "--weights",
+            &w,
+            "--images",
+            &s(&d),
+            flag,
+            &s(&blocker.join("f")),
+        ])
+        .fails(1, "cannot");
         assert!(!r.stdout.contains("mAP50"), "{flag}: {}", r.stdout);
     }
 }
@@ -244,7 +279,11 @@ fn peak_rss_mib(mut cmd: Command) -> (std::process::ExitStatus, u64, String) {
     let mut peak = 0u64;
     let status = loop {
         if let Ok(text) = std::fs::read_to_string(&status_path) {
-            if let Some(kb) = text.lines().find_map(|l| l.strip_prefix("VmHWM:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok()) {
+            if let Some(kb) = text
+                .lines()
+                .find_map(|l| l.strip_prefix("VmHWM:"))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+            {
                 peak = peak.max(kb / 1024);
             }
         }
@@ -267,7 +306,18 @@ fn drawing_a_huge_frame_is_bounded() {
     image::GrayImage::new(side, side).save(&png).unwrap();
     let out = d.join("out");
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_gaze-detr"));
-    cmd.args(["detect", "--weights", &s(&weights("tiny_m4")), &s(&png), "--draw", "--priority-map", "--threads", "1", "--out-dir", &s(&out)]);
+    cmd.args([
+        "detect",
+        "--weights",
+        &s(&weights("tiny_m4")),
+        &s(&png),
+        "--draw",
+        "--priority-map",
+        "--threads",
+        "1",
+        "--out-dir",
+        &s(&out),
+    ]);
     let (status, peak, err) = peak_rss_mib(cmd);
     assert!(status.success(), "{err}");
     // The frame itself is 256 MiB of gray8; full-size drawings were 2.8 GB.
@@ -292,7 +342,19 @@ fn thread_flags_give_the_same_results() {
     let mut outs = Vec::new();
     for (t, p) in [("1", "1"), ("2", "1"), ("3", "2"), ("1", "3")] {
         let out = tmp(&format!("thread_flags_{t}_{p}"));
-        let r = gaze_detr(&["detect", "--weights", &w, &s(&dir), "--threads", t, "--parallel-frames", p, "--out-dir", &s(&out)]).ok();
+        let r = gaze_detr(&[
+            "detect",
+            "--weights",
+            &w,
+            &s(&dir),
+            "--threads",
+            t,
+            "--parallel-frames",
+            p,
+            "--out-dir",
+            &s(&out),
+        ])
+        .ok();
         assert!(r.stdout.contains(&format!("{t} thread(s) per frame, {p} frame(s) at once")), "{}", r.stdout);
         let rec = read_json(&out.join("frames.json"));
         assert_eq!((rec["threads"].to_string(), rec["parallel_frames"].to_string()), (t.to_string(), p.to_string()));

@@ -29,7 +29,8 @@ fn demo_model_matches_pytorch_on_the_example_frames() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
     let model = Model::from_bytes(&std::fs::read(dir.join("gaze-detr-demo-m4.safetensors")).unwrap()).unwrap();
     let mut ws = Workspace::new(&model);
-    let expected: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("expected.torch.json")).unwrap()).unwrap();
+    let expected: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("expected.torch.json")).unwrap()).unwrap();
     let frames = expected["frames"].as_object().unwrap();
     assert!(frames.len() >= 6, "expected at least 6 example frames");
     let (mut worst_iou, mut worst_score) = (1.0f64, 0.0f64);
@@ -83,7 +84,12 @@ fn demo_model_f16_matches_f32_on_the_example_frames() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
     let f32_bytes = std::fs::read(dir.join("gaze-detr-demo-m4.safetensors")).unwrap();
     let f16_bytes = std::fs::read(dir.join("gaze-detr-demo-m4.f16.safetensors")).unwrap();
-    assert!(f16_bytes.len() as f64 <= 0.52 * f32_bytes.len() as f64, "f16 file {} vs f32 {}", f16_bytes.len(), f32_bytes.len());
+    assert!(
+        f16_bytes.len() as f64 <= 0.52 * f32_bytes.len() as f64,
+        "f16 file {} vs f32 {}",
+        f16_bytes.len(),
+        f32_bytes.len()
+    );
     let m32 = Model::from_bytes(&f32_bytes).unwrap();
     let m16 = Model::from_bytes(&f16_bytes).unwrap();
     assert_eq!(m16.config().dtype, engine_core::format::WeightDtype::F16);
@@ -118,5 +124,7 @@ fn demo_model_f16_matches_f32_on_the_example_frames() {
             checked += 1;
         }
     }
-    println!("demo model f16 vs f32: {checked} top detections, min IoU {worst_iou:.4}, max |score diff| {worst_score:.2e}");
+    println!(
+        "demo model f16 vs f32: {checked} top detections, min IoU {worst_iou:.4}, max |score diff| {worst_score:.2e}"
+    );
 }

@@ -119,7 +119,15 @@ fn json_matches_the_engine_and_pictures_have_the_frame_size() {
 fn gate_decisions_match_the_fixture_notes() {
     // golden-tests/data/README.md: tiny_m4 accepts on thermal8, rejects on thermal16.
     let out = tmp("detect_gate");
-    gaze_detr(&["detect".into(), "--weights".into(), s(&weights("tiny_m4")), s(&frames_dir()), "--out-dir".into(), s(&out)]).ok();
+    gaze_detr(&[
+        "detect".into(),
+        "--weights".into(),
+        s(&weights("tiny_m4")),
+        s(&frames_dir()),
+        "--out-dir".into(),
+        s(&out),
+    ])
+    .ok();
     let rec = read_json(&out.join("frames.json"));
     let frames = rec["frames"].as_array().unwrap();
     let gate = |n: &str| frames.iter().find(|f| f["name"] == n).unwrap()["gate"]["accepted"].as_bool().unwrap();
@@ -139,7 +147,17 @@ fn threads_keep_input_order_and_results() {
     let mut outs = Vec::new();
     for t in ["1", "3"] {
         let out = tmp(&format!("detect_threads_{t}"));
-        gaze_detr(&["detect".into(), "--weights".into(), s(&w), s(&dir), "--threads".into(), t.into(), "--out-dir".into(), s(&out)]).ok();
+        gaze_detr(&[
+            "detect".into(),
+            "--weights".into(),
+            s(&w),
+            s(&dir),
+            "--threads".into(),
+            t.into(),
+            "--out-dir".into(),
+            s(&out),
+        ])
+        .ok();
         outs.push(out);
     }
     let a = std::fs::read_to_string(outs[0].join("detections.json")).unwrap();
@@ -161,15 +179,34 @@ fn every_input_format_decodes() {
     g16.save_with_format(dir.join("c_gray16.tif"), image::ImageFormat::Tiff).unwrap();
     g8.save_with_format(dir.join("d_gray8.pgm"), image::ImageFormat::Pnm).unwrap();
     g16.save_with_format(dir.join("e_gray16.pgm"), image::ImageFormat::Pnm).unwrap();
-    image::DynamicImage::ImageRgb8(g8.to_rgb8()).save_with_format(dir.join("f_rgb8.png"), image::ImageFormat::Png).unwrap();
-    image::DynamicImage::ImageRgba8(g8.to_rgba8()).save_with_format(dir.join("g_rgba8.png"), image::ImageFormat::Png).unwrap();
-    image::DynamicImage::ImageRgb16(g16.to_rgb16()).save_with_format(dir.join("h_rgb16.png"), image::ImageFormat::Png).unwrap();
-    image::DynamicImage::ImageLumaA16(g16.to_luma_alpha16()).save_with_format(dir.join("i_gray16a.png"), image::ImageFormat::Png).unwrap();
-    image::DynamicImage::ImageRgb8(g8.to_rgb8()).save_with_format(dir.join("j_rgb8.ppm"), image::ImageFormat::Pnm).unwrap();
+    image::DynamicImage::ImageRgb8(g8.to_rgb8())
+        .save_with_format(dir.join("f_rgb8.png"), image::ImageFormat::Png)
+        .unwrap();
+    image::DynamicImage::ImageRgba8(g8.to_rgba8())
+        .save_with_format(dir.join("g_rgba8.png"), image::ImageFormat::Png)
+        .unwrap();
+    image::DynamicImage::ImageRgb16(g16.to_rgb16())
+        .save_with_format(dir.join("h_rgb16.png"), image::ImageFormat::Png)
+        .unwrap();
+    image::DynamicImage::ImageLumaA16(g16.to_luma_alpha16())
+        .save_with_format(dir.join("i_gray16a.png"), image::ImageFormat::Png)
+        .unwrap();
+    image::DynamicImage::ImageRgb8(g8.to_rgb8())
+        .save_with_format(dir.join("j_rgb8.ppm"), image::ImageFormat::Pnm)
+        .unwrap();
     // Named like a JPEG but holding a PNG: recognised by content.
     std::fs::copy(frame(THERMAL8), dir.join("k_png_named.jpeg")).unwrap();
     let out = tmp("detect_formats_out");
-    let run = gaze_detr(&["detect".into(), "--weights".into(), s(&weights("tiny_m1")), s(&dir), "--draw".into(), "--out-dir".into(), s(&out)]).ok();
+    let run = gaze_detr(&[
+        "detect".into(),
+        "--weights".into(),
+        s(&weights("tiny_m1")),
+        s(&dir),
+        "--draw".into(),
+        "--out-dir".into(),
+        s(&out),
+    ])
+    .ok();
     let rec = read_json(&out.join("frames.json"));
     let got: Vec<(String, String)> = rec["frames"]
         .as_array()
@@ -196,11 +233,25 @@ fn every_input_format_decodes() {
     let model = load(&weights("tiny_m1"));
     let mut ws = Workspace::new(&model);
     let results = read_json(&out.join("detections.json"));
-    for (name, src) in [("b_gray8", THERMAL8), ("c_gray16", THERMAL16), ("e_gray16", THERMAL16), ("i_gray16a", THERMAL16)] {
+    for (name, src) in
+        [("b_gray8", THERMAL8), ("c_gray16", THERMAL16), ("e_gray16", THERMAL16), ("i_gray16a", THERMAL16)]
+    {
         let px = decode(&frame(src));
-        let o = infer_with(&model, &mut ws, &as_frame(&px), &InferOptions { score_threshold: 0.3, ..InferOptions::default() }, None).unwrap();
-        let mine: Vec<f64> =
-            results.as_array().unwrap().iter().filter(|r| r["image_id"] == name).map(|r| r["score"].as_f64().unwrap()).collect();
+        let o = infer_with(
+            &model,
+            &mut ws,
+            &as_frame(&px),
+            &InferOptions { score_threshold: 0.3, ..InferOptions::default() },
+            None,
+        )
+        .unwrap();
+        let mine: Vec<f64> = results
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|r| r["image_id"] == name)
+            .map(|r| r["score"].as_f64().unwrap())
+            .collect();
         let engine: Vec<f64> = o.detections.iter().map(|d| f64::from(d.score)).collect();
         assert_eq!(mine.len(), engine.len(), "{name}");
         for (a, b) in mine.iter().zip(&engine) {
@@ -304,7 +355,8 @@ fn annotations_give_integer_image_ids() {
     ])
     .ok();
     let r = read_json(&json);
-    let ids: std::collections::BTreeSet<i64> = r.as_array().unwrap().iter().map(|e| e["image_id"].as_i64().unwrap()).collect();
+    let ids: std::collections::BTreeSet<i64> =
+        r.as_array().unwrap().iter().map(|e| e["image_id"].as_i64().unwrap()).collect();
     assert_eq!(ids.into_iter().collect::<Vec<_>>(), [7, 9]);
 }
 
@@ -317,7 +369,8 @@ fn no_winograd_flag_runs_detect_and_bench() {
     let mut results = Vec::new();
     for extra in [None, Some("--no-winograd")] {
         let out = tmp(&format!("detect_no_winograd_{}", extra.is_some()));
-        let mut args = vec!["detect".to_string(), "--weights".into(), s(&w), s(&frame(THERMAL8)), "--out-dir".into(), s(&out)];
+        let mut args =
+            vec!["detect".to_string(), "--weights".into(), s(&w), s(&frame(THERMAL8)), "--out-dir".into(), s(&out)];
         args.extend(extra.map(String::from));
         let run = gaze_detr(&args).ok();
         assert!(run.stdout.contains("1 frame(s) done, 0 skipped"), "{}", run.stdout);

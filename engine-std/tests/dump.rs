@@ -55,7 +55,16 @@ fn dump_writes_every_stage_with_the_fixture_shapes() {
             assert_eq!(has("priority.map"), !m0, "{case}");
             assert_eq!(has("rpfm.0"), matches!(case, "tiny_m2" | "tiny_m4" | "tiny_m4_reject"), "{case}");
             assert_eq!(has("paqi.accepted"), matches!(case, "tiny_m3" | "tiny_m4" | "tiny_m4_reject"), "{case}");
-            for n in ["input", "memory", "enc.topk_indices", "dec.hs", "pred_logits", "post.scores", "post.labels", "post.boxes"] {
+            for n in [
+                "input",
+                "memory",
+                "enc.topk_indices",
+                "dec.hs",
+                "pred_logits",
+                "post.scores",
+                "post.labels",
+                "post.boxes",
+            ] {
                 assert!(has(n), "{case}/{key}: {n}");
             }
 
@@ -80,6 +89,7 @@ fn dump_rejects_bad_arguments() {
     gaze_detr(&["dump", "--weights", &s(&w), &s(&frame(THERMAL8))]).fails(2, "needs --out");
     gaze_detr(&["dump", "--weights", &s(&w), "--out", "x.safetensors"]).fails(2, "needs an IMAGE");
     let d = tmp("dump_bad");
-    gaze_detr(&["dump", "--weights", &s(&w), &s(&d.join("nope.png")), "--out", &s(&d.join("o.safetensors"))]).fails(1, "cannot open");
+    gaze_detr(&["dump", "--weights", &s(&w), &s(&d.join("nope.png")), "--out", &s(&d.join("o.safetensors"))])
+        .fails(1, "cannot open");
     assert!(!d.join("o.safetensors").exists());
 }

@@ -165,9 +165,19 @@ fn weights_and_images_equal_detect_then_detections() {
     ])
     .ok();
     let via = dir.join("via.json");
-    gaze_detr(&["eval".into(), "--annotations".into(), s(&gt), "--detections".into(), s(&dets), "--report".into(), s(&via)]).ok();
+    gaze_detr(&[
+        "eval".into(),
+        "--annotations".into(),
+        s(&gt),
+        "--detections".into(),
+        s(&dets),
+        "--report".into(),
+        s(&via),
+    ])
+    .ok();
     let (a, b) = (read_json(&direct), read_json(&via));
-    for k in ["map50", "precision", "recall", "f1", "threshold", "gt", "detections", "images", "images_without_targets"] {
+    for k in ["map50", "precision", "recall", "f1", "threshold", "gt", "detections", "images", "images_without_targets"]
+    {
         assert_eq!(a[k], b[k], "{k}");
     }
     assert_eq!(a["by_area"], b["by_area"]);

@@ -13,7 +13,13 @@ fn references(text: &str, modules: &BTreeSet<String>) -> BTreeSet<String> {
     for (i, _) in text.match_indices("crate::") {
         let rest = &text[i + "crate::".len()..];
         let names: Vec<&str> = match rest.strip_prefix('{') {
-            Some(group) => group.split('}').next().unwrap_or("").split(',').map(|n| n.trim().split("::").next().unwrap_or("")).collect(),
+            Some(group) => group
+                .split('}')
+                .next()
+                .unwrap_or("")
+                .split(',')
+                .map(|n| n.trim().split("::").next().unwrap_or(""))
+                .collect(),
             None => vec![rest.split(|c: char| !(c.is_alphanumeric() || c == '_')).next().unwrap_or("")],
         };
         out.extend(names.into_iter().filter(|n| modules.contains(*n)).map(str::to_owned));
@@ -50,7 +56,11 @@ fn modules_form_no_cycle() {
     // Kahn's algorithm: repeatedly remove modules that import nothing left.
     let mut left = edges.clone();
     while !left.is_empty() {
-        let ready: Vec<String> = left.iter().filter(|(_, deps)| deps.iter().all(|d| !left.contains_key(d))).map(|(m, _)| m.clone()).collect();
+        let ready: Vec<String> = left
+            .iter()
+            .filter(|(_, deps)| deps.iter().all(|d| !left.contains_key(d)))
+            .map(|(m, _)| m.clone())
+            .collect();
         assert!(!ready.is_empty(), "import cycle among {:?}", left);
         for m in ready {
             left.remove(&m);

@@ -69,7 +69,9 @@ fn check_events(p: &Path, frames: usize) -> Vec<Value> {
         let before = state.get(&id).copied();
         match ev {
             "alarm" => assert_eq!(before, None, "second alarm of track {id}"),
-            "update" | "lost" => assert!(matches!(before, Some("alarm" | "update")), "{ev} of track {id} after {before:?}"),
+            "update" | "lost" => {
+                assert!(matches!(before, Some("alarm" | "update")), "{ev} of track {id} after {before:?}")
+            }
             other => panic!("unknown event {other}"),
         }
         state.insert(id, if ev == "lost" { "lost" } else { "update" });
@@ -93,7 +95,20 @@ fn raw_y16_frames_on_stdin() {
     let bytes = raw_frames(fw, fh, n);
     // Threshold 0: every one of the tiny model's 40 detections feeds the
     // tracker, so tracks are confirmed and events written.
-    let a = args(&["watch", "--weights", &s(&w), "--raw", "160x128", "-", "--events", &s(&events), "--threads", "2", "--threshold", "0"]);
+    let a = args(&[
+        "watch",
+        "--weights",
+        &s(&w),
+        "--raw",
+        "160x128",
+        "-",
+        "--events",
+        &s(&events),
+        "--threads",
+        "2",
+        "--threshold",
+        "0",
+    ]);
     let run = with_stdin(&a, &bytes).ok();
     assert!(run.stdout.contains(&format!("frames: {n} read, {n} processed, 0 dropped, 0 failed")), "{}", run.stdout);
     let ev = check_events(&events, n);
@@ -121,12 +136,29 @@ fn realtime_drops_are_accounted_for() {
     let events = dir.join("events.jsonl");
     let report = dir.join("report.json");
     let a = args(&[
-        "watch", "--weights", &s(&weights("tiny_m4")), "--raw", "160x128", &s(&raw), "--events", &s(&events), "--fps", "500",
-        "--realtime", "--threads", "1", "--report", &s(&report),
+        "watch",
+        "--weights",
+        &s(&weights("tiny_m4")),
+        "--raw",
+        "160x128",
+        &s(&raw),
+        "--events",
+        &s(&events),
+        "--fps",
+        "500",
+        "--realtime",
+        "--threads",
+        "1",
+        "--report",
+        &s(&report),
     ]);
     gaze_detr(&a).ok();
     let r = read_json(&report);
-    let (read, done, dropped) = (r["frames_read"].as_u64().unwrap(), r["frames_processed"].as_u64().unwrap(), r["frames_dropped"].as_u64().unwrap());
+    let (read, done, dropped) = (
+        r["frames_read"].as_u64().unwrap(),
+        r["frames_processed"].as_u64().unwrap(),
+        r["frames_dropped"].as_u64().unwrap(),
+    );
     // Every frame is read; each is processed or dropped (which depends on
     // the machine's speed, so only the accounting is checked).
     assert_eq!(read, 12);
@@ -151,7 +183,10 @@ fn folder_of_sequences_with_annotations_and_drawings() {
         for t in 0..4 {
             let f = seq.frame(t);
             let name = format!("s{sq}_f{t}.png");
-            image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(w as u32, h as u32, f.pixels).unwrap().save(frames.join(&name)).unwrap();
+            image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(w as u32, h as u32, f.pixels)
+                .unwrap()
+                .save(frames.join(&name))
+                .unwrap();
             let id = images.len() + 1;
             images.push(serde_json::json!({"id": id, "file_name": name, "seq": sq, "frame": t}));
             for b in &f.truth {
@@ -165,8 +200,20 @@ fn folder_of_sequences_with_annotations_and_drawings() {
     std::fs::write(&gt, serde_json::json!({"images": images, "annotations": anns}).to_string()).unwrap();
     let (events, report, draw) = (dir.join("events.jsonl"), dir.join("report.json"), dir.join("draw"));
     let a = args(&[
-        "watch", "--weights", &s(&weights("tiny_m4")), &s(&frames), "--events", &s(&events), "--annotations", &s(&gt), "--report",
-        &s(&report), "--draw", &s(&draw), "--threshold", "0",
+        "watch",
+        "--weights",
+        &s(&weights("tiny_m4")),
+        &s(&frames),
+        "--events",
+        &s(&events),
+        "--annotations",
+        &s(&gt),
+        "--report",
+        &s(&report),
+        "--draw",
+        &s(&draw),
+        "--threshold",
+        "0",
     ]);
     let run = gaze_detr(&a).ok();
     assert!(run.stdout.contains("evaluation over 8 annotated frame(s) (4 target-free)"), "{}", run.stdout);
@@ -199,8 +246,10 @@ fn usage_errors() {
     let w = s(&weights("tiny_m4"));
     gaze_detr(&args(&["watch", "--weights", &w, "-", "--events", &ev])).fails(2, "needs --raw");
     gaze_detr(&args(&["watch", "--weights", &w, "-", "--raw", "16x", "--events", &ev])).fails(2, "WIDTHxHEIGHT");
-    gaze_detr(&args(&["watch", "--weights", &w, "-", "--raw", "16x16", "--events", &ev, "--realtime"])).fails(2, "--realtime needs --fps");
+    gaze_detr(&args(&["watch", "--weights", &w, "-", "--raw", "16x16", "--events", &ev, "--realtime"]))
+        .fails(2, "--realtime needs --fps");
     gaze_detr(&args(&["watch", "--weights", &w, "-", "--raw", "16x16"])).fails(2, "needs --events");
     gaze_detr(&args(&["watch", "--weights", &w, "--events", &ev])).fails(2, "needs a SOURCE");
-    gaze_detr(&args(&["watch", "--weights", &w, &s(&dir.join("nothing-*.png")), "--events", &ev])).fails(1, "no file matches");
+    gaze_detr(&args(&["watch", "--weights", &w, &s(&dir.join("nothing-*.png")), "--events", &ev]))
+        .fails(1, "no file matches");
 }

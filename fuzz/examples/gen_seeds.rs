@@ -10,7 +10,9 @@
 use std::path::Path;
 
 use engine_core::format::WeightDtype;
-use gaze_detr_fuzz::seeds::{checkpoint_state_dict, converted_file, frame_seeds, module_sets, pth_pickle_seed, small_config};
+use gaze_detr_fuzz::seeds::{
+    checkpoint_state_dict, converted_file, frame_seeds, module_sets, pth_pickle_seed, small_config,
+};
 
 fn write(dir: &Path, name: &str, bytes: &[u8]) -> std::io::Result<()> {
     std::fs::create_dir_all(dir)?;
@@ -34,7 +36,11 @@ fn main() -> std::io::Result<()> {
         }
         // DINO-shaped state dicts for the converter.
         if name == "m0" || name == "m4" {
-            write(&root.join("safetensors_convert"), &format!("{name}_ckpt.safetensors"), &checkpoint_state_dict(&cfg, seed))?;
+            write(
+                &root.join("safetensors_convert"),
+                &format!("{name}_ckpt.safetensors"),
+                &checkpoint_state_dict(&cfg, seed),
+            )?;
         }
     }
     let m4 = module_sets()[4].1;

@@ -104,7 +104,12 @@ pub fn pth(data: &[u8]) {
         for select in [Select::Auto, Select::Key("ema".into()), Select::Path(vec!["model".into()])] {
             if let Ok(tensors) = pth::read_state_dict(data, select, &limits) {
                 for t in &tensors {
-                    assert_eq!(t.data.len(), t.numel().saturating_mul(t.dtype.size()), "tensor `{}`: data length", t.name);
+                    assert_eq!(
+                        t.data.len(),
+                        t.numel().saturating_mul(t.dtype.size()),
+                        "tensor `{}`: data length",
+                        t.name
+                    );
                 }
             }
         }
@@ -126,7 +131,8 @@ pub fn pth(data: &[u8]) {
 /// carries none). Returns how many tensors `Select::Auto` read.
 pub fn pth_pickle(data: &[u8]) -> usize {
     let (storages, pickle) = unpack_pth_pieces(data);
-    let names: Vec<String> = storages.iter().map(|(k, _)| format!("archive/data/{}", String::from_utf8_lossy(k))).collect();
+    let names: Vec<String> =
+        storages.iter().map(|(k, _)| format!("archive/data/{}", String::from_utf8_lossy(k))).collect();
     let mut entries: Vec<(&str, &[u8])> = vec![("archive/data.pkl", pickle), ("archive/byteorder", b"little")];
     entries.extend(names.iter().map(String::as_str).zip(storages.iter().map(|(_, d)| *d)));
     let zip = stored_zip(&entries);
@@ -179,7 +185,9 @@ fn unpack_pth_pieces(data: &[u8]) -> (Vec<Piece<'_>>, &[u8]) {
         let Some((&kl, r)) = rest.split_first() else { break };
         let Some((key, r)) = r.split_at_checked(usize::from(kl)) else { break };
         let Some((len, r)) = r.split_first_chunk::<4>() else { break };
-        let Some((d, r)) = usize::try_from(u32::from_le_bytes(*len)).ok().and_then(|l| r.split_at_checked(l)) else { break };
+        let Some((d, r)) = usize::try_from(u32::from_le_bytes(*len)).ok().and_then(|l| r.split_at_checked(l)) else {
+            break;
+        };
         storages.push((key, d));
         rest = r;
     }
@@ -320,11 +328,18 @@ pub fn frame(data: &[u8]) {
     let Loaded { model, ws } = &mut *guard;
     match infer(model, ws, &frame) {
         Ok(out) => {
-            assert!(w > 0 && h > 0 && w <= engine_core::format::limits::MAX_FRAME_SIDE && h <= engine_core::format::limits::MAX_FRAME_SIDE);
+            assert!(
+                w > 0
+                    && h > 0
+                    && w <= engine_core::format::limits::MAX_FRAME_SIDE
+                    && h <= engine_core::format::limits::MAX_FRAME_SIDE
+            );
             check_output(model, &out, true);
         }
         Err(InferError::EmptyFrame) => assert!(w == 0 || h == 0),
-        Err(InferError::FrameTooLarge { .. }) => assert!(w > engine_core::format::limits::MAX_FRAME_SIDE || h > engine_core::format::limits::MAX_FRAME_SIDE),
+        Err(InferError::FrameTooLarge { .. }) => {
+            assert!(w > engine_core::format::limits::MAX_FRAME_SIDE || h > engine_core::format::limits::MAX_FRAME_SIDE)
+        }
         Err(InferError::FrameSize { expected, found }) => assert!(expected != found),
         Err(e) => panic!("internal error on a frame: {e}"),
     }

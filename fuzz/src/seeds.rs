@@ -5,7 +5,9 @@
 
 use std::collections::HashMap;
 
-use engine_core::format::{self, ModelConfig, Modules, PaqiConfig, Source, WeightDtype, FORMAT_NAME, META_CONFIG, META_FORMAT};
+use engine_core::format::{
+    self, ModelConfig, Modules, PaqiConfig, Source, WeightDtype, FORMAT_NAME, META_CONFIG, META_FORMAT,
+};
 use safetensors::tensor::{Dtype, TensorView};
 
 /// A small configuration (d_model 8, one block per stage, 64x64 input).
@@ -116,7 +118,11 @@ pub fn checkpoint_state_dict(cfg: &ModelConfig, seed: u64) -> Vec<u8> {
             Source::FoldedConvBias { .. } => {}
         }
     }
-    put("label_enc.weight".into(), vec![cfg.num_classes + 1, cfg.d_model], vec![0.0; (cfg.num_classes + 1) * cfg.d_model]);
+    put(
+        "label_enc.weight".into(),
+        vec![cfg.num_classes + 1, cfg.d_model],
+        vec![0.0; (cfg.num_classes + 1) * cfg.d_model],
+    );
     serialize(&out, None)
 }
 

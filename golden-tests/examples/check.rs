@@ -17,7 +17,13 @@ fn main() {
     for f in frames.iter().filter(|f| a.get(3).is_none_or(|x| x == *f)) {
         let t = std::time::Instant::now();
         let out = check_case(&model, &mut ws, &case, f).unwrap();
-        println!("== {} / {f}: {} failures, forced ranking: {} ({:?})", a[2], out.failures.len(), out.forced, t.elapsed());
+        println!(
+            "== {} / {f}: {} failures, forced ranking: {} ({:?})",
+            a[2],
+            out.failures.len(),
+            out.forced,
+            t.elapsed()
+        );
         for l in &out.lines {
             println!("  {l}");
         }

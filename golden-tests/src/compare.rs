@@ -125,11 +125,7 @@ impl fmt::Display for Report {
 fn badness(a: f64, b: f64, atol: f64, rtol: f64) -> (f64, bool) {
     if !a.is_finite() || !b.is_finite() {
         let same = (a.is_nan() && b.is_nan()) || a == b;
-        return if same {
-            (0.0, true)
-        } else {
-            (f64::INFINITY, false)
-        };
+        return if same { (0.0, true) } else { (f64::INFINITY, false) };
     }
     let err = (a - b).abs();
     let bound = atol + rtol * b.abs();
@@ -210,14 +206,7 @@ fn compare_values(
 /// element `|a - b| <= atol + rtol * |b|` (computed in f64), and non-finite
 /// values match exactly (the same infinity, or NaN against NaN). `shape` is
 /// the expected shape; its element count must equal both lengths.
-pub fn compare_close(
-    name: &str,
-    actual: &[f32],
-    expected: &[f32],
-    shape: &[usize],
-    atol: f64,
-    rtol: f64,
-) -> Report {
+pub fn compare_close(name: &str, actual: &[f32], expected: &[f32], shape: &[usize], atol: f64, rtol: f64) -> Report {
     compare_values(
         name,
         actual.iter().map(|&x| f64::from(x)),
@@ -229,13 +218,7 @@ pub fn compare_close(
 }
 
 /// [`compare_close`] with the atol / rtol of a fixture's [`StageTolerance`].
-pub fn compare_stage(
-    name: &str,
-    actual: &[f32],
-    expected: &[f32],
-    shape: &[usize],
-    tol: &StageTolerance,
-) -> Report {
+pub fn compare_stage(name: &str, actual: &[f32], expected: &[f32], shape: &[usize], tol: &StageTolerance) -> Report {
     compare_close(name, actual, expected, shape, tol.atol, tol.rtol)
 }
 
@@ -250,11 +233,7 @@ pub fn compare_exact_i64(name: &str, actual: &[i64], expected: &[i64], shape: &[
             shape,
             0.0,
             0.0,
-            format!(
-                "{} actual vs {} expected elements for shape {shape:?}",
-                actual.len(),
-                expected.len()
-            ),
+            format!("{} actual vs {} expected elements for shape {shape:?}", actual.len(), expected.len()),
         );
     }
     let mut violations = 0;
@@ -387,8 +366,7 @@ pub fn compare_topk_sets(
         mismatch: None,
         passed: false,
     };
-    if actual_idx.len() != expected_idx.len() || expected_idx.len() != expected_scores_sorted.len()
-    {
+    if actual_idx.len() != expected_idx.len() || expected_idx.len() != expected_scores_sorted.len() {
         r.mismatch = Some(format!(
             "{} actual vs {} expected indices ({} scores)",
             actual_idx.len(),
@@ -416,11 +394,7 @@ pub fn compare_topk_sets(
             r.missing_required.push(idx);
         }
     }
-    r.unexpected = actual_idx
-        .iter()
-        .copied()
-        .filter(|i| !expected.contains(i))
-        .collect();
+    r.unexpected = actual_idx.iter().copied().filter(|i| !expected.contains(i)).collect();
     // Sizes are equal, so #unexpected = #missing; all of them must come from
     // the near-boundary group.
     r.passed = r.missing_required.is_empty() && r.unexpected.len() <= r.near_boundary;
@@ -502,13 +476,9 @@ pub fn compare_ranked(
     while start < n {
         let mut end = start + 1;
         while end < n {
-            let gap =
-                f64::from(expected_scores_sorted[end - 1]) - f64::from(expected_scores_sorted[end]);
+            let gap = f64::from(expected_scores_sorted[end - 1]) - f64::from(expected_scores_sorted[end]);
             if gap.abs() > tol {
-                r.min_gap_relied_on = Some(
-                    r.min_gap_relied_on
-                        .map_or(gap.abs(), |g: f64| g.min(gap.abs())),
-                );
+                r.min_gap_relied_on = Some(r.min_gap_relied_on.map_or(gap.abs(), |g: f64| g.min(gap.abs())));
                 break;
             }
             end += 1;
@@ -552,19 +522,12 @@ impl RowMatch {
     /// The matched pairs as two parallel lists of rows, (expected, actual),
     /// in expected order: select them with [`select_along_axis`] and compare.
     pub fn pairs(&self) -> (Vec<usize>, Vec<usize>) {
-        self.actual_row_for_expected
-            .iter()
-            .enumerate()
-            .filter_map(|(j, a)| a.map(|a| (j, a)))
-            .unzip()
+        self.actual_row_for_expected.iter().enumerate().filter_map(|(j, a)| a.map(|a| (j, a))).unzip()
     }
 
     /// Number of expected rows without a partner.
     pub fn unmatched_expected(&self) -> usize {
-        self.actual_row_for_expected
-            .iter()
-            .filter(|a| a.is_none())
-            .count()
+        self.actual_row_for_expected.iter().filter(|a| a.is_none()).count()
     }
 }
 
@@ -593,16 +556,8 @@ pub fn match_rows_by_key(actual_keys: &[i64], expected_keys: &[i64]) -> Result<R
         }
         actual_row_for_expected.push(a);
     }
-    let unmatched_actual = used
-        .iter()
-        .enumerate()
-        .filter(|(_, &u)| !u)
-        .map(|(i, _)| i)
-        .collect();
-    Ok(RowMatch {
-        actual_row_for_expected,
-        unmatched_actual,
-    })
+    let unmatched_actual = used.iter().enumerate().filter(|(_, &u)| !u).map(|(i, _)| i).collect();
+    Ok(RowMatch { actual_row_for_expected, unmatched_actual })
 }
 
 /// Keys for all N_q decoder queries: the N_d two-stage queries are keyed by
@@ -621,18 +576,9 @@ pub fn decoder_query_keys(topk_indices: &[i64], n_extra: usize) -> Vec<i64> {
 /// comes from [`decoder_query_keys`] (so queries are identified by their
 /// token, not by their unstable row). Distinct (query, label) pairs get
 /// distinct keys.
-pub fn detection_keys(
-    query_index: &[i64],
-    labels: &[i64],
-    query_keys: &[i64],
-    classes: usize,
-) -> Result<Vec<i64>> {
+pub fn detection_keys(query_index: &[i64], labels: &[i64], query_keys: &[i64], classes: usize) -> Result<Vec<i64>> {
     if query_index.len() != labels.len() {
-        return Err(Error::invalid(format!(
-            "{} query indices vs {} labels",
-            query_index.len(),
-            labels.len()
-        )));
+        return Err(Error::invalid(format!("{} query indices vs {} labels", query_index.len(), labels.len())));
     }
     let classes = i64::try_from(classes).map_err(|_| Error::invalid("too many classes"))?;
     query_index
@@ -645,9 +591,7 @@ pub fn detection_keys(
                     .checked_mul(classes)
                     .and_then(|k| k.checked_add(l))
                     .ok_or_else(|| Error::invalid("detection key overflows")),
-                _ => Err(Error::invalid(format!(
-                    "detection with query {q} / label {l} is out of range"
-                ))),
+                _ => Err(Error::invalid(format!("detection with query {q} / label {l} is out of range"))),
             }
         })
         .collect()
@@ -663,21 +607,14 @@ pub fn select_along_axis<T: Copy>(
     indices: &[usize],
 ) -> Result<(Vec<T>, Vec<usize>)> {
     if axis >= shape.len() {
-        return Err(Error::invalid(format!(
-            "axis {axis} out of range for shape {shape:?}"
-        )));
+        return Err(Error::invalid(format!("axis {axis} out of range for shape {shape:?}")));
     }
     if shape.iter().product::<usize>() != data.len() {
-        return Err(Error::invalid(format!(
-            "{} elements do not fit shape {shape:?}",
-            data.len()
-        )));
+        return Err(Error::invalid(format!("{} elements do not fit shape {shape:?}", data.len())));
     }
     let dim = shape[axis];
     if let Some(&bad) = indices.iter().find(|&&i| i >= dim) {
-        return Err(Error::invalid(format!(
-            "index {bad} out of range for axis of size {dim}"
-        )));
+        return Err(Error::invalid(format!("index {bad} out of range for axis of size {dim}")));
     }
     let outer: usize = shape[..axis].iter().product();
     let inner: usize = shape[axis + 1..].iter().product();
@@ -742,12 +679,7 @@ impl Detections<'_> {
     }
 
     fn box_at(&self, i: usize) -> [f32; 4] {
-        [
-            self.boxes[4 * i],
-            self.boxes[4 * i + 1],
-            self.boxes[4 * i + 2],
-            self.boxes[4 * i + 3],
-        ]
+        [self.boxes[4 * i], self.boxes[4 * i + 1], self.boxes[4 * i + 2], self.boxes[4 * i + 3]]
     }
 }
 
@@ -783,10 +715,7 @@ impl DetectionMatch {
 
     /// Largest |score difference| among the pairs (0 when none).
     pub fn max_score_diff(&self) -> f64 {
-        self.pairs
-            .iter()
-            .map(|p| p.score_diff.abs())
-            .fold(0.0, f64::max)
+        self.pairs.iter().map(|p| p.score_diff.abs()).fold(0.0, f64::max)
     }
 }
 
@@ -808,11 +737,7 @@ impl fmt::Display for DetectionMatch {
 /// score first), each with the not-yet-taken actual detection of the same
 /// label and the highest box IoU, if that IoU is at least `min_iou`.
 /// Compare `score_diff` of the pairs against the score tolerance.
-pub fn match_detections(
-    actual: Detections<'_>,
-    expected: Detections<'_>,
-    min_iou: f64,
-) -> Result<DetectionMatch> {
+pub fn match_detections(actual: Detections<'_>, expected: Detections<'_>, min_iou: f64) -> Result<DetectionMatch> {
     let na = actual.len()?;
     let ne = expected.len()?;
     let mut taken = vec![false; na];

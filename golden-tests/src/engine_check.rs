@@ -112,7 +112,8 @@ impl CheckOutcome {
 /// `GAZE_KERNELS=portable|reference|avx2|auto` to pick one (an unknown name
 /// means `auto`).
 pub fn host_kernels() -> (KernelMode, CpuFeatures) {
-    let mode = engine_std::bench::parse_kernels(std::env::var("GAZE_KERNELS").ok().as_deref()).unwrap_or(KernelMode::Auto);
+    let mode =
+        engine_std::bench::parse_kernels(std::env::var("GAZE_KERNELS").ok().as_deref()).unwrap_or(KernelMode::Auto);
     (mode, engine_std::threads::host_cpu())
 }
 
@@ -161,9 +162,16 @@ pub fn check_case(model: &Model, ws: &mut Workspace, case: &Case, frame_name: &s
         // Peak cells must be the same (their coordinates are exact f32).
         let (shape, ep) = expected.f32("paqi.peaks")?;
         let (_, ap) = natural.f32("paqi.peaks")?;
-        let same_cells = ep.len() == ap.len() && ep.chunks(3).zip(ap.chunks(3)).all(|(e, a)| e[0] == a[0] && e[1] == a[1]);
+        let same_cells =
+            ep.len() == ap.len() && ep.chunks(3).zip(ap.chunks(3)).all(|(e, a)| e[0] == a[0] && e[1] == a[1]);
         let m = tol.margin("paqi.peak_relative_margin_min").unwrap_or(f64::INFINITY);
-        out.push(same_cells, format!("{} paqi.peaks cells {shape:?} (relative peak margin {m:e})", if same_cells { "PASS" } else { "FAIL" }));
+        out.push(
+            same_cells,
+            format!(
+                "{} paqi.peaks cells {shape:?} (relative peak margin {m:e})",
+                if same_cells { "PASS" } else { "FAIL" }
+            ),
+        );
     }
 
     // Run 2 (if needed): the reference ranking forced, then every stage.
@@ -179,7 +187,8 @@ pub fn check_case(model: &Model, ws: &mut Workspace, case: &Case, frame_name: &s
             continue;
         }
         match name.as_str() {
-            "post.scores" | "post.boxes" | "post.labels" | "post.query_index" | "enc.topk_indices" | "paqi.accepted" => continue,
+            "post.scores" | "post.boxes" | "post.labels" | "post.query_index" | "enc.topk_indices"
+            | "paqi.accepted" => continue,
             _ => {}
         }
         if t.data.dtype_name() == "I64" {
@@ -213,19 +222,27 @@ pub fn check_case(model: &Model, ws: &mut Workspace, case: &Case, frame_name: &s
     let (ei, ai) = m.pairs();
     let unmatched = m.unmatched_expected();
     let set_ok = unmatched == 0 || post_margin <= ps_tol.atol + ps_tol.rtol;
-    out.push(set_ok, format!(
-        "{} post detections: {} of {} matched by (query, label); boundary margin {post_margin:e}",
-        if set_ok { "PASS" } else { "FAIL" }, ai.len(), ek.len()
-    ));
+    out.push(
+        set_ok,
+        format!(
+            "{} post detections: {} of {} matched by (query, label); boundary margin {post_margin:e}",
+            if set_ok { "PASS" } else { "FAIL" },
+            ai.len(),
+            ek.len()
+        ),
+    );
     let (_, es) = expected.f32("post.scores")?;
     let (_, asc) = full.f32("post.scores")?;
     let (_, eb) = expected.f32("post.boxes")?;
     let (_, ab) = full.f32("post.boxes")?;
-    let pick = |v: &[f32], idx: &[usize], w: usize| -> Vec<f32> { idx.iter().flat_map(|&i| v[i * w..(i + 1) * w].to_vec()).collect() };
+    let pick = |v: &[f32], idx: &[usize], w: usize| -> Vec<f32> {
+        idx.iter().flat_map(|&i| v[i * w..(i + 1) * w].to_vec()).collect()
+    };
     let n = ai.len();
     let r = compare_stage("post.scores (matched)", &pick(asc, &ai, 1), &pick(es, &ei, 1), &[n], &ps_tol);
     out.push(r.passed, r.to_string());
-    let r = compare_stage("post.boxes (matched)", &pick(ab, &ai, 4), &pick(eb, &ei, 4), &[n, 4], &tol.stage("post.boxes")?);
+    let r =
+        compare_stage("post.boxes (matched)", &pick(ab, &ai, 4), &pick(eb, &ei, 4), &[n, 4], &tol.stage("post.boxes")?);
     out.push(r.passed, r.to_string());
     Ok(out)
 }
@@ -277,6 +294,7 @@ pub fn convert_case_as(case: &Case, source: &Path, dtype: engine_core::format::W
     } else {
         converters::InputKind::Safetensors
     };
-    let out = converters::convert(&bytes, kind, &opts).map_err(|e| Error::invalid(format!("convert {}: {e}", source.display())))?;
+    let out = converters::convert(&bytes, kind, &opts)
+        .map_err(|e| Error::invalid(format!("convert {}: {e}", source.display())))?;
     Ok(out.bytes)
 }

@@ -61,14 +61,9 @@ impl fmt::Display for Error {
                 write!(f, "{what}: invalid safetensors data: {source}")
             }
             Error::Invalid(msg) => f.write_str(msg),
-            Error::HashMismatch {
-                name,
-                expected,
-                actual,
-            } => write!(
-                f,
-                "{name}: sha256 mismatch: manifest says {expected}, generated {actual}"
-            ),
+            Error::HashMismatch { name, expected, actual } => {
+                write!(f, "{name}: sha256 mismatch: manifest says {expected}, generated {actual}")
+            }
         }
     }
 }
@@ -86,16 +81,10 @@ impl std::error::Error for Error {
 
 /// Reads a whole file, attaching the path to the error.
 pub(crate) fn read_file(path: &std::path::Path) -> Result<Vec<u8>> {
-    std::fs::read(path).map_err(|source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    })
+    std::fs::read(path).map_err(|source| Error::Io { path: path.to_path_buf(), source })
 }
 
 /// Reads a whole UTF-8 file, attaching the path to the error.
 pub(crate) fn read_text(path: &std::path::Path) -> Result<String> {
-    std::fs::read_to_string(path).map_err(|source| Error::Io {
-        path: path.to_path_buf(),
-        source,
-    })
+    std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_path_buf(), source })
 }

@@ -91,11 +91,7 @@ pub fn list_cases_in(suite: Suite, dir: &Path) -> Result<Vec<Case>> {
     let mut cases = Vec::new();
     for entry in read_dir(dir)? {
         if entry.path.is_dir() {
-            cases.push(Case {
-                suite,
-                name: entry.name,
-                dir: entry.path,
-            });
+            cases.push(Case { suite, name: entry.name, dir: entry.path });
         }
     }
     cases.sort_by(|a, b| a.name.cmp(&b.name));
@@ -109,18 +105,12 @@ struct DirEntry {
 
 /// Directory entries with UTF-8 names (others are skipped), unsorted.
 fn read_dir(dir: &Path) -> Result<Vec<DirEntry>> {
-    let io = |source| Error::Io {
-        path: dir.to_path_buf(),
-        source,
-    };
+    let io = |source| Error::Io { path: dir.to_path_buf(), source };
     let mut out = Vec::new();
     for entry in std::fs::read_dir(dir).map_err(io)? {
         let entry = entry.map_err(io)?;
         if let Ok(name) = entry.file_name().into_string() {
-            out.push(DirEntry {
-                name,
-                path: entry.path(),
-            });
+            out.push(DirEntry { name, path: entry.path() });
         }
     }
     Ok(out)
@@ -204,10 +194,7 @@ impl Case {
         match hits.len() {
             1 => Ok(hits.remove(0)),
             0 => Ok(exact),
-            _ => Err(Error::invalid(format!(
-                "frame `{frame}`: several candidate PNGs under {}",
-                dir.display()
-            ))),
+            _ => Err(Error::invalid(format!("frame `{frame}`: several candidate PNGs under {}", dir.display()))),
         }
     }
 }
@@ -254,24 +241,15 @@ impl CaseConfig {
 
     /// Parses a `config.json` document; `what` names it in errors.
     pub fn from_json(text: &str, what: &str) -> Result<CaseConfig> {
-        let raw: Value = serde_json::from_str(text).map_err(|source| Error::Json {
-            what: what.to_string(),
-            source,
-        })?;
-        let modules = raw
-            .get("modules")
-            .ok_or_else(|| Error::invalid(format!("{what}: missing key `modules`")))?;
+        let raw: Value = serde_json::from_str(text).map_err(|source| Error::Json { what: what.to_string(), source })?;
+        let modules = raw.get("modules").ok_or_else(|| Error::invalid(format!("{what}: missing key `modules`")))?;
         let flag = |key: &str| {
             modules
                 .get(key)
                 .and_then(Value::as_bool)
                 .ok_or_else(|| Error::invalid(format!("{what}: `modules.{key}` is not a bool")))
         };
-        let modules = Modules {
-            priority_head: flag("priority_head")?,
-            rpfm: flag("rpfm")?,
-            paqi: flag("paqi")?,
-        };
+        let modules = Modules { priority_head: flag("priority_head")?, rpfm: flag("rpfm")?, paqi: flag("paqi")? };
         Ok(CaseConfig { modules, raw })
     }
 }
@@ -335,24 +313,18 @@ impl Expected {
     /// Parses safetensors bytes; `what` names the buffer in errors. Only F32
     /// and I64 tensors are accepted; anything else is an error.
     pub fn from_bytes(bytes: &[u8], what: &str) -> Result<Expected> {
-        let st = SafeTensors::deserialize(bytes).map_err(|source| Error::SafeTensors {
-            what: what.to_string(),
-            source,
-        })?;
+        let st =
+            SafeTensors::deserialize(bytes).map_err(|source| Error::SafeTensors { what: what.to_string(), source })?;
         let mut tensors = BTreeMap::new();
         for (name, view) in st.iter() {
             let raw = view.data();
             let data = match view.dtype() {
-                Dtype::F32 => TensorData::F32(
-                    raw.chunks_exact(4)
-                        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                        .collect(),
-                ),
+                Dtype::F32 => {
+                    TensorData::F32(raw.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+                }
                 Dtype::I64 => TensorData::I64(
                     raw.chunks_exact(8)
-                        .map(|c| {
-                            i64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]])
-                        })
+                        .map(|c| i64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
                         .collect(),
                 ),
                 other => {
@@ -361,19 +333,10 @@ impl Expected {
                     )))
                 }
             };
-            tensors.insert(
-                name.to_string(),
-                Tensor {
-                    shape: view.shape().to_vec(),
-                    data,
-                },
-            );
+            tensors.insert(name.to_string(), Tensor { shape: view.shape().to_vec(), data });
         }
-        let (_, header) =
-            SafeTensors::read_metadata(bytes).map_err(|source| Error::SafeTensors {
-                what: what.to_string(),
-                source,
-            })?;
+        let (_, header) = SafeTensors::read_metadata(bytes)
+            .map_err(|source| Error::SafeTensors { what: what.to_string(), source })?;
         let metadata = header
             .metadata()
             .as_ref()
@@ -390,14 +353,8 @@ impl Expected {
     /// Shape and data of the F32 tensor `name`.
     pub fn f32(&self, name: &str) -> Result<(&[usize], &[f32])> {
         match self.tensors.get(name) {
-            Some(Tensor {
-                shape,
-                data: TensorData::F32(d),
-            }) => Ok((shape, d)),
-            Some(t) => Err(Error::invalid(format!(
-                "stage `{name}` is {}, expected F32",
-                t.data.dtype_name()
-            ))),
+            Some(Tensor { shape, data: TensorData::F32(d) }) => Ok((shape, d)),
+            Some(t) => Err(Error::invalid(format!("stage `{name}` is {}, expected F32", t.data.dtype_name()))),
             None => Err(Error::invalid(format!("stage `{name}` is missing"))),
         }
     }
@@ -405,14 +362,8 @@ impl Expected {
     /// Shape and data of the I64 tensor `name`.
     pub fn i64(&self, name: &str) -> Result<(&[usize], &[i64])> {
         match self.tensors.get(name) {
-            Some(Tensor {
-                shape,
-                data: TensorData::I64(d),
-            }) => Ok((shape, d)),
-            Some(t) => Err(Error::invalid(format!(
-                "stage `{name}` is {}, expected I64",
-                t.data.dtype_name()
-            ))),
+            Some(Tensor { shape, data: TensorData::I64(d) }) => Ok((shape, d)),
+            Some(t) => Err(Error::invalid(format!("stage `{name}` is {}, expected I64", t.data.dtype_name()))),
             None => Err(Error::invalid(format!("stage `{name}` is missing"))),
         }
     }
@@ -422,10 +373,8 @@ impl Expected {
 /// which modules a model file has). Sorted.
 pub fn safetensors_names(path: &Path) -> Result<Vec<String>> {
     let bytes = read_file(path)?;
-    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|source| Error::SafeTensors {
-        what: path.display().to_string(),
-        source,
-    })?;
+    let (_, header) = SafeTensors::read_metadata(&bytes)
+        .map_err(|source| Error::SafeTensors { what: path.display().to_string(), source })?;
     let mut names: Vec<String> = header.tensors().into_keys().collect();
     names.sort();
     Ok(names)
@@ -466,10 +415,8 @@ impl Tolerances {
 
     /// Parses a tolerances document; `what` names it in errors.
     pub fn from_json(text: &str, what: &str) -> Result<Tolerances> {
-        let root: Value = serde_json::from_str(text).map_err(|source| Error::Json {
-            what: what.to_string(),
-            source,
-        })?;
+        let root: Value =
+            serde_json::from_str(text).map_err(|source| Error::Json { what: what.to_string(), source })?;
         let number = |v: &Value, key: &str, ctx: &str| -> Result<Option<f64>> {
             match v.get(key) {
                 None | Some(Value::Null) => Ok(None),
@@ -477,9 +424,7 @@ impl Tolerances {
                     .as_f64()
                     .filter(|x| x.is_finite())
                     .map(Some)
-                    .ok_or_else(|| {
-                        Error::invalid(format!("{what}: {ctx}.{key} is not a finite number"))
-                    }),
+                    .ok_or_else(|| Error::invalid(format!("{what}: {ctx}.{key} is not a finite number"))),
             }
         };
         let stages_obj = root
@@ -490,8 +435,7 @@ impl Tolerances {
         for (name, v) in stages_obj {
             let ctx = format!("stages[{name:?}]");
             let required = |key: &str| {
-                number(v, key, &ctx)?
-                    .ok_or_else(|| Error::invalid(format!("{what}: {ctx} is missing `{key}`")))
+                number(v, key, &ctx)?.ok_or_else(|| Error::invalid(format!("{what}: {ctx} is missing `{key}`")))
             };
             let tol = StageTolerance {
                 atol: required("atol")?,
@@ -500,21 +444,18 @@ impl Tolerances {
                 f64_max_rel: number(v, "f64_max_rel", &ctx)?,
             };
             if tol.atol < 0.0 || tol.rtol < 0.0 {
-                return Err(Error::invalid(format!(
-                    "{what}: {ctx} has a negative tolerance"
-                )));
+                return Err(Error::invalid(format!("{what}: {ctx} has a negative tolerance")));
             }
             stages.insert(name.clone(), tol);
         }
         let mut margins = BTreeMap::new();
         if let Some(m) = root.get("margins") {
-            let m = m
-                .as_object()
-                .ok_or_else(|| Error::invalid(format!("{what}: `margins` is not an object")))?;
+            let m = m.as_object().ok_or_else(|| Error::invalid(format!("{what}: `margins` is not an object")))?;
             for (name, v) in m {
-                let x = v.as_f64().filter(|x| x.is_finite()).ok_or_else(|| {
-                    Error::invalid(format!("{what}: margins[{name:?}] is not a finite number"))
-                })?;
+                let x = v
+                    .as_f64()
+                    .filter(|x| x.is_finite())
+                    .ok_or_else(|| Error::invalid(format!("{what}: margins[{name:?}] is not a finite number")))?;
                 margins.insert(name.clone(), x);
             }
         }
@@ -528,31 +469,18 @@ impl Tolerances {
             Some(v) => v
                 .as_array()
                 .and_then(|a| a.iter().map(|s| s.as_str().map(str::to_string)).collect())
-                .ok_or_else(|| {
-                    Error::invalid(format!("{what}: `omitted` is not an array of strings"))
-                })?,
+                .ok_or_else(|| Error::invalid(format!("{what}: `omitted` is not an array of strings")))?,
         };
-        Ok(Tolerances {
-            stages,
-            margins,
-            frame,
-            omitted,
-        })
+        Ok(Tolerances { stages, margins, frame, omitted })
     }
 
     /// The tolerance of `stage`.
     pub fn stage(&self, stage: &str) -> Result<StageTolerance> {
-        self.stages
-            .get(stage)
-            .copied()
-            .ok_or_else(|| Error::invalid(format!("no tolerance for stage `{stage}`")))
+        self.stages.get(stage).copied().ok_or_else(|| Error::invalid(format!("no tolerance for stage `{stage}`")))
     }
 
     /// The margin `name`.
     pub fn margin(&self, name: &str) -> Result<f64> {
-        self.margins
-            .get(name)
-            .copied()
-            .ok_or_else(|| Error::invalid(format!("no margin `{name}`")))
+        self.margins.get(name).copied().ok_or_else(|| Error::invalid(format!("no margin `{name}`")))
     }
 }

@@ -73,9 +73,7 @@ const MAY_BE_INF: &[&str] = &["enc.output_proposals", "enc.outputs_coord_unsig"]
 /// for which `srcs.{l}` or `rpfm.{l}` is stored or listed in `omitted`.
 pub fn count_levels(expected: &Expected, omitted: &[String]) -> usize {
     let known = |name: String| expected.get(&name).is_some() || omitted.contains(&name);
-    (0..)
-        .take_while(|l| known(format!("srcs.{l}")) || known(format!("rpfm.{l}")))
-        .count()
+    (0..).take_while(|l| known(format!("srcs.{l}")) || known(format!("rpfm.{l}"))).count()
 }
 
 /// Checks that `expected` holds exactly the stages of `modules` with the
@@ -91,10 +89,7 @@ pub fn check_stages(expected: &Expected, modules: Modules, omitted: &[String]) -
     let mut problems = Vec::new();
     let levels = count_levels(expected, omitted);
     if levels == 0 {
-        problems.push(
-            "neither `srcs.0` nor `rpfm.0` stored or omitted: cannot tell the number of levels"
-                .to_string(),
-        );
+        problems.push("neither `srcs.0` nor `rpfm.0` stored or omitted: cannot tell the number of levels".to_string());
     }
     let mut names = stage_names(modules, levels);
     for o in omitted {
@@ -104,11 +99,7 @@ pub fn check_stages(expected: &Expected, modules: Modules, omitted: &[String]) -
             problems.push(format!("stage `{o}` is listed as omitted but present"));
         }
     }
-    let required: Vec<(String, StageDtype)> = names
-        .iter()
-        .filter(|(n, _)| !omitted.contains(n))
-        .cloned()
-        .collect();
+    let required: Vec<(String, StageDtype)> = names.iter().filter(|(n, _)| !omitted.contains(n)).cloned().collect();
     names.extend(AUXILIARY_STAGES.iter().map(|&(n, d)| (n.to_string(), d)));
 
     // Presence and dtypes.
@@ -117,20 +108,18 @@ pub fn check_stages(expected: &Expected, modules: Modules, omitted: &[String]) -
         match (expected.get(name), dtype) {
             (None, _) if is_required => problems.push(format!("missing stage `{name}`")),
             (None, _) => {}
-            (Some(t), StageDtype::F32) if !matches!(t.data, TensorData::F32(_)) => problems.push(
-                format!("stage `{name}` is {}, expected F32", t.data.dtype_name()),
-            ),
-            (Some(t), StageDtype::I64) if !matches!(t.data, TensorData::I64(_)) => problems.push(
-                format!("stage `{name}` is {}, expected I64", t.data.dtype_name()),
-            ),
+            (Some(t), StageDtype::F32) if !matches!(t.data, TensorData::F32(_)) => {
+                problems.push(format!("stage `{name}` is {}, expected F32", t.data.dtype_name()))
+            }
+            (Some(t), StageDtype::I64) if !matches!(t.data, TensorData::I64(_)) => {
+                problems.push(format!("stage `{name}` is {}, expected I64", t.data.dtype_name()))
+            }
             _ => {}
         }
     }
     for name in expected.tensors.keys() {
         if !names.iter().any(|(n, _)| n == name) {
-            problems.push(format!(
-                "unexpected stage `{name}` for modules {modules:?} and {levels} levels"
-            ));
+            problems.push(format!("unexpected stage `{name}` for modules {modules:?} and {levels} levels"));
         }
     }
 
@@ -138,10 +127,7 @@ pub fn check_stages(expected: &Expected, modules: Modules, omitted: &[String]) -
     for (name, t) in &expected.tensors {
         if let TensorData::F32(d) = &t.data {
             let inf_ok = MAY_BE_INF.contains(&name.as_str());
-            let bad = d
-                .iter()
-                .filter(|x| !(x.is_finite() || (inf_ok && **x == f32::INFINITY)))
-                .count();
+            let bad = d.iter().filter(|x| !(x.is_finite() || (inf_ok && **x == f32::INFINITY))).count();
             if bad > 0 {
                 problems.push(format!("stage `{name}` has {bad} non-finite values"));
             }
@@ -151,17 +137,10 @@ pub fn check_stages(expected: &Expected, modules: Modules, omitted: &[String]) -
     let shape = |name: &str| expected.get(name).map(|t| t.shape.as_slice());
     let expect_shape = |name: &str, want: &[Option<usize>], problems: &mut Vec<String>| {
         if let Some(s) = shape(name) {
-            let ok = s.len() == want.len()
-                && s.iter().zip(want).all(|(&d, w)| w.is_none_or(|w| w == d));
+            let ok = s.len() == want.len() && s.iter().zip(want).all(|(&d, w)| w.is_none_or(|w| w == d));
             if !ok {
-                let want: Vec<String> = want
-                    .iter()
-                    .map(|w| w.map_or("?".to_string(), |w| w.to_string()))
-                    .collect();
-                problems.push(format!(
-                    "stage `{name}` has shape {s:?}, expected [{}]",
-                    want.join(", ")
-                ));
+                let want: Vec<String> = want.iter().map(|w| w.map_or("?".to_string(), |w| w.to_string())).collect();
+                problems.push(format!("stage `{name}` has shape {s:?}, expected [{}]", want.join(", ")));
             }
         }
     };
@@ -206,11 +185,7 @@ pub fn check_stages(expected: &Expected, modules: Modules, omitted: &[String]) -
     expect_shape("memory", &[s_tokens, c], &mut problems);
     expect_shape("enc.output_proposals", &[s_tokens, Some(4)], &mut problems);
     expect_shape("enc.outputs_class", &[s_tokens, None], &mut problems);
-    expect_shape(
-        "enc.outputs_coord_unsig",
-        &[s_tokens, Some(4)],
-        &mut problems,
-    );
+    expect_shape("enc.outputs_coord_unsig", &[s_tokens, Some(4)], &mut problems);
     let classes = dim("enc.outputs_class", 1);
 
     expect_shape("enc.topk_indices", &[None], &mut problems);
@@ -243,15 +218,10 @@ pub fn check_stages(expected: &Expected, modules: Modules, omitted: &[String]) -
         let k = dim("paqi.peaks", 0);
         let rows = dim("paqi.refpoints_unsig", 0);
         n_extra = rows;
-        match expected
-            .i64("paqi.accepted")
-            .map(|(_, v)| v.first().copied())
-        {
+        match expected.i64("paqi.accepted").map(|(_, v)| v.first().copied()) {
             Ok(Some(0)) => {
                 if rows != Some(0) {
-                    problems.push(format!(
-                        "gate rejected but `paqi.refpoints_unsig` has {rows:?} rows (expected 0)"
-                    ));
+                    problems.push(format!("gate rejected but `paqi.refpoints_unsig` has {rows:?} rows (expected 0)"));
                 }
             }
             Ok(Some(1)) => {
@@ -274,11 +244,7 @@ pub fn check_stages(expected: &Expected, modules: Modules, omitted: &[String]) -
 
     expect_shape("dec.hs", &[None, n_q, c], &mut problems);
     let layers = dim("dec.hs", 0);
-    expect_shape(
-        "dec.references",
-        &[layers.map(|l| l + 1), n_q, Some(4)],
-        &mut problems,
-    );
+    expect_shape("dec.references", &[layers.map(|l| l + 1), n_q, Some(4)], &mut problems);
     expect_shape("pred_logits", &[n_q, classes], &mut problems);
     expect_shape("pred_boxes", &[n_q, Some(4)], &mut problems);
 

@@ -76,9 +76,7 @@ pub fn mix(mut z: u64) -> u64 {
 
 /// FNV-1a 64 over the UTF-8 bytes of `name`.
 pub fn fnv1a64(name: &str) -> u64 {
-    name.bytes().fold(FNV_OFFSET, |h, b| {
-        (h ^ u64::from(b)).wrapping_mul(FNV_PRIME)
-    })
+    name.bytes().fold(FNV_OFFSET, |h, b| (h ^ u64::from(b)).wrapping_mul(FNV_PRIME))
 }
 
 /// The first `len` elements of the stream `(seed, name)`, mapped to
@@ -184,26 +182,19 @@ pub struct GeneratedTensor {
 }
 
 fn get<'a>(obj: &'a Value, key: &str, what: &str) -> Result<&'a Value> {
-    obj.get(key)
-        .ok_or_else(|| Error::invalid(format!("{what}: missing key `{key}`")))
+    obj.get(key).ok_or_else(|| Error::invalid(format!("{what}: missing key `{key}`")))
 }
 
 fn get_str<'a>(obj: &'a Value, key: &str, what: &str) -> Result<&'a str> {
-    get(obj, key, what)?
-        .as_str()
-        .ok_or_else(|| Error::invalid(format!("{what}: `{key}` is not a string")))
+    get(obj, key, what)?.as_str().ok_or_else(|| Error::invalid(format!("{what}: `{key}` is not a string")))
 }
 
 fn get_f32(obj: &Value, key: &str, what: &str) -> Result<f32> {
-    let x = get(obj, key, what)?
-        .as_f64()
-        .ok_or_else(|| Error::invalid(format!("{what}: `{key}` is not a number")))?;
+    let x = get(obj, key, what)?.as_f64().ok_or_else(|| Error::invalid(format!("{what}: `{key}` is not a number")))?;
     // Round to nearest f32, like np.float32(x).
     let x = x as f32;
     if !x.is_finite() {
-        return Err(Error::invalid(format!(
-            "{what}: `{key}` is not finite in f32"
-        )));
+        return Err(Error::invalid(format!("{what}: `{key}` is not finite in f32")));
     }
     Ok(x)
 }
@@ -224,10 +215,8 @@ impl Manifest {
 
     /// Parses a manifest document.
     pub fn from_json(text: &str) -> Result<Manifest> {
-        let root: Value = serde_json::from_str(text).map_err(|source| Error::Json {
-            what: "weights manifest".into(),
-            source,
-        })?;
+        let root: Value =
+            serde_json::from_str(text).map_err(|source| Error::Json { what: "weights manifest".into(), source })?;
         let what = "weights manifest";
         let generator = get_str(&root, "generator", what)?;
         if generator != GENERATOR {
@@ -235,14 +224,11 @@ impl Manifest {
                 "{what}: generator is `{generator}`, this crate implements `{GENERATOR}`"
             )));
         }
-        let seed = get(&root, "seed", what)?
-            .as_u64()
-            .ok_or_else(|| Error::invalid(format!("{what}: `seed` is not a u64")))?;
+        let seed =
+            get(&root, "seed", what)?.as_u64().ok_or_else(|| Error::invalid(format!("{what}: `seed` is not a u64")))?;
         let state_dict_sha256 = get_str(&root, "state_dict_sha256", what)?.to_ascii_lowercase();
         if !is_sha256_hex(&state_dict_sha256) {
-            return Err(Error::invalid(format!(
-                "{what}: `state_dict_sha256` is not a sha256 hex digest"
-            )));
+            return Err(Error::invalid(format!("{what}: `state_dict_sha256` is not a sha256 hex digest")));
         }
         let entries = get(&root, "tensors", what)?
             .as_array()
@@ -259,11 +245,7 @@ impl Manifest {
             match entry.get("dtype") {
                 None => {}
                 Some(Value::String(d)) if d.eq_ignore_ascii_case("f32") => {}
-                Some(other) => {
-                    return Err(Error::invalid(format!(
-                        "{what}: unsupported dtype {other} (only \"f32\")"
-                    )))
-                }
+                Some(other) => return Err(Error::invalid(format!("{what}: unsupported dtype {other} (only \"f32\")"))),
             }
             let shape = get(entry, "shape", &what)?
                 .as_array()
@@ -271,15 +253,8 @@ impl Manifest {
                 .iter()
                 .map(|d| d.as_u64().and_then(|d| usize::try_from(d).ok()))
                 .collect::<Option<Vec<usize>>>()
-                .ok_or_else(|| {
-                    Error::invalid(format!("{what}: `shape` has a non-integer dimension"))
-                })?;
-            if shape
-                .iter()
-                .try_fold(1usize, |acc, &d| acc.checked_mul(d))
-                .and_then(|n| n.checked_mul(4))
-                .is_none()
-            {
+                .ok_or_else(|| Error::invalid(format!("{what}: `shape` has a non-integer dimension")))?;
+            if shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d)).and_then(|n| n.checked_mul(4)).is_none() {
                 return Err(Error::invalid(format!("{what}: shape {shape:?} overflows")));
             }
             let stream = match entry.get("stream") {
@@ -288,9 +263,7 @@ impl Manifest {
             };
             let sha256 = get_str(entry, "sha256", &what)?.to_ascii_lowercase();
             if !is_sha256_hex(&sha256) {
-                return Err(Error::invalid(format!(
-                    "{what}: `sha256` is not a sha256 hex digest"
-                )));
+                return Err(Error::invalid(format!("{what}: `sha256` is not a sha256 hex digest")));
             }
             tensors.push(TensorSpec {
                 center: get_f32(entry, "center", &what)?,
@@ -301,11 +274,7 @@ impl Manifest {
                 sha256,
             });
         }
-        Ok(Manifest {
-            seed,
-            tensors,
-            state_dict_sha256,
-        })
+        Ok(Manifest { seed, tensors, state_dict_sha256 })
     }
 
     /// Regenerates one tensor without checking its hash.
@@ -313,13 +282,7 @@ impl Manifest {
         GeneratedTensor {
             name: spec.name.clone(),
             shape: spec.shape.clone(),
-            data: uniform_tensor(
-                self.seed,
-                &spec.stream,
-                spec.len(),
-                spec.center,
-                spec.halfwidth,
-            ),
+            data: uniform_tensor(self.seed, &spec.stream, spec.len(), spec.center, spec.halfwidth),
         }
     }
 
@@ -332,11 +295,7 @@ impl Manifest {
             let t = self.generate_one(spec);
             let actual = tensor_sha256(&t.data);
             if actual != spec.sha256 {
-                return Err(Error::HashMismatch {
-                    name: spec.name.clone(),
-                    expected: spec.sha256.clone(),
-                    actual,
-                });
+                return Err(Error::HashMismatch { name: spec.name.clone(), expected: spec.sha256.clone(), actual });
             }
             state.update(spec.name.as_bytes());
             state.update([0u8]);
@@ -388,10 +347,7 @@ impl View for F32View<'_> {
 
 /// Serialises a generated state dict as a safetensors file (all F32, names
 /// as given), with optional `__metadata__`.
-pub fn to_safetensors_bytes(
-    tensors: &[GeneratedTensor],
-    metadata: Option<HashMap<String, String>>,
-) -> Result<Vec<u8>> {
+pub fn to_safetensors_bytes(tensors: &[GeneratedTensor], metadata: Option<HashMap<String, String>>) -> Result<Vec<u8>> {
     for t in tensors {
         if t.shape.iter().product::<usize>() != t.data.len() {
             return Err(Error::invalid(format!(
@@ -403,8 +359,6 @@ pub fn to_safetensors_bytes(
         }
     }
     let views = tensors.iter().map(|t| (t.name.as_str(), F32View(t)));
-    safetensors::tensor::serialize(views, metadata).map_err(|source| Error::SafeTensors {
-        what: "serialising the generated state dict".into(),
-        source,
-    })
+    safetensors::tensor::serialize(views, metadata)
+        .map_err(|source| Error::SafeTensors { what: "serialising the generated state dict".into(), source })
 }

@@ -7,9 +7,8 @@
 use std::collections::HashMap;
 
 use golden_tests::compare::{
-    box_iou_xyxy, compare_close, compare_exact_i64, compare_ranked, compare_topk_sets,
-    decoder_query_keys, detection_keys, match_detections, match_rows_by_key, select_along_axis,
-    unravel_index, Detections,
+    box_iou_xyxy, compare_close, compare_exact_i64, compare_ranked, compare_topk_sets, decoder_query_keys,
+    detection_keys, match_detections, match_rows_by_key, select_along_axis, unravel_index, Detections,
 };
 use golden_tests::fixtures::Modules;
 use golden_tests::fixtures::{CaseConfig, Expected, TensorData, Tolerances};
@@ -72,30 +71,10 @@ fn non_finite_values_must_match_exactly() {
     let b = [1.0f32, f32::NAN, f32::INFINITY];
     assert!(compare_close("t", &b, &b, &shape, 0.0, 0.0).passed);
     // NaN vs a number fails, whatever the tolerance.
-    assert!(
-        !compare_close(
-            "t",
-            &[f32::NAN, f32::NAN, f32::INFINITY],
-            &b,
-            &shape,
-            1e9,
-            1e9
-        )
-        .passed
-    );
+    assert!(!compare_close("t", &[f32::NAN, f32::NAN, f32::INFINITY], &b, &shape, 1e9, 1e9).passed);
     assert!(!compare_close("t", &[1.0, 0.0, f32::INFINITY], &b, &shape, 1e9, 1e9).passed);
     // +inf vs -inf and inf vs a number fail.
-    assert!(
-        !compare_close(
-            "t",
-            &[1.0, f32::NAN, f32::NEG_INFINITY],
-            &b,
-            &shape,
-            1e9,
-            1e9
-        )
-        .passed
-    );
+    assert!(!compare_close("t", &[1.0, f32::NAN, f32::NEG_INFINITY], &b, &shape, 1e9, 1e9).passed);
     assert!(!compare_close("t", &[1.0, f32::NAN, f32::MAX], &b, &shape, 1e9, 1e9).passed);
 }
 
@@ -232,74 +211,43 @@ fn select_along_axis_rejects_bad_input() {
 #[test]
 fn detections_match_by_label_and_box() {
     assert!((box_iou_xyxy([0.0, 0.0, 2.0, 2.0], [1.0, 0.0, 3.0, 2.0]) - 1.0 / 3.0).abs() < 1e-12);
-    assert_eq!(
-        box_iou_xyxy([0.0, 0.0, 1.0, 1.0], [2.0, 2.0, 3.0, 3.0]),
-        0.0
-    );
+    assert_eq!(box_iou_xyxy([0.0, 0.0, 1.0, 1.0], [2.0, 2.0, 3.0, 3.0]), 0.0);
 
     let expected = Detections {
         scores: &[0.9, 0.8, 0.7],
         labels: &[1, 2, 1],
-        boxes: &[
-            0.0, 0.0, 10.0, 10.0, 20.0, 20.0, 30.0, 30.0, 50.0, 50.0, 60.0, 60.0,
-        ],
+        boxes: &[0.0, 0.0, 10.0, 10.0, 20.0, 20.0, 30.0, 30.0, 50.0, 50.0, 60.0, 60.0],
     };
     // Same detections, rows 1 and 2 swapped (tied scores), boxes jittered.
     let actual = Detections {
         scores: &[0.9, 0.7, 0.8005],
         labels: &[1, 1, 2],
-        boxes: &[
-            0.0, 0.0, 10.0, 10.1, 50.0, 50.0, 60.0, 60.0, 20.0, 20.0, 30.0, 30.0,
-        ],
+        boxes: &[0.0, 0.0, 10.0, 10.1, 50.0, 50.0, 60.0, 60.0, 20.0, 20.0, 30.0, 30.0],
     };
     let m = match_detections(actual, expected, 0.95).unwrap();
-    assert!(
-        m.unmatched_expected.is_empty() && m.unmatched_actual.is_empty(),
-        "{m}"
-    );
-    assert_eq!(
-        m.pairs.iter().map(|p| p.actual).collect::<Vec<_>>(),
-        [0, 2, 1]
-    );
+    assert!(m.unmatched_expected.is_empty() && m.unmatched_actual.is_empty(), "{m}");
+    assert_eq!(m.pairs.iter().map(|p| p.actual).collect::<Vec<_>>(), [0, 2, 1]);
     assert!(m.min_iou() > 0.98);
     assert!(m.max_score_diff() < 0.001);
 
     // A wrong label is not matched.
-    let wrong = Detections {
-        labels: &[1, 1, 3],
-        ..actual
-    };
+    let wrong = Detections { labels: &[1, 1, 3], ..actual };
     let m = match_detections(wrong, expected, 0.95).unwrap();
     assert_eq!(m.unmatched_expected, [1]);
     assert_eq!(m.unmatched_actual, [2]);
     // Inconsistent lengths are an error.
-    let broken = Detections {
-        boxes: &[0.0; 8],
-        ..actual
-    };
+    let broken = Detections { boxes: &[0.0; 8], ..actual };
     assert!(match_detections(broken, expected, 0.5).is_err());
 }
 
 /// A small safetensors file with an F32, an I64 scalar and an empty tensor.
 fn sample_safetensors() -> Vec<u8> {
-    let f: Vec<u8> = [1.5f32, -2.0, 3.25, 0.0, 4.0, 5.0]
-        .iter()
-        .flat_map(|x| x.to_le_bytes())
-        .collect();
+    let f: Vec<u8> = [1.5f32, -2.0, 3.25, 0.0, 4.0, 5.0].iter().flat_map(|x| x.to_le_bytes()).collect();
     let i = 1i64.to_le_bytes();
     let views = vec![
-        (
-            "enc.refpoints_unsig",
-            TensorView::new(Dtype::F32, vec![2, 3], &f).unwrap(),
-        ),
-        (
-            "paqi.accepted",
-            TensorView::new(Dtype::I64, vec![], &i).unwrap(),
-        ),
-        (
-            "paqi.refpoints_unsig",
-            TensorView::new(Dtype::F32, vec![0, 4], &[]).unwrap(),
-        ),
+        ("enc.refpoints_unsig", TensorView::new(Dtype::F32, vec![2, 3], &f).unwrap()),
+        ("paqi.accepted", TensorView::new(Dtype::I64, vec![], &i).unwrap()),
+        ("paqi.refpoints_unsig", TensorView::new(Dtype::F32, vec![0, 4], &[]).unwrap()),
     ];
     let meta: HashMap<String, String> = [("frame".to_string(), "f0".to_string())].into();
     safetensors::tensor::serialize(views, Some(meta)).unwrap()
@@ -328,11 +276,7 @@ fn expected_loader_rejects_truncated_files() {
     let bytes = sample_safetensors();
     for cut in [0, 4, 8, 20, bytes.len() - 1] {
         let err = Expected::from_bytes(&bytes[..cut], "truncated");
-        assert!(
-            err.is_err(),
-            "accepted a file cut to {cut} of {} bytes",
-            bytes.len()
-        );
+        assert!(err.is_err(), "accepted a file cut to {cut} of {} bytes", bytes.len());
     }
     // Trailing garbage is rejected too.
     let mut longer = bytes.clone();
@@ -345,9 +289,7 @@ fn expected_loader_rejects_unknown_dtypes() {
     let h = [0u8; 4];
     let views = vec![("x", TensorView::new(Dtype::F16, vec![2], &h).unwrap())];
     let bytes = safetensors::tensor::serialize(views, None).unwrap();
-    let err = Expected::from_bytes(&bytes, "f16 file")
-        .unwrap_err()
-        .to_string();
+    let err = Expected::from_bytes(&bytes, "f16 file").unwrap_err().to_string();
     assert!(err.contains("F16"), "{err}");
 }
 
@@ -388,14 +330,7 @@ fn config_modules() {
     assert!(CaseConfig::from_json(r#"{"modules": {"priority_head": true}}"#, "cfg").is_err());
     assert!(CaseConfig::from_json(r#"{}"#, "cfg").is_err());
     let m = Modules::from_weight_names(["priority_head.0.weight", "rpfm.gamma", "x"]);
-    assert_eq!(
-        m,
-        Modules {
-            priority_head: true,
-            rpfm: true,
-            paqi: false
-        }
-    );
+    assert_eq!(m, Modules { priority_head: true, rpfm: true, paqi: false });
 }
 
 /// A synthetic, consistent stage set (2 levels, C=4, classes=3, N_d=2,
@@ -408,10 +343,7 @@ fn synthetic_stages(modules: Modules) -> Expected {
             StageDtype::F32 => TensorData::F32(vec![0.25; n]),
             StageDtype::I64 => TensorData::I64(vec![0; n]),
         };
-        e.tensors.insert(
-            name.to_string(),
-            golden_tests::fixtures::Tensor { shape, data },
-        );
+        e.tensors.insert(name.to_string(), golden_tests::fixtures::Tensor { shape, data });
     };
     let (c, s, classes, n_d, n_extra, layers) = (4, 4 * 4 + 2 * 2, 3, 2, 2, 2);
     let n_q = n_d + if modules.paqi { n_extra } else { 0 };
@@ -452,11 +384,7 @@ fn synthetic_stages(modules: Modules) -> Expected {
 
 #[test]
 fn stage_check_accepts_consistent_and_rejects_broken_sets() {
-    let all = Modules {
-        priority_head: true,
-        rpfm: true,
-        paqi: true,
-    };
+    let all = Modules { priority_head: true, rpfm: true, paqi: true };
     for modules in [Modules::default(), all] {
         let e = synthetic_stages(modules);
         let problems = check_stages(&e, modules, &[]);
@@ -468,20 +396,14 @@ fn stage_check_accepts_consistent_and_rejects_broken_sets() {
     // A missing stage, a wrong N_q, a wrong dtype.
     let mut e = synthetic_stages(all);
     e.tensors.remove("memory");
-    assert!(check_stages(&e, all, &[])
-        .iter()
-        .any(|p| p.contains("memory")));
+    assert!(check_stages(&e, all, &[]).iter().any(|p| p.contains("memory")));
     let mut e = synthetic_stages(all);
     e.tensors.get_mut("pred_boxes").unwrap().shape = vec![2, 4];
     e.tensors.get_mut("pred_boxes").unwrap().data = TensorData::F32(vec![0.0; 8]);
-    assert!(check_stages(&e, all, &[])
-        .iter()
-        .any(|p| p.contains("pred_boxes")));
+    assert!(check_stages(&e, all, &[]).iter().any(|p| p.contains("pred_boxes")));
     let mut e = synthetic_stages(all);
     e.tensors.get_mut("post.labels").unwrap().data = TensorData::F32(vec![0.0; 2]);
-    assert!(check_stages(&e, all, &[])
-        .iter()
-        .any(|p| p.contains("post.labels")));
+    assert!(check_stages(&e, all, &[]).iter().any(|p| p.contains("post.labels")));
     // A stage listed as omitted may be absent; an unknown omitted name is a problem.
     let mut e = synthetic_stages(all);
     e.tensors.remove("memory");
@@ -491,10 +413,7 @@ fn stage_check_accepts_consistent_and_rejects_broken_sets() {
     let mut e = synthetic_stages(all);
     e.tensors.insert(
         "post.query_index".to_string(),
-        golden_tests::fixtures::Tensor {
-            shape: vec![2],
-            data: TensorData::I64(vec![0, 3]),
-        },
+        golden_tests::fixtures::Tensor { shape: vec![2], data: TensorData::I64(vec![0, 3]) },
     );
     assert!(check_stages(&e, all, &[]).is_empty());
     e.tensors.get_mut("post.query_index").unwrap().data = TensorData::I64(vec![0, 4]);

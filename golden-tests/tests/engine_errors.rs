@@ -18,7 +18,10 @@ fn tiny_file() -> Vec<u8> {
 }
 
 /// Rebuild a converted file with `edit` applied to its tensors / metadata.
-fn rebuild(bytes: &[u8], edit: impl FnOnce(&mut BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)>, &mut BTreeMap<String, String>)) -> Vec<u8> {
+fn rebuild(
+    bytes: &[u8],
+    edit: impl FnOnce(&mut BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)>, &mut BTreeMap<String, String>),
+) -> Vec<u8> {
     let st = SafeTensors::deserialize(bytes).unwrap();
     let (_, meta) = SafeTensors::read_metadata(bytes).unwrap();
     let mut md: BTreeMap<String, String> = meta.metadata().clone().unwrap().into_iter().collect();
@@ -172,7 +175,12 @@ fn bad_frames_are_typed_errors() {
 #[test]
 fn f16_files_with_mixed_dtypes_or_non_finite_halves_are_rejected() {
     let c = list_cases(Suite::Tiny).unwrap().into_iter().find(|c| c.name == "tiny_m4").unwrap();
-    let f = golden_tests::engine_check::convert_case_as(&c, &c.model_safetensors_path(), engine_core::format::WeightDtype::F16).unwrap();
+    let f = golden_tests::engine_check::convert_case_as(
+        &c,
+        &c.model_safetensors_path(),
+        engine_core::format::WeightDtype::F16,
+    )
+    .unwrap();
     assert!(Model::from_bytes(&f).is_ok());
     // A group mixing dtypes: the weight of a layer in f32 beside its f16
     // bias (the values widened exactly, so only the dtype is wrong).

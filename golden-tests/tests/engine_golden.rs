@@ -13,7 +13,12 @@ fn check_all_frames(model: &Model, case: &golden_tests::fixtures::Case, label: &
     let mut failures = 0;
     for frame in case.frames().unwrap() {
         let out = check_case(model, &mut ws, case, &frame).unwrap();
-        println!("== {label} / {frame}: {} checks, {} failures, reference ranking forced: {}", out.lines.len(), out.failures.len(), out.forced);
+        println!(
+            "== {label} / {frame}: {} checks, {} failures, reference ranking forced: {}",
+            out.lines.len(),
+            out.failures.len(),
+            out.forced
+        );
         for l in &out.lines {
             println!("   {l}");
         }
@@ -44,7 +49,9 @@ fn full_size_case_matches_reference_stage_by_stage() {
     assert!(!cases.is_empty(), "the full-size case is missing");
     let mut failures = 0;
     for case in &cases {
-        let path = std::env::temp_dir().join(format!("gaze-golden-{}", std::process::id())).join(format!("{}.safetensors", case.name));
+        let path = std::env::temp_dir()
+            .join(format!("gaze-golden-{}", std::process::id()))
+            .join(format!("{}.safetensors", case.name));
         write_full_source(case, &path).unwrap();
         let bytes = convert_case(case, &path).unwrap();
         std::fs::remove_file(&path).ok();
@@ -64,7 +71,11 @@ fn full_size_case_matches_reference_stage_by_stage() {
         let direct = Model::from_bytes_with(&bytes, &LoadOptions { winograd: false }).unwrap();
         assert!(model.winograd_bytes() > 0, "the full-size model should have Winograd filters");
         assert_eq!(direct.winograd_bytes(), 0);
-        assert_eq!(Workspace::new(&model).bytes() - Workspace::new(&direct).bytes(), 4 << 20, "the Winograd scratch is 4 MiB");
+        assert_eq!(
+            Workspace::new(&model).bytes() - Workspace::new(&direct).bytes(),
+            4 << 20,
+            "the Winograd scratch is 4 MiB"
+        );
         drop(model);
         failures += check_all_frames(&direct, case, &format!("{} (no Winograd)", case.name));
     }

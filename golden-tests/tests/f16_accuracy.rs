@@ -45,7 +45,13 @@ struct Summary {
 
 fn check(case: &Case, f32_bytes: &[u8], f16_bytes: &[u8], s: &mut Summary) {
     let ratio = f16_bytes.len() as f64 / f32_bytes.len() as f64;
-    println!("== {}: f32 file {:.2} MB, f16 file {:.2} MB ({:.1}%)", case.name, f32_bytes.len() as f64 / 1e6, f16_bytes.len() as f64 / 1e6, 100.0 * ratio);
+    println!(
+        "== {}: f32 file {:.2} MB, f16 file {:.2} MB ({:.1}%)",
+        case.name,
+        f32_bytes.len() as f64 / 1e6,
+        f16_bytes.len() as f64 / 1e6,
+        100.0 * ratio
+    );
     assert!(ratio <= 0.52, "{}: the f16 file is {:.1}% of the f32 file", case.name, 100.0 * ratio);
     let model = Model::from_bytes(f16_bytes).unwrap();
     assert_eq!(model.config().dtype, WeightDtype::F16);
@@ -60,13 +66,17 @@ fn check(case: &Case, f32_bytes: &[u8], f16_bytes: &[u8], s: &mut Summary) {
 
         // The f16 path on its own.
         let own = run(&model, &mut ws, &frame, None).unwrap();
-        let (fs, fl, fb) = (own.f32("post.scores").unwrap().1, own.i64("post.labels").unwrap().1, own.f32("post.boxes").unwrap().1);
+        let (fs, fl, fb) =
+            (own.f32("post.scores").unwrap().1, own.i64("post.labels").unwrap().1, own.f32("post.boxes").unwrap().1);
         let f16_dets = Detections { scores: fs, labels: fl, boxes: fb };
-        let agree = |m: &golden_tests::compare::DetectionMatch| m.pairs.iter().filter(|p| p.score_diff.abs() <= MAX_SCORE_DIFF).count();
+        let agree = |m: &golden_tests::compare::DetectionMatch| {
+            m.pairs.iter().filter(|p| p.score_diff.abs() <= MAX_SCORE_DIFF).count()
+        };
 
         // (a) The same computation as PyTorch: the reference run on the
         // f16 file's weights (`make_f16_fixtures.py`).
-        let f16w_path = case.expected_path(&frame_name).with_file_name(format!("expected_f16w.{frame_name}.safetensors"));
+        let f16w_path =
+            case.expected_path(&frame_name).with_file_name(format!("expected_f16w.{frame_name}.safetensors"));
         let f16w = Expected::load(&f16w_path).unwrap();
         let (n, torch16) = top_of(&f16w);
         let m = match_detections(f16_dets, torch16, SAME_IOU).unwrap();
@@ -83,7 +93,9 @@ fn check(case: &Case, f32_bytes: &[u8], f16_bytes: &[u8], s: &mut Summary) {
                 let cells = |p: &[f32]| p.chunks(3).map(|c| (c[0], c[1])).collect::<Vec<_>>();
                 let (ec, ac) = (cells(e.f32("paqi.peaks").unwrap().1), cells(own.f32("paqi.peaks").unwrap().1));
                 if ea != aa || ec != ac {
-                    s.failures.push(format!("{label}: PAQI gate/peaks differ from the {what}: {aa:?} {ac:?} vs {ea:?} {ec:?}"));
+                    s.failures.push(format!(
+                        "{label}: PAQI gate/peaks differ from the {what}: {aa:?} {ac:?} vs {ea:?} {ec:?}"
+                    ));
                 }
             }
             println!("   {label}: PAQI gate and peak cells as the f32 reference and PyTorch on the f16 weights");
@@ -93,7 +105,11 @@ fn check(case: &Case, f32_bytes: &[u8], f16_bytes: &[u8], s: &mut Summary) {
         // engine and for PyTorch itself on the same f16 weights.
         let (n, ref32) = top_of(&expected);
         let me = match_detections(f16_dets, ref32, MIN_IOU).unwrap();
-        let torch_dets = Detections { scores: f16w.f32("post.scores").unwrap().1, labels: f16w.i64("post.labels").unwrap().1, boxes: f16w.f32("post.boxes").unwrap().1 };
+        let torch_dets = Detections {
+            scores: f16w.f32("post.scores").unwrap().1,
+            labels: f16w.i64("post.labels").unwrap().1,
+            boxes: f16w.f32("post.boxes").unwrap().1,
+        };
         let mt = match_detections(torch_dets, ref32, MIN_IOU).unwrap();
         let (ae, at) = (agree(&me), agree(&mt));
         println!("   {label}: f16 vs f32 top {n} (IoU >= {MIN_IOU}, |score diff| <= {MAX_SCORE_DIFF}): engine {ae}/{n}, PyTorch on the same f16 weights {at}/{n}");
@@ -116,7 +132,10 @@ fn check(case: &Case, f32_bytes: &[u8], f16_bytes: &[u8], s: &mut Summary) {
             let Ok((_, a)) = full.f32(name) else { panic!("{label}: the engine did not report {name}") };
             assert_eq!(a.len(), e.len(), "{label}: {name} size");
             // Where both are +inf (invalid proposals), the difference is 0.
-            let err = a.iter().zip(e).fold(0.0f64, |m, (&x, &y)| if x == y { m } else { m.max((f64::from(x) - f64::from(y)).abs()) });
+            let err = a
+                .iter()
+                .zip(e)
+                .fold(0.0f64, |m, (&x, &y)| if x == y { m } else { m.max((f64::from(x) - f64::from(y)).abs()) });
             let emax = e.iter().filter(|v| v.is_finite()).fold(0.0f64, |m, &v| m.max(f64::from(v).abs()));
             let scaled = err / (1.0 + emax);
             let f32_tol = tol.stage(name).map_or(f64::NAN, |st| st.atol + st.rtol * emax);
@@ -136,11 +155,27 @@ fn check(case: &Case, f32_bytes: &[u8], f16_bytes: &[u8], s: &mut Summary) {
 fn top_of(e: &Expected) -> (usize, Detections<'_>) {
     let sc = e.f32("post.scores").unwrap().1;
     let n = TOP.min(sc.len());
-    (n, Detections { scores: &sc[..n], labels: &e.i64("post.labels").unwrap().1[..n], boxes: &e.f32("post.boxes").unwrap().1[..4 * n] })
+    (
+        n,
+        Detections {
+            scores: &sc[..n],
+            labels: &e.i64("post.labels").unwrap().1[..n],
+            boxes: &e.f32("post.boxes").unwrap().1[..4 * n],
+        },
+    )
 }
 
 fn summary() -> Summary {
-    Summary { worst_band: 0.0, worst_stage: String::new(), same_min_iou: 1.0, same_max_score: 0.0, agree: 0, agree_torch: 0, top: 0, failures: Vec::new() }
+    Summary {
+        worst_band: 0.0,
+        worst_stage: String::new(),
+        same_min_iou: 1.0,
+        same_max_score: 0.0,
+        agree: 0,
+        agree_torch: 0,
+        top: 0,
+        failures: Vec::new(),
+    }
 }
 
 fn print(s: &Summary) {

@@ -30,8 +30,7 @@ const REQUIRED_MARGINS: &[&str] = &["enc.topk_boundary", "post.topk_boundary"];
 /// Checks one case; returns its problems (empty when fine).
 fn check_case(case: &Case) -> Vec<String> {
     let mut problems = Vec::new();
-    let mut fail =
-        |p: String| problems.push(format!("{}/{}: {p}", case.suite.dir_name(), case.name));
+    let mut fail = |p: String| problems.push(format!("{}/{}: {p}", case.suite.dir_name(), case.name));
 
     let config = match case.config() {
         Ok(c) => c,
@@ -73,9 +72,7 @@ fn check_case(case: &Case) -> Vec<String> {
     if let Some(names) = weight_names {
         let from_weights = Modules::from_weight_names(names.iter().map(String::as_str));
         if from_weights != modules {
-            fail(format!(
-                "config.json says {modules:?} but the weights have {from_weights:?}"
-            ));
+            fail(format!("config.json says {modules:?} but the weights have {from_weights:?}"));
         }
     }
 
@@ -115,32 +112,23 @@ fn check_case(case: &Case) -> Vec<String> {
         let levels = count_levels(&expected, &tol.omitted);
         if let Some(n) = config.raw.get("num_levels").and_then(|v| v.as_u64()) {
             if n != levels as u64 {
-                fail(format!(
-                    "frame {frame}: config.json has num_levels {n}, the stages {levels}"
-                ));
+                fail(format!("frame {frame}: config.json has num_levels {n}, the stages {levels}"));
             }
         }
         for (name, t) in &expected.tensors {
             if matches!(t.data, TensorData::F32(_)) && !tol.stages.contains_key(name) {
-                fail(format!(
-                    "frame {frame}: no tolerance for f32 stage `{name}`"
-                ));
+                fail(format!("frame {frame}: no tolerance for f32 stage `{name}`"));
             }
         }
         for (name, t) in &tol.stages {
             if !expected.tensors.contains_key(name) {
-                fail(format!(
-                    "frame {frame}: tolerance for absent stage `{name}`"
-                ));
+                fail(format!("frame {frame}: tolerance for absent stage `{name}`"));
             }
             // Spec section 7: the bound must cover the reference's own
             // f32-vs-f64 spread, or a perfect engine could fail.
             if let Some(spread) = t.f64_max_abs {
                 if t.atol < spread {
-                    fail(format!(
-                        "frame {frame}: `{name}` atol {:e} is below the f64 spread {spread:e}",
-                        t.atol
-                    ));
+                    fail(format!("frame {frame}: `{name}` atol {:e} is below the f64 spread {spread:e}", t.atol));
                 }
             }
         }
@@ -150,9 +138,7 @@ fn check_case(case: &Case) -> Vec<String> {
             }
         }
         if modules.paqi && !tol.margins.keys().any(|k| k.starts_with("paqi.")) {
-            fail(format!(
-                "frame {frame}: PAQI case without any `paqi.*` margin"
-            ));
+            fail(format!("frame {frame}: PAQI case without any `paqi.*` margin"));
         }
     }
     problems
@@ -180,9 +166,5 @@ fn fixtures_are_present_and_coherent() {
         full.len(),
         problems.join("\n  ")
     );
-    eprintln!(
-        "checked {} tiny and {} full fixture case(s)",
-        tiny.len(),
-        full.len()
-    );
+    eprintln!("checked {} tiny and {} full fixture case(s)", tiny.len(), full.len());
 }

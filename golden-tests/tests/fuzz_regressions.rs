@@ -94,7 +94,11 @@ fn committed_seeds_are_valid_and_do_not_crash() {
         assert!(e.is_none(), "{}: {e:?} (stale seed?)", f.display());
     }
     for f in files_in(&seeds.join("safetensors_convert")) {
-        let r = converters::convert(&std::fs::read(&f).unwrap(), converters::InputKind::Safetensors, &harness::convert_options());
+        let r = converters::convert(
+            &std::fs::read(&f).unwrap(),
+            converters::InputKind::Safetensors,
+            &harness::convert_options(),
+        );
         assert!(r.is_ok(), "{}: {:?} (stale seed?)", f.display(), r.err());
     }
     // The unzipped .pth test files read as state dicts again.
@@ -115,7 +119,12 @@ fn huge_finite_weights_run_to_non_finite_scores_without_panicking() {
     let model = Model::from_bytes(&std::fs::read(f).unwrap()).unwrap();
     let mut ws = engine_core::Workspace::new(&model);
     let px = [97u8; 16 * 12];
-    let out = engine_core::infer(&model, &mut ws, &engine_core::Frame { width: 16, height: 12, pixels: engine_core::Pixels::Gray8(&px) }).unwrap();
+    let out = engine_core::infer(
+        &model,
+        &mut ws,
+        &engine_core::Frame { width: 16, height: 12, pixels: engine_core::Pixels::Gray8(&px) },
+    )
+    .unwrap();
     harness::check_output(&model, &out, false);
     assert!(out.detections.iter().any(|d| !d.score.is_finite()), "expected overflowed (NaN) scores");
 }

@@ -70,7 +70,9 @@ fn case(name: &str) -> Case {
 /// full-size one is regenerated.
 fn weights(c: &Case) -> Vec<u8> {
     if c.name.starts_with("full") {
-        let path = std::env::temp_dir().join(format!("gaze-noalloc-{}", std::process::id())).join(format!("{}.safetensors", c.name));
+        let path = std::env::temp_dir()
+            .join(format!("gaze-noalloc-{}", std::process::id()))
+            .join(format!("{}.safetensors", c.name));
         write_full_source(c, &path).unwrap();
         let bytes = convert_case(c, &path).unwrap();
         std::fs::remove_file(&path).ok();
@@ -136,7 +138,8 @@ fn caller_memory_workspace_allocates_nothing(model: &Model) {
     let f = pixels.frame();
     let mut owned = Workspace::with_threads(model, 2);
     let want = infer(model, &mut owned, &f).unwrap();
-    let want: Vec<(u32, [u32; 4], u32)> = want.detections.iter().map(|d| (d.score.to_bits(), d.bbox.map(f32::to_bits), d.label)).collect();
+    let want: Vec<(u32, [u32; 4], u32)> =
+        want.detections.iter().map(|d| (d.score.to_bits(), d.bbox.map(f32::to_bits), d.label)).collect();
     let need = Workspace::required_bytes(model, 2);
     // One spare byte, used to start the workspace off the 64-byte grid.
     let mut buf = vec![0xa5u8; need + 1];

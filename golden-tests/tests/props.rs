@@ -35,7 +35,9 @@ use std::collections::HashMap;
 use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
 use std::sync::OnceLock;
 
-use engine_core::format::{self, limits, ModelConfig, Modules, PaqiConfig, WeightDtype, FORMAT_NAME, META_CONFIG, META_FORMAT};
+use engine_core::format::{
+    self, limits, ModelConfig, Modules, PaqiConfig, WeightDtype, FORMAT_NAME, META_CONFIG, META_FORMAT,
+};
 use engine_core::{infer, infer_with, Frame, InferOptions, LoadError, Model, Pixels, StageSink, Workspace};
 use golden_tests::engine_check::{convert_case, Captured, Collect};
 use golden_tests::fixtures::{list_cases, Suite};
@@ -171,7 +173,10 @@ fn weight_file(cfg: &ModelConfig, seed: u64) -> Vec<u8> {
                 WeightDtype::F32 => (Dtype::F32, values.iter().flat_map(|v| v.to_le_bytes()).collect()),
                 WeightDtype::F16 => (
                     Dtype::F16,
-                    values.iter().flat_map(|&v| converters::f64_to_f16_bits(f64::from(v)).unwrap().to_le_bytes()).collect(),
+                    values
+                        .iter()
+                        .flat_map(|&v| converters::f64_to_f16_bits(f64::from(v)).unwrap().to_le_bytes())
+                        .collect(),
                 ),
             };
             (s.name, dtype, s.shape, bytes)
@@ -227,7 +232,15 @@ fn choices() -> impl Strategy<Value = Choices> {
     );
     let b = (
         (8usize..=64, 8usize..=64),
-        (1usize..=3, 1usize..=3, 0usize..=3, any::<bool>(), prop::sample::select(vec![0.0f32, 0.005, 0.02]), 0.5f32..1.0, 1.0f32..1.5),
+        (
+            1usize..=3,
+            1usize..=3,
+            0usize..=3,
+            any::<bool>(),
+            prop::sample::select(vec![0.0f32, 0.005, 0.02]),
+            0.5f32..1.0,
+            1.0f32..1.5,
+        ),
         any::<Index>(),
         1usize..=400,
         any::<bool>(),
@@ -491,7 +504,8 @@ fn with_config_json(f: &[u8], json: &str) -> Vec<u8> {
     let (_, meta) = SafeTensors::read_metadata(f).unwrap();
     let mut md = meta.metadata().clone().unwrap();
     md.insert(META_CONFIG.to_owned(), json.to_owned());
-    let tensors = st.tensors().into_iter().map(|(n, v)| (n, v.dtype(), v.shape().to_vec(), v.data().to_vec())).collect();
+    let tensors =
+        st.tensors().into_iter().map(|(n, v)| (n, v.dtype(), v.shape().to_vec(), v.data().to_vec())).collect();
     serialize(tensors, md)
 }
 
@@ -730,7 +744,9 @@ fn shape_neutral_sizes_at_their_caps() {
     );
     assert!(load_largest <= MAX_LOAD_ALLOCATION);
     assert!(ws.bytes() <= MAX_TINY_WORKSPACE);
-    for (key, value) in [("input_size", serde_json::json!([side + 1, 64])), ("priority_grid", serde_json::json!([grid + 1, 8]))] {
+    for (key, value) in
+        [("input_size", serde_json::json!([side + 1, 64])), ("priority_grid", serde_json::json!([grid + 1, 8]))]
+    {
         let e = Model::from_bytes(&with(&|v| v[key] = value.clone())).unwrap_err();
         assert!(matches!(e, LoadError::Limit { .. }), "{key}: {e}");
     }

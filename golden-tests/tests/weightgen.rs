@@ -31,9 +31,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use golden_tests::fixtures::{Expected, TensorData};
-use golden_tests::weightgen::{
-    fnv1a64, mix, tensor_sha256, to_safetensors_bytes, uniform_tensor, Manifest, GENERATOR,
-};
+use golden_tests::weightgen::{fnv1a64, mix, tensor_sha256, to_safetensors_bytes, uniform_tensor, Manifest, GENERATOR};
 use golden_tests::Error;
 
 fn bits(v: &[f32]) -> Vec<u32> {
@@ -55,36 +53,24 @@ fn small_vectors_match_python_bit_for_bit() {
     assert_eq!(
         bits(&a),
         [
-            0x3cce4afa, 0xbd157f6d, 0x3c3668fa, 0xbc9f9637, 0x3d4c4e6d, 0x3d3d24ca, 0xbcc65bb3,
-            0x3b4ee900, 0x3cc60f33, 0x3c7a2d47
+            0x3cce4afa, 0xbd157f6d, 0x3c3668fa, 0xbc9f9637, 0x3d4c4e6d, 0x3d3d24ca, 0xbcc65bb3, 0x3b4ee900, 0x3cc60f33,
+            0x3c7a2d47
         ]
     );
     let b = uniform_tensor(12345, "backbone.0.body.bn1.running_var", 7, 1.0, 0.25);
-    assert_eq!(
-        bits(&b),
-        [0x3f50c4ae, 0x3f8506c0, 0x3f897f06, 0x3f9c0ccb, 0x3f96cb43, 0x3f46707e, 0x3f5f9f09]
-    );
+    assert_eq!(bits(&b), [0x3f50c4ae, 0x3f8506c0, 0x3f897f06, 0x3f9c0ccb, 0x3f96cb43, 0x3f46707e, 0x3f5f9f09]);
     // Largest seed, non-ASCII name (FNV over UTF-8 bytes), non-zero center.
     let d = uniform_tensor(u64::MAX, "größe.λ", 5, -0.5, 1.5);
-    assert_eq!(
-        bits(&d),
-        [0x3f2e5f44, 0x3f7b79ac, 0x3e3ab0c8, 0xbf165ada, 0xbe1a26c8]
-    );
+    assert_eq!(bits(&d), [0x3f2e5f44, 0x3f7b79ac, 0x3e3ab0c8, 0xbf165ada, 0xbe1a26c8]);
 }
 
 #[test]
 fn million_element_hashes_match_python() {
     let big = uniform_tensor(12345, "big", 1_000_000, 0.0, 0.02);
-    assert_eq!(
-        tensor_sha256(&big),
-        "839b1c1a494af6f1bcb04f2f7b759fac698c42c77e59e6f66d7009a079b7a9b8"
-    );
+    assert_eq!(tensor_sha256(&big), "839b1c1a494af6f1bcb04f2f7b759fac698c42c77e59e6f66d7009a079b7a9b8");
     // Both the multiply and the add round here.
     let off = uniform_tensor(12345, "big.offset", 1_000_000, 0.3, 0.7);
-    assert_eq!(
-        tensor_sha256(&off),
-        "bbbb9031e0cbea0dd33a46256769c354cd689b21e29675cf409b68e0d04b229a"
-    );
+    assert_eq!(tensor_sha256(&off), "bbbb9031e0cbea0dd33a46256769c354cd689b21e29675cf409b68e0d04b229a");
 }
 
 #[test]
@@ -92,15 +78,9 @@ fn values_stay_in_range_and_prefixes_agree() {
     let v = uniform_tensor(1, "range", 100_000, 0.0, 1.0);
     assert!(v.iter().all(|&x| (-1.0..1.0).contains(&x)));
     // The shape only decides how many elements are drawn.
-    assert_eq!(
-        bits(&uniform_tensor(1, "range", 10, 0.0, 1.0)),
-        bits(&v[..10])
-    );
+    assert_eq!(bits(&uniform_tensor(1, "range", 10, 0.0, 1.0)), bits(&v[..10]));
     // Different names give different streams.
-    assert_ne!(
-        bits(&uniform_tensor(1, "rangf", 10, 0.0, 1.0)),
-        bits(&v[..10])
-    );
+    assert_ne!(bits(&uniform_tensor(1, "rangf", 10, 0.0, 1.0)), bits(&v[..10]));
 }
 
 const PYTHON_MANIFEST: &str = r#"{
@@ -134,10 +114,7 @@ fn python_manifest_regenerates_and_verifies() {
     assert_eq!(ts[0].data.len(), 6);
     // The alias shares its stream: identical data.
     assert_eq!(bits(&ts[2].data), bits(&ts[3].data));
-    assert_eq!(
-        golden_tests::weightgen::state_dict_sha256(&ts),
-        m.state_dict_sha256
-    );
+    assert_eq!(golden_tests::weightgen::state_dict_sha256(&ts), m.state_dict_sha256);
 }
 
 #[test]
@@ -166,18 +143,12 @@ fn manifest_rejects_malformed_documents() {
         ("\"dtype\": \"f32\"", "\"dtype\": \"f16\""),
         ("\"seed\": 7", "\"seed\": -7"),
         ("\"shape\": [3]", "\"shape\": [3.5]"),
-        (
-            "\"x.bn.running_var\", \"shape\"",
-            "\"x.conv.weight\", \"shape\"",
-        ),
+        ("\"x.bn.running_var\", \"shape\"", "\"x.conv.weight\", \"shape\""),
         ("\"state_dict_sha256\"", "\"state_dict\""),
     ] {
         assert!(PYTHON_MANIFEST.contains(from), "{from}");
         let doc = PYTHON_MANIFEST.replacen(from, to, 1);
-        assert!(
-            Manifest::from_json(&doc).is_err(),
-            "accepted after {from} -> {to}"
-        );
+        assert!(Manifest::from_json(&doc).is_err(), "accepted after {from} -> {to}");
     }
     assert!(Manifest::from_json("{").is_err());
 }

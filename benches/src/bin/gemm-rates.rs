@@ -51,7 +51,11 @@ impl Ctx<'_> {
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let arg = |name: &str, default: usize| -> usize {
-        args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).and_then(|v| v.parse().ok()).unwrap_or(default)
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(default)
     };
     let (iters, threads) = (arg("--iters", 5), arg("--threads", 1));
     let linear_only = args.iter().any(|a| a == "--linear");
@@ -120,7 +124,10 @@ fn linear(cx: &mut Ctx<'_>, shapes: &[(&str, usize, usize, usize, usize)]) {
             });
             let g = reps as f64 * 2.0 * (m * n * k) as f64 / best / 1e9;
             let padded = if cx.pad > 0 { format!(" pad {}", cx.pad) } else { String::new() };
-            println!("{what} {m:>5}x{n:>4}x{k:>4}{padded} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
+            println!(
+                "{what} {m:>5}x{n:>4}x{k:>4}{padded} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)",
+                100.0 * g / peak
+            );
         }
     }
 }
@@ -151,7 +158,10 @@ fn attention_heads(cx: &mut Ctx<'_>) {
                 gemm(ex, nq, nq, hd, AOp::Rows { a: &qk, lda: 2 * d }, b, &mut scores, nq, Epilogue::NONE).unwrap();
             });
             let g = gflop / best;
-            println!("attn q k^T {nq}x{nq}x{hd} {how:>7} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
+            println!(
+                "attn q k^T {nq}x{nq}x{hd} {how:>7} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)",
+                100.0 * g / peak
+            );
             let best = cx.time(mode, |ex| {
                 let b = if in_panels {
                     panels_from_kn(&v, d, nq, hd, &mut panels).unwrap();
@@ -162,7 +172,10 @@ fn attention_heads(cx: &mut Ctx<'_>) {
                 gemm(ex, nq, hd, nq, AOp::Rows { a: &scores, lda: nq }, b, &mut attn, d, Epilogue::NONE).unwrap();
             });
             let g = gflop / best;
-            println!("attn p v   {nq}x{hd}x{nq} {how:>7} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)", 100.0 * g / peak);
+            println!(
+                "attn p v   {nq}x{hd}x{nq} {how:>7} {name:>6}: {g:6.1} GFLOP/s ({:3.0}% of its peak)",
+                100.0 * g / peak
+            );
         }
     }
 }
@@ -188,7 +201,18 @@ fn ffn_blocks(cx: &mut Ctx<'_>) {
                     let rows = block.min(s - r0);
                     let (xr, yr) = (&x[r0 * d..(r0 + rows) * d], &mut y[r0 * d..(r0 + rows) * d]);
                     let h = &mut hidden[..rows * f];
-                    gemm(ex, rows, f, d, AOp::Rows { a: xr, lda: d }, BOp::Packed(&w1), h, f, Epilogue::cols(&b1).relu(true)).unwrap();
+                    gemm(
+                        ex,
+                        rows,
+                        f,
+                        d,
+                        AOp::Rows { a: xr, lda: d },
+                        BOp::Packed(&w1),
+                        h,
+                        f,
+                        Epilogue::cols(&b1).relu(true),
+                    )
+                    .unwrap();
                     let epi = Epilogue::cols(&b2).residual(xr, d);
                     gemm(ex, rows, d, f, AOp::Rows { a: h, lda: f }, BOp::Packed(&w2), yr, d, epi).unwrap();
                     r0 += rows;
@@ -216,14 +240,16 @@ fn attention_fused(cx: &mut Ctx<'_>) {
     for (name, mode, peak) in cx.modes.clone() {
         let fused = cx.time(mode, |ex| {
             let (q, k) = (Strided { data: &qk, ld: 2 * d }, Strided { data: &qk[d..], ld: 2 * d });
-            attention(ex, nq, heads, hd, q, k, Strided { data: &v, ld: d }, &mut panels, &mut scores, &mut out, d).unwrap();
+            attention(ex, nq, heads, hd, q, k, Strided { data: &v, ld: d }, &mut panels, &mut scores, &mut out, d)
+                .unwrap();
         });
         let per_head = cx.time(mode, |ex| {
             for h in 0..heads {
                 let c0 = h * hd;
                 panels_from_nk(&qk[d + c0..], 2 * d, nq, hd, &mut panels).unwrap();
                 let b = BOp::Panels { b: &panels, stride: 16 * hd };
-                gemm(ex, nq, nq, hd, AOp::Rows { a: &qk[c0..], lda: 2 * d }, b, &mut scores, nq, Epilogue::NONE).unwrap();
+                gemm(ex, nq, nq, hd, AOp::Rows { a: &qk[c0..], lda: 2 * d }, b, &mut scores, nq, Epilogue::NONE)
+                    .unwrap();
                 softmax_rows_with(ex.path(), &mut scores, nq, nq).unwrap();
                 panels_from_kn(&v[c0..], d, nq, hd, &mut panels).unwrap();
                 let b = BOp::Panels { b: &panels, stride: 16 * nq };
@@ -232,7 +258,11 @@ fn attention_fused(cx: &mut Ctx<'_>) {
         });
         for (how, t) in [("per head", per_head), ("fused", fused)] {
             let g = gflop / t;
-            println!("attention {nq}x{heads}x{hd} {how:>8} {name:>6}: {:6.2} ms, {g:6.1} GFLOP/s ({:3.0}% of its peak)", t * 1e3, 100.0 * g / peak);
+            println!(
+                "attention {nq}x{heads}x{hd} {how:>8} {name:>6}: {:6.2} ms, {g:6.1} GFLOP/s ({:3.0}% of its peak)",
+                t * 1e3,
+                100.0 * g / peak
+            );
         }
     }
 }
@@ -287,7 +317,18 @@ fn convs(cx: &mut Ctx<'_>, only: Option<&[usize]>) {
         });
         let bias = rand_vec(co, 6);
         let mut out = vec![0.0f32; co * npix];
-        let p = Patches { input: &x, c_in: ci, h: side, w: side, kh: kk, kw: kk, stride, pad, h_out: out_side, w_out: out_side };
+        let p = Patches {
+            input: &x,
+            c_in: ci,
+            h: side,
+            w: side,
+            kh: kk,
+            kw: kk,
+            stride,
+            pad,
+            h_out: out_side,
+            w_out: out_side,
+        };
         for (name, mode, peak) in cx.modes.clone() {
             let best = cx.time(mode, |ex| {
                 let (a, b) = (AOp::Packed(&wt), BOp::Patches(p));

@@ -8,7 +8,10 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use converters::source::read_pth;
-use converters::{convert_state_dict_to, inspect, read_source, sha256_hex, ConvertError, ConvertOptions, InputKind, KeyMap, SourceSelect};
+use converters::{
+    convert_state_dict_to, inspect, read_source, sha256_hex, ConvertError, ConvertOptions, InputKind, KeyMap,
+    SourceSelect,
+};
 use engine_core::format::WeightDtype;
 
 /// Write to stdout; once a write fails (the reader of a pipe has gone:
@@ -277,7 +280,8 @@ fn run_inspect(path: &Path, opts: &ConvertOptions) -> Result<bool, Failure> {
     say!("{report}");
     let ok = !matches!(report.validation, Some(Err(_)))
         && !matches!(report.engine_load, Some(Err(_)))
-        && !matches!(report.convertible, Some(Err(_))) && report.config.is_ok();
+        && !matches!(report.convertible, Some(Err(_)))
+        && report.config.is_ok();
     Ok(ok)
 }
 

@@ -37,22 +37,13 @@ impl<'a> Cursor<'a> {
     /// Takes `n` bytes; `n` may be any value read from the file.
     pub(crate) fn take(&mut self, n: u64, what: &'static str) -> Result<&'a [u8], PthError> {
         let len = usize::try_from(n).map_err(|_| self.truncated(what, n))?;
-        let end = self
-            .pos
-            .checked_add(len)
-            .ok_or_else(|| self.truncated(what, n))?;
-        let out = self
-            .data
-            .get(self.pos..end)
-            .ok_or_else(|| self.truncated(what, n))?;
+        let end = self.pos.checked_add(len).ok_or_else(|| self.truncated(what, n))?;
+        let out = self.data.get(self.pos..end).ok_or_else(|| self.truncated(what, n))?;
         self.pos = end;
         Ok(out)
     }
 
-    pub(crate) fn array<const N: usize>(
-        &mut self,
-        what: &'static str,
-    ) -> Result<[u8; N], PthError> {
+    pub(crate) fn array<const N: usize>(&mut self, what: &'static str) -> Result<[u8; N], PthError> {
         let s = self.take(N as u64, what)?;
         <[u8; N]>::try_from(s).map_err(|_| self.truncated(what, N as u64))
     }

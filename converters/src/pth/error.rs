@@ -144,10 +144,9 @@ impl fmt::Display for PthError {
                  torch.save(torch.load(f), g) with the default serialization",
             ),
             Self::BadZip { reason } => write!(f, "malformed zip archive: {reason}"),
-            Self::Truncated { what, offset, needed, available } => write!(
-                f,
-                "truncated {what} at offset {offset}: needs {needed} bytes, {available} remain"
-            ),
+            Self::Truncated { what, offset, needed, available } => {
+                write!(f, "truncated {what} at offset {offset}: needs {needed} bytes, {available} remain")
+            }
             Self::BadEntry { name, reason } => write!(f, "bad zip entry {name:?}: {reason}"),
             Self::UnsupportedCompression { name, method } => write!(
                 f,
@@ -158,18 +157,15 @@ impl fmt::Display for PthError {
             Self::UnsupportedByteOrder { found } => {
                 write!(f, "unsupported byte order {found:?} (only \"little\" is supported)")
             }
-            Self::PickleOpcode { op, offset } => write!(
-                f,
-                "unsupported pickle opcode 0x{op:02x} ({:?}) at offset {offset}",
-                char::from(*op)
-            ),
+            Self::PickleOpcode { op, offset } => {
+                write!(f, "unsupported pickle opcode 0x{op:02x} ({:?}) at offset {offset}", char::from(*op))
+            }
             Self::Pickle { offset, reason } => {
                 write!(f, "malformed pickle at offset {offset}: {reason}")
             }
-            Self::LimitExceeded { what, limit } => write!(
-                f,
-                "limit exceeded: {what} (limit {limit}; converters::pth::PthLimits::{what} raises it)"
-            ),
+            Self::LimitExceeded { what, limit } => {
+                write!(f, "limit exceeded: {what} (limit {limit}; converters::pth::PthLimits::{what} raises it)")
+            }
             Self::OutOfMemory { bytes } => write!(f, "could not allocate {bytes} bytes"),
             Self::NotAStateDict { reason } => write!(f, "not a state dict: {reason}"),
             Self::SelectKeyMissing { key, available } => {

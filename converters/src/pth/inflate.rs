@@ -25,7 +25,8 @@ fn bad(name: &[u8], reason: impl Into<String>) -> PthError {
 /// Check the caps for an entry of `compressed` bytes declaring `declared`
 /// inflated bytes, `so_far` bytes having been inflated from the archive.
 pub(crate) fn check_caps(compressed: u64, declared: u64, so_far: u64, limits: &PthLimits) -> Result<(), PthError> {
-    let ratio_ok = declared <= RATIO_FLOOR_BYTES || compressed.checked_mul(limits.max_inflate_ratio).is_none_or(|m| declared <= m);
+    let ratio_ok =
+        declared <= RATIO_FLOOR_BYTES || compressed.checked_mul(limits.max_inflate_ratio).is_none_or(|m| declared <= m);
     if !ratio_ok {
         return Err(PthError::LimitExceeded { what: "max_inflate_ratio", limit: limits.max_inflate_ratio });
     }
@@ -49,8 +50,12 @@ pub(crate) fn inflate(name: &[u8], data: &[u8], declared: u64) -> Result<Vec<u8>
     match status {
         TINFLStatus::Done if written == len => Ok(out),
         TINFLStatus::Done => Err(bad(name, format!("inflates to {written} bytes, its header declares {declared}"))),
-        TINFLStatus::HasMoreOutput => Err(bad(name, format!("inflates to more than the {declared} bytes its header declares"))),
-        TINFLStatus::NeedsMoreInput | TINFLStatus::FailedCannotMakeProgress => Err(bad(name, "deflate stream is truncated")),
+        TINFLStatus::HasMoreOutput => {
+            Err(bad(name, format!("inflates to more than the {declared} bytes its header declares")))
+        }
+        TINFLStatus::NeedsMoreInput | TINFLStatus::FailedCannotMakeProgress => {
+            Err(bad(name, "deflate stream is truncated"))
+        }
         _ => Err(bad(name, "corrupt deflate stream")),
     }
 }

@@ -81,9 +81,7 @@ pub enum Select {
 /// The magic number torch's legacy (non-zip) serialization opens with,
 /// after `PROTO 2` and `LONG1 10`: the default before torch 1.6, and what
 /// current torch writes with `_use_new_zipfile_serialization=False`.
-const LEGACY_MAGIC: [u8; 14] = [
-    0x80, 0x02, 0x8a, 0x0a, 0x6c, 0xfc, 0x9c, 0x46, 0xf9, 0x20, 0x6a, 0xa8, 0x50, 0x19,
-];
+const LEGACY_MAGIC: [u8; 14] = [0x80, 0x02, 0x8a, 0x0a, 0x6c, 0xfc, 0x9c, 0x46, 0xf9, 0x20, 0x6a, 0xa8, 0x50, 0x19];
 
 /// Finds the unique `<prefix>/data.pkl` (prefix = one path component).
 fn find_prefix<'a>(archive: &zip::Archive<'a>) -> Result<&'a str, PthError> {
@@ -95,19 +93,14 @@ fn find_prefix<'a>(archive: &zip::Archive<'a>) -> Result<&'a str, PthError> {
         if prefix.is_empty() || prefix.contains(&b'/') {
             continue;
         }
-        let prefix = core::str::from_utf8(prefix).map_err(|_| PthError::BadZip {
-            reason: "archive folder name is not UTF-8".into(),
-        })?;
+        let prefix = core::str::from_utf8(prefix)
+            .map_err(|_| PthError::BadZip { reason: "archive folder name is not UTF-8".into() })?;
         if found.is_some() {
-            return Err(PthError::BadZip {
-                reason: "more than one */data.pkl in the archive".into(),
-            });
+            return Err(PthError::BadZip { reason: "more than one */data.pkl in the archive".into() });
         }
         found = Some(prefix);
     }
-    found.ok_or(PthError::MissingEntry {
-        name: "*/data.pkl".into(),
-    })
+    found.ok_or(PthError::MissingEntry { name: "*/data.pkl".into() })
 }
 
 /// Reads the tensors of a state dict from the bytes of a torch zip
@@ -119,16 +112,10 @@ fn find_prefix<'a>(archive: &zip::Archive<'a>) -> Result<&'a str, PthError> {
 /// views and storages shared by several keys each yield their own copy.
 /// A value that is not a tensor is [`PthError::BadTensor`], except entries
 /// named `_extra_state` (`nn.Module.get_extra_state`), which are skipped.
-pub fn read_state_dict(
-    bytes: &[u8],
-    select: Select,
-    limits: &PthLimits,
-) -> Result<Vec<PthTensor>, PthError> {
+pub fn read_state_dict(bytes: &[u8], select: Select, limits: &PthLimits) -> Result<Vec<PthTensor>, PthError> {
     let archive = match zip::Archive::parse(bytes, limits) {
         Ok(a) => a,
-        Err(PthError::NotAZip) if bytes.starts_with(&LEGACY_MAGIC) => {
-            return Err(PthError::LegacyFormat)
-        }
+        Err(PthError::NotAZip) if bytes.starts_with(&LEGACY_MAGIC) => return Err(PthError::LegacyFormat),
         Err(e) => return Err(e),
     };
     let prefix = find_prefix(&archive)?;
@@ -137,24 +124,15 @@ pub fn read_state_dict(
     if let Some(order) = archive.read(byteorder.as_bytes(), limits)? {
         let order = order.trim_ascii();
         if order != b"little" {
-            return Err(PthError::UnsupportedByteOrder {
-                found: String::from_utf8_lossy(order).into_owned(),
-            });
+            return Err(PthError::UnsupportedByteOrder { found: String::from_utf8_lossy(order).into_owned() });
         }
     }
 
     let pkl_name = format!("{prefix}/data.pkl");
     // Check the declared size before touching the data.
     let pkl = archive
-        .read_checked_len(
-            pkl_name.as_bytes(),
-            limits.max_pickle_bytes as u64,
-            "max_pickle_bytes",
-            limits,
-        )?
-        .ok_or_else(|| PthError::MissingEntry {
-            name: pkl_name.clone(),
-        })?;
+        .read_checked_len(pkl_name.as_bytes(), limits.max_pickle_bytes as u64, "max_pickle_bytes", limits)?
+        .ok_or_else(|| PthError::MissingEntry { name: pkl_name.clone() })?;
     let graph = pickle::unpickle(&pkl, limits)?;
     select::materialise(&graph, &archive, prefix, &select, limits)
 }

@@ -107,18 +107,9 @@ impl<'a> Pickle<'a> {
             Value::Global { module, name } => format!("a reference to {module}.{name}"),
             Value::Storage(_) => "a bare storage".into(),
             Value::Tensor(_) => "a tensor".into(),
-            Value::BadTensor {
-                reason,
-                culprit: None,
-            } => format!("a malformed tensor ({reason})"),
-            Value::BadTensor {
-                reason,
-                culprit: Some(c),
-            } => {
-                format!(
-                    "a malformed tensor ({reason}: {})",
-                    self.describe_shallow(*c)
-                )
+            Value::BadTensor { reason, culprit: None } => format!("a malformed tensor ({reason})"),
+            Value::BadTensor { reason, culprit: Some(c) } => {
+                format!("a malformed tensor ({reason}: {})", self.describe_shallow(*c))
             }
             Value::Opaque { op, callable } => {
                 let target = match callable.map(|c| self.get(c)) {
@@ -134,10 +125,7 @@ impl<'a> Pickle<'a> {
     fn describe_shallow(&self, id: Id) -> String {
         match self.get(id) {
             Value::Global { module, name } => format!("{module}.{name}"),
-            Value::Opaque {
-                callable: Some(c),
-                op,
-            } => match self.get(*c) {
+            Value::Opaque { callable: Some(c), op } => match self.get(*c) {
                 Value::Global { module, name } => {
                     format!("an object built by {op} of {module}.{name} (never executed)")
                 }
@@ -239,10 +227,7 @@ pub(crate) fn unpickle<'a>(data: &'a [u8], limits: &PthLimits) -> Result<Pickle<
         at: 0,
     };
     let root = u.run()?;
-    Ok(Pickle {
-        values: u.values,
-        root,
-    })
+    Ok(Pickle { values: u.values, root })
 }
 
 /// The result of interpreting a REDUCE.
@@ -257,11 +242,7 @@ enum Reduced<'a> {
 fn extra_cost(v: &Value<'_>) -> usize {
     match v {
         Value::Storage(_) => 3,
-        Value::Tensor(t) => t
-            .shape
-            .len()
-            .saturating_add(t.stride.len())
-            .saturating_add(3),
+        Value::Tensor(t) => t.shape.len().saturating_add(t.stride.len()).saturating_add(3),
         _ => 0,
     }
 }
@@ -299,40 +280,29 @@ fn decode_long(bytes: &[u8]) -> Option<i64> {
 
 impl<'a> Unpickler<'a, '_> {
     fn err(&self, reason: &'static str) -> PthError {
-        PthError::Pickle {
-            offset: self.at,
-            reason,
-        }
+        PthError::Pickle { offset: self.at, reason }
     }
 
     fn spend(&mut self, units: usize) -> Result<(), PthError> {
         self.budget = self
             .budget
             .checked_sub(units)
-            .ok_or(PthError::LimitExceeded {
-                what: "max_values",
-                limit: self.limits.max_values as u64,
-            })?;
+            .ok_or(PthError::LimitExceeded { what: "max_values", limit: self.limits.max_values as u64 })?;
         Ok(())
     }
 
     /// Adds a value to the arena without pushing it.
     fn alloc(&mut self, v: Value<'a>) -> Result<Id, PthError> {
         self.spend(1)?;
-        let id = Id::try_from(self.values.len()).map_err(|_| PthError::LimitExceeded {
-            what: "max_values",
-            limit: self.limits.max_values as u64,
-        })?;
+        let id = Id::try_from(self.values.len())
+            .map_err(|_| PthError::LimitExceeded { what: "max_values", limit: self.limits.max_values as u64 })?;
         self.values.push(v);
         Ok(id)
     }
 
     fn push_id(&mut self, id: Id) -> Result<(), PthError> {
         if self.stack.len() >= self.limits.max_stack_depth {
-            return Err(PthError::LimitExceeded {
-                what: "max_stack_depth",
-                limit: self.limits.max_stack_depth as u64,
-            });
+            return Err(PthError::LimitExceeded { what: "max_stack_depth", limit: self.limits.max_stack_depth as u64 });
         }
         self.stack.push(id);
         Ok(())
@@ -359,18 +329,12 @@ impl<'a> Unpickler<'a, '_> {
         if self.stack.len() <= self.floor() {
             return Err(self.err("stack underflow"));
         }
-        self.stack
-            .last()
-            .copied()
-            .ok_or_else(|| self.err("stack underflow"))
+        self.stack.last().copied().ok_or_else(|| self.err("stack underflow"))
     }
 
     /// Pops everything above the innermost MARK, and the MARK.
     fn pop_mark(&mut self) -> Result<Vec<Id>, PthError> {
-        let m = self
-            .marks
-            .pop()
-            .ok_or_else(|| self.err("no MARK on the stack"))?;
+        let m = self.marks.pop().ok_or_else(|| self.err("no MARK on the stack"))?;
         if m > self.stack.len() {
             return Err(self.err("MARK above the stack"));
         }
@@ -395,20 +359,14 @@ impl<'a> Unpickler<'a, '_> {
     fn memo_put(&mut self, index: u32) -> Result<(), PthError> {
         let id = self.top()?;
         if !self.memo.contains_key(&index) && self.memo.len() >= self.limits.max_memo {
-            return Err(PthError::LimitExceeded {
-                what: "max_memo",
-                limit: self.limits.max_memo as u64,
-            });
+            return Err(PthError::LimitExceeded { what: "max_memo", limit: self.limits.max_memo as u64 });
         }
         self.memo.insert(index, id);
         Ok(())
     }
 
     fn memo_get(&mut self, index: u32) -> Result<(), PthError> {
-        let id = *self
-            .memo
-            .get(&index)
-            .ok_or_else(|| self.err("memo index not defined"))?;
+        let id = *self.memo.get(&index).ok_or_else(|| self.err("memo index not defined"))?;
         self.push_id(id)
     }
 
@@ -591,9 +549,7 @@ impl<'a> Unpickler<'a, '_> {
                 op::GLOBAL => {
                     let module = self.cur.line("GLOBAL module")?;
                     let name = self.cur.line("GLOBAL name")?;
-                    let (Ok(module), Ok(name)) =
-                        (core::str::from_utf8(module), core::str::from_utf8(name))
-                    else {
+                    let (Ok(module), Ok(name)) = (core::str::from_utf8(module), core::str::from_utf8(name)) else {
                         return Err(self.err("GLOBAL name is not UTF-8"));
                     };
                     self.push(Value::Global { module, name })?;
@@ -601,9 +557,7 @@ impl<'a> Unpickler<'a, '_> {
                 op::STACK_GLOBAL => {
                     let name = self.pop()?;
                     let module = self.pop()?;
-                    let (Value::Str(module), Value::Str(name)) =
-                        (self.value(module), self.value(name))
-                    else {
+                    let (Value::Str(module), Value::Str(name)) = (self.value(module), self.value(name)) else {
                         return Err(self.err("STACK_GLOBAL operands are not strings"));
                     };
                     let v = Value::Global { module, name };
@@ -629,19 +583,13 @@ impl<'a> Unpickler<'a, '_> {
                 op::NEWOBJ => {
                     let _args = self.pop()?;
                     let cls = self.pop()?;
-                    self.push(Value::Opaque {
-                        op: "NEWOBJ",
-                        callable: Some(cls),
-                    })?;
+                    self.push(Value::Opaque { op: "NEWOBJ", callable: Some(cls) })?;
                 }
                 op::NEWOBJ_EX => {
                     let _kwargs = self.pop()?;
                     let _args = self.pop()?;
                     let cls = self.pop()?;
-                    self.push(Value::Opaque {
-                        op: "NEWOBJ_EX",
-                        callable: Some(cls),
-                    })?;
+                    self.push(Value::Opaque { op: "NEWOBJ_EX", callable: Some(cls) })?;
                 }
                 op::BUILD => {
                     // `obj.__setstate__(state)` is never called: the state
@@ -650,24 +598,13 @@ impl<'a> Unpickler<'a, '_> {
                     let _state = self.pop()?;
                     self.top()?;
                 }
-                _ => {
-                    return Err(PthError::PickleOpcode {
-                        op: code,
-                        offset: self.at,
-                    })
-                }
+                _ => return Err(PthError::PickleOpcode { op: code, offset: self.at }),
             }
         }
     }
 
     /// Reads the 1-, 4- or 8-byte length prefix of a string opcode.
-    fn len_prefix(
-        &mut self,
-        code: u8,
-        short: u8,
-        four: u8,
-        what: &'static str,
-    ) -> Result<u64, PthError> {
+    fn len_prefix(&mut self, code: u8, short: u8, four: u8, what: &'static str) -> Result<u64, PthError> {
         Ok(if code == short {
             u64::from(self.cur.u8(what)?)
         } else if code == four {
@@ -682,10 +619,7 @@ impl<'a> Unpickler<'a, '_> {
             return Err(self.err("odd number of items for a dict"));
         }
         self.spend(items.len())?;
-        Ok(items
-            .chunks_exact(2)
-            .filter_map(|kv| Some((*kv.first()?, *kv.get(1)?)))
-            .collect())
+        Ok(items.chunks_exact(2).filter_map(|kv| Some((*kv.first()?, *kv.get(1)?))).collect())
     }
 
     fn extend_list(&mut self, items: Vec<Id>) -> Result<(), PthError> {
@@ -724,19 +658,13 @@ impl<'a> Unpickler<'a, '_> {
 
     /// Interprets torch's `('storage', storage_type, key, location, numel)`.
     fn persistent(&self, pid: Id) -> Value<'a> {
-        let opaque = Value::Opaque {
-            op: "a persistent id",
-            callable: None,
-        };
+        let opaque = Value::Opaque { op: "a persistent id", callable: None };
         let Some(&[tag, class, key, _location, numel]) = self.tuple(pid) else {
             return opaque;
         };
-        let (Value::Str("storage"), Value::Global { module, name }, Value::Str(key), Some(numel)) = (
-            self.value(tag),
-            self.value(class),
-            self.value(key),
-            int_of(self.value(numel)),
-        ) else {
+        let (Value::Str("storage"), Value::Global { module, name }, Value::Str(key), Some(numel)) =
+            (self.value(tag), self.value(class), self.value(key), int_of(self.value(numel)))
+        else {
             return opaque;
         };
         let Ok(numel) = u64::try_from(numel) else {
@@ -755,13 +683,8 @@ impl<'a> Unpickler<'a, '_> {
     /// Nothing copied here grows with a string from the file: a hostile
     /// pickle can repeat a REDUCE cheaply through the memo.
     fn reduce(&self, func: Id, args: Id) -> Reduced<'a> {
-        let opaque = Reduced::New(Value::Opaque {
-            op: "REDUCE",
-            callable: Some(func),
-        });
-        let bad = |reason: &'static str, culprit: Option<Id>| {
-            Reduced::New(Value::BadTensor { reason, culprit })
-        };
+        let opaque = Reduced::New(Value::Opaque { op: "REDUCE", callable: Some(func) });
+        let bad = |reason: &'static str, culprit: Option<Id>| Reduced::New(Value::BadTensor { reason, culprit });
         let Value::Global { module, name } = self.value(func) else {
             return opaque;
         };
@@ -769,71 +692,38 @@ impl<'a> Unpickler<'a, '_> {
             return opaque;
         };
         match (*module, *name) {
-            ("collections", "OrderedDict") if args.is_empty() => {
-                Reduced::New(Value::Dict(Vec::new()))
-            }
+            ("collections", "OrderedDict") if args.is_empty() => Reduced::New(Value::Dict(Vec::new())),
             ("torch._utils", "_rebuild_parameter" | "_rebuild_parameter_with_state") => {
-                let arity_ok = if *name == "_rebuild_parameter" {
-                    args.len() == 3
-                } else {
-                    args.len() == 4
-                };
+                let arity_ok = if *name == "_rebuild_parameter" { args.len() == 3 } else { args.len() == 4 };
                 match (args.first(), arity_ok) {
                     // The parameter *is* its data tensor (or its error).
-                    (Some(&t), true)
-                        if matches!(self.value(t), Value::Tensor(_) | Value::BadTensor { .. }) =>
-                    {
+                    (Some(&t), true) if matches!(self.value(t), Value::Tensor(_) | Value::BadTensor { .. }) => {
                         Reduced::Same(t)
                     }
                     (Some(_), true) => bad("parameter data is not a tensor", None),
-                    _ => bad(
-                        "parameter rebuilt with the wrong number of arguments",
-                        Some(func),
-                    ),
+                    _ => bad("parameter rebuilt with the wrong number of arguments", Some(func)),
                 }
             }
             ("torch._tensor", "_rebuild_from_type_v2") => {
                 // (func, new_type, args, state): only plain tensors and
                 // parameters, rebuilt by a whitelisted function (one level).
                 let &[inner, new_type, inner_args, _state] = args else {
-                    return bad(
-                        "_rebuild_from_type_v2 with the wrong number of arguments",
-                        None,
-                    );
+                    return bad("_rebuild_from_type_v2 with the wrong number of arguments", None);
                 };
                 match self.value(new_type) {
-                    Value::Global {
-                        module: "torch",
-                        name: "Tensor",
-                    }
-                    | Value::Global {
-                        module: "torch.nn.parameter",
-                        name: "Parameter",
-                    } => {}
-                    Value::Global { .. } => {
-                        return bad("a tensor subclass is not rebuilt", Some(new_type))
-                    }
+                    Value::Global { module: "torch", name: "Tensor" }
+                    | Value::Global { module: "torch.nn.parameter", name: "Parameter" } => {}
+                    Value::Global { .. } => return bad("a tensor subclass is not rebuilt", Some(new_type)),
                     _ => return bad("tensor subclass is not a class reference", None),
                 }
-                let (
-                    Value::Global {
-                        module: "torch._utils",
-                        name: inner_name,
-                    },
-                    Some(a),
-                ) = (self.value(inner), self.tuple(inner_args))
+                let (Value::Global { module: "torch._utils", name: inner_name }, Some(a)) =
+                    (self.value(inner), self.tuple(inner_args))
                 else {
-                    return bad(
-                        "_rebuild_from_type_v2 of an unsupported rebuild function",
-                        Some(inner),
-                    );
+                    return bad("_rebuild_from_type_v2 of an unsupported rebuild function", Some(inner));
                 };
                 match self.rebuild_tensor(inner_name, a) {
                     Some(v) => Reduced::New(v),
-                    None => bad(
-                        "_rebuild_from_type_v2 of an unsupported rebuild function",
-                        Some(inner),
-                    ),
+                    None => bad("_rebuild_from_type_v2 of an unsupported rebuild function", Some(inner)),
                 }
             }
             ("torch._utils", n) => self.rebuild_tensor(n, args).map_or(opaque, Reduced::New),
@@ -850,20 +740,12 @@ impl<'a> Unpickler<'a, '_> {
             "_rebuild_tensor" => args.len() == 4,
             _ => return None,
         };
-        let bad = |reason: &'static str| {
-            Some(Value::BadTensor {
-                reason,
-                culprit: None,
-            })
-        };
+        let bad = |reason: &'static str| Some(Value::BadTensor { reason, culprit: None });
         let (true, Some(&[storage, offset, size, stride])) = (arity_ok, args.get(0..4)) else {
             return bad("rebuild function called with the wrong number of arguments");
         };
         if !matches!(self.value(storage), Value::Storage(_)) {
-            return Some(Value::BadTensor {
-                reason: "first argument is not a storage",
-                culprit: Some(storage),
-            });
+            return Some(Value::BadTensor { reason: "first argument is not a storage", culprit: Some(storage) });
         }
         let Some(offset) = int_of(self.value(offset)).and_then(|o| u64::try_from(o).ok()) else {
             return bad("storage offset is not a non-negative int");
@@ -873,9 +755,7 @@ impl<'a> Unpickler<'a, '_> {
             if t.len() > self.limits.max_tensor_rank {
                 return None;
             }
-            t.iter()
-                .map(|&d| int_of(self.value(d)).and_then(|v| u64::try_from(v).ok()))
-                .collect()
+            t.iter().map(|&d| int_of(self.value(d)).and_then(|v| u64::try_from(v).ok())).collect()
         };
         let Some(shape) = dims(size) else {
             return bad("size is not a tuple of non-negative ints within max_tensor_rank");
@@ -886,11 +766,6 @@ impl<'a> Unpickler<'a, '_> {
         if shape.len() != stride.len() {
             return bad("size and stride have different lengths");
         }
-        Some(Value::Tensor(Box::new(TensorRef {
-            storage,
-            offset,
-            shape,
-            stride,
-        })))
+        Some(Value::Tensor(Box::new(TensorRef { storage, offset, shape, stride })))
     }
 }

@@ -17,9 +17,7 @@ const MODULE_PREFIX: &str = "module.";
 const MAX_LISTED_KEYS: usize = 64;
 
 fn not_sd(reason: impl Into<String>) -> PthError {
-    PthError::NotAStateDict {
-        reason: reason.into(),
-    }
+    PthError::NotAStateDict { reason: reason.into() }
 }
 
 /// A key for an error message, cut to at most 200 bytes.
@@ -60,9 +58,7 @@ impl<'a> Ctx<'_, 'a> {
         for &(k, v) in d {
             if self.p.as_str(k) == Some(key) {
                 if found.is_some() {
-                    return Err(PthError::DuplicateKey {
-                        key: key.to_owned(),
-                    });
+                    return Err(PthError::DuplicateKey { key: key.to_owned() });
                 }
                 found = Some(v);
             }
@@ -117,10 +113,7 @@ impl<'a> Ctx<'_, 'a> {
     fn expect_dict(&self, id: Id, what: &str) -> Result<Id, PthError> {
         match self.dict(id) {
             Some(_) => Ok(id),
-            None => Err(not_sd(format!(
-                "{what} is {}, not a dict",
-                self.p.describe(id)
-            ))),
+            None => Err(not_sd(format!("{what} is {}, not a dict", self.p.describe(id)))),
         }
     }
 
@@ -150,10 +143,7 @@ impl<'a> Ctx<'_, 'a> {
             Select::Key(key) => {
                 let v = self
                     .lookup(root, key)?
-                    .ok_or_else(|| PthError::SelectKeyMissing {
-                        key: key.clone(),
-                        available: self.keys(root),
-                    })?;
+                    .ok_or_else(|| PthError::SelectKeyMissing { key: key.clone(), available: self.keys(root) })?;
                 let d = self.expect_dict(v, &format!("checkpoint[{key:?}]"))?;
                 self.unwrap_module(d)
             }
@@ -162,10 +152,7 @@ impl<'a> Ctx<'_, 'a> {
                 for key in path {
                     let v = self
                         .lookup(cur, key)?
-                        .ok_or_else(|| PthError::SelectKeyMissing {
-                            key: key.clone(),
-                            available: self.keys(cur),
-                        })?;
+                        .ok_or_else(|| PthError::SelectKeyMissing { key: key.clone(), available: self.keys(cur) })?;
                     cur = self.expect_dict(v, &format!("checkpoint path element {key:?}"))?;
                 }
                 Ok(cur)
@@ -187,18 +174,13 @@ pub(crate) fn materialise(
     let sd = ctx.select(select)?;
     let entries = ctx.dict(sd).unwrap_or_default();
     if entries.len() > limits.max_tensors {
-        return Err(PthError::LimitExceeded {
-            what: "max_tensors",
-            limit: limits.max_tensors as u64,
-        });
+        return Err(PthError::LimitExceeded { what: "max_tensors", limit: limits.max_tensors as u64 });
     }
 
     // Keys first: all must be strings; skip non-tensor `_extra_state`.
     let mut items = Vec::with_capacity(entries.len());
     for &(k, v) in entries {
-        let key = p
-            .as_str(k)
-            .ok_or_else(|| not_sd(format!("a state-dict key is {}, not a str", p.describe(k))))?;
+        let key = p.as_str(k).ok_or_else(|| not_sd(format!("a state-dict key is {}, not a str", p.describe(k))))?;
         if is_extra_state(key) && !matches!(p.get(v), Value::Tensor(_)) {
             continue;
         }
@@ -210,20 +192,11 @@ pub(crate) fn materialise(
     let mut total: u64 = 0;
     let mut out = Vec::with_capacity(items.len());
     for (key, v) in items {
-        let name = if strip {
-            key.get(MODULE_PREFIX.len()..).unwrap_or(key)
-        } else {
-            key
-        };
+        let name = if strip { key.get(MODULE_PREFIX.len()..).unwrap_or(key) } else { key };
         if !seen.insert(name) {
-            return Err(PthError::DuplicateKey {
-                key: name.to_owned(),
-            });
+            return Err(PthError::DuplicateKey { key: name.to_owned() });
         }
-        let bad = |reason: String| PthError::BadTensor {
-            name: name.to_owned(),
-            reason,
-        };
+        let bad = |reason: String| PthError::BadTensor { name: name.to_owned(), reason };
         let Value::Tensor(t) = p.get(v) else {
             return Err(bad(format!("value is {}", p.describe(v))));
         };
@@ -240,9 +213,7 @@ pub(crate) fn materialise(
             let entry = format!("{prefix}/data/{}", s.key);
             let d = archive
                 .read(entry.as_bytes(), limits)?
-                .ok_or_else(|| PthError::MissingStorage {
-                    key: s.key.to_owned(),
-                })?;
+                .ok_or_else(|| PthError::MissingStorage { key: s.key.to_owned() })?;
             storages.insert(s.key, d);
         }
         let data: &[u8] = storages.get(s.key).map_or(&[], |d| d);
@@ -256,58 +227,34 @@ pub(crate) fn materialise(
             )));
         }
         // data.len() fits usize, so numel does too.
-        let storage_numel =
-            usize::try_from(s.numel).map_err(|_| bad("storage too large".into()))?;
+        let storage_numel = usize::try_from(s.numel).map_err(|_| bad("storage too large".into()))?;
 
         let to_usize = |v: &[u64]| -> Result<Vec<usize>, PthError> {
-            v.iter()
-                .map(|&d| usize::try_from(d).map_err(|_| bad("dimension too large".into())))
-                .collect()
+            v.iter().map(|&d| usize::try_from(d).map_err(|_| bad("dimension too large".into()))).collect()
         };
         let shape = to_usize(&t.shape)?;
         let stride = to_usize(&t.stride)?;
-        let offset =
-            usize::try_from(t.offset).map_err(|_| bad("storage offset too large".into()))?;
-        let view = View {
-            elem,
-            offset,
-            shape: &shape,
-            stride: &stride,
-        };
+        let offset = usize::try_from(t.offset).map_err(|_| bad("storage offset too large".into()))?;
+        let view = View { elem, offset, shape: &shape, stride: &stride };
         view.check_bounds(storage_numel).map_err(bad)?;
         let bytes = view
             .numel()
             .ok()
             .and_then(|n| n.checked_mul(elem))
             .and_then(|b| u64::try_from(b).ok())
-            .ok_or(PthError::LimitExceeded {
-                what: "max_tensor_bytes",
-                limit: limits.max_tensor_bytes,
-            })?;
+            .ok_or(PthError::LimitExceeded { what: "max_tensor_bytes", limit: limits.max_tensor_bytes })?;
         if bytes > limits.max_tensor_bytes {
-            return Err(PthError::LimitExceeded {
-                what: "max_tensor_bytes",
-                limit: limits.max_tensor_bytes,
-            });
+            return Err(PthError::LimitExceeded { what: "max_tensor_bytes", limit: limits.max_tensor_bytes });
         }
         total = total
             .checked_add(bytes)
             .filter(|&t| t <= limits.max_total_bytes)
-            .ok_or(PthError::LimitExceeded {
-                what: "max_total_bytes",
-                limit: limits.max_total_bytes,
-            })?;
+            .ok_or(PthError::LimitExceeded { what: "max_total_bytes", limit: limits.max_total_bytes })?;
         let mut buf = Vec::new();
         let cap = usize::try_from(bytes).map_err(|_| PthError::OutOfMemory { bytes })?;
-        buf.try_reserve_exact(cap)
-            .map_err(|_| PthError::OutOfMemory { bytes })?;
+        buf.try_reserve_exact(cap).map_err(|_| PthError::OutOfMemory { bytes })?;
         view.copy_into(data, &mut buf).map_err(bad)?;
-        out.push(PthTensor {
-            name: name.to_owned(),
-            dtype,
-            shape,
-            data: buf,
-        });
+        out.push(PthTensor { name: name.to_owned(), dtype, shape, data: buf });
     }
     Ok(out)
 }

@@ -99,11 +99,7 @@ pub struct PthTensor {
 impl PthTensor {
     /// Number of elements (1 for a 0-d tensor).
     pub fn numel(&self) -> usize {
-        self.shape
-            .iter()
-            .copied()
-            .try_fold(1usize, usize::checked_mul)
-            .unwrap_or(0)
+        self.shape.iter().copied().try_fold(1usize, usize::checked_mul).unwrap_or(0)
     }
 }
 
@@ -137,32 +133,20 @@ impl View<'_> {
             .iter()
             .copied()
             .try_fold(1usize, usize::checked_mul)
-            .ok_or_else(|| {
-                format!(
-                    "shape {:?} has more elements than fit in memory",
-                    self.shape
-                )
-            })
+            .ok_or_else(|| format!("shape {:?} has more elements than fit in memory", self.shape))
     }
 
     /// Checks that every element of the view lies inside a storage of
     /// `storage_numel` elements.
     pub(crate) fn check_bounds(&self, storage_numel: usize) -> Result<(), ViewError> {
         if self.shape.len() != self.stride.len() {
-            return Err(format!(
-                "size has {} dims but stride has {}",
-                self.shape.len(),
-                self.stride.len()
-            ));
+            return Err(format!("size has {} dims but stride has {}", self.shape.len(), self.stride.len()));
         }
         if self.numel()? == 0 {
             return if self.offset <= storage_numel {
                 Ok(())
             } else {
-                Err(format!(
-                    "storage offset {} is past the storage's {storage_numel} elements",
-                    self.offset
-                ))
+                Err(format!("storage offset {} is past the storage's {storage_numel} elements", self.offset))
             };
         }
         let mut last = self.offset;
@@ -221,10 +205,7 @@ impl View<'_> {
         for _ in 0..rows {
             let mut base = self.offset;
             for (&i, &s) in idx.iter().zip(outer_stride) {
-                base = i
-                    .checked_mul(s)
-                    .and_then(|d| base.checked_add(d))
-                    .ok_or_else(oob)?;
+                base = i.checked_mul(s).and_then(|d| base.checked_add(d)).ok_or_else(oob)?;
             }
             if inner_s == 1 {
                 let end = base.checked_add(inner_n).ok_or_else(oob)?;

@@ -56,29 +56,21 @@ pub(crate) struct Archive<'a> {
 }
 
 fn bad_zip(reason: impl Into<String>) -> PthError {
-    PthError::BadZip {
-        reason: reason.into(),
-    }
+    PthError::BadZip { reason: reason.into() }
 }
 
 fn bad_entry(name: &[u8], reason: impl Into<String>) -> PthError {
-    PthError::BadEntry {
-        name: String::from_utf8_lossy(name).into_owned(),
-        reason: reason.into(),
-    }
+    PthError::BadEntry { name: String::from_utf8_lossy(name).into_owned(), reason: reason.into() }
 }
 
 /// `file[offset..]` as a cursor whose error offsets are file offsets.
 fn cursor_at<'a>(file: &'a [u8], offset: u64, what: &'static str) -> Result<Cursor<'a>, PthError> {
-    let start = usize::try_from(offset)
-        .ok()
-        .filter(|&s| s <= file.len())
-        .ok_or(PthError::Truncated {
-            what,
-            offset,
-            needed: 1,
-            available: 0,
-        })?;
+    let start = usize::try_from(offset).ok().filter(|&s| s <= file.len()).ok_or(PthError::Truncated {
+        what,
+        offset,
+        needed: 1,
+        available: 0,
+    })?;
     Ok(Cursor::new(file.get(start..).unwrap_or_default(), offset))
 }
 
@@ -91,14 +83,8 @@ fn find_eocd(file: &[u8]) -> Option<usize> {
         let Some(rec) = file.get(pos..) else {
             return false;
         };
-        let sig = rec
-            .get(0..4)
-            .and_then(|s| <[u8; 4]>::try_from(s).ok())
-            .map(u32::from_le_bytes);
-        let comment = rec
-            .get(20..22)
-            .and_then(|s| <[u8; 2]>::try_from(s).ok())
-            .map(u16::from_le_bytes);
+        let sig = rec.get(0..4).and_then(|s| <[u8; 4]>::try_from(s).ok()).map(u32::from_le_bytes);
+        let comment = rec.get(20..22).and_then(|s| <[u8; 2]>::try_from(s).ok()).map(u16::from_le_bytes);
         match (sig, comment) {
             (Some(EOCD_SIG), Some(c)) => pos
                 .checked_add(EOCD_LEN)
@@ -154,9 +140,7 @@ fn read_end_records(file: &[u8]) -> Result<Directory, PthError> {
     if z64_disk != 0 || total_disks > 1 {
         return Err(bad_zip("multi-disk archives are not supported"));
     }
-    let z64_end = z64_offset
-        .checked_add(ZIP64_EOCD_LEN)
-        .ok_or_else(|| bad_zip("ZIP64 record offset overflows"))?;
+    let z64_end = z64_offset.checked_add(ZIP64_EOCD_LEN).ok_or_else(|| bad_zip("ZIP64 record offset overflows"))?;
     if z64_end > locator_pos as u64 {
         return Err(bad_zip("ZIP64 end record overlaps its locator"));
     }
@@ -181,20 +165,10 @@ fn read_end_records(file: &[u8]) -> Result<Directory, PthError> {
     // different archives in one file.
     let agree16 = |v: u16, w: u64| v == u16::MAX || u64::from(v) == w;
     let agree32 = |v: u32, w: u64| v == u32::MAX || u64::from(v) == w;
-    if !(agree16(entries, z_entries)
-        && agree32(cd_size, z_cd_size)
-        && agree32(cd_offset, z_cd_offset))
-    {
-        return Err(bad_zip(
-            "end-of-central-directory record disagrees with the ZIP64 record",
-        ));
+    if !(agree16(entries, z_entries) && agree32(cd_size, z_cd_size) && agree32(cd_offset, z_cd_offset)) {
+        return Err(bad_zip("end-of-central-directory record disagrees with the ZIP64 record"));
     }
-    Ok(Directory {
-        entries: z_entries,
-        cd_size: z_cd_size,
-        cd_offset: z_cd_offset,
-        records_start: z64_offset,
-    })
+    Ok(Directory { entries: z_entries, cd_size: z_cd_size, cd_offset: z_cd_offset, records_start: z64_offset })
 }
 
 /// Applies a ZIP64 extended-information extra field to the sentinel values.
@@ -210,9 +184,7 @@ fn apply_zip64_extra(
     while c.remaining() >= 4 {
         let id = c.u16("extra field")?;
         let size = c.u16("extra field")?;
-        let body = c
-            .take(u64::from(size), "extra field")
-            .map_err(|_| bad_entry(name, "extra field overruns"))?;
+        let body = c.take(u64::from(size), "extra field").map_err(|_| bad_entry(name, "extra field overruns"))?;
         if id != ZIP64_EXTRA_ID {
             continue;
         }
@@ -239,28 +211,16 @@ impl<'a> Archive<'a> {
     pub(crate) fn parse(file: &'a [u8], limits: &PthLimits) -> Result<Self, PthError> {
         let dir = read_end_records(file)?;
         if dir.entries > limits.max_file_entries as u64 {
-            return Err(PthError::LimitExceeded {
-                what: "max_file_entries",
-                limit: limits.max_file_entries as u64,
-            });
+            return Err(PthError::LimitExceeded { what: "max_file_entries", limit: limits.max_file_entries as u64 });
         }
-        let cd_end = dir
-            .cd_offset
-            .checked_add(dir.cd_size)
-            .ok_or_else(|| bad_zip("central directory size overflows"))?;
+        let cd_end =
+            dir.cd_offset.checked_add(dir.cd_size).ok_or_else(|| bad_zip("central directory size overflows"))?;
         if cd_end > dir.records_start {
-            return Err(bad_zip(
-                "central directory overlaps the end records or the end of the file",
-            ));
+            return Err(bad_zip("central directory overlaps the end records or the end of the file"));
         }
-        let min_size = dir
-            .entries
-            .checked_mul(CENTRAL_LEN)
-            .ok_or_else(|| bad_zip("entry count overflows"))?;
+        let min_size = dir.entries.checked_mul(CENTRAL_LEN).ok_or_else(|| bad_zip("entry count overflows"))?;
         if min_size > dir.cd_size {
-            return Err(bad_zip(
-                "central directory is too small for its entry count",
-            ));
+            return Err(bad_zip("central directory is too small for its entry count"));
         }
         let cd = usize::try_from(dir.cd_offset)
             .ok()
@@ -275,9 +235,7 @@ impl<'a> Archive<'a> {
             if c.u32(W)? != CENTRAL_SIG {
                 return Err(bad_zip(format!(
                     "bad central directory signature at offset {}",
-                    dir.cd_offset
-                        .saturating_add(c.pos() as u64)
-                        .saturating_sub(4)
+                    dir.cd_offset.saturating_add(c.pos() as u64).saturating_sub(4)
                 )));
             }
             let _made_by = c.u16(W)?;
@@ -299,14 +257,7 @@ impl<'a> Archive<'a> {
             let name = c.take(u64::from(name_len), W)?;
             let extra = c.take(u64::from(extra_len), W)?;
             let _comment = c.take(u64::from(comment_len), W)?;
-            apply_zip64_extra(
-                name,
-                extra,
-                &mut uncompressed,
-                &mut compressed,
-                &mut local_offset,
-                &mut disk,
-            )?;
+            apply_zip64_extra(name, extra, &mut uncompressed, &mut compressed, &mut local_offset, &mut disk)?;
             if disk != 0 {
                 return Err(bad_entry(name, "entry on another disk"));
             }
@@ -325,12 +276,7 @@ impl<'a> Archive<'a> {
                 return Err(bad_entry(name, "duplicate entry name"));
             }
         }
-        Ok(Self {
-            file,
-            entries,
-            cd_offset: dir.cd_offset,
-            inflated: Cell::new(0),
-        })
+        Ok(Self { file, entries, cd_offset: dir.cd_offset, inflated: Cell::new(0) })
     }
 
     /// All entry names (in no particular order).
@@ -359,11 +305,7 @@ impl<'a> Archive<'a> {
     /// deflated), or `Ok(None)` if there is no such entry. Checks the local
     /// header against the central record, the inflate caps and, when asked,
     /// the CRC-32 (of the inflated data).
-    pub(crate) fn read(
-        &self,
-        name: &[u8],
-        limits: &PthLimits,
-    ) -> Result<Option<Cow<'a, [u8]>>, PthError> {
+    pub(crate) fn read(&self, name: &[u8], limits: &PthLimits) -> Result<Option<Cow<'a, [u8]>>, PthError> {
         let Some(e) = self.entries.get(name).copied() else {
             return Ok(None);
         };
@@ -377,10 +319,7 @@ impl<'a> Archive<'a> {
             });
         }
         if e.method == METHOD_STORED && e.compressed_size != e.uncompressed_size {
-            return Err(bad_entry(
-                name,
-                "stored entry with different compressed and uncompressed sizes",
-            ));
+            return Err(bad_entry(name, "stored entry with different compressed and uncompressed sizes"));
         }
         const W: &str = "local file header";
         let mut c = cursor_at(self.file, e.local_offset, W)?;
@@ -403,27 +342,19 @@ impl<'a> Archive<'a> {
             return Err(bad_entry(name, "local header names a different file"));
         }
         if method != e.method {
-            return Err(bad_entry(
-                name,
-                "local header disagrees on the compression method",
-            ));
+            return Err(bad_entry(name, "local header disagrees on the compression method"));
         }
         if flags & FLAG_DATA_DESCRIPTOR == 0 && compressed != u32::MAX {
             let agrees = crc32 == e.crc32
                 && u64::from(compressed) == e.compressed_size
                 && u64::from(uncompressed) == e.uncompressed_size;
             if !agrees {
-                return Err(bad_entry(
-                    name,
-                    "local header disagrees with the central directory",
-                ));
+                return Err(bad_entry(name, "local header disagrees with the central directory"));
             }
         }
         let data_start = e.local_offset.saturating_add(c.pos() as u64);
         let data = c.take(e.compressed_size, "zip entry data")?;
-        let data_end = data_start
-            .checked_add(e.compressed_size)
-            .ok_or_else(|| bad_entry(name, "size overflows"))?;
+        let data_end = data_start.checked_add(e.compressed_size).ok_or_else(|| bad_entry(name, "size overflows"))?;
         if data_end > self.cd_offset {
             return Err(bad_entry(name, "entry data overlaps the central directory"));
         }
@@ -436,9 +367,7 @@ impl<'a> Archive<'a> {
             Cow::Borrowed(data)
         };
         if limits.verify_crc32 && crc32fast::hash(&data) != e.crc32 {
-            return Err(PthError::CrcMismatch {
-                name: String::from_utf8_lossy(name).into_owned(),
-            });
+            return Err(PthError::CrcMismatch { name: String::from_utf8_lossy(name).into_owned() });
         }
         Ok(Some(data))
     }

@@ -31,12 +31,7 @@ pub fn add_into(ex: &Exec<'_>, a: &[f32], b: &[f32], out: &mut [f32]) -> Result<
 
 /// `x = x + residual` in place (lengths must match).
 pub fn add_inplace(x: &mut [f32], residual: &[f32]) -> Result<(), KernelError> {
-    exact(
-        "add_inplace",
-        "residual (len of x)",
-        x.len(),
-        residual.len(),
-    )?;
+    exact("add_inplace", "residual (len of x)", x.len(), residual.len())?;
     for (v, &r) in x.iter_mut().zip(residual) {
         *v += r;
     }
@@ -46,12 +41,7 @@ pub fn add_inplace(x: &mut [f32], residual: &[f32]) -> Result<(), KernelError> {
 /// `x = relu(x + residual)` in place — the ResNet bottleneck output
 /// (lengths must match).
 pub fn add_relu_inplace(x: &mut [f32], residual: &[f32]) -> Result<(), KernelError> {
-    exact(
-        "add_relu_inplace",
-        "residual (len of x)",
-        x.len(),
-        residual.len(),
-    )?;
+    exact("add_relu_inplace", "residual (len of x)", x.len(), residual.len())?;
     for (v, &r) in x.iter_mut().zip(residual) {
         let s = *v + r;
         *v = if s < 0.0 { 0.0 } else { s };

@@ -82,9 +82,27 @@ pub fn attention(
         let c0 = mul(K, h, hd)?;
         let (qh, oh) = (q.col(c0), out.get(c0..).unwrap_or(&[]));
         let kp = &panels[..kl];
-        check(n, n, hd, &AOp::Rows { a: qh, lda: q.ld }, &BOp::Panels { b: kp, stride: hd * 16 }, scores, n, &Epilogue::NONE)?;
+        check(
+            n,
+            n,
+            hd,
+            &AOp::Rows { a: qh, lda: q.ld },
+            &BOp::Panels { b: kp, stride: hd * 16 },
+            scores,
+            n,
+            &Epilogue::NONE,
+        )?;
         let vp = &panels[kl..per_head];
-        check(n, hd, n, &AOp::Rows { a: scores, lda: n }, &BOp::Panels { b: vp, stride: n * 16 }, oh, ldo, &Epilogue::NONE)?;
+        check(
+            n,
+            hd,
+            n,
+            &AOp::Rows { a: scores, lda: n },
+            &BOp::Panels { b: vp, stride: n * 16 },
+            oh,
+            ldo,
+            &Epilogue::NONE,
+        )?;
         // The packers check that k and v span n rows of hd at this column.
         at_least(K, "k (n rows of ld at the head's column)", span(K, n, hd, k.ld)?, k.col(c0).len())?;
         at_least(K, "v (n rows of ld at the head's column)", span(K, n, hd, v.ld)?, v.col(c0).len())?;
@@ -97,12 +115,32 @@ pub fn attention(
             let (kp, rest) = panels.split_at_mut(kl);
             let vp = &mut rest[..vl];
             panels_from_nk(k.col(c0), k.ld, n, hd, kp)?;
-            gemm(ex, n, n, hd, AOp::Rows { a: q.col(c0), lda: q.ld }, BOp::Panels { b: kp, stride: hd * 16 }, scores, n, Epilogue::NONE)?;
+            gemm(
+                ex,
+                n,
+                n,
+                hd,
+                AOp::Rows { a: q.col(c0), lda: q.ld },
+                BOp::Panels { b: kp, stride: hd * 16 },
+                scores,
+                n,
+                Epilogue::NONE,
+            )?;
             for row in scores.chunks_exact_mut(n) {
                 softmax_with(path, row);
             }
             panels_from_kn(v.col(c0), v.ld, n, hd, vp)?;
-            gemm(ex, n, hd, n, AOp::Rows { a: scores, lda: n }, BOp::Panels { b: vp, stride: n * 16 }, out.get_mut(c0..).unwrap_or(&mut []), ldo, Epilogue::NONE)?;
+            gemm(
+                ex,
+                n,
+                hd,
+                n,
+                AOp::Rows { a: scores, lda: n },
+                BOp::Panels { b: vp, stride: n * 16 },
+                out.get_mut(c0..).unwrap_or(&mut []),
+                ldo,
+                Epilogue::NONE,
+            )?;
         }
         return Ok(());
     }
@@ -112,8 +150,8 @@ pub fn attention(
     ex.for_chunks(&mut panels[..heads * per_head], per_head, &|h, chunk| {
         let c0 = h * hd;
         let (kp, vp) = chunk.split_at_mut(kl.min(chunk.len()));
-        let ok = panels_from_nk(k.col(c0), k.ld, n, hd, kp).is_ok()
-            && panels_from_kn(v.col(c0), v.ld, n, hd, vp).is_ok();
+        let ok =
+            panels_from_nk(k.col(c0), k.ld, n, hd, kp).is_ok() && panels_from_kn(v.col(c0), v.ld, n, hd, vp).is_ok();
         if !ok {
             failed.store(true, Ordering::Relaxed);
         }

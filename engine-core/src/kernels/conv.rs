@@ -139,41 +139,13 @@ fn geometry(
     let (oh, ow) = out_dims(kernel, h, w, kh, kw, stride, pad)?;
     let kdim = mul(kernel, mul(kernel, c_in, kh)?, kw)?;
     let npix = mul(kernel, oh, ow)?;
-    exact(
-        kernel,
-        "input (c_in*h*w)",
-        mul(kernel, mul(kernel, c_in, h)?, w)?,
-        input.len(),
-    )?;
-    exact(
-        kernel,
-        "weight (c_out*c_in*kh*kw)",
-        mul(kernel, c_out, kdim)?,
-        weight.len(),
-    )?;
+    exact(kernel, "input (c_in*h*w)", mul(kernel, mul(kernel, c_in, h)?, w)?, input.len())?;
+    exact(kernel, "weight (c_out*c_in*kh*kw)", mul(kernel, c_out, kdim)?, weight.len())?;
     if let Some(b) = bias {
         exact(kernel, "bias (c_out)", c_out, b.len())?;
     }
-    exact(
-        kernel,
-        "out (c_out*h_out*w_out)",
-        mul(kernel, c_out, npix)?,
-        out.len(),
-    )?;
-    Ok(Geom {
-        c_in,
-        h,
-        w,
-        c_out,
-        kh,
-        kw,
-        stride,
-        pad,
-        oh,
-        ow,
-        kdim,
-        npix,
-    })
+    exact(kernel, "out (c_out*h_out*w_out)", mul(kernel, c_out, npix)?, out.len())?;
+    Ok(Geom { c_in, h, w, c_out, kh, kw, stride, pad, oh, ow, kdim, npix })
 }
 
 /// `out = conv2d(input, weight, bias, stride, padding=pad)` as PyTorch.
@@ -201,27 +173,18 @@ pub fn conv2d(
     out: &mut [f32],
 ) -> Result<(), KernelError> {
     const K: &str = "conv2d";
-    let g = geometry(
-        K, input, c_in, h, w, weight, bias, c_out, kh, kw, stride, pad, out,
-    )?;
+    let g = geometry(K, input, c_in, h, w, weight, bias, c_out, kh, kw, stride, pad, out)?;
     if g.c_out == 0 || g.npix == 0 {
         return Ok(());
     }
     if (g.kh == 1 && g.kw == 1 && g.stride == 1 && g.pad == 0) || g.kdim == 0 {
         // The input is already the [c_in, h*w] patch matrix (or there is
         // nothing to multiply and the output is the bias).
-        gemm_nn_strided(
-            g.c_out, g.npix, g.kdim, weight, input, g.npix, bias, out, g.npix,
-        );
+        gemm_nn_strided(g.c_out, g.npix, g.kdim, weight, input, g.npix, bias, out, g.npix);
         return Ok(());
     }
     let need = mul(K, g.kdim, g.npix.min(MIN_TILE))?;
-    at_least(
-        K,
-        "scratch (c_in*kh*kw*min(h_out*w_out, 16))",
-        need,
-        scratch.len(),
-    )?;
+    at_least(K, "scratch (c_in*kh*kw*min(h_out*w_out, 16))", need, scratch.len())?;
     let mut tile = g.npix.min(scratch.len() / g.kdim);
     if tile < g.npix {
         tile -= tile % TILE_ALIGN; // tile >= MIN_TILE = TILE_ALIGN here
@@ -231,17 +194,7 @@ pub fn conv2d(
         let tn = tile.min(g.npix - p0);
         let col = &mut scratch[..g.kdim * tn];
         im2col(&g, input, p0, tn, col);
-        gemm_nn_strided(
-            g.c_out,
-            tn,
-            g.kdim,
-            weight,
-            col,
-            tn,
-            bias,
-            &mut out[p0..],
-            g.npix,
-        );
+        gemm_nn_strided(g.c_out, tn, g.kdim, weight, col, tn, bias, &mut out[p0..], g.npix);
         p0 += tn;
     }
     Ok(())
@@ -261,11 +214,7 @@ fn im2col(g: &Geom, input: &[f32], p0: usize, tn: usize, col: &mut [f32]) {
                 // Output columns whose input column lies inside the image:
                 // pad <= ox*s + dx < pad + w.
                 let ox_lo = if dx >= pad { 0 } else { (pad - dx).div_ceil(s) };
-                let ox_hi = if dx >= pad + w {
-                    0
-                } else {
-                    (pad + w - dx).div_ceil(s)
-                };
+                let ox_hi = if dx >= pad + w { 0 } else { (pad + w - dx).div_ceil(s) };
                 let mut p = p0;
                 let mut off = 0;
                 while off < tn {
@@ -320,21 +269,7 @@ pub fn conv2d_reference(
     pad: usize,
     out: &mut [f32],
 ) -> Result<(), KernelError> {
-    let g = geometry(
-        "conv2d_reference",
-        input,
-        c_in,
-        h,
-        w,
-        weight,
-        bias,
-        c_out,
-        kh,
-        kw,
-        stride,
-        pad,
-        out,
-    )?;
+    let g = geometry("conv2d_reference", input, c_in, h, w, weight, bias, c_out, kh, kw, stride, pad, out)?;
     for co in 0..g.c_out {
         for oy in 0..g.oh {
             for ox in 0..g.ow {

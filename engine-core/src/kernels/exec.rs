@@ -73,11 +73,7 @@ pub struct CpuFeatures {
 impl CpuFeatures {
     /// No optional feature: the portable path.
     pub const fn none() -> Self {
-        Self {
-            avx2_fma: false,
-            avx512f: false,
-            neon: false,
-        }
+        Self { avx2_fma: false, avx512f: false, neon: false }
     }
 
     /// Exactly what this crate was compiled for (`-C target-feature` /
@@ -111,11 +107,7 @@ impl CpuFeatures {
     /// reported by `is_x86_feature_detected!` for "avx2", "fma" and "f16c".
     #[must_use]
     pub const unsafe fn with_avx2_fma_f16c(self) -> Self {
-        Self {
-            avx2_fma: cfg!(target_arch = "x86_64"),
-            avx512f: self.avx512f,
-            neon: self.neon,
-        }
+        Self { avx2_fma: cfg!(target_arch = "x86_64"), avx512f: self.avx512f, neon: self.neon }
     }
 
     /// Also claim AVX-512F (x86-64; ignored on other architectures). It
@@ -130,11 +122,7 @@ impl CpuFeatures {
     /// reported by `is_x86_feature_detected!("avx512f")`.
     #[must_use]
     pub const unsafe fn with_avx512f(self) -> Self {
-        Self {
-            avx2_fma: self.avx2_fma,
-            avx512f: cfg!(target_arch = "x86_64"),
-            neon: self.neon,
-        }
+        Self { avx2_fma: self.avx2_fma, avx512f: cfg!(target_arch = "x86_64"), neon: self.neon }
     }
 
     /// Also claim NEON (AArch64 Advanced SIMD; ignored on other
@@ -150,11 +138,7 @@ impl CpuFeatures {
     /// as reported by `is_aarch64_feature_detected!("neon")`.
     #[must_use]
     pub const unsafe fn with_neon(self) -> Self {
-        Self {
-            avx2_fma: self.avx2_fma,
-            avx512f: self.avx512f,
-            neon: cfg!(target_arch = "aarch64"),
-        }
+        Self { avx2_fma: self.avx2_fma, avx512f: self.avx512f, neon: cfg!(target_arch = "aarch64") }
     }
 
     /// Whether AVX2 + FMA may be used.
@@ -350,9 +334,7 @@ impl<'m> Scratch<'m> {
 
 impl fmt::Debug for Scratch<'_> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("Scratch")
-            .field("slots", &self.slots())
-            .finish()
+        f.debug_struct("Scratch").field("slots", &self.slots()).finish()
     }
 }
 
@@ -373,19 +355,14 @@ impl Slots<'_> {
     /// taken.
     fn with_free<R>(&self, f: impl FnOnce(&mut [f32]) -> R) -> Option<R> {
         for (i, flag) in self.busy.iter().enumerate() {
-            if flag
-                .compare_exchange(false, true, Ordering::Acquire, Ordering::Relaxed)
-                .is_ok()
-            {
+            if flag.compare_exchange(false, true, Ordering::Acquire, Ordering::Relaxed).is_ok() {
                 // SAFETY: slot i spans floats i*SLOT_FLOATS .. (i+1)*SLOT_FLOATS
                 // past `ptr`, inside the buffer (`Scratch::new` allocated
                 // slots * SLOT_FLOATS + 16 floats and `base` <= 15); holding
                 // the flag makes this the only live reference to it; the
                 // exclusive borrow of the `Scratch` in `Exec::new` keeps the
                 // buffer alive and unaliased for 'a.
-                let s = unsafe {
-                    core::slice::from_raw_parts_mut(self.ptr.add(i * SLOT_FLOATS), SLOT_FLOATS)
-                };
+                let s = unsafe { core::slice::from_raw_parts_mut(self.ptr.add(i * SLOT_FLOATS), SLOT_FLOATS) };
                 let r = f(s);
                 flag.store(false, Ordering::Release);
                 return Some(r);
@@ -404,37 +381,21 @@ pub struct Exec<'a> {
 
 impl fmt::Debug for Exec<'_> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("Exec")
-            .field("path", &self.path)
-            .field("threads", &self.threads())
-            .finish()
+        f.debug_struct("Exec").field("path", &self.path).field("threads", &self.threads()).finish()
     }
 }
 
 impl<'a> Exec<'a> {
     /// Resolve `mode` against `cpu`; run parallel loops through `par` on at
     /// most `scratch.slots()` threads at once.
-    pub fn new(
-        mode: KernelMode,
-        cpu: CpuFeatures,
-        par: &'a dyn Parallel,
-        scratch: &'a mut Scratch<'_>,
-    ) -> Self {
+    pub fn new(mode: KernelMode, cpu: CpuFeatures, par: &'a dyn Parallel, scratch: &'a mut Scratch<'_>) -> Self {
         let busy = &scratch.busy[..scratch.slots.min(MAX_SLOTS)];
         // SAFETY: `base` <= 15 < buf.len() (the buffer has 16 spare floats).
         let ptr = unsafe { scratch.buf.as_mut_ptr().add(scratch.base) };
         for f in busy {
             f.store(false, Ordering::Relaxed);
         }
-        Self {
-            path: Path::select(mode, cpu),
-            par,
-            slots: Slots {
-                ptr,
-                busy,
-                _m: PhantomData,
-            },
-        }
+        Self { path: Path::select(mode, cpu), par, slots: Slots { ptr, busy, _m: PhantomData } }
     }
 
     /// The resolved code path.
@@ -478,12 +439,7 @@ impl Exec<'_> {
     /// Split `out` into consecutive chunks of `chunk` elements (the last
     /// may be shorter) and run `body(index, chunk)` for each, in parallel
     /// where the host allows.
-    pub fn for_chunks(
-        &self,
-        out: &mut [f32],
-        chunk: usize,
-        body: &(dyn Fn(usize, &mut [f32]) + Sync),
-    ) {
+    pub fn for_chunks(&self, out: &mut [f32], chunk: usize, body: &(dyn Fn(usize, &mut [f32]) + Sync)) {
         let chunk = chunk.max(1);
         let n = out.len().div_ceil(chunk);
         let shared = SharedMut::new(out);
@@ -507,12 +463,7 @@ impl Exec<'_> {
     /// more on the calling thread to obtain its error (kernels check their
     /// shapes before they write, so the second run fails the same way
     /// without touching the output).
-    pub fn try_for_chunks(
-        &self,
-        out: &mut [f32],
-        chunk: usize,
-        body: &ChunkBody<'_>,
-    ) -> Result<(), KernelError> {
+    pub fn try_for_chunks(&self, out: &mut [f32], chunk: usize, body: &ChunkBody<'_>) -> Result<(), KernelError> {
         let first = core::sync::atomic::AtomicUsize::new(usize::MAX);
         self.for_chunks(out, chunk, &|i, part| {
             if body(i, part).is_err() {
@@ -540,11 +491,7 @@ unsafe impl Sync for SharedMut<'_> {}
 
 impl<'a> SharedMut<'a> {
     pub(crate) fn new(s: &'a mut [f32]) -> Self {
-        Self {
-            ptr: s.as_mut_ptr(),
-            len: s.len(),
-            _m: PhantomData,
-        }
+        Self { ptr: s.as_mut_ptr(), len: s.len(), _m: PhantomData }
     }
 
     /// The raw base pointer and length (for kernels writing strided tiles).
@@ -557,11 +504,7 @@ impl<'a> SharedMut<'a> {
     /// reference; the disjointness contract of the writes carries over.
     pub(crate) fn offset(&self, start: usize) -> SharedMut<'a> {
         let start = start.min(self.len);
-        SharedMut {
-            ptr: self.ptr.wrapping_add(start),
-            len: self.len - start,
-            _m: PhantomData,
-        }
+        SharedMut { ptr: self.ptr.wrapping_add(start), len: self.len - start, _m: PhantomData }
     }
 
     /// `start..start+len` of the slice (clamped to its end).

@@ -98,7 +98,9 @@ pub(crate) fn widen_portable_cols(src: &[u16], cols: &[f32; 16], dst: &mut [f32]
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx,f16c")]
 unsafe fn widen_f16c_cols(src: &[u16], cols: &[f32; 16], dst: &mut [f32]) {
-    use core::arch::x86_64::{__m128i, _mm256_cvtph_ps, _mm256_loadu_ps, _mm256_mul_ps, _mm256_storeu_ps, _mm_loadu_si128};
+    use core::arch::x86_64::{
+        __m128i, _mm256_cvtph_ps, _mm256_loadu_ps, _mm256_mul_ps, _mm256_storeu_ps, _mm_loadu_si128,
+    };
     let n = src.len().min(dst.len());
     let full = n / 16 * 16;
     // SAFETY: `cols` holds 16 floats.
@@ -127,7 +129,9 @@ unsafe fn widen_f16c_cols(src: &[u16], cols: &[f32; 16], dst: &mut [f32]) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx,f16c")]
 unsafe fn widen_f16c(src: &[u16], scale: f32, dst: &mut [f32]) {
-    use core::arch::x86_64::{__m128i, _mm256_cvtph_ps, _mm256_mul_ps, _mm256_set1_ps, _mm256_storeu_ps, _mm_loadu_si128};
+    use core::arch::x86_64::{
+        __m128i, _mm256_cvtph_ps, _mm256_mul_ps, _mm256_set1_ps, _mm256_storeu_ps, _mm_loadu_si128,
+    };
     let n = src.len().min(dst.len());
     let full = n / 8 * 8;
     let sc = _mm256_set1_ps(scale);

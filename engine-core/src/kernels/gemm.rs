@@ -91,18 +91,7 @@ pub fn gemm_nt(
         }
         None => Bias::None,
     };
-    let p = Problem {
-        m,
-        n,
-        k,
-        a,
-        lda: k,
-        b,
-        ldb: k,
-        b_layout: BLayout::Nk,
-        bias,
-        ldc: n,
-    };
+    let p = Problem { m, n, k, a, lda: k, b, ldb: k, b_layout: BLayout::Nk, bias, ldc: n };
     drive(&p, c);
     Ok(())
 }
@@ -129,18 +118,7 @@ pub fn gemm_nn(
         }
         None => Bias::None,
     };
-    let p = Problem {
-        m,
-        n,
-        k,
-        a,
-        lda: k,
-        b,
-        ldb: n,
-        b_layout: BLayout::Kn,
-        bias,
-        ldc: n,
-    };
+    let p = Problem { m, n, k, a, lda: k, b, ldb: n, b_layout: BLayout::Kn, bias, ldc: n };
     drive(&p, c);
     Ok(())
 }
@@ -360,15 +338,7 @@ fn pack_b(p: &Problem<'_>, pc: usize, kc: usize, jc: usize, nr: usize, dst: &mut
 /// Initialise one accumulator row: the bias on the first `KC` slab, the
 /// partial sums already in `c` afterwards.
 #[inline(always)]
-fn load_c(
-    p: &Problem<'_>,
-    c: &[f32],
-    i: usize,
-    jc: usize,
-    nr: usize,
-    first: bool,
-    acc: &mut [f32; NR],
-) {
+fn load_c(p: &Problem<'_>, c: &[f32], i: usize, jc: usize, nr: usize, first: bool, acc: &mut [f32; NR]) {
     if first {
         match p.bias {
             Bias::None => {}
@@ -390,14 +360,7 @@ fn store_c(c: &mut [f32], ldc: usize, i: usize, jc: usize, nr: usize, acc: &[f32
 /// the fixed-size loops become vector multiplies and adds on a register
 /// copy of the tile (kept out of line so LLVM keeps the tile in registers).
 #[inline(never)]
-fn micro_4(
-    a0: &[f32],
-    a1: &[f32],
-    a2: &[f32],
-    a3: &[f32],
-    panel: &[f32],
-    acc: &mut [[f32; NR]; MR],
-) {
+fn micro_4(a0: &[f32], a1: &[f32], a2: &[f32], a3: &[f32], panel: &[f32], acc: &mut [[f32; NR]; MR]) {
     let mut t = *acc;
     let rows = a0.iter().zip(a1).zip(a2.iter().zip(a3));
     for (bv, ((&x0, &x1), (&x2, &x3))) in panel.chunks_exact(NR).zip(rows) {

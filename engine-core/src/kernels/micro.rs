@@ -50,10 +50,7 @@ pub(crate) struct Fin<'a> {
 }
 
 impl Fin<'_> {
-    pub(crate) const NONE: Fin<'static> = Fin {
-        residual: None,
-        relu: false,
-    };
+    pub(crate) const NONE: Fin<'static> = Fin { residual: None, relu: false };
 }
 
 /// The `A` micro-panel of a tile.
@@ -86,10 +83,7 @@ impl APanel<'_> {
             }
             APanel::Rows(a, lda) => {
                 let p = a.as_ptr();
-                (
-                    core::array::from_fn(|r| p.wrapping_add(r.min(rows - 1) * lda)),
-                    1,
-                )
+                (core::array::from_fn(|r| p.wrapping_add(r.min(rows - 1) * lda)), 1)
             }
         }
     }
@@ -129,11 +123,7 @@ pub(crate) unsafe fn tile(
     }
     let full = rows == MR && cols == NR && ldc >= NR;
     #[cfg(target_arch = "x86_64")]
-    if path.avx2()
-        && full
-        && bias_fits(init, rows, cols)
-        && residual_fits(fin, rows, cols)
-    {
+    if path.avx2() && full && bias_fits(init, rows, cols) && residual_fits(fin, rows, cols) {
         // SAFETY: the caller stated AVX2 + FMA (the AVX2 paths are only
         // selected then); `a`/`b` lengths are checked above; `c` covers the full
         // 6 x 16 tile per this function's contract (rows == 6, cols == 16);
@@ -144,11 +134,7 @@ pub(crate) unsafe fn tile(
         return;
     }
     #[cfg(target_arch = "aarch64")]
-    if path == Path::Neon
-        && full
-        && bias_fits(init, rows, cols)
-        && residual_fits(fin, rows, cols)
-    {
+    if path == Path::Neon && full && bias_fits(init, rows, cols) && residual_fits(fin, rows, cols) {
         // SAFETY: Path::Neon is only selected when NEON was stated (or is
         // in the compile target's baseline); `a`/`b` lengths are checked
         // above; `c` covers the full 6 x 16 tile (contract); bias and
@@ -188,35 +174,13 @@ pub(crate) unsafe fn tile(
         Path::Avx2Fma | Path::Avx512 => {
             let (ap, step) = a.pointers(rows);
             // SAFETY: as above; the local tile is 6 x 16 with stride 16.
-            unsafe {
-                avx2::kernel(
-                    kc,
-                    &ap,
-                    step,
-                    b.as_ptr(),
-                    t.as_mut_ptr().cast(),
-                    NR,
-                    Init::Load,
-                    Fin::NONE,
-                )
-            }
+            unsafe { avx2::kernel(kc, &ap, step, b.as_ptr(), t.as_mut_ptr().cast(), NR, Init::Load, Fin::NONE) }
         }
         #[cfg(target_arch = "aarch64")]
         Path::Neon => {
             let (ap, step) = a.pointers(rows);
             // SAFETY: as above; the local tile is 6 x 16 with stride 16.
-            unsafe {
-                neon::kernel(
-                    kc,
-                    &ap,
-                    step,
-                    b.as_ptr(),
-                    t.as_mut_ptr().cast(),
-                    NR,
-                    Init::Load,
-                    Fin::NONE,
-                )
-            }
+            unsafe { neon::kernel(kc, &ap, step, b.as_ptr(), t.as_mut_ptr().cast(), NR, Init::Load, Fin::NONE) }
         }
         _ => match a {
             APanel::Packed(ap) => portable::kernel(kc, ap, b, &mut t),
@@ -303,10 +267,7 @@ pub(crate) unsafe fn tile_pair(
         Init::Cols(bias) => Init::Cols(bias.get(NR..).unwrap_or(&[])),
         other => other,
     };
-    let fin1 = Fin {
-        residual: fin.residual.map(|(res, ldr)| (res.get(NR..).unwrap_or(&[]), ldr)),
-        relu: fin.relu,
-    };
+    let fin1 = Fin { residual: fin.residual.map(|(res, ldr)| (res.get(NR..).unwrap_or(&[]), ldr)), relu: fin.relu };
     // SAFETY: the two halves are inside the caller's tile.
     unsafe {
         tile(path, kc, a, b0, c, ldc, rows, cols.min(NR), init, fin);
@@ -409,12 +370,7 @@ pub(crate) mod avx2 {
             }
             Init::Cols(bias) => {
                 // SAFETY: 16 bias values (contract).
-                let (b0, b1) = unsafe {
-                    (
-                        _mm256_loadu_ps(bias.as_ptr()),
-                        _mm256_loadu_ps(bias.as_ptr().add(8)),
-                    )
-                };
+                let (b0, b1) = unsafe { (_mm256_loadu_ps(bias.as_ptr()), _mm256_loadu_ps(bias.as_ptr().add(8))) };
                 for row in acc.iter_mut() {
                     *row = [b0, b1];
                 }
@@ -527,12 +483,7 @@ pub(crate) mod avx512 {
             }
             Init::Cols(bias) => {
                 // SAFETY: 32 bias values (contract).
-                let (v0, v1) = unsafe {
-                    (
-                        _mm512_loadu_ps(bias.as_ptr()),
-                        _mm512_loadu_ps(bias.as_ptr().add(NR)),
-                    )
-                };
+                let (v0, v1) = unsafe { (_mm512_loadu_ps(bias.as_ptr()), _mm512_loadu_ps(bias.as_ptr().add(NR))) };
                 for row in acc.iter_mut() {
                     *row = [v0, v1];
                 }
@@ -642,8 +593,7 @@ pub(crate) mod neon {
             }
             Init::Cols(bias) => {
                 // SAFETY: 16 bias values (contract).
-                let bv: [float32x4_t; QR] =
-                    core::array::from_fn(|q| unsafe { vld1q_f32(bias.as_ptr().add(4 * q)) });
+                let bv: [float32x4_t; QR] = core::array::from_fn(|q| unsafe { vld1q_f32(bias.as_ptr().add(4 * q)) });
                 for row in acc.iter_mut() {
                     *row = bv;
                 }

@@ -59,13 +59,14 @@ pub mod winograd;
 pub use activation::{add_inplace, add_into, add_relu_inplace, relu_inplace};
 pub use attention::{attention, attention_panels_len, Strided};
 pub use conv::{
-    conv2d, conv2d_out_dims, conv2d_reference, conv2d_scratch_len, conv2d_scratch_len_for_tile,
-    CONV_TILE_PIXELS,
+    conv2d, conv2d_out_dims, conv2d_reference, conv2d_scratch_len, conv2d_scratch_len_for_tile, CONV_TILE_PIXELS,
 };
 pub use exec::{CpuFeatures, Exec, KernelMode, Parallel, Path, Scratch, Sequential, MAX_SLOTS, SLOT_FLOATS};
 pub use gemm::{gemm_nn, gemm_nn_reference, gemm_nt, gemm_nt_reference, linear};
-pub use packed::{gemm, panels_from_kn, panels_from_nk, panels_len, AOp, BOp, Bias, Epilogue, PackedA, PackedB, Patches};
 pub use norm::{group_norm, layer_norm_rows, layer_norm_rows_into};
+pub use packed::{
+    gemm, panels_from_kn, panels_from_nk, panels_len, AOp, BOp, Bias, Epilogue, PackedA, PackedB, Patches,
+};
 pub use pool::{max_pool2d_3x3_s2_p1, max_pool2d_out_dim};
 pub use resize::{resize_bilinear, resize_bilinear_planned, ResizeAxis, ResizePlan};
 pub use sample::{sample_sum, Level};
@@ -82,12 +83,7 @@ pub enum KernelError {
     /// dimensions require. For buffers, `expected` is the required length
     /// (exact for inputs/outputs, a minimum for scratch); for a parameter
     /// constraint (`what` says which), `expected` is the bound it violates.
-    Shape {
-        kernel: &'static str,
-        what: &'static str,
-        expected: usize,
-        got: usize,
-    },
+    Shape { kernel: &'static str, what: &'static str, expected: usize, got: usize },
     /// A size computed from the dimensions does not fit in `usize`.
     Overflow { kernel: &'static str },
 }
@@ -95,12 +91,9 @@ pub enum KernelError {
 impl fmt::Display for KernelError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match *self {
-            KernelError::Shape {
-                kernel,
-                what,
-                expected,
-                got,
-            } => write!(f, "{kernel}: {what}: expected {expected}, got {got}"),
+            KernelError::Shape { kernel, what, expected, got } => {
+                write!(f, "{kernel}: {what}: expected {expected}, got {got}")
+            }
             KernelError::Overflow { kernel } => {
                 write!(f, "{kernel}: size computation overflows usize")
             }
@@ -124,21 +117,11 @@ pub(crate) fn add(kernel: &'static str, a: usize, b: usize) -> Result<usize, Ker
 
 /// A buffer that must have exactly `expected` elements.
 #[inline]
-pub(crate) fn exact(
-    kernel: &'static str,
-    what: &'static str,
-    expected: usize,
-    got: usize,
-) -> Result<(), KernelError> {
+pub(crate) fn exact(kernel: &'static str, what: &'static str, expected: usize, got: usize) -> Result<(), KernelError> {
     if expected == got {
         Ok(())
     } else {
-        Err(KernelError::Shape {
-            kernel,
-            what,
-            expected,
-            got,
-        })
+        Err(KernelError::Shape { kernel, what, expected, got })
     }
 }
 
@@ -153,11 +136,6 @@ pub(crate) fn at_least(
     if got >= expected {
         Ok(())
     } else {
-        Err(KernelError::Shape {
-            kernel,
-            what,
-            expected,
-            got,
-        })
+        Err(KernelError::Shape { kernel, what, expected, got })
     }
 }

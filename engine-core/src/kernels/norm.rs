@@ -64,11 +64,7 @@ fn moments(x: &[f32], eps: f32) -> Moments {
     let mean = sum_f64(x) / n;
     let var = sum_sq_dev_f64(x, mean) / n;
     let hi = mean as f32;
-    Moments {
-        hi,
-        lo: (mean - f64::from(hi)) as f32,
-        rstd: 1.0 / libm::sqrt(var + f64::from(eps)),
-    }
+    Moments { hi, lo: (mean - f64::from(hi)) as f32, rstd: 1.0 / libm::sqrt(var + f64::from(eps)) }
 }
 
 /// `torch.nn.GroupNorm(groups, c, eps)` on `x` `[c, hw]` in place: each

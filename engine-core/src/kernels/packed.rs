@@ -71,7 +71,10 @@ impl Aligned {
 enum Store {
     F32(Aligned),
     /// `value = half * scale`.
-    F16 { bits: Vec<u16>, scales: Vec<f32> },
+    F16 {
+        bits: Vec<u16>,
+        scales: Vec<f32>,
+    },
 }
 
 impl Store {
@@ -128,7 +131,6 @@ enum Micro<'a> {
     F32(&'a [f32]),
     F16(&'a [u16], &'a [f32]),
 }
-
 
 /// A matrix `W` `[n, k]` (a PyTorch `Linear` weight `[out, in]`) packed as
 /// the `B = W^T` operand: `ceil(n / 16)` panels of `k x 16` (zero padded).
@@ -356,10 +358,7 @@ impl Patches<'_> {
         if iy < self.pad || ix < self.pad || iy - self.pad >= self.h || ix - self.pad >= self.w {
             return 0.0;
         }
-        self.input
-            .get((ci * self.h + iy - self.pad) * self.w + ix - self.pad)
-            .copied()
-            .unwrap_or(0.0)
+        self.input.get((ci * self.h + iy - self.pad) * self.w + ix - self.pad).copied().unwrap_or(0.0)
     }
 }
 
@@ -411,26 +410,14 @@ pub struct Epilogue<'a> {
 
 impl<'a> Epilogue<'a> {
     /// Nothing but the product.
-    pub const NONE: Epilogue<'static> = Epilogue {
-        bias: Bias::None,
-        residual: None,
-        relu: false,
-    };
+    pub const NONE: Epilogue<'static> = Epilogue { bias: Bias::None, residual: None, relu: false };
     /// Bias per column (a linear layer).
     pub fn cols(bias: &'a [f32]) -> Self {
-        Self {
-            bias: Bias::Cols(bias),
-            residual: None,
-            relu: false,
-        }
+        Self { bias: Bias::Cols(bias), residual: None, relu: false }
     }
     /// Bias per row (a convolution).
     pub fn rows(bias: &'a [f32]) -> Self {
-        Self {
-            bias: Bias::Rows(bias),
-            residual: None,
-            relu: false,
-        }
+        Self { bias: Bias::Rows(bias), residual: None, relu: false }
     }
     /// Also apply ReLU.
     #[must_use]
@@ -484,32 +471,13 @@ pub(crate) fn check(
         BOp::Panels { b, stride } => {
             let panel = mul(K, k, NR)?;
             at_least(K, "panel stride (k*16)", panel, *stride)?;
-            let need = if n == 0 {
-                0
-            } else {
-                super::add(K, mul(K, n.div_ceil(NR) - 1, *stride)?, panel)?
-            };
+            let need = if n == 0 { 0 } else { super::add(K, mul(K, n.div_ceil(NR) - 1, *stride)?, panel)? };
             at_least(K, "b (panels of stride)", need, b.len())?;
         }
         BOp::Patches(g) => {
-            exact(
-                K,
-                "patch rows (c_in*kh*kw)",
-                mul(K, mul(K, g.c_in, g.kh)?, g.kw)?,
-                k,
-            )?;
-            exact(
-                K,
-                "patch columns (h_out*w_out)",
-                mul(K, g.h_out, g.w_out)?,
-                n,
-            )?;
-            exact(
-                K,
-                "input (c_in*h*w)",
-                mul(K, mul(K, g.c_in, g.h)?, g.w)?,
-                g.input.len(),
-            )?;
+            exact(K, "patch rows (c_in*kh*kw)", mul(K, mul(K, g.c_in, g.kh)?, g.kw)?, k)?;
+            exact(K, "patch columns (h_out*w_out)", mul(K, g.h_out, g.w_out)?, n)?;
+            exact(K, "input (c_in*h*w)", mul(K, mul(K, g.c_in, g.h)?, g.w)?, g.input.len())?;
             at_least(K, "stride (minimum)", 1, g.stride)?;
             let (oh, ow) = super::conv::conv2d_out_dims(g.h, g.w, g.kh, g.kw, g.stride, g.pad)?;
             exact(K, "h_out", oh, g.h_out)?;
@@ -523,12 +491,7 @@ pub(crate) fn check(
         Bias::Rows(v) => exact(K, "bias (m)", m, v.len())?,
     }
     if let Some((r, ld)) = epi.residual {
-        at_least(
-            K,
-            "residual (m rows of its stride)",
-            span(K, m, n, ld)?,
-            r.len(),
-        )?;
+        at_least(K, "residual (m rows of its stride)", span(K, m, n, ld)?, r.len())?;
     }
     Ok(())
 }
@@ -575,9 +538,7 @@ pub fn gemm(
         // SAFETY (of the tiles written below): this task writes only rows
         // i0..i0+rows and columns j0..j0+cols of C, a region no other task
         // touches (tasks partition the output and each runs once).
-        block(
-            path, m, n, k, &a, &b, &out, ldc, &epi, i0, rows, j0, cols, slot,
-        );
+        block(path, m, n, k, &a, &b, &out, ldc, &epi, i0, rows, j0, cols, slot);
     };
     ex.run(tm * tn, &body);
     Ok(())
@@ -809,24 +770,18 @@ pub(crate) fn block(
                             let (bl, br) = bbuf.split_at_mut(kc * NR);
                             let b0 = widened(path, p.micro(j / NR, pc, kc), bl);
                             let b1 = match br.get_mut(..kc * NR) {
-                                Some(buf) if qn == 2 => {
-                                    widened(path, p.micro(j / NR + 1, pc, kc), buf)
-                                }
+                                Some(buf) if qn == 2 => widened(path, p.micro(j / NR + 1, pc, kc), buf),
                                 _ => &[],
                             };
                             (b0, b1)
                         }
                         BOp::Panels { b, stride } => {
-                            let panel = |q: usize| {
-                                b.get(q * stride + pc * NR..q * stride + (pc + kc) * NR)
-                                    .unwrap_or(&[])
-                            };
+                            let panel =
+                                |q: usize| b.get(q * stride + pc * NR..q * stride + (pc + kc) * NR).unwrap_or(&[]);
                             (panel(j / NR), if qn == 2 { panel(j / NR + 1) } else { &[] })
                         }
                         _ => {
-                            let panel = |q: usize| {
-                                bbuf.get(q * kc * NR..(q + 1) * kc * NR).unwrap_or(&[])
-                            };
+                            let panel = |q: usize| bbuf.get(q * kc * NR..(q + 1) * kc * NR).unwrap_or(&[]);
                             (panel(q), if qn == 2 { panel(q + 1) } else { &[] })
                         }
                     };
@@ -836,16 +791,12 @@ pub(crate) fn block(
                         let ap = match a {
                             AOp::Packed(p) => match p.micro(i / MR, pc, kc) {
                                 Micro::F32(s) => APanel::Packed(s),
-                                Micro::F16(..) => APanel::Packed(
-                                    abuf.get(r * kc * MR..(r + 1) * kc * MR).unwrap_or(&[]),
-                                ),
+                                Micro::F16(..) => {
+                                    APanel::Packed(abuf.get(r * kc * MR..(r + 1) * kc * MR).unwrap_or(&[]))
+                                }
                             },
-                            AOp::Rows { .. } if pack => {
-                                APanel::Packed(&abuf[r * kc * MR..(r + 1) * kc * MR])
-                            }
-                            AOp::Rows { a, lda } => {
-                                APanel::Rows(a.get(i * lda + pc..).unwrap_or(&[]), *lda)
-                            }
+                            AOp::Rows { .. } if pack => APanel::Packed(&abuf[r * kc * MR..(r + 1) * kc * MR]),
+                            AOp::Rows { a, lda } => APanel::Rows(a.get(i * lda + pc..).unwrap_or(&[]), *lda),
                         };
                         let init = if first {
                             match epi.bias {
@@ -858,9 +809,7 @@ pub(crate) fn block(
                         };
                         let fin = if last {
                             Fin {
-                                residual: epi
-                                    .residual
-                                    .map(|(res, ld)| (res.get(i * ld + j..).unwrap_or(&[]), ld)),
+                                residual: epi.residual.map(|(res, ld)| (res.get(i * ld + j..).unwrap_or(&[]), ld)),
                                 relu: epi.relu,
                             }
                         } else {
@@ -872,21 +821,7 @@ pub(crate) fn block(
                             // of stride ldc with n columns, and i + mr <= m,
                             // j + nr <= n, so the tile lies inside C; the
                             // region belongs to this task only (see `gemm`).
-                            unsafe {
-                                micro::tile_pair(
-                                    path,
-                                    kc,
-                                    ap,
-                                    bp0,
-                                    bp1,
-                                    cptr.add(off),
-                                    ldc,
-                                    mr,
-                                    nr,
-                                    init,
-                                    fin,
-                                )
-                            };
+                            unsafe { micro::tile_pair(path, kc, ap, bp0, bp1, cptr.add(off), ldc, mr, nr, init, fin) };
                         }
                     }
                     q += qn;
@@ -1049,12 +984,7 @@ fn pack_patches(g: &Patches<'_>, pc: usize, kc: usize, j0: usize, nb: usize, dst
         // Output columns whose input column is inside the image:
         // pad <= ox*s + dx < pad + w.
         let ox_lo = if dx >= pad { 0 } else { (pad - dx).div_ceil(s) };
-        let ox_hi = if dx >= pad + w {
-            0
-        } else {
-            (pad + w - dx).div_ceil(s)
-        }
-        .min(g.w_out);
+        let ox_hi = if dx >= pad + w { 0 } else { (pad + w - dx).div_ceil(s) }.min(g.w_out);
         let mut j = j0;
         while j < j0 + nb {
             let (oy, ox0) = (j / g.w_out, j % g.w_out);
@@ -1107,16 +1037,7 @@ fn b_at(b: &BOp<'_>, p: usize, j: usize) -> f32 {
 
 /// The naive loop (lengths already checked).
 #[allow(clippy::too_many_arguments)]
-fn reference(
-    m: usize,
-    n: usize,
-    k: usize,
-    a: &AOp<'_>,
-    b: &BOp<'_>,
-    c: &mut [f32],
-    ldc: usize,
-    epi: &Epilogue<'_>,
-) {
+fn reference(m: usize, n: usize, k: usize, a: &AOp<'_>, b: &BOp<'_>, c: &mut [f32], ldc: usize, epi: &Epilogue<'_>) {
     for i in 0..m {
         for j in 0..n {
             let mut s = match epi.bias {
@@ -1148,7 +1069,17 @@ mod tests {
     /// (the model's shapes: encoder tokens, decoder queries, attention).
     #[test]
     fn packed_b_tasks_cover_the_output_evenly() {
-        for &(m, n) in &[(5440, 256), (5440, 2048), (5440, 384), (900, 256), (900, 2048), (900, 32), (4096, 256), (7, 5), (301, 130)] {
+        for &(m, n) in &[
+            (5440, 256),
+            (5440, 2048),
+            (5440, 384),
+            (900, 256),
+            (900, 2048),
+            (900, 32),
+            (4096, 256),
+            (7, 5),
+            (301, 130),
+        ] {
             for threads in 1..=4 {
                 let (rows, cols) = packed_b_tasks(m, n, threads);
                 assert!(rows.is_multiple_of(MR) && rows <= 8 * MC && rows > 0, "{m}x{n}/{threads}: rows {rows}");
@@ -1173,15 +1104,20 @@ mod tests {
         use super::super::exec::{CpuFeatures, KernelMode, Scratch, Sequential};
         let (count, m, n, k) = (5, 13, 40, 19);
         let val = |i: usize| ((i * 37 % 101) as f32 - 50.0) / 32.0;
-        let us: Vec<PackedA> = (0..count).map(|x| PackedA::from_rows(&(0..m * k).map(|i| val(i + x)).collect::<Vec<_>>(), m, k).unwrap()).collect();
-        let vs: Vec<PackedB> = (0..count).map(|x| PackedB::from_nk(&(0..n * k).map(|i| val(3 * i + x)).collect::<Vec<_>>(), n, k).unwrap()).collect();
+        let us: Vec<PackedA> = (0..count)
+            .map(|x| PackedA::from_rows(&(0..m * k).map(|i| val(i + x)).collect::<Vec<_>>(), m, k).unwrap())
+            .collect();
+        let vs: Vec<PackedB> = (0..count)
+            .map(|x| PackedB::from_nk(&(0..n * k).map(|i| val(3 * i + x)).collect::<Vec<_>>(), n, k).unwrap())
+            .collect();
         let step = m * n + 3;
         for mode in [KernelMode::Reference, KernelMode::Portable, KernelMode::Auto] {
             let mut scratch = Scratch::new(1);
             let ex = Exec::new(mode, CpuFeatures::compiled(), &Sequential, &mut scratch);
             let mut one = vec![9.0f32; count * step];
             for x in 0..count {
-                gemm(&ex, m, n, k, AOp::Packed(&us[x]), BOp::Packed(&vs[x]), &mut one[x * step..], n, Epilogue::NONE).unwrap();
+                gemm(&ex, m, n, k, AOp::Packed(&us[x]), BOp::Packed(&vs[x]), &mut one[x * step..], n, Epilogue::NONE)
+                    .unwrap();
             }
             let mut all = vec![9.0f32; count * step];
             let (a, b) = (|x: usize| AOp::Packed(&us[x]), |x: usize| BOp::Packed(&vs[x]));

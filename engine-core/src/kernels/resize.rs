@@ -41,12 +41,7 @@ struct Tap {
 #[inline]
 fn tap(inp: usize, out: usize, d: usize) -> Tap {
     if inp == out {
-        return Tap {
-            i0: d,
-            i1: d,
-            l0: 1.0,
-            l1: 0.0,
-        };
+        return Tap { i0: d, i1: d, l0: 1.0, l1: 0.0 };
     }
     let scale = inp as f32 / out as f32;
     let src = scale * (d as f32 + 0.5) - 0.5;
@@ -54,12 +49,7 @@ fn tap(inp: usize, out: usize, d: usize) -> Tap {
     let i0 = (libm::floorf(src) as usize).min(inp - 1);
     let l1 = (src - i0 as f32).clamp(0.0, 1.0);
     let i1 = if i0 < inp - 1 { i0 + 1 } else { i0 };
-    Tap {
-        i0,
-        i1,
-        l0: 1.0 - l1,
-        l1,
-    }
+    Tap { i0, i1, l0: 1.0 - l1, l1 }
 }
 
 /// Precomputed taps of one axis (`out` entries each). Built at plan time;
@@ -228,12 +218,7 @@ fn check_io(
 
 /// Resize with a precomputed [`ResizePlan`]: `input` `[c, h, w]` ->
 /// `out` `[c, oh, ow]` (sizes from the plan). No allocation.
-pub fn resize_bilinear_planned(
-    plan: &ResizePlan,
-    input: &[f32],
-    c: usize,
-    out: &mut [f32],
-) -> Result<(), KernelError> {
+pub fn resize_bilinear_planned(plan: &ResizePlan, input: &[f32], c: usize, out: &mut [f32]) -> Result<(), KernelError> {
     const K: &str = "resize_bilinear_planned";
     let (h, w, oh, ow) = (plan.h, plan.w, plan.out_h(), plan.out_w());
     let (plane, oplane) = check_io(K, input, c, h, w, out, oh, ow)?;
@@ -243,22 +228,12 @@ pub fn resize_bilinear_planned(
     let (py, px) = (&plan.y, &plan.x);
     for (src, dst) in input.chunks_exact(plane).zip(out.chunks_exact_mut(oplane)) {
         for (oy, orow) in dst.chunks_exact_mut(ow).enumerate() {
-            let ty = Tap {
-                i0: py.i0[oy] as usize,
-                i1: py.i1[oy] as usize,
-                l0: py.l0[oy],
-                l1: py.l1[oy],
-            };
+            let ty = Tap { i0: py.i0[oy] as usize, i1: py.i1[oy] as usize, l0: py.l0[oy], l1: py.l1[oy] };
             let r0 = &src[ty.i0 * w..(ty.i0 + 1) * w];
             let r1 = &src[ty.i1 * w..(ty.i1 + 1) * w];
             let taps = px.i0.iter().zip(&px.i1).zip(px.l0.iter().zip(&px.l1));
             for (o, ((&i0, &i1), (&l0, &l1))) in orow.iter_mut().zip(taps) {
-                let tx = Tap {
-                    i0: i0 as usize,
-                    i1: i1 as usize,
-                    l0,
-                    l1,
-                };
+                let tx = Tap { i0: i0 as usize, i1: i1 as usize, l0, l1 };
                 *o = combine(plan.four_weight, r0, r1, ty, tx);
             }
         }

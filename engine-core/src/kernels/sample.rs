@@ -58,10 +58,7 @@ fn corners(lv: &Level, lx: f32, ly: f32, a: f32) -> Option<Corners> {
         (x0, y1, (x1 - x) * (y - y0)),
         (x1, y1, (x - x0) * (y - y0)),
     ];
-    let mut out = Corners {
-        tok: [usize::MAX; 4],
-        f: [0.0; 4],
-    };
+    let mut out = Corners { tok: [usize::MAX; 4], f: [0.0; 4] };
     for (i, (cx, cy, wgt)) in cs.into_iter().enumerate() {
         if cx < 0.0 || cy < 0.0 || cx >= w || cy >= h {
             continue;
@@ -367,14 +364,8 @@ mod avx2 {
         // x = ((2 lx - 1 + 1) w - 1) / 2, as the scalar path rounds it.
         let gx = _mm256_sub_ps(_mm256_mul_ps(two, ld(&lx)), one);
         let gy = _mm256_sub_ps(_mm256_mul_ps(two, ld(&ly)), one);
-        let x = _mm256_div_ps(
-            _mm256_sub_ps(_mm256_mul_ps(_mm256_add_ps(gx, one), vw), one),
-            two,
-        );
-        let y = _mm256_div_ps(
-            _mm256_sub_ps(_mm256_mul_ps(_mm256_add_ps(gy, one), vh), one),
-            two,
-        );
+        let x = _mm256_div_ps(_mm256_sub_ps(_mm256_mul_ps(_mm256_add_ps(gx, one), vw), one), two);
+        let y = _mm256_div_ps(_mm256_sub_ps(_mm256_mul_ps(_mm256_add_ps(gy, one), vh), one), two);
         // Finite: x - x == 0 (NaN for NaN and +-inf).
         let fin = _mm256_and_ps(
             _mm256_cmp_ps::<_CMP_EQ_OQ>(_mm256_sub_ps(x, x), zero),
@@ -386,23 +377,12 @@ mod avx2 {
         let y1 = _mm256_add_ps(y0, one);
         let (wx0, wx1) = (_mm256_sub_ps(x1, x), _mm256_sub_ps(x, x0));
         let (wy0, wy1) = (_mm256_sub_ps(y1, y), _mm256_sub_ps(y, y0));
-        let corners = [
-            (x0, y0, wx0, wy0),
-            (x1, y0, wx1, wy0),
-            (x0, y1, wx0, wy1),
-            (x1, y1, wx1, wy1),
-        ];
+        let corners = [(x0, y0, wx0, wy0), (x1, y0, wx1, wy0), (x0, y1, wx0, wy1), (x1, y1, wx1, wy1)];
         let (vwi, vst) = (ldi(&wi), ldi(&st));
         for (c, (cx, cy, wx, wy)) in corners.into_iter().enumerate() {
             let inside = _mm256_and_ps(
-                _mm256_and_ps(
-                    _mm256_cmp_ps::<_CMP_GE_OQ>(cx, zero),
-                    _mm256_cmp_ps::<_CMP_GE_OQ>(cy, zero),
-                ),
-                _mm256_and_ps(
-                    _mm256_cmp_ps::<_CMP_LT_OQ>(cx, vw),
-                    _mm256_cmp_ps::<_CMP_LT_OQ>(cy, vh),
-                ),
+                _mm256_and_ps(_mm256_cmp_ps::<_CMP_GE_OQ>(cx, zero), _mm256_cmp_ps::<_CMP_GE_OQ>(cy, zero)),
+                _mm256_and_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(cx, vw), _mm256_cmp_ps::<_CMP_LT_OQ>(cy, vh)),
             );
             let ok = _mm256_and_ps(inside, fin);
             let f = _mm256_and_ps(_mm256_mul_ps(va, _mm256_mul_ps(wx, wy)), ok);
@@ -450,10 +430,7 @@ mod avx2 {
         let mut acc = [_mm256_setzero_ps(); NV];
         let vp = value.as_ptr();
         let n = weights.len().min(locs.len() / 2);
-        let mut t = Table {
-            tok: [[usize::MAX; 8]; 4],
-            f: [[0.0; 8]; 4],
-        };
+        let mut t = Table { tok: [[usize::MAX; 8]; 4], f: [[0.0; 8]; 4] };
         let mut i0 = 0;
         while i0 < n {
             let cnt = (n - i0).min(8);

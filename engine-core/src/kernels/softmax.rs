@@ -83,14 +83,7 @@ const LOG2E: f32 = core::f32::consts::LOG2_E;
 const LN2_HI: f32 = 0.693_359_4;
 const LN2_LO: f32 = -2.121_944_4e-4;
 /// Cephes `expf` minimax coefficients on [-ln2/2, ln2/2] (about 1 ulp).
-const P: [f32; 6] = [
-    1.987_569_1e-4,
-    1.398_199_9e-3,
-    8.333_452e-3,
-    4.166_579_6e-2,
-    0.166_666_65,
-    0.5,
-];
+const P: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5];
 
 /// `exp(x)` by range reduction and a degree-5 polynomial: max relative
 /// error about 2e-7 for -87.3 <= x <= 88; 0 below (where libm is subnormal)
@@ -158,12 +151,7 @@ pub fn softmax_with(path: Path, x: &mut [f32]) {
 }
 
 /// [`softmax_rows`] on the given path (see [`softmax_with`]).
-pub fn softmax_rows_with(
-    path: Path,
-    x: &mut [f32],
-    rows: usize,
-    cols: usize,
-) -> Result<(), KernelError> {
+pub fn softmax_rows_with(path: Path, x: &mut [f32], rows: usize, cols: usize) -> Result<(), KernelError> {
     const K: &str = "softmax_rows_with";
     exact(K, "x (rows*cols)", mul(K, rows, cols)?, x.len())?;
     if cols == 0 {
@@ -226,11 +214,7 @@ mod avx2 {
         let hi = _mm256_set1_ps(EXP_HI);
         // Clamp (NaN passes: max/min return the second operand on NaN).
         let xc = _mm256_min_ps(_mm256_set1_ps(EXP_HI), _mm256_max_ps(lo, x));
-        let n = _mm256_floor_ps(_mm256_fmadd_ps(
-            xc,
-            _mm256_set1_ps(LOG2E),
-            _mm256_set1_ps(0.5),
-        ));
+        let n = _mm256_floor_ps(_mm256_fmadd_ps(xc, _mm256_set1_ps(LOG2E), _mm256_set1_ps(0.5)));
         let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_HI), xc);
         let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(LN2_LO), r);
         let mut p = _mm256_set1_ps(P[0]);
@@ -239,10 +223,7 @@ mod avx2 {
         }
         let r2 = _mm256_mul_ps(r, r);
         let y = _mm256_add_ps(_mm256_fmadd_ps(p, r2, r), _mm256_set1_ps(1.0));
-        let e = _mm256_slli_epi32::<23>(_mm256_add_epi32(
-            _mm256_cvtps_epi32(n),
-            _mm256_set1_epi32(127),
-        ));
+        let e = _mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)));
         let y = _mm256_mul_ps(y, _mm256_castsi256_ps(e));
         // x < lo -> 0, x > hi -> inf (the clamp made them finite).
         let y = _mm256_andnot_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(x, lo), y);
@@ -654,10 +635,7 @@ mod neon {
             t[..n - full].copy_from_slice(&x[full..]);
             // SAFETY: `t` holds 8 floats.
             let e = unsafe {
-                [
-                    exp4(vsubq_f32(vld1q_f32(t.as_ptr()), mb)),
-                    exp4(vsubq_f32(vld1q_f32(t.as_ptr().add(4)), mb)),
-                ]
+                [exp4(vsubq_f32(vld1q_f32(t.as_ptr()), mb)), exp4(vsubq_f32(vld1q_f32(t.as_ptr().add(4)), mb))]
             };
             for (o, v) in x[full..].iter_mut().zip(lanes(e)) {
                 *o = v;
@@ -731,7 +709,8 @@ mod tests {
     /// Rows of 16 with the values that make softmax's special cases: both
     /// zeros, infinities, NaN (with a payload), beyond exp's clamps, ties.
     fn rows16() -> impl Iterator<Item = [f32; 16]> {
-        let specials = [0.0, -0.0, f32::INFINITY, f32::NEG_INFINITY, f32::NAN, f32::from_bits(0xffc0_1234), 100.0, -100.0];
+        let specials =
+            [0.0, -0.0, f32::INFINITY, f32::NEG_INFINITY, f32::NAN, f32::from_bits(0xffc0_1234), 100.0, -100.0];
         (0..4000u32).map(move |r| {
             let mut s = r.wrapping_mul(0x9E37_79B9) | 1;
             core::array::from_fn(|i| {

@@ -93,10 +93,7 @@ impl Winograd3x3 {
                 m[pair] = u as f32;
             }
         }
-        let u = mats
-            .iter()
-            .map(|m| PackedA::from_rows(m, c_out, c_in))
-            .collect::<Result<Vec<_>, _>>()?;
+        let u = mats.iter().map(|m| PackedA::from_rows(m, c_out, c_in)).collect::<Result<Vec<_>, _>>()?;
         Ok(Self { u, c_out, c_in })
     }
     /// Output channels.
@@ -119,12 +116,7 @@ fn tiles(h: usize, w: usize) -> (usize, usize) {
 }
 
 /// Floats of `V` and `M` for `rows` tile rows of `tw` tiles.
-fn lens_for_rows(
-    c_in: usize,
-    c_out: usize,
-    rows: usize,
-    tw: usize,
-) -> Result<(usize, usize), KernelError> {
+fn lens_for_rows(c_in: usize, c_out: usize, rows: usize, tw: usize) -> Result<(usize, usize), KernelError> {
     const K: &str = "winograd_scratch_lens";
     let nt = mul(K, rows, tw)?;
     let v = mul(K, mul(K, nt.div_ceil(NR), 16 * NR)?, c_in)?;
@@ -216,14 +208,7 @@ pub fn conv3x3_winograd(
         if c_in == 0 {
             m.fill(0.0);
         } else {
-            let g = Geom {
-                h,
-                w,
-                tw,
-                nt,
-                ty0,
-                c_in,
-            };
+            let g = Geom { h, w, tw, nt, ty0, c_in };
             ex.for_chunks(v, 16 * NR * c_in, &|q, dst| input_panel(input, &g, q, dst));
             let v = &*v;
             // The 16 products M_xi = U_xi V_xi in one parallel region.
@@ -231,10 +216,7 @@ pub fn conv3x3_winograd(
                 Some(u) => AOp::Packed(u),
                 None => AOp::Rows { a: &[], lda: c_in },
             };
-            let b = |xi: usize| BOp::Panels {
-                b: v.get(xi * NR * c_in..).unwrap_or(&[]),
-                stride: 16 * NR * c_in,
-            };
+            let b = |xi: usize| BOp::Panels { b: v.get(xi * NR * c_in..).unwrap_or(&[]), stride: 16 * NR * c_in };
             gemm_batch(ex, wt.u.len(), c_out, nt, c_in, &a, &b, m, c_out * nt, nt)?;
         }
         let m = &*m;
@@ -328,34 +310,29 @@ fn input_panel(input: &[f32], g: &Geom, q: usize, dst: &mut [f32]) {
                     }
                     continue;
                 }
-                let row = src
-                    .get(y as usize * g.w..(y as usize + 1) * g.w)
-                    .unwrap_or(&[]);
+                let row = src.get(y as usize * g.w..(y as usize + 1) * g.w).unwrap_or(&[]);
                 // The run's input columns x0[l0] .. x0[l0] + 2n + 2, zero
                 // outside the row; lane l reads column 2(l - l0) + c.
                 let xs = x0[l0];
-                let window = usize::try_from(xs)
-                    .ok()
-                    .and_then(|x| row.get(x..x + 2 * NR + 2));
+                let window = usize::try_from(xs).ok().and_then(|x| row.get(x..x + 2 * NR + 2));
                 let mut buf = [0.0f32; 2 * NR + 2];
-                let cols: &[f32; 2 * NR + 2] =
-                    match window.and_then(|w| <&[f32; 2 * NR + 2]>::try_from(w).ok()) {
-                        // Inside the row (the common case): read in place.
-                        Some(win) => win,
-                        None => {
-                            // At the image's left or right edge: the part
-                            // inside the row, zeros around it.
-                            let lo = (-xs).max(0) as usize;
-                            let hi = ((g.w as isize - xs).max(0) as usize).min(2 * n + 2);
-                            if lo < hi {
-                                let s0 = (xs + lo as isize) as usize;
-                                if let Some(part) = row.get(s0..s0 + (hi - lo)) {
-                                    buf[lo..hi].copy_from_slice(part);
-                                }
+                let cols: &[f32; 2 * NR + 2] = match window.and_then(|w| <&[f32; 2 * NR + 2]>::try_from(w).ok()) {
+                    // Inside the row (the common case): read in place.
+                    Some(win) => win,
+                    None => {
+                        // At the image's left or right edge: the part
+                        // inside the row, zeros around it.
+                        let lo = (-xs).max(0) as usize;
+                        let hi = ((g.w as isize - xs).max(0) as usize).min(2 * n + 2);
+                        if lo < hi {
+                            let s0 = (xs + lo as isize) as usize;
+                            if let Some(part) = row.get(s0..s0 + (hi - lo)) {
+                                buf[lo..hi].copy_from_slice(part);
                             }
-                            &buf
                         }
-                    };
+                        &buf
+                    }
+                };
                 // Even and odd columns, then shifted by one for c = 2, 3.
                 let (mut ev, mut od) = ([0.0f32; NR + 1], [0.0f32; NR + 1]);
                 for ((e, o), pair) in ev.iter_mut().zip(od.iter_mut()).zip(cols.chunks_exact(2)) {

@@ -15,13 +15,13 @@ use alloc::vec::Vec;
 use super::deformable_attention::{AttnBufs, DeformableAttention, Refs};
 use super::encoder::attention_plan;
 use super::layers::{Linear, Mlp, Norm};
+use super::position::PositionPlan;
 use super::scratch::scratch;
-use super::StageTimer;
 use super::weights::TensorStore;
+use super::StageTimer;
+use super::{fit, Buffers, Taps};
 use crate::error::{InferError, LoadError};
 use crate::format::ModelConfig;
-use super::position::PositionPlan;
-use super::{fit, Buffers, Taps};
 use crate::kernels::{add_into, attention, softmax, Exec, KernelError, Strided};
 
 /// DINO's inverse_sigmoid: log(max(x, eps) / max(1 - x, eps)), x in [0, 1].
@@ -113,7 +113,11 @@ impl Decoder {
             layers.push(DecoderLayer {
                 cross_attn,
                 norm1,
-                qk_proj: Linear::stacked(&[(&in_w[..dd], &in_b[..d], d), (&in_w[dd..2 * dd], &in_b[d..2 * d], d)], d, half.as_ref().map(|h| &h[..]))?,
+                qk_proj: Linear::stacked(
+                    &[(&in_w[..dd], &in_b[..d], d), (&in_w[dd..2 * dd], &in_b[d..2 * d], d)],
+                    d,
+                    half.as_ref().map(|h| &h[..]),
+                )?,
                 v_proj: Linear::stacked(&[(&in_w[2 * dd..], &in_b[2 * d..], d)], d, half.as_ref().map(|h| &h[..1]))?,
                 out_proj: Linear::load(st)?,
                 norm2: Norm::load(st)?,
@@ -162,10 +166,31 @@ impl Decoder {
         new_refs: &mut [f32],
         hs: &mut [f32],
     ) -> Result<(), InferError> {
-        let layer = self.layers.get(i).ok_or(KernelError::Shape { kernel: module_path!(), what: "decoder layers", expected: i + 1, got: self.layers.len() })?;
+        let layer = self.layers.get(i).ok_or(KernelError::Shape {
+            kernel: module_path!(),
+            what: "decoder layers",
+            expected: i + 1,
+            got: self.layers.len(),
+        })?;
         let d = self.d;
         let nd = n * d;
-        let DecoderScratch { value, proj, sampled, sine, qpos, qk_in, qk, v, scores, attn_out, tmp, hidden, hidden2, delta, panels } = scratch;
+        let DecoderScratch {
+            value,
+            proj,
+            sampled,
+            sine,
+            qpos,
+            qk_in,
+            qk,
+            v,
+            scores,
+            attn_out,
+            tmp,
+            hidden,
+            hidden2,
+            delta,
+            panels,
+        } = scratch;
         let attn = AttnBufs { value, proj, sampled, timer };
         let tgt = fit!(mut tgt, ..nd)?;
         let refs = fit!(refs, ..n * 4)?;
@@ -255,7 +280,21 @@ impl Decoder {
             let scratch = ws.plan.decoder.carve(&mut ws.arena);
             let hs = fit!(mut ws.hs, i * nqd..(i + 1) * nqd)?;
             let (shapes, starts) = (&plan.shapes, &plan.starts);
-            self.layer(ex, i, &mut ws.tgt, nq, refs_i, &ws.memory, shapes, starts, &plan.dec_dim_t, scratch, timer, new_refs, hs)?;
+            self.layer(
+                ex,
+                i,
+                &mut ws.tgt,
+                nq,
+                refs_i,
+                &ws.memory,
+                shapes,
+                starts,
+                &plan.dec_dim_t,
+                scratch,
+                timer,
+                new_refs,
+                hs,
+            )?;
         }
         taps.f32("dec.hs", &[layers, nq, d], fit!(ws.hs, ..layers * nqd)?);
         taps.f32("dec.references", &[layers + 1, nq, 4], refs);

@@ -8,10 +8,9 @@
 //! (i, j) has its centre at ((j + 0.5) / W, (i + 0.5) / H)), and the samples
 //! are summed with softmax weights over (level, point).
 
-
 use super::layers::Linear;
-use super::{fit, shape_err};
 use super::weights::TensorStore;
+use super::{fit, shape_err};
 use super::{Stage, StageTimer};
 use crate::error::{InferError, LoadError};
 use crate::format::limits::{MAX_LEVELS, MAX_POINTS};

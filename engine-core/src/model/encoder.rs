@@ -1,14 +1,13 @@
 //! Deformable transformer encoder layer (DINO, post-norm):
 //! src = LN1(src + MSDeformAttn(src + pos, ref, src)); src = LN2(src + FFN(src)).
 
-
-use super::fit;
 use super::deformable_attention::{AttnBufs, DeformableAttention, Refs};
+use super::fit;
 use super::layers::{Linear, Norm};
 use super::position::PositionPlan;
 use super::scratch::scratch;
-use super::StageTimer;
 use super::weights::TensorStore;
+use super::StageTimer;
 use crate::error::{InferError, LoadError};
 use crate::format::ModelConfig;
 use crate::kernels::{add_into, Exec};
@@ -80,7 +79,18 @@ impl EncoderLayer {
         let query = fit!(mut query, ..n)?;
         add_into(ex, src, fit!(plan.pos, ..n)?, query)?;
         // tmp = src + attn(src + pos); src = LN1(tmp).
-        self.attn.forward(ex, query, s, Refs::Points(&plan.enc_ref), src, &plan.shapes, &plan.starts, attn, Some(src), tmp)?;
+        self.attn.forward(
+            ex,
+            query,
+            s,
+            Refs::Points(&plan.enc_ref),
+            src,
+            &plan.shapes,
+            &plan.starts,
+            attn,
+            Some(src),
+            tmp,
+        )?;
         self.norm1.layer_norm_into(ex, tmp, src, s)?;
         // tmp = src + FFN(src), as many tokens at a time as the hidden
         // buffer holds (see `FFN_ROWS`); src = LN2(tmp).

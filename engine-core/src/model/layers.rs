@@ -7,7 +7,8 @@ use super::fit;
 use super::weights::{Tensor, TensorStore};
 use crate::error::{InferError, LoadError};
 use crate::kernels::{
-    conv3x3_winograd, gemm, norm, winograd_scratch_lens, AOp, BOp, Epilogue, Exec, PackedA, PackedB, Patches, Path, Winograd3x3,
+    conv3x3_winograd, gemm, norm, winograd_scratch_lens, AOp, BOp, Epilogue, Exec, PackedA, PackedB, Patches, Path,
+    Winograd3x3,
 };
 
 /// Floats (4 MiB) of Winograd scratch planned for the convolutions that
@@ -191,11 +192,16 @@ impl Linear {
     /// side: the first layer's columns, then the second's, ...).
     /// `half`: keep the weights as IEEE half (an f16 file's), each part
     /// with its tensor's exponent (`exps[i]` for part i).
-    pub(crate) fn stacked(parts: &[(&[f32], &[f32], usize)], inp: usize, half: Option<&[i32]>) -> Result<Self, LoadError> {
+    pub(crate) fn stacked(
+        parts: &[(&[f32], &[f32], usize)],
+        inp: usize,
+        half: Option<&[i32]>,
+    ) -> Result<Self, LoadError> {
         let ws: Vec<(&[f32], usize)> = parts.iter().map(|&(w, _, n)| (w, n)).collect();
         let mut w = PackedB::from_nk_stacked(&ws, inp)?;
         if let Some(exps) = half {
-            let cols: Vec<i32> = parts.iter().zip(exps).flat_map(|(&(_, _, n), &e)| core::iter::repeat_n(e, n)).collect();
+            let cols: Vec<i32> =
+                parts.iter().zip(exps).flat_map(|(&(_, _, n), &e)| core::iter::repeat_n(e, n)).collect();
             w = w.into_f16_cols(&cols);
         }
         let b: Vec<f32> = parts.iter().flat_map(|&(_, b, _)| b.iter().copied()).collect();
@@ -259,12 +265,20 @@ impl Norm {
         if d == 0 {
             return Ok(());
         }
-        ex.try_for_chunks(x, LN_ROWS * d, &|_, part| norm::layer_norm_rows(part, part.len() / d, d, &self.g, &self.b, NORM_EPS))?;
+        ex.try_for_chunks(x, LN_ROWS * d, &|_, part| {
+            norm::layer_norm_rows(part, part.len() / d, d, &self.g, &self.b, NORM_EPS)
+        })?;
         Ok(())
     }
 
     /// y = LayerNorm(x), both [rows, d] (rows split over threads).
-    pub(crate) fn layer_norm_into(&self, ex: &Exec<'_>, x: &[f32], y: &mut [f32], rows: usize) -> Result<(), InferError> {
+    pub(crate) fn layer_norm_into(
+        &self,
+        ex: &Exec<'_>,
+        x: &[f32],
+        y: &mut [f32],
+        rows: usize,
+    ) -> Result<(), InferError> {
         let d = self.g.len();
         let x = fit!(x, ..rows * d)?;
         let y = fit!(mut y, ..rows * d)?;
@@ -315,7 +329,9 @@ impl Mlp {
             let l = Linear::load(st)?;
             if let Some(prev) = layers.last() {
                 if l.inp != prev.out {
-                    return Err(LoadError::Config { what: "an MLP layer's input width differs from the previous layer's output" });
+                    return Err(LoadError::Config {
+                        what: "an MLP layer's input width differs from the previous layer's output",
+                    });
                 }
             }
             layers.push(l);

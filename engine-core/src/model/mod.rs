@@ -10,7 +10,6 @@
 //! [`infer`] runs one frame without allocating. [`infer_with`] also reports
 //! every stage under the spec's section-8 names to a [`StageSink`].
 
-mod scratch;
 mod decoder;
 mod deformable_attention;
 mod encoder;
@@ -23,6 +22,7 @@ mod preprocess;
 mod priority_head;
 mod resnet;
 mod rpfm;
+mod scratch;
 mod two_stage;
 pub(crate) mod weights;
 mod workspace;
@@ -31,8 +31,8 @@ use alloc::vec::Vec;
 
 pub use paqi::{GateStats, Peak};
 pub use postprocess::Detection;
-pub use workspace::Workspace;
 use workspace::Buffers;
+pub use workspace::Workspace;
 
 use crate::error::{InferError, LoadError};
 use crate::format::ModelConfig;
@@ -90,15 +90,8 @@ pub enum Stage {
 
 impl Stage {
     /// The top-level stages (everything but [`Stage::Sampling`]).
-    pub const TOP: [Stage; 7] = [
-        Stage::Preprocess,
-        Stage::Backbone,
-        Stage::Neck,
-        Stage::Encoder,
-        Stage::TwoStage,
-        Stage::Decoder,
-        Stage::Post,
-    ];
+    pub const TOP: [Stage; 7] =
+        [Stage::Preprocess, Stage::Backbone, Stage::Neck, Stage::Encoder, Stage::TwoStage, Stage::Decoder, Stage::Post];
 
     /// A short lowercase name (`"backbone"`, ...).
     pub fn name(self) -> &'static str {
@@ -220,7 +213,8 @@ impl Model {
         let backbone_plan = backbone.plan(ih, iw);
         let neck = neck::Neck::load(&mut st, &cfg, &shapes)?;
         let level_embed = st.next_shaped(&[cfg.num_levels, cfg.d_model])?.data;
-        let encoder = (0..cfg.enc_layers).map(|_| encoder::EncoderLayer::load(&mut st, &cfg)).collect::<Result<_, _>>()?;
+        let encoder =
+            (0..cfg.enc_layers).map(|_| encoder::EncoderLayer::load(&mut st, &cfg)).collect::<Result<_, _>>()?;
         let two_stage = two_stage::TwoStage::load(&mut st)?;
         let tgt_embed = st.next_shaped(&[cfg.num_queries, cfg.d_model])?.data;
         let paqi = if cfg.modules.paqi { Some(paqi::Paqi::load(&mut st, &cfg)?) } else { None };
@@ -229,7 +223,8 @@ impl Model {
         st.finish()?;
         let plan = position::PositionPlan::new(&shapes, cfg.d_model, cfg.pe_temperature, &level_embed);
         let lens = workspace::Lens::default();
-        let mut model = Self { cfg, backbone, backbone_plan, neck, encoder, two_stage, tgt_embed, paqi, decoder, plan, lens };
+        let mut model =
+            Self { cfg, backbone, backbone_plan, neck, encoder, two_stage, tgt_embed, paqi, decoder, plan, lens };
         model.lens = workspace::Lens::new(&model);
         Ok(model)
     }
@@ -398,7 +393,9 @@ fn forward<'w>(
     let [ih, iw] = cfg.input_size;
 
     // 1. Frame -> normalized input.
-    clock.time(Stage::Preprocess, || preprocess::preprocess(cfg, frame, &mut ws.taps_y, &mut ws.taps_x, &mut ws.input))?;
+    clock.time(Stage::Preprocess, || {
+        preprocess::preprocess(cfg, frame, &mut ws.taps_y, &mut ws.taps_x, &mut ws.input)
+    })?;
     taps.f32("input", &[3, ih, iw], &ws.input);
     // 2. ResNet-50 -> layer2/3/4.
     clock.time(Stage::Backbone, || {
@@ -429,7 +426,11 @@ fn forward<'w>(
     // 7. Detections in frame pixels.
     let keep = clock.time(Stage::Post, || postprocess::run(ws, cfg, nq, frame.width, frame.height, taps))?;
     let dets = &ws.dets[..keep];
-    let shown = if opts.score_threshold > 0.0 { dets.iter().take_while(|d| d.score >= opts.score_threshold).count() } else { keep };
+    let shown = if opts.score_threshold > 0.0 {
+        dets.iter().take_while(|d| d.score >= opts.score_threshold).count()
+    } else {
+        keep
+    };
     Ok(Output {
         detections: &ws.dets[..shown],
         priority_map: model.neck.priority.as_ref().map(|_| &ws.prio_map[..]),

@@ -12,11 +12,11 @@ use super::priority_head::{PriorityBufs, PriorityHead};
 use super::resnet::ResNetPlan;
 use super::rpfm::Rpfm;
 use super::weights::TensorStore;
-use crate::mem::Mem;
 use super::{fit, Buffers, Taps};
 use crate::error::{InferError, LoadError};
 use crate::format::ModelConfig;
 use crate::kernels::{Exec, KernelError};
+use crate::mem::Mem;
 
 const SRCS: [&str; 6] = ["srcs.0", "srcs.1", "srcs.2", "srcs.3", "srcs.4", "srcs.5"];
 const RPFM: [&str; 6] = ["rpfm.0", "rpfm.1", "rpfm.2", "rpfm.3", "rpfm.4", "rpfm.5"];

@@ -71,11 +71,28 @@ pub(crate) fn postprocess(
 /// Post-process the `nq` queries' heads into `ws.dets` (for a frame of
 /// `frame_w` x `frame_h` pixels) and report them (spec section 8:
 /// `post.*`). Returns how many detections were kept.
-pub(crate) fn run(ws: &mut Buffers, cfg: &ModelConfig, nq: usize, frame_w: usize, frame_h: usize, taps: &mut Taps<'_>) -> Result<usize, InferError> {
+pub(crate) fn run(
+    ws: &mut Buffers,
+    cfg: &ModelConfig,
+    nq: usize,
+    frame_w: usize,
+    frame_h: usize,
+    taps: &mut Taps<'_>,
+) -> Result<usize, InferError> {
     let classes = cfg.num_classes;
     let keep = cfg.num_select.min(nq * classes);
     let dets = fit!(mut ws.dets, ..keep)?;
-    postprocess(&ws.pred_logits, &ws.pred_boxes, nq, classes, frame_w, frame_h, &mut ws.post_prob, &mut ws.post_order, dets)?;
+    postprocess(
+        &ws.pred_logits,
+        &ws.pred_boxes,
+        nq,
+        classes,
+        frame_w,
+        frame_h,
+        &mut ws.post_prob,
+        &mut ws.post_order,
+        dets,
+    )?;
     if taps.on() {
         let (sc, bx) = fit!(mut ws.post_f32, ..keep * 5)?.split_at_mut(keep);
         let (lb, qi) = fit!(mut ws.post_i64, ..keep * 2)?.split_at_mut(keep);

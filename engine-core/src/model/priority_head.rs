@@ -4,8 +4,8 @@
 //! level 0 already has that size) and a softmax over all cells gives P.
 
 use super::layers::{Conv, Norm};
-use super::{fit, shape_err};
 use super::weights::TensorStore;
+use super::{fit, shape_err};
 use crate::error::{InferError, LoadError};
 use crate::format::ModelConfig;
 use crate::kernels::{resize, softmax, Exec};
@@ -57,13 +57,8 @@ impl PriorityHead {
         logits: &mut [f32],
         p: &mut [f32],
     ) -> Result<(), InferError> {
-        let PriorityBufs {
-            hidden,
-            logits0,
-            wino,
-        } = bufs;
-        self.conv0
-            .forward_ws(ex, f1, h, w, hidden, false, None, wino)?;
+        let PriorityBufs { hidden, logits0, wino } = bufs;
+        self.conv0.forward_ws(ex, f1, h, w, hidden, false, None, wino)?;
         self.gn.group_norm(ex, hidden, h * w, self.groups)?;
         crate::kernels::activation::relu_inplace(fit!(mut hidden, ..self.conv0.c_out * h * w)?);
         match &self.resize {

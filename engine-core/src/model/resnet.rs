@@ -5,15 +5,15 @@
 
 use alloc::vec::Vec;
 
+use super::fit;
 use super::layers::Conv;
 use super::scratch::scratch;
-use super::Taps;
 use super::weights::TensorStore;
+use super::Taps;
 use crate::error::{InferError, LoadError};
 use crate::format::ModelConfig;
-use super::fit;
-use crate::mem::Mem;
 use crate::kernels::{pool, Exec, KernelError};
+use crate::mem::Mem;
 
 #[derive(Debug)]
 struct Bottleneck {
@@ -72,12 +72,7 @@ impl ResNetPlan {
 impl ResNet {
     /// Bytes of the Winograd filters (besides the direct ones).
     pub(crate) fn winograd_bytes(&self) -> usize {
-        self.stages
-            .iter()
-            .flatten()
-            .filter_map(|b| b.conv2.wino.as_ref())
-            .map(|w| w.bytes())
-            .sum()
+        self.stages.iter().flatten().filter_map(|b| b.conv2.wino.as_ref()).map(|w| w.bytes()).sum()
     }
 
     /// The stem (7x7 stride 2) and the four stages' bottlenecks, from the
@@ -173,7 +168,12 @@ impl ResNet {
             if si >= 1 {
                 let c = blocks.last().map_or(0, |b| b.conv3.c_out);
                 let m = c * h * w;
-                let dst = outs.next().ok_or(KernelError::Shape { kernel: module_path!(), what: "outs", expected: 3, got: si - 1 })?;
+                let dst = outs.next().ok_or(KernelError::Shape {
+                    kernel: module_path!(),
+                    what: "outs",
+                    expected: 3,
+                    got: si - 1,
+                })?;
                 fit!(mut dst, ..m)?.copy_from_slice(fit!(x, ..m)?);
             }
         }

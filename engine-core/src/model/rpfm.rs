@@ -29,7 +29,15 @@ impl Rpfm {
     }
 
     /// Modulate level l (src [C, h*w]) in place; `pl` is [h*w] scratch.
-    pub(crate) fn apply(&self, ex: &Exec<'_>, l: usize, p: &[f32], src: &mut [f32], hw: usize, pl: &mut [f32]) -> Result<(), InferError> {
+    pub(crate) fn apply(
+        &self,
+        ex: &Exec<'_>,
+        l: usize,
+        p: &[f32],
+        src: &mut [f32],
+        hw: usize,
+        pl: &mut [f32],
+    ) -> Result<(), InferError> {
         let g = *fit!(self.gamma, l)?;
         let pl = fit!(mut pl, ..hw)?;
         match fit!(self.plans, l)? {

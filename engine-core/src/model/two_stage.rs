@@ -8,9 +8,9 @@ use super::layers::{Linear, Mlp, Norm};
 use super::position::PositionPlan;
 use super::scratch::scratch;
 use super::weights::TensorStore;
+use super::{fit, shape_err, Buffers, Taps};
 use crate::error::{InferError, LoadError};
 use crate::format::ModelConfig;
-use super::{fit, shape_err, Buffers, Taps};
 use crate::kernels::Exec;
 
 #[derive(Debug)]
@@ -126,7 +126,12 @@ impl TwoStage {
     ) -> Result<(), InferError> {
         let (s, nd, d, classes) = (plan.valid.len(), ws.topk.len(), self.enc_output.inp, self.class_embed.out);
         let scratch = ws.plan.two_stage.carve(&mut ws.arena);
-        let bufs = TwoStageBufs { class: &mut ws.ts_class, coord: &mut ws.ts_coord, order: &mut ws.ts_order, scores: &mut ws.ts_scores };
+        let bufs = TwoStageBufs {
+            class: &mut ws.ts_class,
+            coord: &mut ws.ts_coord,
+            order: &mut ws.ts_order,
+            scores: &mut ws.ts_scores,
+        };
         self.forward(ex, &ws.memory, plan, scratch, bufs, &mut ws.topk, forced)?;
         let ref_unsig = fit!(mut ws.ref_unsig, ..nd * 4)?;
         let (coord, scores) = (fit!(ws.ts_coord, ..s * 4)?, fit!(ws.ts_scores, ..s)?);

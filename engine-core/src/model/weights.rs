@@ -67,11 +67,18 @@ impl TensorStore<'_> {
     /// The next tensor of the table, decoded to f32 (f16 widened exactly,
     /// then scaled by `2^-e`).
     pub(crate) fn next(&mut self) -> Result<Tensor, LoadError> {
-        let (name, shape, bytes, e) = self.tensors.get(self.next).ok_or(LoadError::Config { what: "the model reads past the end of its tensor table" })?;
+        let (name, shape, bytes, e) = self
+            .tensors
+            .get(self.next)
+            .ok_or(LoadError::Config { what: "the model reads past the end of its tensor table" })?;
         self.next = self.next.saturating_add(1);
         let n = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
         let data = n.and_then(|n| decode(bytes, self.dtype, n, *e));
-        let data = data.ok_or_else(|| LoadError::Shape { name: error::name(name), expected: dims(shape), found: dims(shape) })?;
+        let data = data.ok_or_else(|| LoadError::Shape {
+            name: error::name(name),
+            expected: dims(shape),
+            found: dims(shape),
+        })?;
         Ok(Tensor { name: name.clone(), shape: shape.clone(), data, e: *e })
     }
 
@@ -122,9 +129,13 @@ pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore<'_>), LoadE
     let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|_| LoadError::Safetensors {
         reason: "malformed header (JSON, offsets or sizes do not match the bytes)",
     })?;
-    let st = SafeTensors::deserialize(bytes)
-        .map_err(|_| LoadError::Safetensors { reason: "malformed header (JSON, offsets or sizes do not match the bytes)" })?;
-    let md = meta.metadata().as_ref().ok_or(LoadError::Metadata { what: "no __metadata__ (not a converted gaze-detr file)" })?;
+    let st = SafeTensors::deserialize(bytes).map_err(|_| LoadError::Safetensors {
+        reason: "malformed header (JSON, offsets or sizes do not match the bytes)",
+    })?;
+    let md = meta
+        .metadata()
+        .as_ref()
+        .ok_or(LoadError::Metadata { what: "no __metadata__ (not a converted gaze-detr file)" })?;
     match md.get(format::META_FORMAT) {
         Some(v) if v == format::FORMAT_NAME => {}
         Some(_) => return Err(LoadError::Metadata { what: "gaze_detr.format names another format" }),
@@ -151,17 +162,27 @@ pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore<'_>), LoadE
     // f16 files: the per-tensor exponents, in spec order (absent: plain half).
     let exponents = match (cfg.dtype, md.get(format::META_F16_EXPONENTS)) {
         (WeightDtype::F16, Some(j)) => format::parse_f16_exponents(j, specs.len())?,
-        (WeightDtype::F32, Some(_)) => return Err(LoadError::Metadata { what: "gaze_detr.f16_exponents in an f32 file" }),
+        (WeightDtype::F32, Some(_)) => {
+            return Err(LoadError::Metadata { what: "gaze_detr.f16_exponents in an f32 file" })
+        }
         (_, None) => alloc::vec![0; specs.len()],
     };
     let mut tensors = Vec::with_capacity(specs.len());
     for (spec, &e) in specs.iter().zip(&exponents) {
         let view = st.tensor(&spec.name).map_err(|_| LoadError::MissingTensor { name: name(&spec.name) })?;
         if view.shape() != spec.shape.as_slice() {
-            return Err(LoadError::Shape { name: name(&spec.name), expected: dims(&spec.shape), found: dims(view.shape()) });
+            return Err(LoadError::Shape {
+                name: name(&spec.name),
+                expected: dims(&spec.shape),
+                found: dims(view.shape()),
+            });
         }
         if view.dtype() != want {
-            return Err(LoadError::DType { name: name(&spec.name), expected: want_name, found: dtype_name(view.dtype()) });
+            return Err(LoadError::DType {
+                name: name(&spec.name),
+                expected: want_name,
+                found: dtype_name(view.dtype()),
+            });
         }
         let n = spec.numel();
         if n > limits::MAX_TENSOR_ELEMS {
@@ -173,7 +194,11 @@ pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore<'_>), LoadE
             WeightDtype::F16 => 2,
         };
         if n.checked_mul(width) != Some(data.len()) {
-            return Err(LoadError::Shape { name: name(&spec.name), expected: dims(&spec.shape), found: dims(view.shape()) });
+            return Err(LoadError::Shape {
+                name: name(&spec.name),
+                expected: dims(&spec.shape),
+                found: dims(view.shape()),
+            });
         }
         if !all_finite(data, cfg.dtype) {
             return Err(LoadError::NonFinite { name: name(&spec.name) });
@@ -188,8 +213,12 @@ pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore<'_>), LoadE
 /// f16 value with all exponent bits set, or such an f32.
 fn all_finite(bytes: &[u8], dtype: WeightDtype) -> bool {
     match dtype {
-        WeightDtype::F32 => bytes.chunks_exact(4).all(|c| c.try_into().is_ok_and(|b| u32::from_le_bytes(b) & 0x7f80_0000 != 0x7f80_0000)),
-        WeightDtype::F16 => bytes.chunks_exact(2).all(|c| c.try_into().is_ok_and(|b| u16::from_le_bytes(b) & 0x7c00 != 0x7c00)),
+        WeightDtype::F32 => bytes
+            .chunks_exact(4)
+            .all(|c| c.try_into().is_ok_and(|b| u32::from_le_bytes(b) & 0x7f80_0000 != 0x7f80_0000)),
+        WeightDtype::F16 => {
+            bytes.chunks_exact(2).all(|c| c.try_into().is_ok_and(|b| u16::from_le_bytes(b) & 0x7c00 != 0x7c00))
+        }
     }
 }
 
