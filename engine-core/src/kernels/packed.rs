@@ -22,12 +22,11 @@
 //! [`Path::Reference`] runs a naive triple loop instead (bias first, then
 //! products in increasing `p`, then the residual, then ReLU).
 
-use alloc::vec;
-use alloc::vec::Vec;
-
 use super::exec::{Exec, Path, SharedMut};
-use super::f16::pow2;
 use super::micro::{self, APanel, Fin, Init, MR, NR};
+use super::pack::{pack_a, pack_b};
+use super::prepack::Micro;
+pub use super::prepack::{PackedA, PackedB};
 use super::{at_least, exact, mul, KernelError};
 
 /// Depth of a packed slab.
@@ -39,257 +38,6 @@ pub(crate) const NC: usize = 256;
 /// Floats of one scratch slot: an `A` block and a `B` block.
 pub(crate) const SLOT_FLOATS: usize = MC * KC + KC * NC;
 const _: () = assert!(MC.is_multiple_of(MR) && NC.is_multiple_of(NR) && SLOT_FLOATS.is_multiple_of(16));
-
-/// A float buffer whose first element is 64-byte aligned.
-#[derive(Clone)]
-struct Aligned {
-    buf: Vec<f32>,
-    off: usize,
-    len: usize,
-}
-
-impl Aligned {
-    fn zeros(len: usize) -> Self {
-        let buf = vec![0.0f32; len + 16];
-        let off = buf.as_ptr().align_offset(64).min(15);
-        Self { buf, off, len }
-    }
-    fn as_slice(&self) -> &[f32] {
-        &self.buf[self.off..self.off + self.len]
-    }
-    fn as_mut_slice(&mut self) -> &mut [f32] {
-        &mut self.buf[self.off..self.off + self.len]
-    }
-}
-
-/// The values of a packed operand: f32, or IEEE half bits (an f16 weight
-/// file's weights, kept in half precision and widened block by block into
-/// the scratch by the driver, see [`super::f16`]) with power-of-two factors:
-/// one for a [`PackedA`], one per column for a [`PackedB`] (whose columns may
-/// come from several tensors, each with its own exponent).
-#[derive(Clone)]
-enum Store {
-    F32(Aligned),
-    /// `value = half * scale`.
-    F16 {
-        bits: Vec<u16>,
-        scales: Vec<f32>,
-    },
-}
-
-impl Store {
-    fn bytes(&self) -> usize {
-        match self {
-            Store::F32(a) => a.len * 4,
-            Store::F16 { bits, scales } => bits.len() * 2 + scales.len() * 4,
-        }
-    }
-    /// Element `i` of the packed layout, scaled by `scales[si]`. Only the
-    /// reference loop reads single elements, after `gemm` checked the
-    /// operand's rows and depth against the call: every `i` it forms lies
-    /// inside the packing (which covers whole panels) and `si` inside the
-    /// scales, as in the plain-slice operands it indexes beside this one.
-    fn get(&self, i: usize, si: usize) -> f32 {
-        match self {
-            Store::F32(a) => a.as_slice()[i],
-            Store::F16 { bits, scales } => half::f16::from_bits(bits[i]).to_f32() * scales[si],
-        }
-    }
-    /// `len` elements from `start`, with the scales `sc` (a range of
-    /// `scales`) of an f16 store.
-    fn slice(&self, start: usize, len: usize, sc: core::ops::Range<usize>) -> Micro<'_> {
-        match self {
-            Store::F32(a) => Micro::F32(a.as_slice().get(start..start + len).unwrap_or(&[])),
-            Store::F16 { bits, scales } => {
-                Micro::F16(bits.get(start..start + len).unwrap_or(&[]), scales.get(sc).unwrap_or(&[]))
-            }
-        }
-    }
-    /// Store `value * 2^e(i)` rounded to half (nearest, ties to even), where
-    /// `e(i)` = `exps[si(i)]`, and the factors `2^-e`: exact for values read
-    /// from an f16 file with those exponents (`format::META_F16_EXPONENTS`).
-    fn into_f16(self, exps: &[i32], si: impl Fn(usize) -> usize) -> Self {
-        match self {
-            Store::F32(a) => {
-                let up: Vec<f32> = exps.iter().map(|&e| pow2(e)).collect();
-                let bits = a
-                    .as_slice()
-                    .iter()
-                    .enumerate()
-                    .map(|(i, &v)| half::f16::from_f32(v * up.get(si(i)).copied().unwrap_or(1.0)).to_bits())
-                    .collect();
-                Store::F16 { bits, scales: exps.iter().map(|&e| pow2(-e)).collect() }
-            }
-            h => h,
-        }
-    }
-}
-
-/// A micro-panel of a packed operand (halves with their factors: one, or
-/// one per column of a 16-wide `B` panel).
-enum Micro<'a> {
-    F32(&'a [f32]),
-    F16(&'a [u16], &'a [f32]),
-}
-
-/// A matrix `W` `[n, k]` (a PyTorch `Linear` weight `[out, in]`) packed as
-/// the `B = W^T` operand: `ceil(n / 16)` panels of `k x 16` (zero padded).
-#[derive(Clone)]
-pub struct PackedB {
-    data: Store,
-    n: usize,
-    k: usize,
-}
-
-impl core::fmt::Debug for PackedB {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        write!(f, "PackedB({} x {})", self.n, self.k)
-    }
-}
-
-impl PackedB {
-    /// Pack `w` `[n, k]` row-major (`B[p][j] = w[j*k + p]`).
-    pub fn from_nk(w: &[f32], n: usize, k: usize) -> Result<Self, KernelError> {
-        const K: &str = "PackedB::from_nk";
-        exact(K, "w (n*k)", mul(K, n, k)?, w.len())?;
-        let panels = n.div_ceil(NR);
-        let mut data = Aligned::zeros(mul(K, mul(K, panels, k)?, NR)?);
-        let d = data.as_mut_slice();
-        for (j, row) in w.chunks_exact(k.max(1)).enumerate().take(n) {
-            let (q, jj) = (j / NR, j % NR);
-            let panel = &mut d[q * k * NR..(q + 1) * k * NR];
-            for (p, &v) in row.iter().enumerate() {
-                panel[p * NR + jj] = v;
-            }
-        }
-        Ok(Self { data: Store::F32(data), n, k })
-    }
-
-    /// The same operand with its values stored as IEEE half: `value * 2^e`
-    /// rounded to nearest (ties to even) and the factor `2^-e` applied when
-    /// the driver widens a block; exact for weights read from an f16 file
-    /// with exponent `e` (`format::META_F16_EXPONENTS`; 0: plain half).
-    /// Products still accumulate in f32.
-    #[must_use]
-    pub fn into_f16(self, e: i32) -> Self {
-        let n = self.n;
-        self.into_f16_cols(&alloc::vec![e; n])
-    }
-
-    /// [`into_f16`](Self::into_f16) with an exponent per column of `B`
-    /// (row of `W`): stacked layers from tensors with different exponents.
-    /// Missing entries count as 0.
-    #[must_use]
-    pub fn into_f16_cols(self, col_exps: &[i32]) -> Self {
-        let (k, panels) = (self.k, self.n.div_ceil(NR));
-        let exps: Vec<i32> = (0..panels * NR).map(|j| col_exps.get(j).copied().unwrap_or(0)).collect();
-        // Packed element i is column (i / (k*16))*16 + i % 16.
-        let data = self.data.into_f16(&exps, |i| (i / (k * NR).max(1)) * NR + i % NR);
-        Self { data, ..self }
-    }
-
-    /// Whether the values are stored as half.
-    pub fn is_f16(&self) -> bool {
-        matches!(self.data, Store::F16 { .. })
-    }
-
-    /// Stack the rows of several `[n_i, k]` matrices (e.g. two linear
-    /// layers that read the same input) into one `[sum n_i, k]` operand.
-    pub fn from_nk_stacked(parts: &[(&[f32], usize)], k: usize) -> Result<Self, KernelError> {
-        const K: &str = "PackedB::from_nk_stacked";
-        let mut all = Vec::new();
-        let mut n = 0;
-        for &(w, ni) in parts {
-            exact(K, "part (n_i*k)", mul(K, ni, k)?, w.len())?;
-            all.extend_from_slice(w);
-            n += ni;
-        }
-        Self::from_nk(&all, n, k)
-    }
-
-    /// Columns of `B` (rows of `W`).
-    pub fn n(&self) -> usize {
-        self.n
-    }
-    /// Depth.
-    pub fn k(&self) -> usize {
-        self.k
-    }
-    /// `B[p][j] = W[j][p]`.
-    pub fn at(&self, p: usize, j: usize) -> f32 {
-        self.data.get((j / NR) * self.k * NR + p * NR + j % NR, j)
-    }
-    /// Bytes of packed data.
-    pub fn bytes(&self) -> usize {
-        self.data.bytes()
-    }
-    /// The `kc x 16` micro-panel of columns `16q..16q+16` from depth `pc`.
-    fn micro(&self, q: usize, pc: usize, kc: usize) -> Micro<'_> {
-        self.data.slice(q * self.k * NR + pc * NR, kc * NR, q * NR..(q + 1) * NR)
-    }
-}
-
-/// A matrix `[m, k]` (a convolution weight `[c_out, c_in*kh*kw]`) packed as
-/// the `A` operand: `ceil(m / 6)` panels of `k x 6` (zero padded).
-#[derive(Clone)]
-pub struct PackedA {
-    data: Store,
-    m: usize,
-    k: usize,
-}
-
-impl core::fmt::Debug for PackedA {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        write!(f, "PackedA({} x {})", self.m, self.k)
-    }
-}
-
-impl PackedA {
-    /// Pack `w` `[m, k]` row-major.
-    pub fn from_rows(w: &[f32], m: usize, k: usize) -> Result<Self, KernelError> {
-        const K: &str = "PackedA::from_rows";
-        exact(K, "w (m*k)", mul(K, m, k)?, w.len())?;
-        let panels = m.div_ceil(MR);
-        let mut data = Aligned::zeros(mul(K, mul(K, panels, k)?, MR)?);
-        let d = data.as_mut_slice();
-        for (i, row) in w.chunks_exact(k.max(1)).enumerate().take(m) {
-            let (q, r) = (i / MR, i % MR);
-            let panel = &mut d[q * k * MR..(q + 1) * k * MR];
-            for (p, &v) in row.iter().enumerate() {
-                panel[p * MR + r] = v;
-            }
-        }
-        Ok(Self { data: Store::F32(data), m, k })
-    }
-    /// The same operand stored as IEEE half (see [`PackedB::into_f16`]).
-    #[must_use]
-    pub fn into_f16(self, e: i32) -> Self {
-        Self { data: self.data.into_f16(&[e], |_| 0), ..self }
-    }
-    /// Whether the values are stored as half.
-    pub fn is_f16(&self) -> bool {
-        matches!(self.data, Store::F16 { .. })
-    }
-    /// Rows.
-    pub fn m(&self) -> usize {
-        self.m
-    }
-    /// Depth.
-    pub fn k(&self) -> usize {
-        self.k
-    }
-    /// `A[i][p]`.
-    pub fn at(&self, i: usize, p: usize) -> f32 {
-        self.data.get((i / MR) * self.k * MR + p * MR + i % MR, 0)
-    }
-    /// Bytes of packed data.
-    pub fn bytes(&self) -> usize {
-        self.data.bytes()
-    }
-    fn micro(&self, q: usize, pc: usize, kc: usize) -> Micro<'_> {
-        self.data.slice(q * self.k * MR + pc * MR, kc * MR, 0..1)
-    }
-}
 
 /// Floats of a `k x n` operand in the panel layout ([`BOp::Panels`] with
 /// stride `k * 16`): `ceil(n / 16)` panels of `k x 16`.
@@ -457,16 +205,16 @@ pub(crate) fn check(
     match a {
         AOp::Rows { a, lda } => at_least(K, "a (rows*lda)", span(K, m, k, *lda)?, a.len())?,
         AOp::Packed(p) => {
-            exact(K, "packed A rows (m)", m, p.m)?;
-            exact(K, "packed A depth (k)", k, p.k)?;
+            exact(K, "packed A rows (m)", m, p.m())?;
+            exact(K, "packed A depth (k)", k, p.k())?;
         }
     }
     match b {
         BOp::Kn { b, ldb } => at_least(K, "b (k rows of ldb)", span(K, k, n, *ldb)?, b.len())?,
         BOp::Nk { b, ldb } => at_least(K, "b (n rows of ldb)", span(K, n, k, *ldb)?, b.len())?,
         BOp::Packed(p) => {
-            exact(K, "packed B columns (n)", n, p.n)?;
-            exact(K, "packed B depth (k)", k, p.k)?;
+            exact(K, "packed B columns (n)", n, p.n())?;
+            exact(K, "packed B depth (k)", k, p.k())?;
         }
         BOp::Panels { b, stride } => {
             let panel = mul(K, k, NR)?;
@@ -850,174 +598,6 @@ fn widened<'b>(path: Path, m: Micro<'b>, buf: &'b mut [f32]) -> &'b [f32] {
     }
 }
 
-/// Pack rows `i0..i0+mb`, depth `pc..pc+kc` of a row-major `A` as
-/// `ceil(mb/6)` panels of `kc x 6` (rows past `mb` zero).
-fn pack_a(a: &[f32], lda: usize, i0: usize, mb: usize, pc: usize, kc: usize, dst: &mut [f32]) {
-    for (q, panel) in dst.chunks_exact_mut(kc * MR).enumerate() {
-        let ib = i0 + q * MR;
-        let rows = MR.min(i0 + mb - ib);
-        if rows < MR {
-            panel.fill(0.0);
-        }
-        for r in 0..rows {
-            let Some(src) = a.get((ib + r) * lda + pc..(ib + r) * lda + pc + kc) else {
-                continue;
-            };
-            for (d, &v) in panel.chunks_exact_mut(MR).zip(src) {
-                d[r] = v;
-            }
-        }
-    }
-}
-
-/// Pack depth `pc..pc+kc`, columns `j0..j0+nb` of `B` as `ceil(nb/16)`
-/// panels of `kc x 16` (columns past `nb` zero).
-fn pack_b(b: &BOp<'_>, pc: usize, kc: usize, j0: usize, nb: usize, dst: &mut [f32]) {
-    if !nb.is_multiple_of(NR) {
-        // Zero the padding columns of the last panel.
-        let q = nb / NR;
-        let panel = &mut dst[q * kc * NR..(q + 1) * kc * NR];
-        for row in panel.chunks_exact_mut(NR) {
-            row[nb % NR..].fill(0.0);
-        }
-    }
-    match *b {
-        BOp::Kn { b, ldb } => {
-            for p in 0..kc {
-                let Some(src) = b.get((pc + p) * ldb + j0..(pc + p) * ldb + j0 + nb) else {
-                    continue;
-                };
-                write_run(dst, kc, p, 0, Run::Copy(src));
-            }
-        }
-        BOp::Nk { b, ldb } => {
-            for (q, panel) in dst.chunks_exact_mut(kc * NR).enumerate() {
-                let jb = q * NR;
-                for jj in 0..NR.min(nb - jb) {
-                    let j = j0 + jb + jj;
-                    let Some(src) = b.get(j * ldb + pc..j * ldb + pc + kc) else {
-                        continue;
-                    };
-                    for (row, &v) in panel.chunks_exact_mut(NR).zip(src) {
-                        row[jj] = v;
-                    }
-                }
-            }
-        }
-        BOp::Patches(g) => pack_patches(&g, pc, kc, j0, nb, dst),
-        BOp::Packed(_) | BOp::Panels { .. } => {}
-    }
-}
-
-/// A run of consecutive columns to write into the panel layout.
-enum Run<'s> {
-    Zero(usize),
-    Copy(&'s [f32]),
-    /// `len` values `src[0], src[s], src[2s], ...`.
-    Strided(&'s [f32], usize, usize),
-}
-
-/// Write `run` into row `p` of the packed block `dst` starting at block
-/// column `col` (split at panel boundaries).
-fn write_run(dst: &mut [f32], kc: usize, p: usize, col: usize, run: Run<'_>) {
-    let len = match run {
-        Run::Zero(l) => l,
-        Run::Copy(s) => s.len(),
-        Run::Strided(_, l, _) => l,
-    };
-    let mut done = 0;
-    while done < len {
-        let c = col + done;
-        let (q, off) = (c / NR, c % NR);
-        let take = (NR - off).min(len - done);
-        let start = q * kc * NR + p * NR + off;
-        let Some(d) = dst.get_mut(start..start + take) else {
-            return;
-        };
-        match run {
-            Run::Zero(_) => d.fill(0.0),
-            // A whole panel row (the common case: output rows are
-            // multiples of 16 wide): a fixed-size copy the compiler turns
-            // into vector moves instead of a `memcpy` call per 64 bytes.
-            Run::Copy(s) if take == NR => {
-                let src = s.get(done..done + NR).and_then(|x| <&[f32; NR]>::try_from(x).ok());
-                if let (Ok(dd), Some(ss)) = (<&mut [f32; NR]>::try_from(d), src) {
-                    *dd = *ss;
-                }
-            }
-            Run::Copy(s) => d.copy_from_slice(&s[done..done + take]),
-            Run::Strided(s, _, st) => {
-                // Stride 2 (the stem and the stride-2 3x3 and downsample
-                // convolutions): the even elements of a pair run, a loop
-                // the compiler vectorizes, instead of a checked load each.
-                match s.get(2 * done..2 * (done + take)) {
-                    Some(pairs) if st == 2 => {
-                        for (o, p) in d.iter_mut().zip(pairs.chunks_exact(2)) {
-                            *o = p[0];
-                        }
-                    }
-                    _ => {
-                        for (t, o) in d.iter_mut().enumerate() {
-                            *o = s.get((done + t) * st).copied().unwrap_or(0.0);
-                        }
-                    }
-                }
-            }
-        }
-        done += take;
-    }
-}
-
-/// Pack the patch matrix rows `pc..pc+kc`, output pixels `j0..j0+nb`
-/// straight from the image, one output-row segment at a time.
-fn pack_patches(g: &Patches<'_>, pc: usize, kc: usize, j0: usize, nb: usize, dst: &mut [f32]) {
-    let (s, pad, w) = (g.stride, g.pad, g.w);
-    let khw = g.kh * g.kw;
-    let plane = g.h * w;
-    for p in 0..kc {
-        let kidx = pc + p;
-        let (ci, r) = (kidx / khw, kidx % khw);
-        let (dy, dx) = (r / g.kw, r % g.kw);
-        let Some(chan) = g.input.get(ci * plane..(ci + 1) * plane) else {
-            continue;
-        };
-        // Output columns whose input column is inside the image:
-        // pad <= ox*s + dx < pad + w.
-        let ox_lo = if dx >= pad { 0 } else { (pad - dx).div_ceil(s) };
-        let ox_hi = if dx >= pad + w { 0 } else { (pad + w - dx).div_ceil(s) }.min(g.w_out);
-        let mut j = j0;
-        while j < j0 + nb {
-            let (oy, ox0) = (j / g.w_out, j % g.w_out);
-            let seg = (g.w_out - ox0).min(j0 + nb - j);
-            let col = j - j0;
-            let iy = oy * s + dy;
-            if iy < pad || iy - pad >= g.h {
-                write_run(dst, kc, p, col, Run::Zero(seg));
-            } else {
-                let src = &chan[(iy - pad) * w..(iy - pad + 1) * w];
-                let lo = ox_lo.clamp(ox0, ox0 + seg);
-                let hi = ox_hi.clamp(lo, ox0 + seg);
-                if lo > ox0 {
-                    write_run(dst, kc, p, col, Run::Zero(lo - ox0));
-                }
-                if hi > lo {
-                    let ix0 = lo * s + dx - pad;
-                    let c0 = col + (lo - ox0);
-                    if s == 1 {
-                        write_run(dst, kc, p, c0, Run::Copy(&src[ix0..ix0 + (hi - lo)]));
-                    } else {
-                        write_run(dst, kc, p, c0, Run::Strided(&src[ix0..], hi - lo, s));
-                    }
-                }
-                if ox0 + seg > hi {
-                    write_run(dst, kc, p, col + (hi - ox0), Run::Zero(ox0 + seg - hi));
-                }
-            }
-            j += seg;
-        }
-    }
-}
-
 fn a_at(a: &AOp<'_>, i: usize, p: usize) -> f32 {
     match a {
         AOp::Rows { a, lda } => a[i * lda + p],
@@ -1063,6 +643,8 @@ fn reference(m: usize, n: usize, k: usize, a: &AOp<'_>, b: &BOp<'_>, c: &mut [f3
 #[allow(clippy::unwrap_used)] // tests: a failed unwrap is a failed test
 mod tests {
     use super::*;
+    use alloc::vec;
+    use alloc::vec::Vec;
 
     /// The prepacked-B split covers the output with tasks of at most
     /// 8 MC rows, and on several threads a whole number of tasks each
