@@ -1480,7 +1480,8 @@ fn simd_gemm_gives_the_fma_chain_bits() {
         }
     }
     }
-    assert_eq!(checked, sizes.len() * 4 * (2 * 4 + 1 * 2) * 2);
+    // 2 A x 4 B operands at full precision, 1 x 2 with halves.
+    assert_eq!(checked, sizes.len() * 4 * (2 * 4 + 2) * 2);
     // Convolutions: the patch matrix packed from the image, row bias,
     // residual and ReLU.
     for (t, &(ci, hh, ww, co, kk, s, p)) in [(3, 19, 21, 7, 7, 2, 3), (17, 13, 40, 9, 3, 1, 1), (65, 6, 6, 17, 3, 1, 1)]
