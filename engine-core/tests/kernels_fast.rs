@@ -1230,6 +1230,7 @@ fn simd_gemm_gives_the_fma_chain_bits() {
             }
         }
     }
+    // 2 A x 4 B operands at full precision, 1 x 2 with halves.
     assert_eq!(checked, sizes.len() * 4 * (2 * 4 + 2) * 2);
     // Convolutions: the patch matrix packed from the image, row bias,
     // residual and ReLU.
