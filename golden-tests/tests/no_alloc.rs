@@ -119,12 +119,16 @@ fn inference_performs_no_heap_allocation() {
     assert_eq!((n, gate), (0, Some(true)), "M4, gate accepting: allocations during infer");
     let (n, gate) = allocations_of_infer(&load(&case("tiny_m4_reject")), "thermal8");
     assert_eq!((n, gate), (0, Some(false)), "M4, gate rejecting: allocations during infer");
-    let full = list_cases(Suite::Full).unwrap();
-    let full = full.first().expect("the full-size case is missing");
-    let model = load(full);
-    assert!(model.winograd_bytes() > 0, "the full-size model should have Winograd filters");
-    let (n, _) = allocations_of_infer(&model, "thermal8");
-    assert_eq!(n, 0, "full-size M4 (Winograd convolutions): allocations during infer");
+    // Under emulation (.ci/aarch64) the full-size model takes most of an
+    // hour; GAZE_NO_ALLOC_TINY_ONLY=1 leaves it to the native run.
+    if std::env::var_os("GAZE_NO_ALLOC_TINY_ONLY").is_none() {
+        let full = list_cases(Suite::Full).unwrap();
+        let full = full.first().expect("the full-size case is missing");
+        let model = load(full);
+        assert!(model.winograd_bytes() > 0, "the full-size model should have Winograd filters");
+        let (n, _) = allocations_of_infer(&model, "thermal8");
+        assert_eq!(n, 0, "full-size M4 (Winograd convolutions): allocations during infer");
+    }
 
     caller_memory_workspace_allocates_nothing(&load(&case("tiny_m4")));
 }
