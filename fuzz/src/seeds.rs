@@ -5,9 +5,8 @@
 
 use std::collections::HashMap;
 
-use engine_core::format::{
-    self, ModelConfig, Modules, PaqiConfig, Source, WeightDtype, FORMAT_NAME, META_CONFIG, META_FORMAT,
-};
+use converters::origin::Origin;
+use engine_core::format::{self, ModelConfig, Modules, PaqiConfig, WeightDtype, FORMAT_NAME, META_CONFIG, META_FORMAT};
 use safetensors::tensor::{Dtype, TensorView};
 
 /// A small configuration (d_model 8, one block per stage, 64x64 input).
@@ -99,15 +98,15 @@ pub fn checkpoint_state_dict(cfg: &ModelConfig, seed: u64) -> Vec<u8> {
     };
     for spec in format::tensor_specs(cfg) {
         let n = spec.numel();
-        match spec.source {
-            Source::Copy { name, aliases } => {
+        match converters::origin::origin(&spec, cfg) {
+            Origin::Copy { name, aliases } => {
                 let v: Vec<f32> = (0..n).map(|_| rng.next(0.2)).collect();
                 for a in aliases {
                     put(a, spec.shape.clone(), v.clone());
                 }
                 put(name, spec.shape, v);
             }
-            Source::FoldedConvWeight { conv, bn } => {
+            Origin::FoldedConvWeight { conv, bn } => {
                 let c = spec.shape.first().copied().unwrap_or(0);
                 put(format!("{conv}.weight"), spec.shape, (0..n).map(|_| rng.next(0.2)).collect());
                 put(format!("{bn}.weight"), vec![c], (0..c).map(|_| 1.0 + rng.next(0.1)).collect());
@@ -115,7 +114,7 @@ pub fn checkpoint_state_dict(cfg: &ModelConfig, seed: u64) -> Vec<u8> {
                 put(format!("{bn}.running_mean"), vec![c], (0..c).map(|_| rng.next(0.1)).collect());
                 put(format!("{bn}.running_var"), vec![c], (0..c).map(|_| 1.0 + rng.next(0.5)).collect());
             }
-            Source::FoldedConvBias { .. } => {}
+            Origin::FoldedConvBias { .. } => {}
         }
     }
     put(
