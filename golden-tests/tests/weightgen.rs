@@ -3,10 +3,12 @@
 //! literal output of the Python implementation, not of this crate, so a
 //! divergence between the two makes these tests fail.
 //!
-//! How the vectors were produced (from `golden-tests/reference/`):
+//! How the vectors were produced (from `golden-tests/reference/`, with the
+//! environment of `golden-tests/reference/requirements.txt` in
+//! `golden-tests/.venv`):
 //!
 //! ```text
-//! /work/venv/bin/python -c "
+//! ../.venv/bin/python -c "
 //! import numpy as np, weightgen as w
 //! a = w.uniform_tensor(12345, 'a.weight', (10,), 0.0, 0.05)
 //! print(', '.join('0x%08x' % x for x in a.view(np.uint32)))

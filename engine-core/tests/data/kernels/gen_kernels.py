@@ -1,6 +1,8 @@
 """Expected outputs for engine-core/tests/kernels.rs, computed with PyTorch.
 
-Run from this directory:  /work/venv/bin/python gen_kernels.py
+Run from this directory with the reference environment (repository root:
+python3 -m venv golden-tests/.venv && golden-tests/.venv/bin/pip install -r golden-tests/reference/requirements.txt):
+    ../../../../golden-tests/.venv/bin/python gen_kernels.py
 Writes one <case>.f32 file (raw little-endian float32, row-major) per case.
 
 Inputs are not stored: both sides build them from the same formula,
