@@ -126,17 +126,8 @@ pub unsafe extern "C" fn gd_detections_copy(
     guard(|| {
         // SAFETY: forwarded contract.
         let r = unsafe { last(ws) }?;
-        let count = output(count, "count")?;
-        span(out.cast_const(), capacity, "out")?;
-        let dets = r.detections();
-        for (i, d) in dets.iter().take(capacity).enumerate() {
-            // SAFETY: i < capacity, and `span` checked `out` for capacity
-            // elements (writable by the contract).
-            unsafe { out.add(i).write(d.into()) };
-        }
-        // SAFETY: checked writable above.
-        unsafe { count.write(dets.len()) };
-        Ok(())
+        // SAFETY: forwarded contract (`out` holds `capacity` elements).
+        unsafe { copy_items(r.detections(), out, capacity, count) }
     })
 }
 
@@ -204,16 +195,8 @@ pub unsafe extern "C" fn gd_peaks_copy(
     guard(|| {
         // SAFETY: forwarded contract.
         let r = unsafe { last(ws) }?;
-        let count = output(count, "count")?;
-        span(out.cast_const(), capacity, "out")?;
-        let peaks = r.peaks();
-        for (i, p) in peaks.iter().take(capacity).enumerate() {
-            // SAFETY: i < capacity, `out` checked for capacity elements.
-            unsafe { out.add(i).write(p.into()) };
-        }
-        // SAFETY: checked writable above.
-        unsafe { count.write(peaks.len()) };
-        Ok(())
+        // SAFETY: forwarded contract (`out` holds `capacity` elements).
+        unsafe { copy_items(r.peaks(), out, capacity, count) }
     })
 }
 
@@ -233,4 +216,26 @@ pub unsafe extern "C" fn gd_gate_stats(ws: *const gd_workspace, gate: *mut gd_ga
         unsafe { gate.write(g.into()) };
         Ok(())
     })
+}
+
+/// The first `min(items.len(), capacity)` items, converted, to `out`, and
+/// `items.len()` to `*count` (the detections' and the peaks' copy).
+///
+/// # Safety
+/// `out` points to `capacity` writable `T`s (NULL allowed when `capacity`
+/// is 0); `count` is NULL or writable.
+unsafe fn copy_items<S, T>(items: &[S], out: *mut T, capacity: usize, count: *mut usize) -> Result<(), gd_status>
+where
+    for<'x> &'x S: Into<T>,
+{
+    let count = output(count, "count")?;
+    span(out.cast_const(), capacity, "out")?;
+    for (i, item) in items.iter().take(capacity).enumerate() {
+        // SAFETY: i < capacity, and `span` checked `out` for capacity
+        // elements (writable by the contract).
+        unsafe { out.add(i).write(item.into()) };
+    }
+    // SAFETY: checked writable above.
+    unsafe { count.write(items.len()) };
+    Ok(())
 }
