@@ -1147,6 +1147,11 @@ fn gemm_fma_chain(
     }
 }
 
+/// Cache statements (L1d, L2 bytes) that give other GEMM blockings: 64 deep
+/// and 64 wide, 128 and 128, 64 deep with default widths, 1024-wide blocks
+/// of prepacked weights.
+const CACHES: [(usize, usize); 4] = [(1, 1), (16 << 10, 128 << 10), (8 << 10, 0), (48 << 10, 2 << 20)];
+
 /// Every operand kind (row-major A read in place, packed A, f16-stored A;
 /// prepacked, f16-stored, `n x k`, `k x n` and panel B; convolution
 /// patches), every epilogue, strided output, sizes with partial tiles and
@@ -1212,7 +1217,12 @@ fn simd_gemm_gives_the_fma_chain_bits() {
                 gemm_fma_chain(m, n, k, &|i, p| a[i * k + p], &|p, j| w[j * k + p], bias, r, relu, ldc, &mut want);
                 for (ai, aop) in aops.iter().copied().enumerate() {
                     for (bi, bop) in bops.iter().copied().enumerate() {
-                        for threads in [1, 2] {
+                        // Unstated caches, then a stated set that changes
+                        // the blocking (shallower slabs, narrower blocks):
+                        // the bits must not move (issue 21).
+                        let stated = CACHES[(t + ei) % CACHES.len()];
+                        for (threads, caches) in [(1, None), (2, None), (1, Some(stated)), (2, Some(stated))] {
+                            let cpu = caches.map_or(cpu, |(l1, l2)| cpu.with_caches(l1, l2, 0));
                             let mut scratch = Scratch::new(threads);
                             let par = Threads(threads);
                             let ex = Exec::new(KernelMode::Auto, cpu, &par, &mut scratch);
@@ -1221,7 +1231,7 @@ fn simd_gemm_gives_the_fma_chain_bits() {
                             gemm(&ex, m, n, k, aop, bop, &mut got, ldc, epi).unwrap();
                             assert!(
                             bits(&got) == bits(&want),
-                            "{path:?} {m}x{n}x{k} halves {halves} a{ai} b{bi} epi {ei} threads {threads}: not the FMA chain's bits"
+                            "{path:?} {m}x{n}x{k} halves {halves} a{ai} b{bi} epi {ei} threads {threads} caches {caches:?}: not the FMA chain's bits"
                         );
                             checked += 1;
                         }
@@ -1231,7 +1241,7 @@ fn simd_gemm_gives_the_fma_chain_bits() {
         }
     }
     // 2 A x 4 B operands at full precision, 1 x 2 with halves.
-    assert_eq!(checked, sizes.len() * 4 * (2 * 4 + 2) * 2);
+    assert_eq!(checked, sizes.len() * 4 * (2 * 4 + 2) * 4);
     // Convolutions: the patch matrix packed from the image, row bias,
     // residual and ReLU.
     for (t, &(ci, hh, ww, co, kk, s, p)) in
@@ -1270,12 +1280,15 @@ fn simd_gemm_gives_the_fma_chain_bits() {
         );
         let pa = PackedA::from_rows(&wts, co, kdim).unwrap();
         let g = Patches { input: &x, c_in: ci, h: hh, w: ww, kh: kk, kw: kk, stride: s, pad: p, h_out: oh, w_out: ow };
-        let mut scratch = Scratch::new(2);
-        let ex = Exec::new(KernelMode::Auto, cpu, &Threads(2), &mut scratch);
-        let mut got = vec![f32::NAN; co * npix];
-        let epi = Epilogue::rows(&b).residual(&res, npix).relu(true);
-        gemm(&ex, co, npix, kdim, AOp::Packed(&pa), BOp::Patches(g), &mut got, npix, epi).unwrap();
-        assert!(bits(&got) == bits(&want), "{path:?} conv case {t}: not the FMA chain's bits");
+        for caches in [None, Some(CACHES[0]), Some(CACHES[1])] {
+            let cpu = caches.map_or(cpu, |(l1, l2)| cpu.with_caches(l1, l2, 0));
+            let mut scratch = Scratch::new(2);
+            let ex = Exec::new(KernelMode::Auto, cpu, &Threads(2), &mut scratch);
+            let mut got = vec![f32::NAN; co * npix];
+            let epi = Epilogue::rows(&b).residual(&res, npix).relu(true);
+            gemm(&ex, co, npix, kdim, AOp::Packed(&pa), BOp::Patches(g), &mut got, npix, epi).unwrap();
+            assert!(bits(&got) == bits(&want), "{path:?} conv case {t} caches {caches:?}: not the FMA chain's bits");
+        }
     }
 }
 

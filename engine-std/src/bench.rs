@@ -150,6 +150,7 @@ pub fn bench(args: &BenchArgs) -> Result<Value> {
         "weights": args.weights.path.display().to_string(),
         "threads": pool.threads(),
         "kernels": kernels_name(args.kernels),
+        "caches_bytes": crate::threads::host_cpu().caches(),
         "iters": iters,
         "frame": format!("{}x{}", frame.width, frame.height),
         "input": model.config().input_size,
@@ -162,8 +163,9 @@ pub fn bench(args: &BenchArgs) -> Result<Value> {
     if args.json {
         crate::outln!("{report}");
     } else {
+        let [l1, l2, l3] = crate::threads::host_cpu().caches().map(|b| b >> 10);
         crate::outln!(
-            "{}: {} thread(s), {} kernels, {} iters, input {:?}",
+            "{}: {} thread(s), {} kernels, {} iters, input {:?}, caches L1d {l1} KiB, L2 {l2} KiB, L3 {l3} KiB",
             args.weights.path.display(),
             pool.threads(),
             kernels_name(args.kernels),

@@ -22,6 +22,7 @@ pub mod alarm_eval;
 pub mod bench;
 pub mod cli;
 pub mod coco;
+pub mod cpu_caches;
 pub mod detect;
 pub mod draw;
 pub mod dump;

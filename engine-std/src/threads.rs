@@ -20,7 +20,8 @@ use std::thread::JoinHandle;
 use engine_core::{CpuFeatures, InferOptions, KernelMode, Parallel};
 
 /// The CPU features of the machine this runs on (AVX2 + FMA + F16C, and
-/// AVX-512F, on x86-64 when present; NEON on AArch64).
+/// AVX-512F, on x86-64 when present; NEON on AArch64) and its data cache
+/// sizes ([`crate::cpu_caches`]).
 pub fn host_cpu() -> CpuFeatures {
     #[allow(unused_mut)]
     let mut cpu = CpuFeatures::compiled();
@@ -45,7 +46,10 @@ pub fn host_cpu() -> CpuFeatures {
         // nothing new there).
         cpu = unsafe { cpu.with_neon() };
     }
-    cpu
+    // Read once: the sizes choose the GEMM's blocking (never its results).
+    static CACHES: std::sync::OnceLock<[usize; 3]> = std::sync::OnceLock::new();
+    let [l1d, l2, l3] = *CACHES.get_or_init(crate::cpu_caches::host_caches);
+    cpu.with_caches(l1d, l2, l3)
 }
 
 /// A words description of the kernels `mode` runs on this CPU.

@@ -81,6 +81,10 @@ fn main() {
         linear(&mut cx, &[("linear", m, n, k, 1)]);
         return;
     }
+    if args.iter().any(|a| a == "--ffn") {
+        ffn_blocks(&mut cx);
+        return;
+    }
     if only.is_none() {
         linear(&mut cx, &LINEAR);
         attention_heads(&mut cx);
@@ -194,7 +198,7 @@ fn ffn_blocks(cx: &mut Ctx<'_>) {
     let mut y = vec![0.0f32; s * d];
     let gflop = 4.0 * (s * d * f) as f64 / 1e9;
     for (name, mode, peak) in cx.modes.clone() {
-        for block in [576, 1152, s] {
+        for block in ffn_block_list(s) {
             let best = cx.time(mode, |ex| {
                 let mut r0 = 0;
                 while r0 < s {
@@ -343,5 +347,13 @@ fn convs(cx: &mut Ctx<'_>, only: Option<&[usize]>) {
                 println!("  winograd F(2x2,3x3)              {name:>6}: {:6.1} GFLOP/s direct-equivalent, {:.2}x the direct time", g * best / wbest, wbest / best);
             }
         }
+    }
+}
+
+/// The token blocks `ffn_blocks` times: `GAZE_FFN_BLOCKS=a,b,..` or the default list.
+fn ffn_block_list(s: usize) -> Vec<usize> {
+    match std::env::var("GAZE_FFN_BLOCKS") {
+        Ok(v) => v.split(',').filter_map(|x| x.parse().ok()).collect(),
+        Err(_) => vec![576, 1152, s],
     }
 }

@@ -107,7 +107,7 @@ pub fn attention(
         at_least(K, "k (n rows of ld at the head's column)", span(K, n, hd, k.ld)?, k.col(c0).len())?;
         at_least(K, "v (n rows of ld at the head's column)", span(K, n, hd, v.ld)?, v.col(c0).len())?;
     }
-    let path = ex.path();
+    let (path, bl) = (ex.path(), ex.blocking());
     if path == Path::Reference {
         // The oracle: two GEMMs and a softmax per head, unfused.
         for h in 0..heads {
@@ -184,7 +184,7 @@ pub fn attention(
             // product; this task's rows of `scores`).
             let a = AOp::Rows { a: q.col(c0), lda: q.ld };
             let b = BOp::Panels { b: kp, stride: hd * 16 };
-            packed::block(path, n, n, hd, &a, &b, &sc, n, &none, i0, rows, 0, n, slot);
+            packed::block(path, bl, n, n, hd, &a, &b, &sc, n, &none, i0, rows, 0, n, slot);
             // SAFETY: rows i0..i0+rows of `scores` belong to this task only
             // (tasks partition the rows and each runs once); the GEMM above
             // has finished writing them.
@@ -197,7 +197,7 @@ pub fn attention(
             let a = AOp::Rows { a: part, lda: n };
             let b = BOp::Panels { b: vp, stride: n * 16 };
             let o = dst.offset(i0 * ldo + c0);
-            packed::block(path, rows, hd, n, &a, &b, &o, ldo, &none, 0, rows, 0, hd, slot);
+            packed::block(path, bl, rows, hd, n, &a, &b, &o, ldo, &none, 0, rows, 0, hd, slot);
         }
     });
     if failed.load(Ordering::Relaxed) {

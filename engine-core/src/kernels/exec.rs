@@ -68,12 +68,16 @@ pub struct CpuFeatures {
     avx2_fma: bool,
     avx512f: bool,
     neon: bool,
+    /// Data cache sizes in bytes (L1d, L2, L3 per core or shared), 0 where
+    /// unknown: they choose the GEMM's blocking ([`super::packed::Blocking`]),
+    /// never its results.
+    caches: [u32; 3],
 }
 
 impl CpuFeatures {
     /// No optional feature: the portable path.
     pub const fn none() -> Self {
-        Self { avx2_fma: false, avx512f: false, neon: false }
+        Self { avx2_fma: false, avx512f: false, neon: false, caches: [0; 3] }
     }
 
     /// Exactly what this crate was compiled for (`-C target-feature` /
@@ -94,6 +98,7 @@ impl CpuFeatures {
                 target_feature = "avx512f"
             )),
             neon: cfg!(all(target_arch = "aarch64", target_feature = "neon")),
+            caches: [0; 3],
         }
     }
 
@@ -107,7 +112,7 @@ impl CpuFeatures {
     /// reported by `is_x86_feature_detected!` for "avx2", "fma" and "f16c".
     #[must_use]
     pub const unsafe fn with_avx2_fma_f16c(self) -> Self {
-        Self { avx2_fma: cfg!(target_arch = "x86_64"), avx512f: self.avx512f, neon: self.neon }
+        Self { avx2_fma: cfg!(target_arch = "x86_64"), ..self }
     }
 
     /// Also claim AVX-512F (x86-64; ignored on other architectures). It
@@ -122,7 +127,7 @@ impl CpuFeatures {
     /// reported by `is_x86_feature_detected!("avx512f")`.
     #[must_use]
     pub const unsafe fn with_avx512f(self) -> Self {
-        Self { avx2_fma: self.avx2_fma, avx512f: cfg!(target_arch = "x86_64"), neon: self.neon }
+        Self { avx512f: cfg!(target_arch = "x86_64"), ..self }
     }
 
     /// Also claim NEON (AArch64 Advanced SIMD; ignored on other
@@ -138,7 +143,26 @@ impl CpuFeatures {
     /// as reported by `is_aarch64_feature_detected!("neon")`.
     #[must_use]
     pub const unsafe fn with_neon(self) -> Self {
-        Self { avx2_fma: self.avx2_fma, avx512f: self.avx512f, neon: cfg!(target_arch = "aarch64") }
+        Self { neon: cfg!(target_arch = "aarch64"), ..self }
+    }
+
+    /// State the data cache sizes in bytes: the level-1 data cache and the
+    /// level-2 cache of one core, and the level-3 cache (0 for a level the
+    /// CPU lacks or the host does not know). They choose the GEMM's block
+    /// sizes (issue 21: a `KC x 16` micro-panel of `B` in half of L1, a
+    /// `KC x NC` block of a weight in half of L2); results never depend on
+    /// them, so a wrong statement costs speed only. Unstated, the blocking
+    /// is the one measured best on a 32 KiB L1d / 512 KiB L2 core (AMD Zen 3),
+    /// which also suits larger caches. `engine_std::threads::host_cpu` reads
+    /// them with CPUID (x86-64) or from sysfs (Linux).
+    #[must_use]
+    pub const fn with_caches(self, l1d: usize, l2: usize, l3: usize) -> Self {
+        Self { caches: [sat_u32(l1d), sat_u32(l2), sat_u32(l3)], ..self }
+    }
+
+    /// The stated cache sizes in bytes `[L1d, L2, L3]` (0: unknown).
+    pub const fn caches(&self) -> [usize; 3] {
+        [self.caches[0] as usize, self.caches[1] as usize, self.caches[2] as usize]
     }
 
     /// Whether AVX2 + FMA may be used.
@@ -158,6 +182,15 @@ impl CpuFeatures {
     }
 }
 
+/// `v`, or `u32::MAX` for larger values (cache sizes past 4 GiB).
+const fn sat_u32(v: usize) -> u32 {
+    if v > u32::MAX as usize {
+        u32::MAX
+    } else {
+        v as u32
+    }
+}
+
 impl Default for CpuFeatures {
     /// [`CpuFeatures::compiled`].
     fn default() -> Self {
@@ -171,6 +204,7 @@ impl fmt::Debug for CpuFeatures {
             .field("avx2_fma", &self.avx2_fma)
             .field("avx512f", &self.avx512f)
             .field("neon", &self.neon)
+            .field("caches", &self.caches)
             .finish()
     }
 }
@@ -375,6 +409,7 @@ impl Slots<'_> {
 /// Everything a kernel call needs to know about how to run.
 pub struct Exec<'a> {
     path: Path,
+    blocking: super::packed::Blocking,
     par: &'a dyn Parallel,
     slots: Slots<'a>,
 }
@@ -395,7 +430,13 @@ impl<'a> Exec<'a> {
         for f in busy {
             f.store(false, Ordering::Relaxed);
         }
-        Self { path: Path::select(mode, cpu), par, slots: Slots { ptr, busy, _m: PhantomData } }
+        let blocking = super::packed::Blocking::for_cpu(cpu);
+        Self { path: Path::select(mode, cpu), blocking, par, slots: Slots { ptr, busy, _m: PhantomData } }
+    }
+
+    /// The GEMM block sizes chosen from the stated caches.
+    pub(crate) fn blocking(&self) -> super::packed::Blocking {
+        self.blocking
     }
 
     /// The resolved code path.

@@ -39,6 +39,62 @@ pub(crate) const NC: usize = 256;
 pub(crate) const SLOT_FLOATS: usize = MC * KC + KC * NC;
 const _: () = assert!(MC.is_multiple_of(MR) && NC.is_multiple_of(NR) && SLOT_FLOATS.is_multiple_of(16));
 
+/// Block sizes of the driver, chosen from the host's caches
+/// ([`CpuFeatures::with_caches`](super::CpuFeatures::with_caches)). They
+/// never change a result: every output element gets its products in
+/// increasing `p` whatever the blocking (a `KC` slab ends by storing the
+/// exact f32 accumulators to `C` and the next reloads them), and the blocks
+/// only reorder which independent tiles run when. Unstated caches give
+/// [`Blocking::DEFAULT`]; stated ones can only shrink what the scratch slot
+/// holds (`KC`, the packed `NC`), and widen the column blocks of prepacked
+/// weights, which need no slot.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct Blocking {
+    /// Depth of a slab (at most [`KC`]).
+    pub kc: usize,
+    /// Columns of a `B` block packed into the scratch slot (at most [`NC`]).
+    pub nc: usize,
+    /// Columns of a block of a prepacked `B` (a weight read in place).
+    pub nc_packed: usize,
+}
+
+impl Blocking {
+    /// The blocking measured on AMD Zen 3 (32 KiB L1d, 512 KiB L2): a
+    /// `256 x 16` micro-panel of `B` is 16 KiB, half of L1; a `256 x 256`
+    /// block is 256 KiB, half of L2, beside the 72 KiB `A` block.
+    pub const DEFAULT: Self = Self { kc: KC, nc: NC, nc_packed: NC };
+
+    /// Widest block of a prepacked weight (8 MiB of f32 at `KC` = 256 would
+    /// need a 16 MiB L2; wider gains nothing but longer tasks).
+    const NC_PACKED_MAX: usize = 2048;
+
+    /// The `B` micro-panel (`kc x 16` floats) in half of L1d and a `kc x nc`
+    /// block in half of L2, in whole 16-deep steps and whole 32-column tile
+    /// pairs, never below 64 (deep or wide) nor above the slot for what the
+    /// slot holds. An unknown level (0) keeps the default for what it sizes.
+    pub(crate) fn for_cpu(cpu: super::CpuFeatures) -> Self {
+        let [l1d, l2, _] = cpu.caches();
+        let kc = if l1d == 0 { Self::DEFAULT.kc } else { (l1d / 2 / (NR * 4) / 16 * 16).clamp(64, KC) };
+        let nc_for = |cap: usize| {
+            if l2 == 0 {
+                Self::DEFAULT.nc.min(cap)
+            } else {
+                (l2 / 2 / (kc * 4) / (2 * NR) * (2 * NR)).clamp(4 * NR, cap)
+            }
+        };
+        Self { kc, nc: nc_for(NC), nc_packed: nc_for(Self::NC_PACKED_MAX) }
+    }
+
+    /// Columns of one block of `b`.
+    fn nc_for(&self, b: &BOp<'_>) -> usize {
+        if matches!(b, BOp::Packed(_) | BOp::Panels { .. }) {
+            self.nc_packed
+        } else {
+            self.nc
+        }
+    }
+}
+
 /// Floats of a `k x n` operand in the panel layout ([`BOp::Panels`] with
 /// stride `k * 16`): `ceil(n / 16)` panels of `k x 16`.
 pub fn panels_len(k: usize, n: usize) -> Result<usize, KernelError> {
@@ -271,12 +327,12 @@ pub fn gemm(
     let threads = ex.threads();
     let (mt, nt) = match (&a, &b) {
         (_, BOp::Packed(_) | BOp::Panels { .. }) => packed_b_tasks(m, n, threads),
-        (AOp::Packed(_), _) => (m.div_ceil(MR) * MR, task_cols(n, threads)),
+        (AOp::Packed(_), _) => (m.div_ceil(MR) * MR, task_cols(n, threads, ex.blocking().nc)),
         _ => (MC, NC),
     };
     let (tm, tn) = (m.div_ceil(mt), n.div_ceil(nt));
     let out = SharedMut::new(c);
-    let path = ex.path();
+    let (path, bl) = (ex.path(), ex.blocking());
     let body = |task: usize, slot: &mut [f32]| {
         let (ti, tj) = (task / tn, task % tn);
         let i0 = ti * mt;
@@ -286,7 +342,7 @@ pub fn gemm(
         // SAFETY (of the tiles written below): this task writes only rows
         // i0..i0+rows and columns j0..j0+cols of C, a region no other task
         // touches (tasks partition the output and each runs once).
-        block(path, m, n, k, &a, &b, &out, ldc, &epi, i0, rows, j0, cols, slot);
+        block(path, bl, m, n, k, &a, &b, &out, ldc, &epi, i0, rows, j0, cols, slot);
     };
     ex.run(tm * tn, &body);
     Ok(())
@@ -338,7 +394,7 @@ pub(crate) fn gemm_batch<'o>(
     let (tm, tn) = (m.div_ceil(mt), n.div_ceil(nt));
     let per = tm * tn;
     let out = SharedMut::new(c);
-    let path = ex.path();
+    let (path, bl) = (ex.path(), ex.blocking());
     ex.run(count * per, &|task, slot| {
         let (x, t) = (task / per, task % per);
         let (ti, tj) = (t / tn, t % tn);
@@ -348,7 +404,7 @@ pub(crate) fn gemm_batch<'o>(
         // starts at x * c_step (validated above); this task writes rows
         // i0.. and columns j0.. of it only, which no other task touches.
         let cx = out.offset(x * c_step);
-        block(path, m, n, k, &ax, &bx, &cx, ldc, &Epilogue::NONE, i0, mt.min(m - i0), j0, nt.min(n - j0), slot);
+        block(path, bl, m, n, k, &ax, &bx, &cx, ldc, &Epilogue::NONE, i0, mt.min(m - i0), j0, nt.min(n - j0), slot);
     });
     Ok(())
 }
@@ -405,12 +461,12 @@ pub(crate) fn whole_per_thread(mut rows: usize, cols: usize, threads: usize, max
 /// unless that leaves a thread without a task: the neck's 3x3 stride-2
 /// projection to the 8 x 8 level (64 pixels, 302 M multiply-adds) ran as
 /// one task.
-fn task_cols(n: usize, threads: usize) -> usize {
+fn task_cols(n: usize, threads: usize, nc: usize) -> usize {
     if threads <= 1 {
-        return NC;
+        return nc;
     }
     let want = n.div_ceil(4 * threads).div_ceil(NR) * NR;
-    let cols = want.clamp(4 * NR, NC);
+    let cols = want.clamp(4 * NR, nc.max(4 * NR));
     if n.div_ceil(cols) < threads {
         // At least one 16-column panel a thread, in whole 32-column tile
         // pairs where there are two or more.
@@ -428,6 +484,7 @@ fn task_cols(n: usize, threads: usize) -> usize {
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn block(
     path: Path,
+    bl: Blocking,
     m: usize,
     n: usize,
     k: usize,
@@ -474,7 +531,7 @@ pub(crate) fn block(
     }
     let mut pc = 0;
     loop {
-        let kc = KC.min(k - pc);
+        let kc = bl.kc.min(KC).min(k - pc);
         let first = pc == 0;
         let last = pc + kc >= k;
         // Column sub-blocks of at most NC.
@@ -482,7 +539,7 @@ pub(crate) fn block(
         while jb < j0 + cols {
             // NC columns of a prepacked B (KC x NC = 256 KB) stay in L2
             // while every MC-row block of the task passes over them.
-            let nb = NC.min(j0 + cols - jb);
+            let nb = bl.nc_for(b).min(j0 + cols - jb);
             let npan = nb.div_ceil(NR);
             if !matches!(b, BOp::Packed(_) | BOp::Panels { .. }) {
                 pack_b(b, pc, kc, jb, nb, &mut bbuf[..npan * kc * NR]);
@@ -717,19 +774,44 @@ mod tests {
     /// (32-column tile pairs, else 16-column panels) when there are not.
     #[test]
     fn packed_a_column_tasks() {
-        assert_eq!(task_cols(64, 1), NC);
-        assert_eq!(task_cols(16384, 2), NC);
-        assert_eq!(task_cols(256, 2), 64);
+        assert_eq!(task_cols(64, 1, NC), NC);
+        assert_eq!(task_cols(16384, 2, NC), NC);
+        assert_eq!(task_cols(256, 2, NC), 64);
         // The 8 x 8 projection: two tasks, not one.
-        assert_eq!(task_cols(64, 2), 32);
-        assert_eq!(task_cols(64, 3), 16);
-        assert_eq!(task_cols(20, 2), 16);
+        assert_eq!(task_cols(64, 2, NC), 32);
+        assert_eq!(task_cols(64, 3, NC), 16);
+        assert_eq!(task_cols(20, 2, NC), 16);
         for n in 1..300 {
             for threads in 2..5 {
-                let c = task_cols(n, threads);
+                let c = task_cols(n, threads, NC);
                 assert!(c.is_multiple_of(NR) && c > 0 && c <= NC, "{n}/{threads}: {c}");
                 assert!(n.div_ceil(c) >= threads.min(n.div_ceil(NR)), "{n}/{threads}: {c}");
             }
         }
+    }
+
+    /// The blocking rule, values worked out by hand from the cache sizes.
+    #[test]
+    fn blocking_from_caches() {
+        use super::super::CpuFeatures;
+        let bl = |l1d: usize, l2: usize| Blocking::for_cpu(CpuFeatures::none().with_caches(l1d, l2, 0));
+        assert_eq!(Blocking::for_cpu(CpuFeatures::none()), Blocking::DEFAULT);
+        // Zen 3: 32 KiB / 2 / 64 B = 256 deep; 512 KiB / 2 / (256 * 4 B) = 256 wide.
+        assert_eq!(bl(32 << 10, 512 << 10), Blocking { kc: 256, nc: 256, nc_packed: 256 });
+        // A 48 KiB L1d allows 384, capped by the slot at 256; a 2 MiB L2:
+        // 1 MiB / 1 KiB = 1024 columns of a prepacked weight, the packed
+        // block stays at the slot's 256.
+        assert_eq!(bl(48 << 10, 2 << 20), Blocking { kc: 256, nc: 256, nc_packed: 1024 });
+        // Zen 4's 1 MiB L2: 512.
+        assert_eq!(bl(32 << 10, 1 << 20), Blocking { kc: 256, nc: 256, nc_packed: 512 });
+        // A small core, 16 KiB L1d and 128 KiB L2: 128 deep, 64 KiB / 512 B = 128 wide.
+        assert_eq!(bl(16 << 10, 128 << 10), Blocking { kc: 128, nc: 128, nc_packed: 128 });
+        // 1.25 MiB (Intel Ice Lake server): 640 KiB / 1 KiB = 640 columns, whole 32-column pairs.
+        assert_eq!(bl(48 << 10, 1280 << 10), Blocking { kc: 256, nc: 256, nc_packed: 640 });
+        // Tiny or absurd statements stay inside the floors and caps.
+        assert_eq!(bl(1, 1), Blocking { kc: 64, nc: 64, nc_packed: 64 });
+        assert_eq!(bl(usize::MAX, usize::MAX), Blocking { kc: 256, nc: 256, nc_packed: 2048 });
+        // Only L1 known: the widths keep their defaults.
+        assert_eq!(bl(8 << 10, 0), Blocking { kc: 64, nc: NC, nc_packed: NC });
     }
 }
