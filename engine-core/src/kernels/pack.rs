@@ -130,8 +130,15 @@ fn pack_patches(g: &Patches<'_>, pc: usize, kc: usize, j0: usize, nb: usize, dst
     let (s, pad, w) = (g.stride, g.pad, g.w);
     let khw = g.kh * g.kw;
     let plane = g.h * w;
+    // A 1x1 convolution's block is 16-float runs of `kc` channel planes, each
+    // plane's run read once: with nothing else to overlap, the loads wait on
+    // L3/memory. Fetch the run two channels ahead while this one is copied.
+    let pointwise = khw == 1 && s == 1 && pad == 0;
     for p in 0..kc {
         let kidx = pc + p;
+        if pointwise {
+            prefetch_run(g.input, (kidx + 2) * plane + j0, nb);
+        }
         let (ci, r) = (kidx / khw, kidx % khw);
         let (dy, dx) = (r / g.kw, r % g.kw);
         let Some(chan) = g.input.get(ci * plane..(ci + 1) * plane) else {
@@ -172,4 +179,24 @@ fn pack_patches(g: &Patches<'_>, pc: usize, kc: usize, j0: usize, nb: usize, dst
             j += seg;
         }
     }
+}
+
+/// Ask for the cache lines of `src[start..start + len]` (no effect past the
+/// end, nor off x86-64). A hint only: nothing is read.
+fn prefetch_run(src: &[f32], start: usize, len: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use core::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        let Some(run) = src.get(start..start.saturating_add(len).min(src.len())) else {
+            return;
+        };
+        for line in run.chunks(16) {
+            // SAFETY: SSE is part of every x86-64 CPU; a prefetch is a hint
+            // that never faults or reads into the program (and `line` is a
+            // live slice anyway).
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(line.as_ptr().cast()) };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (src, start, len);
 }
