@@ -27,6 +27,9 @@ usage:
   gaze-detr bench  --weights W [--threads N] [--iters N] [--json]
   gaze-detr watch  --weights W SOURCE --events FILE.jsonl [--raw WxH] [--fps F] [--realtime]
                    [--draw DIR] [--threads N] [--annotations GT.json] [--report FILE.json]
+  gaze-detr priority-targets --annotations GT.json --out TARGETS.safetensors
+                   [--scheme box|real-gaze|pseudo-gaze] [--grid HxW] [--fixations FIX.json] ...
+  gaze-detr simulate-fixations --annotations GT.json --out FIX.json [--seed N]
 
 --threads N is the threads working within one frame (default: one per core);
 --parallel-frames N runs N frames at once, each with --threads threads (1).
@@ -191,6 +194,8 @@ const COMMANDS: &[Command] = &[
     Command { name: "info", usage: crate::info::USAGE, run: run_info },
     Command { name: "bench", usage: crate::bench::USAGE, run: run_bench },
     Command { name: "watch", usage: crate::watch::USAGE, run: run_watch },
+    Command { name: "priority-targets", usage: crate::priority_targets::USAGE, run: run_priority_targets },
+    Command { name: "simulate-fixations", usage: crate::simulated_observers::USAGE, run: run_simulate_fixations },
 ];
 
 fn dispatch(args: &[String]) -> Result<u8> {
@@ -400,4 +405,93 @@ fn run_watch(rest: &[String]) -> Result<u8> {
         tracker: engine_core::TrackerConfig { min_score: threshold, birth_score: threshold, ..Default::default() },
     };
     Ok(crate::watch::watch(&args)?.exit_code())
+}
+
+/// A number option: `default` when absent.
+fn number<T: std::str::FromStr>(p: &Parsed, flag: &str, default: T) -> Result<T> {
+    match p.value(flag) {
+        None => Ok(default),
+        Some(v) => v.trim().parse().map_err(|_| Error::usage(format!("{flag}: `{v}` is not a valid number"))),
+    }
+}
+
+fn no_positional(p: &Parsed, cmd: &str) -> Result<()> {
+    match p.positional.first() {
+        Some(x) => Err(Error::usage(format!("`{cmd}` takes no positional argument (got `{x}`)"))),
+        None => Ok(()),
+    }
+}
+
+fn run_priority_targets(rest: &[String]) -> Result<u8> {
+    use crate::priority_targets::{pseudo_gaze, real_gaze, Grid, PriorityArgs, Scheme};
+    let cmd = "priority-targets";
+    let p = parse(
+        rest,
+        &[
+            "--annotations",
+            "--out",
+            "--scheme",
+            "--grid",
+            "--fixations",
+            "--sigma-g",
+            "--paired-annotations",
+            "--paired-fixations",
+            "--size-bins",
+            "--min-pool",
+            "--rho",
+            "--max-gap",
+            "--sigma-p",
+            "--seed",
+        ],
+        &[],
+        cmd,
+    )?;
+    no_positional(&p, cmd)?;
+    let dflt = pseudo_gaze::PseudoParams::default();
+    let pool_d = pseudo_gaze::PoolParams::default();
+    let paired = match (p.path("--paired-annotations"), p.path("--paired-fixations")) {
+        (Some(a), Some(f)) => Some((a, f)),
+        (None, None) => None,
+        _ => return Err(Error::usage("--paired-annotations and --paired-fixations go together")),
+    };
+    let args = PriorityArgs {
+        annotations: require(&p, "--annotations", cmd)?,
+        scheme: Scheme::parse(p.value("--scheme").unwrap_or("box"))?,
+        out: require(&p, "--out", cmd)?,
+        grid: p.value("--grid").map_or(Ok(Grid::DEFAULT), Grid::parse)?,
+        fixations: p.path("--fixations"),
+        sigma_g: number(&p, "--sigma-g", real_gaze::DEFAULT_SIGMA_G)?,
+        paired,
+        pseudo: pseudo_gaze::PseudoParams {
+            rho: number(&p, "--rho", dflt.rho)?,
+            max_gap: number(&p, "--max-gap", dflt.max_gap)?,
+            sigma_p: number(&p, "--sigma-p", dflt.sigma_p)?,
+            seed: number(&p, "--seed", dflt.seed)?,
+        },
+        pool: pseudo_gaze::PoolParams {
+            edges: p.value("--size-bins").map_or(Ok(pool_d.edges), pseudo_gaze::PoolParams::parse_edges)?,
+            min_pool: number(&p, "--min-pool", pool_d.min_pool)?,
+        },
+    };
+    crate::priority_targets::run(&args)?;
+    Ok(0)
+}
+
+fn run_simulate_fixations(rest: &[String]) -> Result<u8> {
+    let cmd = "simulate-fixations";
+    let p = parse(rest, &["--annotations", "--out", "--seed", "--frame-ms"], &[], cmd)?;
+    no_positional(&p, cmd)?;
+    let mut model = crate::simulated_observers::ObserverModel::default();
+    model.frame_ms = number(&p, "--frame-ms", model.frame_ms)?;
+    if !(model.frame_ms.is_finite() && (1.0..=60000.0).contains(&model.frame_ms)) {
+        return Err(Error::usage(format!("--frame-ms must be within 1..=60000, got {}", model.frame_ms)));
+    }
+    let args = crate::simulated_observers::SimulateArgs {
+        annotations: require(&p, "--annotations", cmd)?,
+        out: require(&p, "--out", cmd)?,
+        seed: number(&p, "--seed", 0)?,
+        model,
+    };
+    crate::simulated_observers::run(&args)?;
+    Ok(0)
 }

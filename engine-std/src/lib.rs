@@ -13,6 +13,9 @@
 //! * [`watch`]: the warning mode: a frame stream ([`frame_source`]) through
 //!   the engine and the tracker, alarm events; [`alarm_eval`] scores it on
 //!   annotated sequences ([`synth_sequences`] makes some).
+//! * [`priority_targets`]: the paper's three priority-supervision schemes
+//!   as training targets; [`simulated_observers`] makes simulated fixations
+//!   to exercise the gaze schemes.
 //! * [`cli`]: the argument parsing behind `src/bin/gaze-detr.rs`.
 
 // Every message goes through `out` (a closed stdout must not panic).
@@ -35,9 +38,11 @@ pub mod model_file;
 pub mod out;
 pub mod plot;
 pub mod pr_curve;
+pub mod priority_targets;
 pub mod progress;
 pub mod runner;
 pub mod safetensors_header;
+pub mod simulated_observers;
 pub mod synth_sequences;
 pub mod threads;
 pub mod visual;
