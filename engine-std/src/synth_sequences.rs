@@ -4,7 +4,8 @@
 //! (the generator the demo model was trained on), reduced to what matters
 //! for tracking: the same scene units (0..1, 16-bit counts 20000..34000),
 //! sky gradient over a wavy horizon, ground clutter, drifting clouds,
-//! fixed-pattern and temporal noise, the same target blob and box rule, and
+//! fixed-pattern and temporal noise, the same target blob and box rule
+//! (spec section 9: 10% of the target's peak contribution), and
 //! static warm spots on the ground as distractors. Targets move at constant
 //! velocity with jitter, enter and leave the field of view; target-free
 //! sequences have the same scenes without targets.
@@ -276,9 +277,9 @@ impl Sequence {
     }
 }
 
-/// Add `amp * bump` at centre (cy, cx) with radii (ry, rx); the box of the pixels whose blob value
-/// exceeds 0.02 (the Python generators' visibility rule), clipped to the
-/// frame, or None when no such pixel is in the frame.
+/// Add `amp * bump` at centre (cy, cx) with radii (ry, rx); returns the
+/// target's ground-truth box ([`truth_box`]), or None when none of its
+/// pixels is in the frame.
 fn stamp(
     scene: &mut [f64],
     w: usize,
@@ -287,22 +288,52 @@ fn stamp(
     (ry, rx): (f64, f64),
     amp: f64,
 ) -> Option<[f64; 4]> {
-    let x0 = ((cx - rx).floor() as i64 - 1).max(0);
-    let x1 = ((cx + rx).ceil() as i64 + 2).min(w as i64);
-    let y0 = ((cy - ry).floor() as i64 - 1).max(0);
-    let y1 = ((cy + ry).ceil() as i64 + 2).min(h as i64);
-    let mut bb: Option<[f64; 4]> = None;
-    for y in y0..y1 {
-        for x in x0..x1 {
-            let b = bump(y as f64, x as f64, cy, cx, ry, rx);
+    // The blob's support with a pixel of margin, unclipped.
+    let xs = ((cx - rx).floor() as i64 - 1, (cx + rx).ceil() as i64 + 2);
+    let ys = ((cy - ry).floor() as i64 - 1, (cy + ry).ceil() as i64 + 2);
+    for y in ys.0.max(0)..ys.1.min(h as i64) {
+        for x in xs.0.max(0)..xs.1.min(w as i64) {
             if let Some(p) = scene.get_mut(y as usize * w + x as usize) {
-                *p += amp * b;
+                *p += amp * bump(y as f64, x as f64, cy, cx, ry, rx);
             }
-            if b > 0.02 {
+        }
+    }
+    truth_box(w, h, xs, ys, |y, x| amp * bump(y as f64, x as f64, cy, cx, ry, rx))
+}
+
+/// The ground-truth box of a target (spec section 9): the bounding box, in
+/// pixel-edge coordinates (x1, y1 exclusive), of the in-frame pixels where
+/// the target's rendered contribution `contrib(y, x)` (after any optics
+/// blur, before noise; this generator has no blur and no occluders) is at
+/// least 10% of its peak contribution, the peak taken over the whole
+/// window `xs` x `ys` (half-open, in pixels, not clipped to the frame, so
+/// a target leaving the view keeps its own peak); None when no pixel in the
+/// frame qualifies. A pixel's contribution is sampled at its integer index,
+/// as the generators render it.
+pub fn truth_box(
+    w: usize,
+    h: usize,
+    xs: (i64, i64),
+    ys: (i64, i64),
+    contrib: impl Fn(i64, i64) -> f64,
+) -> Option<[f64; 4]> {
+    let mut peak = 0.0f64;
+    for y in ys.0..ys.1 {
+        for x in xs.0..xs.1 {
+            peak = peak.max(contrib(y, x).abs());
+        }
+    }
+    if !(peak > 0.0 && peak.is_finite()) {
+        return None;
+    }
+    let mut bb: Option<[f64; 4]> = None;
+    for y in ys.0.max(0)..ys.1.min(h as i64) {
+        for x in xs.0.max(0)..xs.1.min(w as i64) {
+            if contrib(y, x).abs() >= 0.1 * peak {
                 let (xf, yf) = (x as f64, y as f64);
                 bb = Some(match bb {
                     None => [xf, yf, xf + 1.0, yf + 1.0],
-                    Some([a, b_, c, d]) => [a.min(xf), b_.min(yf), c.max(xf + 1.0), d.max(yf + 1.0)],
+                    Some([a, b, c, d]) => [a.min(xf), b.min(yf), c.max(xf + 1.0), d.max(yf + 1.0)],
                 });
             }
         }
@@ -354,11 +385,44 @@ mod tests {
         assert_eq!(a.truth, b.truth);
         let empty = Sequence::new(7, 3, 160, 128, 6, false);
         assert!((0..6).all(|t| empty.frame(t).truth.is_empty()));
-        // A blob of radius 2 at (y 10.5, x 20.5): pixels with (1 - d^2)^2 >
-        // 0.02, i.e. d^2 < 1 - sqrt(0.02) = 0.8586, |d| < 0.9266 radii =
-        // 1.853 px: x in 19..=22, y in 9..=12.
+        // A blob of radius 8 centred on pixel (y 20, x 30), peak 1: pixels
+        // with (1 - d^2)^2 >= 0.1, i.e. d^2 <= 1 - sqrt(0.1) = 0.68377,
+        // |d| <= 0.82691 radii = 6.615 px: x in 24..=36, y in 14..=26 (the
+        // old 2% rule gave 23..=37).
         let mut sc = vec![0.0; 64 * 64];
-        let bb = stamp(&mut sc, 64, 64, (10.5, 20.5), (2.0, 2.0), 1.0);
-        assert_eq!(bb, Some([19.0, 9.0, 23.0, 13.0]));
+        let bb = stamp(&mut sc, 64, 64, (20.0, 30.0), (8.0, 8.0), 1.0);
+        assert_eq!(bb, Some([24.0, 14.0, 37.0, 27.0]));
+        // Cold targets (negative amplitude) by their magnitude.
+        assert_eq!(stamp(&mut sc, 64, 64, (20.0, 30.0), (8.0, 8.0), -0.3), bb);
+    }
+
+    /// exp(-(dx^2 / (2 sx^2) + dy^2 / (2 sy^2))) of amplitude `a`.
+    fn gauss(a: f64, (cy, cx): (f64, f64), (sy, sx): (f64, f64)) -> impl Fn(i64, i64) -> f64 {
+        move |y, x| a * (-((x as f64 - cx).powi(2) / (2.0 * sx * sx) + (y as f64 - cy).powi(2) / (2.0 * sy * sy))).exp()
+    }
+
+    #[test]
+    fn box_is_ten_percent_of_the_peak_of_a_gaussian_target() {
+        // A Gaussian centred on pixel (10, 20), sigma_x 2, sigma_y 1: along
+        // an axis exp(-d^2 / (2 s^2)) >= 0.1 <=> |d| <= s sqrt(2 ln 10) =
+        // 2.1460 s: |dx| <= 4.292 -> x in 16..=24, |dy| <= 2.146 -> y in
+        // 8..=12, so [16, 8, 25, 13) (the corners do not widen it: the
+        // bounding box of an ellipse is its axes).
+        let win = ((0, 64), (0, 64));
+        assert_eq!(truth_box(64, 64, win.0, win.1, gauss(0.4, (10.0, 20.0), (1.0, 2.0))), Some([16.0, 8.0, 25.0, 13.0]));
+        // Off the pixel grid: centre (10.5, 20.5), sigma 2 both; the peak over
+        // pixels is exp(-0.25 / 8 * 2) = 0.93941; threshold 0.093941:
+        // d^2 <= 8 ln(1 / 0.093941) = 18.921 -> along a row at dy 0.5:
+        // dx^2 <= 18.671, |dx| <= 4.321 -> x in 17..=24 (dx -3.5..3.5, 4.5 is
+        // too far); y alike in 7..=14.
+        assert_eq!(truth_box(64, 64, win.0, win.1, gauss(1.0, (10.5, 20.5), (2.0, 2.0))), Some([17.0, 7.0, 25.0, 15.0]));
+        // Clipped at the left edge; the peak (x -2, outside the frame) still
+        // sets the threshold 0.1: x in -6..=2 -> 0..=2 in the frame; rows
+        // from the widest in-frame column x 0 (dx 2): dy^2 / 2 <= ln 10 -
+        // 4 / 8 = 1.8026, |dy| <= 1.899 -> y in 9..=11.
+        let outside = gauss(1.0, (10.0, -2.0), (1.0, 2.0));
+        assert_eq!(truth_box(64, 64, (-10, 10), (0, 30), outside), Some([0.0, 9.0, 3.0, 12.0]));
+        assert_eq!(truth_box(64, 64, (-30, -10), (0, 30), gauss(1.0, (10.0, -20.0), (1.0, 2.0))), None);
+        assert_eq!(truth_box(64, 64, win.0, win.1, |_, _| 0.0), None);
     }
 }

@@ -13,8 +13,11 @@ noise. The scene is built in float "temperature" units 0..1 and quantized per bi
 Pixel math is plain + - * / floor on float64 (no exp/sin/log), fed by numpy's PCG64 stream, so the
 output is bit-identical across runs (frames.json records a sha256 of each frame's pixels).
 
-Box convention: pixel-edge coordinates [x0, y0, x1, y1); pixel (x, y) spans [x, x+1) x [y, y+1);
-the box is the bounding box of all pixels the target changes (x1/y1 exclusive).
+Box convention (spec section 9): pixel-edge coordinates [x0, y0, x1, y1); pixel (x, y) spans
+[x, x+1) x [y, y+1); the box is the bounding box of the pixels where the target's contribution is
+at least 10% of its peak contribution (x1/y1 exclusive). The committed golden-tests/data/frames
+were written under the earlier rule (every pixel the blob changes) and are kept as they are: the
+pixels are identical, only frames.json's target boxes would differ.
 
 Usage: python frames.py --out DIR [--seed N]
 """
@@ -122,7 +125,7 @@ def make_scene(h, w, rng):
                                              cx + rng.uniform(-14, 14), r, r * 0.9))
         alpha = np.clip(canopy * 4.0, 0.0, 1.0)
         scene = scene * (1 - alpha) + alpha * (0.31 + 0.06 * (texture + 0.5))
-    # --- small targets: additive polynomial blobs; boxes are the exact support of each blob
+    # --- small targets: additive polynomial blobs; boxes by the 10%-of-peak rule (spec section 9)
     specs = [  # (kind, amplitude, half-size range, zone) zone: 'sky', 'horizon', 'ground'
         ("warm", 0.45, (2.0, 6.0), "sky"),
         ("warm", 0.30, (1.5, 3.5), "horizon"),
@@ -144,8 +147,12 @@ def make_scene(h, w, rng):
         taken.append((cx, cy))
         b = bump(yy, xx, cy, cx, ry, rx)
         ys, xs = np.nonzero(b > 0)
+        support = [int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1]
+        background = float(np.median(scene[support[1]:support[3], support[0]:support[2]]))
+        # Box (spec section 9): pixels whose contribution (no optics blur here, no occluder over the targets,
+        # before noise) is >= 10% of the target's peak contribution on the pixel grid.
+        ys, xs = np.nonzero(b >= 0.1 * float(b.max()))
         box = [int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1]
-        background = float(np.median(scene[box[1]:box[3], box[0]:box[2]]))
         scene = scene + amp * b
         targets.append({"kind": kind, "box": box, "center": [round(cx, 3), round(cy, 3)],
                         "amplitude": amp, "background": round(background, 4)})

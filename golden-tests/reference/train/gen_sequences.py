@@ -16,7 +16,8 @@ Builds on ../frames.py (same noise primitives and scene units 0..1, same 16-bit 
   * about 3% target-absent frames (forced blank frames plus targets that are out of view).
 
 Annotations (COCO): bbox [x, y, w, h] in pixel-edge coordinates = bounding box of the
-visible pixels the target changes (clipped to the frame), area = w*h, category 1 "uav",
+pixels where the target's visible contribution is >= 10% of its peak contribution (spec
+section 9; clipped to the frame, occluded pixels excluded), area = w*h, category 1 "uav",
 `attributes` per annotation: occlusion (>= 20% of the blob hidden), out_of_view (cut by
 the frame border), fast_motion (>= 6 px/frame), distractor (a distractor within 48 px);
 images carry `seq`, `frame`, `bit_depth` and the image-level tag `target_absent` when empty.
@@ -221,7 +222,13 @@ def render_sequence(rng, n_frames, bits, absent_frames):
                 behind = occ_f[sl] if (tg["kind"] == "cold" or cy > horizon_frame - 40) else np.zeros_like(b)
                 vis = b * (1.0 - behind)
                 scene[sl] = scene[sl] + tg["amp"] * vis
-                m = vis > 0.02
+                # Box (spec section 9): the pixels whose contribution (this generator has no optics blur; before
+                # noise) is >= 10% of the target's peak contribution, the peak of its unoccluded, unclipped profile
+                # on the pixel grid; a pixel partly behind an occluder counts with its visible contribution.
+                peak = float(full.max())
+                if peak <= 0.0:
+                    continue
+                m = vis >= 0.1 * peak
                 if m.sum() == 0:
                     continue
                 ys, xs = np.nonzero(m)
