@@ -109,19 +109,22 @@ pub(crate) mod tests {
 
     #[test]
     fn two_boxes_are_the_mean_and_absent_frames_weigh_zero() {
-        let g = Grid::new(16, 16).unwrap();
-        // Two equal small boxes (sigma 1.5 both) at grid centres (3, 3) and
-        // (12, 12): the mean puts mass 1/2 around each, peaks equal.
-        let px = |c: f64| (c + 0.5) * 40.0;
-        let f = Frame { width: 640.0, height: 640.0, ..frame(&[[px(3.0) - 1.0, px(3.0) - 1.0, 2.0, 2.0],
-                                                            [px(12.0) - 1.0, px(12.0) - 1.0, 2.0, 2.0]]) };
-        let (m, _) = frame_map(g, &f).unwrap();
-        let left: f64 = m.iter().enumerate().filter(|(i, _)| i % 16 < 8).map(|(_, v)| v).sum();
+        let g = Grid::DEFAULT;
+        // A small box (sigma 1.5) at grid column 10 and an 80 px wide one
+        // (sigma 0.5 * 64 * 80 / 640 = 4) at column 52, both at row 20: each
+        // per-box map is normalised before the mean, so each holds half the
+        // mass, whatever its size (the big one's tail left of column 31.5 is
+        // 20.5 / 4 = 5.1 spreads away: under 1e-6).
+        let px = |c: f64| (c + 0.5) * 10.0;
+        let f = frame(&[[px(10.0) - 1.0, 160.0, 2.0, 4.0], [px(52.0) - 40.0, 160.0, 80.0, 4.0]]);
+        let (m, w) = frame_map(g, &f).unwrap();
+        assert_eq!(w, 1.0);
+        let left: f64 = m.iter().enumerate().filter(|(i, _)| i % 64 < 32).map(|(_, v)| v).sum();
         assert!((left - 0.5).abs() < 1e-6, "{left}");
-        assert!((m[3 * 16 + 3] - m[12 * 16 + 12]).abs() < 1e-12);
+        assert!((m.iter().sum::<f64>() - 1.0).abs() < 1e-12);
         let (mu, w) = frame_map(g, &frame(&[])).unwrap();
         assert_eq!(w, 0.0);
-        assert!(mu.iter().all(|&v| (v - 1.0 / 256.0).abs() < 1e-15));
+        assert!(mu.iter().all(|&v| (v - 1.0 / 4096.0).abs() < 1e-15));
     }
 
     #[test]

@@ -14,7 +14,8 @@ the DINO / Gaze-DETR losses:
     weighted per sample (weight 0 on target-absent frames), total += lambda_p * it,
     lambda_p = 0.5; G is the paper's box-derived anisotropic Gaussian on the Hp x Wp grid,
     sigma = max(1.5, 0.5 * Hp * h / H) per axis; for several boxes the mean of the
-    per-box normalized Gaussians (normalized again);
+    per-box normalized Gaussians (normalized again); or, with --priority-targets FILE, the maps
+    and weights of `gaze-detr priority-targets` (box-derived, real-gaze or pseudo-gaze);
   * RPFM gammas start at 0 (the reference's init); PAQI queries (peaks of the *detached*
     P, the spec's gate, the training-box size priors) are injected after a warm-up
     (--paqi-warmup fraction of the steps); gate-rejected frames get no extra queries
@@ -128,6 +129,26 @@ def gaussian_target(boxes: torch.Tensor, hp: int, wp: int) -> torch.Tensor:
         e = torch.exp(-((v - (cx * wp - 0.5)) ** 2) / (2 * sx * sx) - ((u - (cy * hp - 0.5)) ** 2) / (2 * sy * sy))
         g = g + e / e.sum()
     return g / g.sum()
+
+
+def load_priority_targets(path: str, coco, hp: int, wp: int):
+    """Maps [N, Hp, Wp] and weights [N] written by `gaze-detr priority-targets` (any of the paper's
+    three schemes, README "Priority supervision targets"), checked against the annotations' image
+    order and the model's priority grid. The maps are in the un-flipped frame geometry."""
+    from safetensors import safe_open
+
+    with safe_open(path, framework="pt") as f:
+        meta = f.metadata() or {}
+        maps, weights = f.get_tensor("maps").float(), f.get_tensor("weights").float()
+    if meta.get("format") != "gaze-detr-priority-targets/1":
+        raise SystemExit(f"{path}: not a gaze-detr priority-targets file (format {meta.get('format')!r})")
+    if meta.get("grid") != f"{hp}x{wp}" or tuple(maps.shape[1:]) != (hp, wp):
+        raise SystemExit(f"{path}: grid {meta.get('grid')} / {tuple(maps.shape)} is not the model's {hp}x{wp}")
+    ids = json.loads(meta.get("image_ids", "[]"))
+    want = [im["id"] for im in coco["images"]]
+    if ids != want:
+        raise SystemExit(f"{path}: its {len(ids)} image ids are not the annotations' {len(want)} images in order")
+    return maps, weights, meta.get("scheme", "?")
 
 
 # --------------------------------------------------------------------------
@@ -429,6 +450,9 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--max-minutes", type=float, default=1e9, help="safety stop: save and exit after this wall time")
     ap.add_argument("--log-every", type=int, default=25)
+    ap.add_argument("--priority-targets", default=None, metavar="FILE.safetensors",
+                    help="priority maps and weights from `gaze-detr priority-targets` (box-derived, real-gaze or "
+                         "pseudo-gaze) instead of the built-in box-derived G")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
@@ -436,7 +460,7 @@ def main():
     hin, win = (int(v) for v in a.input_size.split("x"))
     cfg = make_config(a.modules, (hin, win), a.width)
     t0 = time.time()
-    X, T, _ = load_split(a.data, "train", cfg)
+    X, T, coco_train = load_split(a.data, "train", cfg)
     priors = size_priors(T, cfg.paqi_r)
     print(f"data: {len(X)} frames {tuple(X.shape[-2:])}, {sum(len(t) for t in T)} boxes, priors {priors.tolist()}, "
           f"load {time.time() - t0:.1f}s", flush=True)
@@ -453,6 +477,10 @@ def main():
     hp, wp = cfg.priority_grid
     G = torch.stack([gaussian_target(t, hp, wp) for t in T]) if cfg.priority_head else None
     Wt = torch.tensor([1.0 if len(t) else 0.0 for t in T])
+    if a.priority_targets and cfg.priority_head:
+        G, Wt, scheme = load_priority_targets(a.priority_targets, coco_train, hp, wp)
+        print(f"priority targets: {scheme} from {a.priority_targets}, {int((Wt > 0).sum())} of {len(Wt)} frames "
+              f"weighted, mean weight {float(Wt.mean()):.3f}", flush=True)
     warm = drop = None
     dropped = paqi_started = False
     order = []
@@ -483,7 +511,9 @@ def main():
                 if len(tb[k]):
                     tb[k][:, 0] = 1 - tb[k][:, 0]
                 if gb is not None:
-                    gb[k] = gaussian_target(tb[k], hp, wp)
+                    # A loaded map is flipped along its columns: exactly the map of the flipped frame (the
+                    # grid's cell centres are symmetric, x -> W - x is v -> Wp - 1 - v).
+                    gb[k] = gb[k].flip(-1) if a.priority_targets else gaussian_target(tb[k], hp, wp)
         x = normalize(xb, cfg)
         paqi_on = paqi_started
         out = forward_train(model, st, x, paqi_on)
