@@ -38,7 +38,9 @@ fn annotations(seqs: std::ops::Range<u64>) -> Value {
 }
 
 /// (maps [N][64*64], weights, image ids, metadata) of an output file.
-fn read_targets(p: &Path) -> (Vec<Vec<f32>>, Vec<f32>, Vec<Value>, std::collections::HashMap<String, String>) {
+type TargetsFile = (Vec<Vec<f32>>, Vec<f32>, Vec<Value>, std::collections::HashMap<String, String>);
+
+fn read_targets(p: &Path) -> TargetsFile {
     let bytes = std::fs::read(p).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     let maps = st.tensor("maps").unwrap();
