@@ -75,9 +75,9 @@ impl fmt::Display for TargetError {
             }
             Self::BadParameter(m) => f.write_str(m),
             Self::Fixations(m) => write!(f, "fixations: {m}"),
-            Self::EmptyPool => f.write_str(
-                "pseudo-gaze stage I: the paired data hold no frame with a box and a valid gaze descriptor",
-            ),
+            Self::EmptyPool => {
+                f.write_str("pseudo-gaze stage I: the paired data hold no frame with a box and a valid gaze descriptor")
+            }
         }
     }
 }
@@ -421,9 +421,9 @@ impl Scheme {
             "box" | "box-derived" => Ok(Self::Box),
             "real-gaze" | "gaze" => Ok(Self::RealGaze),
             "pseudo-gaze" | "pseudo" => Ok(Self::PseudoGaze),
-            other => Err(TargetError::BadParameter(format!(
-                "--scheme: `{other}` is not box, real-gaze or pseudo-gaze"
-            ))),
+            other => {
+                Err(TargetError::BadParameter(format!("--scheme: `{other}` is not box, real-gaze or pseudo-gaze")))
+            }
         }
     }
 
@@ -566,7 +566,10 @@ mod tests {
         assert!(matches!(frames_from_coco(&one(json!([200, 10, 5, 5]))), Err(TargetError::BoxOutsideFrame { .. })));
         assert!(matches!(frames_from_coco(&one(json!([10, 10, -5, 5]))), Err(TargetError::Malformed(_))));
         assert!(matches!(frames_from_coco(&one(json!([10, "a", 5, 5]))), Err(TargetError::Malformed(_))));
-        assert!(matches!(frames_from_coco(&json!({"images": [{"id": 1}], "annotations": []})), Err(TargetError::Malformed(_))));
+        assert!(matches!(
+            frames_from_coco(&json!({"images": [{"id": 1}], "annotations": []})),
+            Err(TargetError::Malformed(_))
+        ));
         let ok = frames_from_coco(&one(json!([98, 10, 5, 5]))).unwrap();
         assert_eq!(ok[0].boxes[0].bbox, [98.0, 10.0, 5.0, 5.0]);
         // NaN cannot come from JSON; a library caller's frame is checked.

@@ -233,7 +233,11 @@ mod tests {
                 height: 512.0,
                 seq: Some("0".into()),
                 frame: Some(t),
-                boxes: if t == 3 { vec![] } else { vec![FrameBox { bbox: [300.0, 200.0, 20.0, 12.0], track: Some(4) }] },
+                boxes: if t == 3 {
+                    vec![]
+                } else {
+                    vec![FrameBox { bbox: [300.0, 200.0, 20.0, 12.0], track: Some(4) }]
+                },
             })
             .collect()
     }

@@ -409,13 +409,19 @@ mod tests {
         // 8..=12, so [16, 8, 25, 13) (the corners do not widen it: the
         // bounding box of an ellipse is its axes).
         let win = ((0, 64), (0, 64));
-        assert_eq!(truth_box(64, 64, win.0, win.1, gauss(0.4, (10.0, 20.0), (1.0, 2.0))), Some([16.0, 8.0, 25.0, 13.0]));
+        assert_eq!(
+            truth_box(64, 64, win.0, win.1, gauss(0.4, (10.0, 20.0), (1.0, 2.0))),
+            Some([16.0, 8.0, 25.0, 13.0])
+        );
         // Off the pixel grid: centre (10.5, 20.5), sigma 2 both; the peak over
         // pixels is exp(-0.25 / 8 * 2) = 0.93941; threshold 0.093941:
         // d^2 <= 8 ln(1 / 0.093941) = 18.921 -> along a row at dy 0.5:
         // dx^2 <= 18.671, |dx| <= 4.321 -> x in 17..=24 (dx -3.5..3.5, 4.5 is
         // too far); y alike in 7..=14.
-        assert_eq!(truth_box(64, 64, win.0, win.1, gauss(1.0, (10.5, 20.5), (2.0, 2.0))), Some([17.0, 7.0, 25.0, 15.0]));
+        assert_eq!(
+            truth_box(64, 64, win.0, win.1, gauss(1.0, (10.5, 20.5), (2.0, 2.0))),
+            Some([17.0, 7.0, 25.0, 15.0])
+        );
         // Clipped at the left edge; the peak (x -2, outside the frame) still
         // sets the threshold 0.1: x in -6..=2 -> 0..=2 in the frame; rows
         // from the widest in-frame column x 0 (dx 2): dy^2 / 2 <= ln 10 -

@@ -26,7 +26,9 @@ fn annotations(seqs: std::ops::Range<u64>) -> Value {
         let seq = Sequence::new(11, s, W, H, FRAMES, true);
         for t in 0..FRAMES {
             let id = images.len() + 1;
-            images.push(json!({"id": id, "file_name": format!("s{s}_f{t}.png"), "width": W, "height": H, "seq": s, "frame": t}));
+            images.push(
+                json!({"id": id, "file_name": format!("s{s}_f{t}.png"), "width": W, "height": H, "seq": s, "frame": t}),
+            );
             for b in seq.frame(t).truth {
                 let [x0, y0, x1, y1] = b.bbox;
                 anns.push(json!({"id": anns.len() + 1, "image_id": id, "category_id": 1,
@@ -76,7 +78,8 @@ fn centres(coco: &Value) -> Vec<Vec<(f64, f64)>> {
     for a in coco["annotations"].as_array().unwrap() {
         let b: Vec<f64> = a["bbox"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
         let (cx, cy) = (b[0] + b[2] / 2.0, b[1] + b[3] / 2.0);
-        out[a["image_id"].as_u64().unwrap() as usize - 1].push((cy * 64.0 / H as f64 - 0.5, cx * 64.0 / W as f64 - 0.5));
+        out[a["image_id"].as_u64().unwrap() as usize - 1]
+            .push((cy * 64.0 / H as f64 - 0.5, cx * 64.0 / W as f64 - 0.5));
     }
     out
 }
@@ -128,8 +131,18 @@ fn simulated_gaze_through_real_and_pseudo_gaze() {
 
     // Real gaze on the paired frames themselves.
     let real = d.join("real.safetensors");
-    gaze_detr(&["priority-targets", "--annotations", &s(&pa), "--scheme", "real-gaze", "--fixations", &s(&fix), "--out", &s(&real)])
-        .ok();
+    gaze_detr(&[
+        "priority-targets",
+        "--annotations",
+        &s(&pa),
+        "--scheme",
+        "real-gaze",
+        "--fixations",
+        &s(&fix),
+        "--out",
+        &s(&real),
+    ])
+    .ok();
     let (maps, weights, _, meta) = read_targets(&real);
     assert!(meta["params"].contains("\"fixations_simulated\":true"), "{}", meta["params"]);
     let cs = centres(&paired);
@@ -173,7 +186,11 @@ fn simulated_gaze_through_real_and_pseudo_gaze() {
     };
     gaze_detr(&args("1", &pseudo)).ok();
     let (maps, weights, _, meta) = read_targets(&pseudo);
-    assert!(meta["params"].contains("\"rho\":0.45") && meta["params"].contains("\"sigma_p\":8.0"), "{}", meta["params"]);
+    assert!(
+        meta["params"].contains("\"rho\":0.45") && meta["params"].contains("\"sigma_p\":8.0"),
+        "{}",
+        meta["params"]
+    );
     let cs = centres(&train);
     let (mut on, mut n) = (0, 0);
     for (i, (m, &w)) in maps.iter().zip(&weights).enumerate() {
@@ -209,22 +226,37 @@ fn bad_input_is_an_error_message() {
     };
     write(&gt, &json!({"images": [], "annotations": []}));
     run(&[]).fails(1, "no image");
-    write(&gt, &json!({"images": [{"id": 1, "width": 64, "height": 64}], "annotations": [{"image_id": 1, "bbox": [90, 9, 4, 4]}]}));
+    write(
+        &gt,
+        &json!({"images": [{"id": 1, "width": 64, "height": 64}], "annotations": [{"image_id": 1, "bbox": [90, 9, 4, 4]}]}),
+    );
     run(&[]).fails(1, "does not overlap");
-    write(&gt, &json!({"images": [{"id": 1, "width": 64, "height": 64}], "annotations": [{"image_id": 1, "bbox": [9, 9, 4, 4]}]}));
+    write(
+        &gt,
+        &json!({"images": [{"id": 1, "width": 64, "height": 64}], "annotations": [{"image_id": 1, "bbox": [9, 9, 4, 4]}]}),
+    );
     run(&["--scheme", "real-gaze"]).fails(2, "needs --fixations");
     run(&["--scheme", "pseudo-gaze"]).fails(2, "--paired-annotations");
     run(&["--scheme", "gaze-of-god"]).fails(2, "is not box");
     run(&["--grid", "0x64"]).fails(2, "within 1..=");
-    run(&["--sigma-g", "nan", "--scheme", "real-gaze", "--fixations", gt.to_str().unwrap()]).fails(1, "no `frames` list");
+    run(&["--sigma-g", "nan", "--scheme", "real-gaze", "--fixations", gt.to_str().unwrap()])
+        .fails(1, "no `frames` list");
     let fix = d.join("fix.json");
     write(&fix, &json!({"frames": [{"image_id": 1, "fixations": [{"x": 3, "y": 3}]}]}));
-    run(&["--sigma-g", "nan", "--scheme", "real-gaze", "--fixations", fix.to_str().unwrap()]).fails(2, "finite and > 0");
+    run(&["--sigma-g", "nan", "--scheme", "real-gaze", "--fixations", fix.to_str().unwrap()])
+        .fails(2, "finite and > 0");
     write(&fix, &json!({"frames": [{"image_id": 2, "fixations": []}]}));
     run(&["--scheme", "real-gaze", "--fixations", fix.to_str().unwrap()]).fails(1, "not an image of the annotations");
     write(&fix, &json!({"frames": [{"image_id": 1, "gaze": {"valid": false}}]}));
-    run(&["--scheme", "pseudo-gaze", "--paired-annotations", gt.to_str().unwrap(), "--paired-fixations", fix.to_str().unwrap()])
-        .fails(1, "no frame with a box and a valid gaze");
+    run(&[
+        "--scheme",
+        "pseudo-gaze",
+        "--paired-annotations",
+        gt.to_str().unwrap(),
+        "--paired-fixations",
+        fix.to_str().unwrap(),
+    ])
+    .fails(1, "no frame with a box and a valid gaze");
     gaze_detr(&["simulate-fixations", "--annotations", gt.to_str().unwrap()]).fails(2, "needs --out");
     let r = run(&[]).ok();
     assert!(r.stdout.contains("1 with weight > 0"), "{}", r.stdout);

@@ -202,7 +202,8 @@ pub fn parse(v: &Value) -> TResult<Fixations> {
             if w.saturating_mul(h) > MAX_DENSITY_CELLS {
                 return Err(bad(format!("{at}: {w}x{h} is more than {MAX_DENSITY_CELLS} cells")));
             }
-            let vals = d.get("values").and_then(Value::as_array).ok_or_else(|| bad(format!("{at}.values is not a list")))?;
+            let vals =
+                d.get("values").and_then(Value::as_array).ok_or_else(|| bad(format!("{at}.values is not a list")))?;
             if vals.len() != w * h {
                 return Err(bad(format!("{at}: {} values for {w}x{h}", vals.len())));
             }

@@ -346,7 +346,10 @@ mod tests {
         assert_eq!(pools.pool_for(1e6).len(), 3, "empty: global");
         assert_eq!(Pools::from_observations(&[], &p), Err(TargetError::EmptyPool));
         let bad = PoolParams { edges: vec![400.0, 100.0], min_pool: 2 };
-        assert!(matches!(Pools::from_observations(&[(1.0, obs(0.0, 0.0, 1.0))], &bad), Err(TargetError::BadParameter(_))));
+        assert!(matches!(
+            Pools::from_observations(&[(1.0, obs(0.0, 0.0, 1.0))], &bad),
+            Err(TargetError::BadParameter(_))
+        ));
     }
 
     #[test]
@@ -387,8 +390,9 @@ mod tests {
         assert!((mv - 22.7).abs() < 1e-5 && (mu - 33.8).abs() < 1e-5 && (vv - 9.0).abs() < 1e-4, "{mv} {mu} {vv}");
         assert!(t.map(1).iter().all(|&v| v == 1.0 / 4096.0));
         // Deterministic; another seed draws from a two-element pool differently.
-        let two = Pools::from_observations(&[(1.0, obs(0.1, 0.0, 0.2)), (1.0, obs(-0.1, 0.0, 0.9))], &PoolParams::default())
-            .unwrap();
+        let two =
+            Pools::from_observations(&[(1.0, obs(0.1, 0.0, 0.2)), (1.0, obs(-0.1, 0.0, 0.9))], &PoolParams::default())
+                .unwrap();
         let many: Vec<Frame> = (0..40).map(|i| mk(i, &[[195.0, 295.0, 10.0, 10.0]])).collect();
         let a = targets(&many, &two, g, &params).unwrap();
         assert_eq!(a, targets(&many, &two, g, &params).unwrap());

@@ -227,7 +227,11 @@ mod tests {
         // spreads from the edges and the middle): mass 1/4 and 3/4 per half;
         // one outside the frame is dropped.
         let two = FrameGaze {
-            fixations: vec![fix(165.0, 256.0, Some(100.0)), fix(475.0, 256.0, Some(300.0)), fix(-50.0, 9.0, Some(900.0))],
+            fixations: vec![
+                fix(165.0, 256.0, Some(100.0)),
+                fix(475.0, 256.0, Some(300.0)),
+                fix(-50.0, 9.0, Some(900.0)),
+            ],
             ..Default::default()
         };
         let (m, _) = frame_map(g, &f, Some(&two), None, 3.0).unwrap();
@@ -242,12 +246,16 @@ mod tests {
         let some = FrameGaze { fixations: vec![fix(50.0, 50.0, Some(100.0))], ..Default::default() };
         assert_eq!(frame_map(g, &frame(&[]), Some(&some), None, 2.0).unwrap().1, 0.0);
         assert_eq!(frame_map(g, &present, None, None, 2.0).unwrap().1, 0.0);
-        let invalid = FrameGaze { gaze: Some(Descriptor { x: 1.0, y: 1.0, valid: false, strength: 1.0 }), ..Default::default() };
+        let invalid =
+            FrameGaze { gaze: Some(Descriptor { x: 1.0, y: 1.0, valid: false, strength: 1.0 }), ..Default::default() };
         let (m, w) = frame_map(g, &present, Some(&invalid), None, 2.0).unwrap();
         assert_eq!(w, 0.0);
         assert!(m.iter().all(|&v| v == 1.0 / 64.0));
         // A valid descriptor alone is rendered (the paper's fallback).
-        let desc = FrameGaze { gaze: Some(Descriptor { x: 600.0, y: 30.0, valid: true, strength: 0.2 }), ..Default::default() };
+        let desc = FrameGaze {
+            gaze: Some(Descriptor { x: 600.0, y: 30.0, valid: true, strength: 0.2 }),
+            ..Default::default()
+        };
         let (m, w) = frame_map(g, &present, Some(&desc), None, 1.5).unwrap();
         assert_eq!((w, argmax(&m)), (1.0, 7));
         assert!(frame_map(g, &present, Some(&desc), None, f64::NAN).is_err());
