@@ -179,7 +179,8 @@ fn infer_error(e: &InferError) -> gd_status {
             fail!(GD_ERR_FRAME, "{e}")
         }
         InferError::WorkspaceMismatch => fail!(GD_ERR_WORKSPACE_MISMATCH, "{e}"),
-        InferError::Kernel(_) => fail!(GD_ERR_INTERNAL, "{e}"),
+        // The C API sets no temporal priority: reaching this is a bug.
+        InferError::Kernel(_) | InferError::Temporal(_) => fail!(GD_ERR_INTERNAL, "{e}"),
     }
 }
 
@@ -229,8 +230,13 @@ pub unsafe extern "C" fn gd_infer(
             Some(unsafe { handle(o.pool, "opts.pool") }?)
         };
         let parallel = pool.map(|p| &p.pool as &dyn Parallel);
-        let iopts =
-            InferOptions { score_threshold: t, kernels: kernels(o.kernels)?, cpu: cpu(o.cpu)?, parallel, timer: None };
+        let iopts = InferOptions {
+            score_threshold: t,
+            kernels: kernels(o.kernels)?,
+            cpu: cpu(o.cpu)?,
+            parallel,
+            ..InferOptions::default()
+        };
         let cfg = m.model.config();
         let out = engine_core::infer_with(&m.model, &mut h.ws, &frame, &iopts, None).map_err(|e| infer_error(&e))?;
         let [hp, wp] = cfg.priority_grid;

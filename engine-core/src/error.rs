@@ -120,6 +120,8 @@ pub enum InferError {
     WorkspaceMismatch,
     /// A kernel rejected a shape (an internal inconsistency).
     Kernel(crate::kernels::KernelError),
+    /// `InferOptions::temporal` does not fit the model.
+    Temporal(crate::model::TemporalError),
 }
 
 impl fmt::Display for InferError {
@@ -136,6 +138,7 @@ impl fmt::Display for InferError {
             }
             Self::WorkspaceMismatch => write!(f, "the workspace was planned for a different model"),
             Self::Kernel(e) => write!(f, "internal shape error: {e}"),
+            Self::Temporal(e) => write!(f, "temporal priority: {e}"),
         }
     }
 }

@@ -32,7 +32,7 @@ pub use mem::ALIGN;
 pub use model::infer_ranked;
 pub use model::{
     infer, infer_with, Detection, Frame, GateStats, InferOptions, LoadOptions, Model, Output, Peak, Pixels, Stage,
-    StageSink, StageTimer, Workspace,
+    StageSink, StageTimer, TemporalError, TemporalPriority, Workspace,
 };
 pub use tracker::{Observation, Tracker, TrackerConfig};
 

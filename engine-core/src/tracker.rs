@@ -253,6 +253,15 @@ impl Track {
     pub fn velocity(&self) -> [f32; 2] {
         [self.x[2], self.x[3]]
     }
+    /// The centre the constant-velocity model predicts `dt` frames ahead,
+    /// centre + dt * velocity (the position part of the filter's predict
+    /// step x = F x), without changing the track; a non-finite or
+    /// non-positive `dt` counts as 1, as in [`Tracker::update`]. For
+    /// temporal priority: where the next frame should look.
+    pub fn predicted_centre(&self, dt: f32) -> [f32; 2] {
+        let dt = if dt.is_finite() && dt > 0.0 { dt.min(1.0e3) } else { 1.0 };
+        [self.x[0] + dt * self.x[2], self.x[1] + dt * self.x[3]]
+    }
     /// Estimated box x0, y0, x1, y1.
     pub fn bbox(&self) -> [f32; 4] {
         let [cx, cy] = self.centre();
@@ -747,6 +756,26 @@ mod tests {
         // The first four detections (the order given) got the slots.
         let xs: Vec<f32> = t.tracks().iter().map(|t| t.centre()[0]).collect();
         assert_eq!(xs, [0.0, 10.0, 20.0, 30.0]);
+    }
+
+    #[test]
+    fn predicted_centre_is_where_the_next_coasting_update_puts_the_track() {
+        // From the hand computation above: after two updates the track is
+        // at x = 11.926097 with vx = 1.856813, so one frame ahead it
+        // predicts 13.782910 and three frames ahead 17.496536; y stays 10.
+        let mut t = tracker();
+        t.update(&[det(10.0, 10.0, 4.0, 0.5)], 1.0, 100.0, 80.0, |_| {});
+        t.update(&[det(12.0, 10.0, 4.0, 0.7)], 1.0, 100.0, 80.0, |_| {});
+        let before = t.tracks()[0];
+        let p1 = before.predicted_centre(1.0);
+        assert!((p1[0] - 13.782_910).abs() < 1e-4 && (p1[1] - 10.0).abs() < 1e-6, "{p1:?}");
+        let p3 = before.predicted_centre(3.0);
+        assert!((p3[0] - 17.496_536).abs() < 1e-4, "{p3:?}");
+        assert_eq!(before.predicted_centre(f32::NAN), p1, "a bad dt counts as 1, as in update");
+        assert_eq!(t.tracks()[0], before, "predicting changes nothing");
+        // A coasting update (no detection) moves the track exactly there.
+        t.update(&[], 1.0, 100.0, 80.0, |_| {});
+        assert_eq!(t.tracks()[0].centre(), p1);
     }
 
     #[test]

@@ -10,7 +10,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use engine_core::{infer, Model, Workspace};
+use engine_core::{infer, infer_with, InferOptions, Model, TemporalPriority, Workspace};
 use golden_tests::engine_check::{convert_case, write_full_source, FramePixels};
 use golden_tests::fixtures::{list_cases, Case, Suite};
 
@@ -131,6 +131,32 @@ fn inference_performs_no_heap_allocation() {
     }
 
     caller_memory_workspace_allocates_nothing(&load(&case("tiny_m4")));
+    for name in ["tiny_m4", "tiny_m4_reject"] {
+        let (n, anchors) = allocations_of_temporal_infer(&load(&case(name)));
+        assert_eq!(n, 0, "{name}, temporal priority on: allocations during infer");
+        assert!(anchors >= 1, "{name}: the temporal anchors should have been injected");
+    }
+}
+
+/// Allocations during one `infer_with` with temporal priority on (anchors
+/// and the previous map blended), and how many anchors it injected.
+fn allocations_of_temporal_infer(model: &Model) -> (usize, usize) {
+    let mut ws = Workspace::new(model);
+    let png = Case::frame_png_path("thermal8", None).unwrap();
+    let pixels = FramePixels::load(&png).unwrap();
+    let f = pixels.frame();
+    let prev = infer(model, &mut ws, &f).unwrap().priority_map.unwrap().to_vec();
+    let [hp, wp] = model.config().priority_grid;
+    // Far corners of the grid, away from each other.
+    let cells = [[hp as u32 - 1, wp as u32 - 1], [hp as u32 - 1, 0], [0, wp as u32 - 1]];
+    let temporal = TemporalPriority { anchors: &cells, blend: Some((&prev, 0.5)) };
+    let opts = InferOptions { temporal, ..InferOptions::default() };
+    infer_with(model, &mut ws, &f, &opts, None).unwrap();
+    ALLOCS.store(0, Ordering::SeqCst);
+    counting(true);
+    let anchors = infer_with(model, &mut ws, &f, &opts, None).unwrap().temporal_anchors;
+    counting(false);
+    (ALLOCS.load(Ordering::SeqCst), anchors)
 }
 
 /// A workspace in caller memory (issue 17): planning it in the caller's

@@ -29,7 +29,7 @@ mod workspace;
 
 use alloc::vec::Vec;
 
-pub use paqi::{GateStats, Peak};
+pub use paqi::{GateStats, Peak, TemporalError, TemporalPriority};
 pub use postprocess::Detection;
 use workspace::Buffers;
 pub use workspace::Workspace;
@@ -134,6 +134,10 @@ pub struct InferOptions<'a> {
     pub parallel: Option<&'a dyn Parallel>,
     /// Per-stage timing hook.
     pub timer: Option<&'a dyn StageTimer>,
+    /// Temporal priority (issue 19): anchors from earlier frames and the
+    /// previous priority map, for PAQI only. Off by default, and off the
+    /// forward pass is the spec's, bit for bit.
+    pub temporal: TemporalPriority<'a>,
 }
 
 impl core::fmt::Debug for InferOptions<'_> {
@@ -144,6 +148,7 @@ impl core::fmt::Debug for InferOptions<'_> {
             .field("cpu", &self.cpu)
             .field("threads", &self.parallel.map_or(1, |p| p.threads()))
             .field("timer", &self.timer.is_some())
+            .field("temporal", &self.temporal)
             .finish()
     }
 }
@@ -159,6 +164,9 @@ pub struct Output<'w> {
     pub peaks: &'w [Peak],
     /// PAQI gate statistics and decision.
     pub gate: Option<GateStats>,
+    /// How many of [`TemporalPriority::anchors`] took a PAQI slot of their
+    /// own (0 when temporal priority is off).
+    pub temporal_anchors: usize,
 }
 
 /// A loaded model: configuration, weights and shape-only tables.
@@ -239,6 +247,22 @@ impl Model {
     /// (kept besides the direct filters, which the reference path uses).
     pub fn winograd_bytes(&self) -> usize {
         self.backbone.winograd_bytes() + self.neck.winograd_bytes()
+    }
+
+    /// The priority-grid cell `[row u, col v]` holding frame pixel (`x`,
+    /// `y`) of a `width` x `height` frame, for
+    /// [`TemporalPriority::anchors`]: the frame is resized whole to the
+    /// model input (spec section 5), so u = floor(y / height * Hp), v =
+    /// floor(x / width * Wp). None outside the frame, for a non-finite
+    /// point or an empty frame.
+    pub fn priority_cell(&self, x: f32, y: f32, width: f32, height: f32) -> Option<[u32; 2]> {
+        let [hp, wp] = self.cfg.priority_grid;
+        let inside = |p: f32, side: f32| p.is_finite() && side > 0.0 && (0.0..side).contains(&p);
+        if hp == 0 || wp == 0 || !inside(x, width) || !inside(y, height) {
+            return None;
+        }
+        let cell = |p: f32, side: f32, n: usize| (libm::floorf(p / side * n as f32) as usize).min(n - 1) as u32;
+        Some([cell(y, height, hp), cell(x, width, wp)])
     }
 
     fn has_winograd(&self) -> bool {
@@ -384,6 +408,10 @@ fn forward<'w>(
     if ws.lens != model.lens {
         return Err(InferError::WorkspaceMismatch);
     }
+    if !opts.temporal.is_off() {
+        let pq = model.paqi.as_ref().ok_or(InferError::Temporal(TemporalError::NoPaqi))?;
+        pq.check_temporal(&opts.temporal).map_err(InferError::Temporal)?;
+    }
     let Workspace { slots, bufs: ws, .. } = ws;
     let par: &dyn Parallel = opts.parallel.unwrap_or(&Sequential);
     let ex = &Exec::new(opts.kernels, opts.cpu, par, slots);
@@ -414,11 +442,11 @@ fn forward<'w>(
     })?;
     taps.f32("memory", &[plan.valid.len(), cfg.d_model], &ws.memory);
     // 5. Two-stage selection (+ PAQI anchor queries).
-    let nq = clock.time(Stage::TwoStage, || {
+    let (nq, temporal_anchors) = clock.time(Stage::TwoStage, || {
         model.two_stage.select(ex, ws, plan, &model.tgt_embed, forced_topk, taps)?;
         match &model.paqi {
-            Some(pq) => pq.inject(ws, cfg.num_queries, taps),
-            None => Ok(cfg.num_queries),
+            Some(pq) => pq.inject(ws, cfg.num_queries, &opts.temporal, taps),
+            None => Ok((cfg.num_queries, 0)),
         }
     })?;
     // 6. Decoder with iterative refinement, then the heads.
@@ -436,5 +464,6 @@ fn forward<'w>(
         priority_map: model.neck.priority.as_ref().map(|_| &ws.prio_map[..]),
         peaks: &ws.peaks,
         gate: model.paqi.as_ref().map(|_| ws.gate),
+        temporal_anchors,
     })
 }
