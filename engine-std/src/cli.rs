@@ -369,6 +369,8 @@ fn run_watch(rest: &[String]) -> Result<u8> {
         "--window",
         "--annotations",
         "--report",
+        "--temporal-priority",
+        "--blend-alpha",
     ];
     let p = parse(rest, &valued, &["--realtime", ALLOW_SPECIAL], "watch")?;
     let source = match p.positional.as_slice() {
@@ -384,6 +386,19 @@ fn run_watch(rest: &[String]) -> Result<u8> {
         },
     };
     let threshold = threshold(&p)?;
+    let temporal = match p.value("--temporal-priority") {
+        None => crate::watch::TemporalMode::Off,
+        Some(v) => crate::watch::TemporalMode::parse(v.trim()).ok_or_else(|| {
+            Error::usage(format!("--temporal-priority: `{v}` is not one of anchors, blend, both, off"))
+        })?,
+    };
+    let blend_alpha = match p.value("--blend-alpha") {
+        None => crate::watch::DEFAULT_BLEND_ALPHA,
+        Some(v) => match v.trim().parse::<f32>() {
+            Ok(a) if (0.0..=1.0).contains(&a) => a,
+            _ => return Err(Error::usage(format!("--blend-alpha: `{v}` is not a number in [0, 1]"))),
+        },
+    };
     let args = crate::watch::WatchArgs {
         weights: weights_arg(&p, require(&p, "--weights", "watch")?),
         source,
@@ -398,6 +413,8 @@ fn run_watch(rest: &[String]) -> Result<u8> {
         annotations: p.path("--annotations"),
         report: p.path("--report"),
         tracker: engine_core::TrackerConfig { min_score: threshold, birth_score: threshold, ..Default::default() },
+        temporal,
+        blend_alpha,
     };
     Ok(crate::watch::watch(&args)?.exit_code())
 }

@@ -18,7 +18,7 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 use engine_core::tracker::{Event, EventKind, DEFAULT_CAPACITY};
-use engine_core::{infer_with, InferOptions, Observation, Tracker, TrackerConfig, Workspace};
+use engine_core::{infer_with, InferOptions, Model, Observation, TemporalPriority, Tracker, TrackerConfig, Workspace};
 use serde_json::{json, Value};
 
 use crate::alarm_eval::{evaluate, AlarmReport, FrameRecord, SequenceTruth, TruthFrame};
@@ -33,6 +33,76 @@ use crate::threads::{host_options, Pool};
 
 /// Centres kept per track for the drawn trails.
 const TRAIL: usize = 32;
+
+/// `--temporal-priority`: what of the frames before feeds this frame's
+/// PAQI (issue 19; [`engine_core::TemporalPriority`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum TemporalMode {
+    /// The spec's PAQI (the default).
+    #[default]
+    Off,
+    /// Confirmed tracks' predicted centres as extra anchors.
+    Anchors,
+    /// The previous frame's priority map blended in.
+    Blend,
+    /// Both.
+    Both,
+}
+
+impl TemporalMode {
+    /// Parse `anchors`, `blend`, `both` or `off`.
+    pub fn parse(v: &str) -> Option<Self> {
+        match v {
+            "off" => Some(Self::Off),
+            "anchors" => Some(Self::Anchors),
+            "blend" => Some(Self::Blend),
+            "both" => Some(Self::Both),
+            _ => None,
+        }
+    }
+    fn name(self) -> &'static str {
+        match self {
+            Self::Off => "off",
+            Self::Anchors => "anchors",
+            Self::Blend => "blend",
+            Self::Both => "both",
+        }
+    }
+    fn anchors(self) -> bool {
+        matches!(self, Self::Anchors | Self::Both)
+    }
+    fn blend(self) -> bool {
+        matches!(self, Self::Blend | Self::Both)
+    }
+}
+
+/// Default `--blend-alpha`: the previous map weighs as much as this one.
+pub const DEFAULT_BLEND_ALPHA: f32 = 0.5;
+
+/// The priority-grid cells of `tracker`'s confirmed tracks' centres
+/// predicted `dt` frames ahead, best score first (ties: older id first),
+/// into `cells` (cleared first; tracks predicted outside the frame give
+/// none).
+fn track_cells(
+    model: &Model,
+    tracker: &Tracker<DEFAULT_CAPACITY>,
+    dt: f32,
+    width: f32,
+    height: f32,
+    order: &mut Vec<(f32, u32, [u32; 2])>,
+    cells: &mut Vec<[u32; 2]>,
+) {
+    order.clear();
+    for t in tracker.tracks().iter().filter(|t| t.confirmed()) {
+        let [x, y] = t.predicted_centre(dt);
+        if let Some(c) = model.priority_cell(x, y, width, height) {
+            order.push((t.score(), t.id(), c));
+        }
+    }
+    order.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+    cells.clear();
+    cells.extend(order.iter().map(|o| o.2));
+}
 
 /// What `watch` was asked to do.
 #[derive(Clone, Debug)]
@@ -57,6 +127,10 @@ pub struct WatchArgs {
     /// Write the summary (and the evaluation) as JSON here.
     pub report: Option<PathBuf>,
     pub tracker: TrackerConfig,
+    /// `--temporal-priority` (off by default).
+    pub temporal: TemporalMode,
+    /// `--blend-alpha`: alpha of the priority-map blend.
+    pub blend_alpha: f32,
 }
 
 /// Outcome of a run.
@@ -77,6 +151,11 @@ pub struct WatchSummary {
     /// The tracker's counters (tracks born, births refused for lack of a
     /// slot, detections rejected as unusable).
     pub tracker: engine_core::tracker::TrackerStats,
+    /// Temporal priority: frames that injected at least one track anchor,
+    /// anchors injected in all, frames whose peaks used a blended map.
+    pub temporal_frames: usize,
+    pub temporal_anchors: usize,
+    pub blended_frames: usize,
 }
 
 impl WatchSummary {
@@ -283,6 +362,9 @@ pub fn watch(args: &WatchArgs) -> Result<WatchSummary> {
         wall_s: 0.0,
         report: None,
         tracker: engine_core::tracker::TrackerStats::default(),
+        temporal_frames: 0,
+        temporal_anchors: 0,
+        blended_frames: 0,
     };
     let mut records: Vec<(FrameRecord, Option<&TruthFrame>)> = Vec::new();
     let mut trails: BTreeMap<u32, VecDeque<[f32; 2]>> = BTreeMap::new();
@@ -291,6 +373,10 @@ pub fn watch(args: &WatchArgs) -> Result<WatchSummary> {
     let mut failed_seen = 0;
     let mut write_err: Option<std::io::Error> = None;
     let mut obs: Vec<Observation> = Vec::new();
+    // Temporal priority: the previous frame's map (empty: none yet, or a
+    // new sequence) and the anchor cells of this frame.
+    let mut prev_map: Vec<f32> = Vec::new();
+    let (mut cells, mut order) = (Vec::new(), Vec::new());
     while let Some((frame, arrival)) = take(&feed) {
         {
             let g = feed.lock();
@@ -323,13 +409,23 @@ pub fn watch(args: &WatchArgs) -> Result<WatchSummary> {
                 });
                 trails.clear();
                 last_index = None;
+                prev_map.clear();
             }
             last_seq = Some(tf.seq);
         }
+        let (w, h) = (pixels.width() as f32, pixels.height() as f32);
+        let dt = last_index.map_or(1, |l| frame.index.saturating_sub(l).max(1)) as f32;
+        cells.clear();
+        if args.temporal.anchors() {
+            track_cells(model, &tracker, dt, w, h, &mut order, &mut cells);
+        }
+        let blend = (args.temporal.blend() && !prev_map.is_empty()).then_some((&prev_map[..], args.blend_alpha));
+        let opts = InferOptions { temporal: TemporalPriority { anchors: &cells, blend }, ..iopts };
         let ti = Instant::now();
-        let out = match infer_with(model, &mut ws, &pixels.frame(), &iopts, None) {
+        let out = match infer_with(model, &mut ws, &pixels.frame(), &opts, None) {
             Ok(o) => o,
             Err(e) => {
+                prev_map.clear();
                 s.frames_failed += 1;
                 progress.warn(&format!("{}: inference failed: {e}", frame.name));
                 progress.tick();
@@ -337,11 +433,18 @@ pub fn watch(args: &WatchArgs) -> Result<WatchSummary> {
             }
         };
         s.infer_s.push(ti.elapsed().as_secs_f64());
+        if out.temporal_anchors > 0 {
+            s.temporal_frames += 1;
+            s.temporal_anchors += out.temporal_anchors;
+        }
+        s.blended_frames += usize::from(blend.is_some());
+        if args.temporal.blend() {
+            prev_map.clear();
+            prev_map.extend_from_slice(out.priority_map.unwrap_or(&[]));
+        }
         obs.clear();
         obs.extend(out.detections.iter().map(Observation::from_detection));
-        let dt = last_index.map_or(1, |l| frame.index.saturating_sub(l).max(1)) as f32;
         last_index = Some(frame.index);
-        let (w, h) = (pixels.width() as f32, pixels.height() as f32);
         let mut rec = FrameRecord {
             index: frame.index,
             detections: obs.iter().map(|o| (o.bbox.map(f64::from), f64::from(o.score))).collect(),
@@ -527,6 +630,16 @@ fn print_summary(args: &WatchArgs, lm: &crate::model_file::LoadedModel, s: &Watc
         s.tracker.births_refused,
         s.tracker.rejected
     );
+    if args.temporal != TemporalMode::Off {
+        crate::outln!(
+            "temporal priority {} (blend alpha {}): {} track anchor(s) injected in {} frame(s), {} frame(s) blended",
+            args.temporal.name(),
+            args.blend_alpha,
+            s.temporal_anchors,
+            s.temporal_frames,
+            s.blended_frames
+        );
+    }
     crate::outln!("inference ms: {}", latency_line(&s.infer_s));
     crate::outln!("latency ms (arrival to events written): {}", latency_line(&s.latency_s));
     if let Some(r) = &s.report {
@@ -565,7 +678,7 @@ fn summary_json(args: &WatchArgs, s: &WatchSummary) -> Value {
         l.sort_by(f64::total_cmp);
         json!({"p50": f64_value(percentile(&l, 0.5)), "p90": f64_value(percentile(&l, 0.9)), "p99": f64_value(percentile(&l, 0.99)), "max": f64_value(l.last().copied().unwrap_or(0.0))})
     };
-    json!({
+    let mut v = json!({
         "weights": args.weights.path.to_string_lossy(),
         "source": args.source,
         "threshold": f32_value(args.threshold),
@@ -585,7 +698,19 @@ fn summary_json(args: &WatchArgs, s: &WatchSummary) -> Value {
         "latency_ms": ms(&s.latency_s),
         "wall_s": s.wall_s,
         "evaluation": s.report.as_ref().map_or(Value::Null, AlarmReport::to_json),
-    })
+    });
+    // Only when asked for: the default report keeps its keys.
+    if args.temporal != TemporalMode::Off {
+        if let Some(o) = v.as_object_mut() {
+            o.insert(
+                "temporal_priority".into(),
+                json!({"mode": args.temporal.name(), "blend_alpha": f32_value(args.blend_alpha),
+                    "anchors_injected": s.temporal_anchors, "anchor_frames": s.temporal_frames,
+                    "blended_frames": s.blended_frames}),
+            );
+        }
+    }
+    v
 }
 
 /// Usage of `watch`.
@@ -618,6 +743,12 @@ options:
                        track alarms (P/R, false alarms per 1000 frames, delay
                        from a target's first frame to its alarm)
   --report FILE.json   the summary (and evaluation) as JSON
+  --temporal-priority anchors|blend|both
+                       temporal priority (off by default): confirmed tracks'
+                       predicted centres as extra PAQI anchors, and/or the
+                       previous frame's priority map blended into this one's
+                       for the PAQI peaks (README, Warning mode)
+  --blend-alpha A      weight of the previous map in the blend (0.5)
 
 The summary (stdout) gives frames read, processed and dropped, the alarms,
 and the inference and latency distributions.";

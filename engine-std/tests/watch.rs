@@ -253,3 +253,71 @@ fn usage_errors() {
     gaze_detr(&args(&["watch", "--weights", &w, &s(&dir.join("nothing-*.png")), "--events", &ev]))
         .fails(1, "no file matches");
 }
+
+/// `watch` on the raw stream of `raw_frames(160, 128, 8)` with tiny_m4 at
+/// threshold 0 and `extra` arguments: (events file text, stdout).
+fn watch_raw(dir: &Path, name: &str, extra: &[&str]) -> (String, String) {
+    let events = dir.join(format!("{name}.jsonl"));
+    let w = weights("tiny_m4");
+    let mut a = args(&["watch", "--weights", &s(&w), "--raw", "160x128", "-", "--events", &s(&events)]);
+    a.extend(args(&["--threads", "1", "--threshold", "0"]));
+    a.extend(args(extra));
+    let run = with_stdin(&a, &raw_frames(160, 128, 8)).ok();
+    check_events(&events, 8);
+    (std::fs::read_to_string(&events).unwrap(), run.stdout)
+}
+
+/// (frame, event, track) exactly and bbox / score within `tol`.
+fn same_events(a: &str, b: &str, tol: f64) -> bool {
+    let parse = |t: &str| t.lines().map(|l| serde_json::from_str::<Value>(l).unwrap()).collect::<Vec<_>>();
+    let (a, b) = (parse(a), parse(b));
+    let num = |v: &Value| -> Vec<f64> {
+        v["bbox"].as_array().unwrap().iter().chain([&v["score"]]).map(|x| x.as_f64().unwrap()).collect()
+    };
+    a.len() == b.len()
+        && a.iter().zip(&b).all(|(x, y)| {
+            (&x["frame"], &x["event"], &x["track"]) == (&y["frame"], &y["event"], &y["track"])
+                && num(x).iter().zip(num(y)).all(|(p, q)| (p - q).abs() <= tol)
+        })
+}
+
+#[test]
+fn temporal_priority_is_off_by_default_and_changes_the_stream_when_on() {
+    let dir = tmp("watch_temporal");
+    let (default, out) = watch_raw(&dir, "default", &[]);
+    assert!(!out.contains("temporal priority"), "{out}");
+    // The events of `watch` before temporal priority existed (commit
+    // 00f0352, the same stream and options): the default path is
+    // unchanged. Compared within 1e-4 px rather than byte for byte, as
+    // another CPU's kernels may round the last bits differently (on the
+    // x86-64 host that wrote it, the file is byte-identical).
+    let before = include_str!("data/watch_tiny_m4_events_before_temporal.jsonl");
+    assert!(same_events(&default, before, 1e-4), "default events differ from before:\n{default}");
+    let (off, _) = watch_raw(&dir, "off", &["--temporal-priority", "off", "--blend-alpha", "0.3"]);
+    assert_eq!(off, default, "--temporal-priority off is the default, byte for byte");
+    // Blend with alpha 0 runs the temporal branch and changes nothing.
+    let (zero, out) = watch_raw(&dir, "zero", &["--temporal-priority", "blend", "--blend-alpha", "0"]);
+    assert!(out.contains("0 track anchor(s) injected in 0 frame(s), 7 frame(s) blended"), "{out}");
+    assert_eq!(zero, default, "alpha 0");
+    // Anchors from the confirmed tracks: injected from the frame after the
+    // first alarm on, and the stream differs.
+    let (anchors, out) = watch_raw(&dir, "anchors", &["--temporal-priority", "anchors"]);
+    let line = out.lines().find(|l| l.starts_with("temporal priority anchors")).unwrap_or_else(|| panic!("{out}"));
+    assert!(!line.contains(" 0 track anchor(s)"), "{line}");
+    assert_ne!(anchors, default, "anchors changed nothing");
+    let (both, out) = watch_raw(&dir, "both", &["--temporal-priority", "both", "--blend-alpha", "0.5"]);
+    assert!(out.contains("7 frame(s) blended"), "{out}");
+    assert!(!both.is_empty());
+}
+
+#[test]
+fn temporal_priority_usage_errors() {
+    let dir = tmp("watch_temporal_usage");
+    let ev = s(&dir.join("e.jsonl"));
+    let w = s(&weights("tiny_m4"));
+    let base = ["watch", "--weights", &w, "-", "--raw", "16x16", "--events", &ev];
+    let with = |extra: &[&str]| args(&[&base[..], extra].concat());
+    gaze_detr(&with(&["--temporal-priority", "sometimes"])).fails(2, "--temporal-priority: `sometimes`");
+    gaze_detr(&with(&["--temporal-priority", "blend", "--blend-alpha", "1.5"])).fails(2, "--blend-alpha: `1.5`");
+    gaze_detr(&with(&["--temporal-priority", "blend", "--blend-alpha", "x"])).fails(2, "not a number in [0, 1]");
+}
