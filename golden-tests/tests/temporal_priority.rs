@@ -74,13 +74,14 @@ fn reference(r: &Run, q: usize) -> ([f32; 4], usize) {
     (d[q * 4..q * 4 + 4].try_into().unwrap(), nq)
 }
 
-/// A grid cell at Chebyshev distance > radius + 1 from every peak.
+/// A grid cell off the diagonal (so that x and y differ) at Chebyshev
+/// distance > radius + 1 from every peak.
 fn far_cell(m: &Model, peaks: &[(u32, u32)]) -> [u32; 2] {
     let [hp, wp] = m.config().priority_grid;
     let r = m.config().paqi.radius as u32 + 1;
     for u in (0..hp as u32).rev() {
         for v in (0..wp as u32).rev() {
-            if peaks.iter().all(|&(pu, pv)| pu.abs_diff(u).max(pv.abs_diff(v)) > r) {
+            if u != v && peaks.iter().all(|&(pu, pv)| pu.abs_diff(u).max(pv.abs_diff(v)) > r) {
                 return [u, v];
             }
         }

@@ -579,6 +579,10 @@ mod tests {
         // (4, 4) takes slot 2, (2, 2) slot 1; (0, 1) is covered by the top peak.
         let (s, own) = merged(true, &[[4, 4], [2, 2], [0, 1]]);
         assert_eq!((s, own), (vec![Some((0, 0)), Some((2, 2)), Some((4, 4))], 2));
+        // More uncovered cells than free slots: (5, 5) is left out rather
+        // than taking the frame's top peak's slot.
+        let (s, own) = merged(true, &[[3, 3], [2, 0], [5, 5]]);
+        assert_eq!((s, own), (vec![Some((0, 0)), Some((2, 0)), Some((3, 3))], 2));
         // A cell covered by a peak keeps it from being replaced: (5, 3)
         // keeps (5, 2), so (3, 3) takes slot 1.
         let (s, own) = merged(true, &[[5, 3], [3, 3]]);
