@@ -768,7 +768,7 @@ mod tests {
         t.update(&[det(12.0, 10.0, 4.0, 0.7)], 1.0, 100.0, 80.0, |_| {});
         let before = t.tracks()[0];
         let p1 = before.predicted_centre(1.0);
-        assert!((p1[0] - 13.782_910).abs() < 1e-4 && (p1[1] - 10.0).abs() < 1e-6, "{p1:?}");
+        assert!((p1[0] - 13.782_91).abs() < 1e-4 && (p1[1] - 10.0).abs() < 1e-6, "{p1:?}");
         let p3 = before.predicted_centre(3.0);
         assert!((p3[0] - 17.496_536).abs() < 1e-4, "{p3:?}");
         assert_eq!(before.predicted_centre(f32::NAN), p1, "a bad dt counts as 1, as in update");

@@ -151,7 +151,7 @@ fn an_anchor_cell_becomes_the_lowest_ranked_slot_with_the_spec_reference() {
     let many: Vec<[u32; 2]> = (0..hp as u32).map(|u| [u, (u * 7) % wp as u32]).collect();
     let full = run(&m, TemporalPriority { anchors: &many, blend: None });
     assert_eq!(reference(&full, 0).1, nd + k * r);
-    assert!(full.temporal_anchors <= k - 1, "the frame's top peak keeps slot 0");
+    assert!(full.temporal_anchors < k, "the frame's top peak keeps slot 0");
     assert_eq!(reference(&full, 0).0.map(f32::to_bits), reference(&off, 0).0.map(f32::to_bits));
     let top = nd;
     for rr in 0..r {
@@ -162,7 +162,7 @@ fn an_anchor_cell_becomes_the_lowest_ranked_slot_with_the_spec_reference() {
 #[test]
 fn anchors_are_injected_when_the_gate_rejects_the_frames_peaks() {
     let m = model("tiny_m4_reject");
-    let (k, r, nd) = (m.config().paqi.k, m.config().paqi.r, m.config().num_queries);
+    let (r, nd) = (m.config().paqi.r, m.config().num_queries);
     let [hp, wp] = m.config().priority_grid;
     let off = run(&m, TemporalPriority::default());
     assert!(!off.accepted);
@@ -180,7 +180,6 @@ fn anchors_are_injected_when_the_gate_rejects_the_frames_peaks() {
     let rad = m.config().paqi.radius as u32;
     let two = run(&m, TemporalPriority { anchors: &[cell, [1 + rad, 2 + rad]], blend: None });
     assert_eq!((two.temporal_anchors, reference(&two, 0).1), (1, nd + r));
-    let _ = k;
 }
 
 #[test]
