@@ -122,6 +122,15 @@ impl core::fmt::Display for TemporalError {
 
 impl core::error::Error for TemporalError {}
 
+/// Cell `i` of the map whose value is `v`: v itself, or with `blend = (P_prev,
+/// alpha)` (1 - alpha) v + alpha P_prev[i].
+fn blended(v: f32, blend: Option<(&[f32], f32)>, i: usize) -> f32 {
+    match blend {
+        None => v,
+        Some((q, a)) => (1.0 - a) * v + a * q.get(i).copied().unwrap_or(0.0),
+    }
+}
+
 #[derive(Debug)]
 pub(crate) struct Paqi {
     anchor_embed: Vec<f32>, // [K*R, d]
@@ -174,10 +183,7 @@ impl Paqi {
             Some((q, a)) => Some((fit!(q, ..n)?, a)),
             None => None,
         };
-        let at = |i: usize, v: f32| match blend {
-            None => v,
-            Some((q, a)) => (1.0 - a) * v + a * q.get(i).copied().unwrap_or(0.0),
-        };
+        let at = |i: usize, v: f32| blended(v, blend, i);
         let suppressed = fit!(mut suppressed, ..n)?;
         if peaks.len() != self.cfg.k {
             return Err(shape_err!("peaks (K)", self.cfg.k, peaks.len()).into());
@@ -226,7 +232,14 @@ impl Paqi {
     /// Write the R anchor queries of `pk` in slot `m` as queries
     /// `q..q + R` of `refs_unsig` ([n, 4], unsigmoided) and `contents`
     /// ([n, d]).
-    fn anchor(&self, m: usize, pk: &Peak, q: usize, refs_unsig: &mut [f32], contents: &mut [f32]) -> Result<(), InferError> {
+    fn anchor(
+        &self,
+        m: usize,
+        pk: &Peak,
+        q: usize,
+        refs_unsig: &mut [f32],
+        contents: &mut [f32],
+    ) -> Result<(), InferError> {
         let (rr, d) = (self.cfg.r, self.d);
         let refs_unsig = fit!(mut refs_unsig, q * 4..(q + rr) * 4)?;
         let contents = fit!(mut contents, q * d..(q + rr) * d)?;
@@ -323,13 +336,7 @@ impl Paqi {
         } else {
             let g = self.peaks_blended(&ws.prio_map, temporal.blend, &mut ws.suppressed, &mut ws.peaks)?;
             let p = &ws.prio_map;
-            let map = |i: usize| {
-                let v = p.get(i).copied().unwrap_or(0.0);
-                match temporal.blend {
-                    None => v,
-                    Some((q, a)) => (1.0 - a) * v + a * q.get(i).copied().unwrap_or(0.0),
-                }
-            };
+            let map = |i: usize| blended(p.get(i).copied().unwrap_or(0.0), temporal.blend, i);
             let mut slots = [None; MAX_PAQI];
             let own = self.merge(&ws.peaks, g.accepted, temporal.anchors, map, &mut slots);
             let mut q = nd;
