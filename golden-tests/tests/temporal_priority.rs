@@ -135,7 +135,10 @@ fn an_anchor_cell_becomes_the_lowest_ranked_slot_with_the_spec_reference() {
     for rr in 0..r {
         let q = nd + (k - 1) * r + rr;
         let (b, _) = reference(&on, q);
-        assert!((f64::from(b[0]) - x).abs() < 1e-5 && (f64::from(b[1]) - y).abs() < 1e-5, "query {q}: {b:?} vs ({x}, {y})");
+        assert!(
+            (f64::from(b[0]) - x).abs() < 1e-5 && (f64::from(b[1]) - y).abs() < 1e-5,
+            "query {q}: {b:?} vs ({x}, {y})"
+        );
         let a = (k - 1) * r + rr;
         assert!((f64::from(unsig[a * 4]) - inverse_sigmoid(x)).abs() < 1e-5, "{}", unsig[a * 4]);
         assert!((f64::from(unsig[a * 4 + 1]) - inverse_sigmoid(y)).abs() < 1e-5, "{}", unsig[a * 4 + 1]);
@@ -219,7 +222,8 @@ fn bad_temporal_inputs_are_typed_errors() {
     // A model without PAQI has nothing to feed.
     let m0 = model("tiny_m0");
     let mut ws0 = Workspace::new(&m0);
-    let opts = InferOptions { temporal: TemporalPriority { anchors: &[[0, 0]], blend: None }, ..InferOptions::default() };
+    let opts =
+        InferOptions { temporal: TemporalPriority { anchors: &[[0, 0]], blend: None }, ..InferOptions::default() };
     let e = infer_with(&m0, &mut ws0, &px.frame(), &opts, None).err();
     assert_eq!(e, Some(InferError::Temporal(TemporalError::NoPaqi)));
     // And the workspace still works afterwards.

@@ -548,21 +548,24 @@ mod tests {
         // alpha 0.25, by hand: cell 5 = 0.75 * 0.25 + 0.25 * 0.04 = 0.1975,
         // cell 10 = 0.75 * 0.05 + 0.25 * 0.40 = 0.1375, the rest 0.0475;
         // entropy -(sum p ln p) / ln 16 = 0.944763, ratio 1.436364.
-        let g = paqi4().peaks_blended(&p, Some((&q, 0.25)), &mut sup, &mut peaks).unwrap_or_else(|e| unreachable!("{e}"));
+        let g =
+            paqi4().peaks_blended(&p, Some((&q, 0.25)), &mut sup, &mut peaks).unwrap_or_else(|e| unreachable!("{e}"));
         assert_eq!([(peaks[0].row, peaks[0].col), (peaks[1].row, peaks[1].col)], [(1, 1), (2, 2)]);
         assert!((peaks[0].value - 0.1975).abs() < 1e-6 && (peaks[1].value - 0.1375).abs() < 1e-6, "{peaks:?}");
         assert!((g.max - 0.1975).abs() < 1e-6 && (g.entropy - 0.944_763).abs() < 1e-5, "{g:?}");
         assert!((g.ratio - 1.436_364).abs() < 1e-5, "{g:?}");
         // alpha 0.75: the previous frame's peak wins: cell 10 = 0.25 * 0.05
         // + 0.75 * 0.40 = 0.3125, cell 5 = 0.0925; entropy 0.888283.
-        let g = paqi4().peaks_blended(&p, Some((&q, 0.75)), &mut sup, &mut peaks).unwrap_or_else(|e| unreachable!("{e}"));
+        let g =
+            paqi4().peaks_blended(&p, Some((&q, 0.75)), &mut sup, &mut peaks).unwrap_or_else(|e| unreachable!("{e}"));
         assert_eq!([(peaks[0].row, peaks[0].col), (peaks[1].row, peaks[1].col)], [(2, 2), (1, 1)]);
         assert!((peaks[0].value - 0.3125).abs() < 1e-6 && (peaks[1].value - 0.0925).abs() < 1e-6, "{peaks:?}");
         assert!((g.entropy - 0.888_283).abs() < 1e-5 && (g.ratio - 3.378_378).abs() < 1e-5, "{g:?}");
         // alpha 0 is the unblended map, bit for bit.
         let mut plain = [Peak::default(); 2];
         let g0 = paqi4().peaks(&p, &mut sup, &mut plain).unwrap_or_else(|e| unreachable!("{e}"));
-        let g = paqi4().peaks_blended(&p, Some((&q, 0.0)), &mut sup, &mut peaks).unwrap_or_else(|e| unreachable!("{e}"));
+        let g =
+            paqi4().peaks_blended(&p, Some((&q, 0.0)), &mut sup, &mut peaks).unwrap_or_else(|e| unreachable!("{e}"));
         assert_eq!((g, peaks), (g0, plain));
         assert!((g0.entropy - 0.935_362).abs() < 1e-5, "{g0:?}");
     }
