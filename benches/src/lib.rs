@@ -44,13 +44,13 @@ pub fn cache_dir() -> PathBuf {
 }
 
 /// The full-size model, loaded.
-pub fn full_model() -> Result<engine_core::Model> {
+pub fn full_model() -> Result<engine_core::Model<'static>> {
     full_model_as(engine_core::format::WeightDtype::F32)
 }
 
 /// The full-size model converted with weights of `dtype` (the f16 file is
 /// `full_m4.gaze-f16.safetensors`, made from the same source on first use).
-pub fn full_model_as(dtype: engine_core::format::WeightDtype) -> Result<engine_core::Model> {
+pub fn full_model_as(dtype: engine_core::format::WeightDtype) -> Result<engine_core::Model<'static>> {
     let (src, w32) = full_weights(&cache_dir())?;
     let w = match dtype {
         engine_core::format::WeightDtype::F32 => w32,
@@ -65,7 +65,7 @@ pub fn full_model_as(dtype: engine_core::format::WeightDtype) -> Result<engine_c
         }
     };
     let bytes = std::fs::read(&w).map_err(|e| format!("{}: {e}", w.display()))?;
-    engine_core::Model::from_bytes(&bytes).map_err(|e| format!("load: {e}"))
+    engine_core::Model::from_plain_bytes(&bytes, &engine_core::LoadOptions::default()).map_err(|e| format!("load: {e}"))
 }
 
 /// The golden 16-bit thermal frame (640x512).

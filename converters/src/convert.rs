@@ -75,6 +75,21 @@ pub struct ConvertOptions {
     pub source_name: Option<String>,
     /// Caps of the `.pth` reader.
     pub pth_limits: PthLimits,
+    /// Tensor layout of the output (`--layout`).
+    pub layout: WeightLayout,
+}
+
+/// How the output file stores its tensors.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum WeightLayout {
+    /// PyTorch layouts (OIHW, `[out, in]`), decoded and packed at load.
+    #[default]
+    Plain,
+    /// Prepacked (`engine_core::format::packed`): the kernels' panels,
+    /// read in place by the engine (no weight copied or allocated at load);
+    /// `winograd`: with the Winograd filters where the engine uses them
+    /// (f32 files; 16/9 of those convolutions' bytes more).
+    Packed { winograd: bool },
 }
 
 impl Default for ConvertOptions {
@@ -102,6 +117,7 @@ impl Default for ConvertOptions {
             allow_unknown: false,
             source_name: None,
             pth_limits: PthLimits::default(),
+            layout: WeightLayout::Plain,
         }
     }
 }
@@ -224,7 +240,20 @@ pub fn convert_state_dict(
     })?;
     // Cheap self-check of what was written (header, names, shapes, dtypes).
     check_converted_header(&bytes)?;
+    let bytes = match opts.layout {
+        WeightLayout::Plain => bytes,
+        WeightLayout::Packed { winograd } => prepack(&bytes, winograd)?,
+    };
     Ok(Converted { bytes, config, report })
+}
+
+/// A converted (plain) weight file prepacked: the same weights in the
+/// layout the engine's kernels read, so the engine borrows them in place
+/// (`engine_core::format::packed`). Built by the engine's own loaders
+/// (`engine_core::Model::prepack`), so a model from the result computes
+/// bit for bit what one from `plain` computes.
+pub fn prepack(plain: &[u8], winograd: bool) -> Result<Vec<u8>, ConvertError> {
+    Ok(engine_core::Model::prepack(plain, winograd)?)
 }
 
 /// Like [`convert_state_dict`], but streams the file into `out` tensor by

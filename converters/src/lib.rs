@@ -29,8 +29,8 @@ pub mod source;
 pub mod validate;
 
 pub use convert::{
-    check_state_dict, convert, convert_state_dict, convert_state_dict_to, derive_config, f64_to_f16_bits, read_source,
-    sha256_hex, ConvertOptions, Converted, Dropped, Report,
+    check_state_dict, convert, convert_state_dict, convert_state_dict_to, derive_config, f64_to_f16_bits, prepack,
+    read_source, sha256_hex, ConvertOptions, Converted, Dropped, Report, WeightLayout,
 };
 pub use error::ConvertError;
 pub use inspect::{inspect, FileKind, Inspection};

@@ -98,7 +98,7 @@ mod tests {
     use engine_core::format::Modules;
 
     fn spec(name: &str) -> TensorSpec {
-        TensorSpec { name: name.to_string(), shape: vec![1] }
+        TensorSpec { name: name.to_string(), shape: vec![1], role: engine_core::format::Role::Values }
     }
 
     #[test]

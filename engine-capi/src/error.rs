@@ -44,6 +44,9 @@ pub enum gd_status {
     /// A bug inside the engine (an internal inconsistency or a caught
     /// panic); the workspace holds no result afterwards.
     GD_ERR_INTERNAL = 11,
+    /// The allocator could not give the memory a plain weight file's
+    /// decoded weights need (`gd_model_open`).
+    GD_ERR_OUT_OF_MEMORY = 12,
 }
 
 /// Bytes of the last-error buffer, its terminating NUL included: longer
@@ -118,6 +121,7 @@ pub extern "C" fn gd_status_str(status: i32) -> *const c_char {
         7 => b"GD_ERR_FRAME\0",
         8 => b"GD_ERR_WORKSPACE_MISMATCH\0",
         9 => b"GD_ERR_INDEX\0",
+        12 => b"GD_ERR_OUT_OF_MEMORY\0",
         10 => b"GD_ERR_NO_RESULT\0",
         11 => b"GD_ERR_INTERNAL\0",
         _ => b"unknown status\0",
@@ -153,6 +157,7 @@ mod tests {
         let name = |s: i32| unsafe { core::ffi::CStr::from_ptr(gd_status_str(s)) }.to_str().map(str::to_owned);
         assert_eq!(name(gd_status::GD_ERR_INTERNAL as i32).as_deref(), Ok("GD_ERR_INTERNAL"));
         assert_eq!(name(gd_status::GD_ERR_NO_RESULT as i32).as_deref(), Ok("GD_ERR_NO_RESULT"));
-        assert_eq!(name(12).as_deref(), Ok("unknown status"));
+        assert_eq!(name(12).as_deref(), Ok("GD_ERR_OUT_OF_MEMORY"));
+        assert_eq!(name(13).as_deref(), Ok("unknown status"));
     }
 }

@@ -13,12 +13,14 @@ pub struct gd_model {
     _opaque: [u8; 0],
 }
 
-/// What a `gd_model` pointer points to.
+/// What a `gd_model` pointer points to. `'static`: the model may borrow
+/// the caller's weight bytes (a prepacked file), which the C contract of
+/// `gd_model_open` keeps valid until `gd_model_free`.
 #[repr(C)]
 #[derive(Debug)]
 pub(crate) struct ModelHandle {
     tag: u64,
-    pub(crate) model: Model,
+    pub(crate) model: Model<'static>,
 }
 
 impl Opaque for gd_model {
@@ -86,15 +88,21 @@ impl gd_model_info {
 }
 
 /// Open a model from a converted weight file (`gaze-detr-convert`) of `len`
-/// bytes at `bytes` (any alignment); `*out` receives the model, or NULL on
-/// failure (`GD_ERR_MODEL` with the reason in `gd_last_error`).
+/// bytes at `bytes`; `*out` receives the model, or NULL on failure
+/// (`GD_ERR_MODEL` with the reason in `gd_last_error`; `GD_ERR_OUT_OF_MEMORY`
+/// when a plain file's weights do not fit in the heap).
 ///
 /// Lifetime: the `len` bytes at `bytes` must stay valid and unchanged until
 /// `gd_model_free` (a flash region, a mapped file, a buffer the caller
-/// keeps). Today's engine copies the weights at open, but a later version
-/// reads them in place, and this contract already allows that.
+/// keeps). A prepacked file (`gaze-detr-convert convert --layout packed`)
+/// is read in place: the model borrows every weight from these bytes and
+/// allocates only its small tables (well under 1 MiB for the paper model);
+/// its bytes must then start on a 64-byte boundary (e.g. a static array
+/// declared `_Alignas(64)`, a mapped file), or the open fails with
+/// `GD_ERR_ALIGNMENT` naming the misaligned tensor (never a silent copy). A
+/// plain file (any alignment) is decoded into allocated memory.
 ///
-/// Allocates the model (the decoded weights). `opts` may be NULL.
+/// `opts` may be NULL.
 ///
 /// # Safety
 /// `bytes` points to `len` readable bytes; `opts` is NULL or a valid
@@ -139,6 +147,8 @@ pub(crate) fn load_error(e: &LoadError) -> gd_status {
     match e {
         LoadError::BufferTooSmall { .. } => fail!(GD_ERR_BUFFER_TOO_SMALL, "{e}"),
         LoadError::Kernel(_) => fail!(GD_ERR_INTERNAL, "{e}"),
+        LoadError::OutOfMemory { .. } => fail!(GD_ERR_OUT_OF_MEMORY, "{e}"),
+        LoadError::Misaligned { .. } => fail!(GD_ERR_ALIGNMENT, "weight file rejected: {e}"),
         _ => fail!(GD_ERR_MODEL, "weight file rejected: {e}"),
     }
 }
@@ -186,5 +196,5 @@ pub unsafe extern "C" fn gd_model_query(model: *const gd_model, info: *mut gd_mo
 /// The header lets threads share a model: it must be `Sync`.
 const _: () = {
     const fn shared<T: Sync>() {}
-    shared::<Model>();
+    shared::<Model<'static>>();
 };

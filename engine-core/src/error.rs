@@ -63,6 +63,19 @@ pub enum LoadError {
     /// The caller's workspace memory is smaller than the plan
     /// (`Workspace::required_bytes`).
     BufferTooSmall { needed: usize, found: usize },
+    /// A prepacked file's layout (`format::packed::Layout`, a tensor's
+    /// stored length) is not the one this engine's kernels read.
+    Layout { what: &'static str },
+    /// A prepacked file's tensor does not start on an `align`-byte
+    /// boundary in memory (the bytes given to the loader must be aligned:
+    /// README, "Firmware embedding"); never copied silently.
+    Misaligned { name: Name, align: usize },
+    /// A prepacked file's tensor has non-zero bytes in its alignment
+    /// padding.
+    Padding { name: Name },
+    /// The allocator could not give `bytes` while loading (a plain file's
+    /// weights are decoded and packed into allocated memory).
+    OutOfMemory { bytes: usize },
 }
 
 impl fmt::Display for LoadError {
@@ -88,6 +101,14 @@ impl fmt::Display for LoadError {
             Self::BufferTooSmall { needed, found } => {
                 write!(f, "workspace memory holds {found} bytes, the model needs {needed} (Workspace::required_bytes)")
             }
+            Self::Layout { what } => write!(f, "bad prepacked layout: {what}"),
+            Self::Misaligned { name, align } => write!(
+                f,
+                "tensor `{name}` of a prepacked file is not {align}-byte aligned in memory (load the file from \
+                 {align}-byte aligned bytes)"
+            ),
+            Self::Padding { name } => write!(f, "tensor `{name}` has non-zero alignment padding"),
+            Self::OutOfMemory { bytes } => write!(f, "out of memory: cannot allocate {bytes} bytes while loading"),
         }
     }
 }
@@ -103,7 +124,10 @@ impl core::error::Error for LoadError {
 
 impl From<crate::kernels::KernelError> for LoadError {
     fn from(e: crate::kernels::KernelError) -> Self {
-        Self::Kernel(e)
+        match e {
+            crate::kernels::KernelError::OutOfMemory { bytes } => Self::OutOfMemory { bytes },
+            e => Self::Kernel(e),
+        }
     }
 }
 

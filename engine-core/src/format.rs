@@ -33,6 +33,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::LoadError;
 
+pub mod packed;
+
 /// Value of the `gaze_detr.format` metadata key.
 pub const FORMAT_NAME: &str = "gaze-detr-weights";
 /// Version of the file layout described here.
@@ -411,6 +413,34 @@ pub struct TensorSpec {
     pub name: String,
     /// Shape, row-major.
     pub shape: Vec<usize>,
+    /// How the model uses it (what a prepacked file stores in its place,
+    /// see [`packed`]).
+    pub role: Role,
+}
+
+/// How the model reads a tensor of the table: what decides its prepacked
+/// form ([`packed::packed_specs`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Role {
+    /// Values read as they are (norms, embeddings, scalars).
+    Values,
+    /// A convolution weight `[c_out, c_in, k, k]` with the stride and pad
+    /// of its layer: the GEMM's `A`; its bias follows.
+    Conv { stride: usize, pad: usize },
+    /// A linear weight `[out, in]` heading `stack` consecutive linear
+    /// layers (weight, bias pairs) over the same input, packed as one
+    /// GEMM `B` with their outputs side by side (1: alone); 0: a member
+    /// of the stack before it. Its bias follows.
+    Linear { stack: usize },
+    /// A weight `[out, in]` split by rows into two GEMM `B` operands of
+    /// `first` and `out - first` columns (attention's `in_proj`: q and k
+    /// together, v apart); its bias follows and splits likewise.
+    Split { first: usize },
+    /// The bias of the weight before it.
+    Bias,
+    /// The level embedding `[L, d]`: read only to build the position
+    /// table `[S, d]`, which a prepacked file stores instead.
+    LevelEmbed,
 }
 
 impl TensorSpec {
@@ -423,25 +453,32 @@ impl TensorSpec {
 struct Specs(Vec<TensorSpec>);
 
 impl Specs {
+    fn push(&mut self, name: String, shape: &[usize], role: Role) {
+        self.0.push(TensorSpec { name, shape: shape.to_vec(), role });
+    }
     fn copy(&mut self, name: String, shape: &[usize]) {
-        self.0.push(TensorSpec { name, shape: shape.to_vec() });
+        self.push(name, shape, Role::Values);
     }
     fn linear(&mut self, prefix: &str, out: usize, inp: usize) {
-        self.copy(format!("{prefix}.weight"), &[out, inp]);
-        self.copy(format!("{prefix}.bias"), &[out]);
+        self.linear_in(prefix, out, inp, 1);
+    }
+    /// A linear layer whose weight has role `Linear { stack }`.
+    fn linear_in(&mut self, prefix: &str, out: usize, inp: usize, stack: usize) {
+        self.push(format!("{prefix}.weight"), &[out, inp], Role::Linear { stack });
+        self.push(format!("{prefix}.bias"), &[out], Role::Bias);
     }
     fn norm(&mut self, prefix: &str, d: usize) {
         self.copy(format!("{prefix}.weight"), &[d]);
         self.copy(format!("{prefix}.bias"), &[d]);
     }
-    fn conv_bias(&mut self, prefix: &str, out: usize, inp: usize, k: usize) {
-        self.copy(format!("{prefix}.weight"), &[out, inp, k, k]);
-        self.copy(format!("{prefix}.bias"), &[out]);
+    fn conv_bias(&mut self, prefix: &str, out: usize, inp: usize, k: usize, stride: usize, pad: usize) {
+        self.push(format!("{prefix}.weight"), &[out, inp, k, k], Role::Conv { stride, pad });
+        self.push(format!("{prefix}.bias"), &[out], Role::Bias);
     }
     /// Convolution (no bias in PyTorch) with its frozen BN folded in by
     /// the converter: the weight, and the bias the folding creates.
-    fn conv_bn(&mut self, conv: &str, out: usize, inp: usize, k: usize) {
-        self.conv_bias(conv, out, inp, k);
+    fn conv_bn(&mut self, conv: &str, out: usize, inp: usize, k: usize, stride: usize, pad: usize) {
+        self.conv_bias(conv, out, inp, k, stride, pad);
     }
     fn mlp(&mut self, prefix: &str, dims: &[usize]) {
         for (j, w) in dims.windows(2).enumerate() {
@@ -450,9 +487,11 @@ impl Specs {
             }
         }
     }
+    /// Multi-scale deformable attention: the offsets and the attention
+    /// logits read the same query, so the model stacks them into one GEMM.
     fn msda(&mut self, prefix: &str, d: usize, heads: usize, levels: usize, points: usize) {
-        self.linear(&format!("{prefix}.sampling_offsets"), heads * levels * points * 2, d);
-        self.linear(&format!("{prefix}.attention_weights"), heads * levels * points, d);
+        self.linear_in(&format!("{prefix}.sampling_offsets"), heads * levels * points * 2, d, 2);
+        self.linear_in(&format!("{prefix}.attention_weights"), heads * levels * points, d, 0);
         self.linear(&format!("{prefix}.value_proj"), d, d);
         self.linear(&format!("{prefix}.output_proj"), d, d);
     }
@@ -499,17 +538,20 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
     let d = cfg.d_model;
     let w = cfg.backbone_width;
     // ResNet-50 body with folded BN.
-    s.conv_bn(&format!("{}.conv1", names::BODY), w, 3, 7);
+    s.conv_bn(&format!("{}.conv1", names::BODY), w, 3, 7, 2, 3);
     let mut inplanes = w;
     for (si, &nb) in cfg.backbone_blocks.iter().enumerate() {
         let planes = w << si;
         for b in 0..nb {
             let p = names::block(si + 1, b);
-            s.conv_bn(&format!("{p}.conv1"), planes, inplanes, 1);
-            s.conv_bn(&format!("{p}.conv2"), planes, planes, 3);
-            s.conv_bn(&format!("{p}.conv3"), planes * 4, planes, 1);
+            // torchvision's ResNet-50 (v1.5): the stride of a stage's first
+            // block sits on its 3x3 and on the downsample branch.
+            let st = if b == 0 && si > 0 { 2 } else { 1 };
+            s.conv_bn(&format!("{p}.conv1"), planes, inplanes, 1, 1, 0);
+            s.conv_bn(&format!("{p}.conv2"), planes, planes, 3, st, 1);
+            s.conv_bn(&format!("{p}.conv3"), planes * 4, planes, 1, 1, 0);
             if b == 0 {
-                s.conv_bn(&format!("{p}.downsample.0"), planes * 4, inplanes, 1);
+                s.conv_bn(&format!("{p}.downsample.0"), planes * 4, inplanes, 1, st, 0);
             }
             inplanes = planes * 4;
         }
@@ -520,22 +562,22 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
     for l in 0..cfg.num_levels {
         let p = names::input_proj(l);
         if let Some(&c) = chans.get(l) {
-            s.conv_bias(&format!("{p}.0"), d, c, 1);
+            s.conv_bias(&format!("{p}.0"), d, c, 1, 1, 0);
         } else {
-            s.conv_bias(&format!("{p}.0"), d, inc, 3);
+            s.conv_bias(&format!("{p}.0"), d, inc, 3, 2, 1);
             inc = d;
         }
         s.norm(&format!("{p}.1"), d);
     }
     if cfg.modules.priority_head {
-        s.conv_bias("priority_head.0", d, d, 3);
+        s.conv_bias("priority_head.0", d, d, 3, 1, 1);
         s.norm("priority_head.1", d);
-        s.conv_bias("priority_head.3", 1, d, 1);
+        s.conv_bias("priority_head.3", 1, d, 1, 1, 0);
     }
     if cfg.modules.rpfm {
         s.copy(String::from("rpfm.gamma"), &[cfg.num_levels]);
     }
-    s.copy(String::from("transformer.level_embed"), &[cfg.num_levels, d]);
+    s.push(String::from("transformer.level_embed"), &[cfg.num_levels, d], Role::LevelEmbed);
     for i in 0..cfg.enc_layers {
         let p = names::enc_layer(i);
         s.msda(&format!("{p}.self_attn"), d, cfg.nheads, cfg.num_levels, cfg.enc_points);
@@ -558,8 +600,8 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
         let p = names::dec_layer(i);
         s.msda(&format!("{p}.cross_attn"), d, cfg.nheads, cfg.num_levels, cfg.dec_points);
         s.norm(&format!("{p}.norm1"), d);
-        s.copy(format!("{p}.self_attn.in_proj_weight"), &[3 * d, d]);
-        s.copy(format!("{p}.self_attn.in_proj_bias"), &[3 * d]);
+        s.push(format!("{p}.self_attn.in_proj_weight"), &[3 * d, d], Role::Split { first: 2 * d });
+        s.push(format!("{p}.self_attn.in_proj_bias"), &[3 * d], Role::Bias);
         s.linear(&format!("{p}.self_attn.out_proj"), d, d);
         s.norm(&format!("{p}.norm2"), d);
         s.linear(&format!("{p}.linear1"), cfg.dim_feedforward, d);

@@ -491,9 +491,9 @@ fn half_stored_weights_match_f32_stored_bit_for_bit() {
         let bias = rand_vec(n, seed + 3);
         let pb = PackedB::from_nk(&w, n, k).unwrap();
         let exps: Vec<i32> = (0..n).map(col_exp).collect();
-        let pb16 = pb.clone().into_f16_cols(&exps);
+        let pb16 = pb.clone().into_f16_cols(&exps).unwrap();
         let pa = PackedA::from_rows(&a, m, k).unwrap();
-        let pa16 = pa.clone().into_f16(25);
+        let pa16 = pa.clone().into_f16(25).unwrap();
         assert!(pb16.is_f16() && pa16.is_f16() && !pb.is_f16());
         // Half the bytes, plus one f32 factor per (padded) column of B / for A.
         assert_eq!(pb16.bytes(), pb.bytes() / 2 + n.div_ceil(16) * 16 * 4);
@@ -568,9 +568,9 @@ fn avx512_gemm_gives_the_avx2_bits() {
         let ldc = n + 3;
         let res = rand_vec(m * ldc, seed + 4);
         let pb = PackedB::from_nk(&w, n, k).unwrap();
-        let pb16 = pb.clone().into_f16(3);
+        let pb16 = pb.clone().into_f16(3).unwrap();
         let pa = PackedA::from_rows(&a, m, k).unwrap();
-        let pa16 = pa.clone().into_f16(-2);
+        let pa16 = pa.clone().into_f16(-2).unwrap();
         let aops = [AOp::Rows { a: &a, lda: k }, AOp::Packed(&pa), AOp::Packed(&pa16)];
         let bops = [BOp::Packed(&pb), BOp::Packed(&pb16), BOp::Nk { b: &w, ldb: k }, BOp::Kn { b: &wt, ldb: n }];
         let epis = [
@@ -1181,9 +1181,9 @@ fn simd_gemm_gives_the_fma_chain_bits() {
             let ldc = n + 3;
             let res = rand_vec(m * ldc, seed + 4);
             let pb = PackedB::from_nk(&w, n, k).unwrap();
-            let pb16 = pb.clone().into_f16(3);
+            let pb16 = pb.clone().into_f16(3).unwrap();
             let pa = PackedA::from_rows(&a, m, k).unwrap();
-            let pa16 = pa.clone().into_f16(-2);
+            let pa16 = pa.clone().into_f16(-2).unwrap();
             let mut panels = vec![f32::NAN; n.div_ceil(16) * 16 * k];
             panels_from_nk(&w, k, n, k, &mut panels).unwrap();
             let aops: Vec<AOp<'_>> =

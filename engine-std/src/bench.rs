@@ -12,7 +12,7 @@ use serde_json::{json, Map, Value};
 use crate::error::{Error, Result};
 use crate::frames::FramePixels;
 use crate::json::f64_value;
-use crate::model_file::{load_model_with, Weights};
+use crate::model_file::{WeightFile, Weights};
 use crate::threads::{host_options, kernels_name, Pool};
 
 /// Usage of `gaze-detr bench`.
@@ -105,7 +105,8 @@ fn median(v: &mut [f64]) -> f64 {
 
 /// Run the benchmark; prints the report on stdout.
 pub fn bench(args: &BenchArgs) -> Result<Value> {
-    let lm = load_model_with(&args.weights, &engine_core::LoadOptions { winograd: args.winograd })?;
+    let wf = WeightFile::open(&args.weights)?;
+    let lm = wf.load_with(&engine_core::LoadOptions { winograd: args.winograd })?;
     let model = &lm.model;
     let pool = Pool::new(args.threads.max(1));
     let mut ws = Workspace::with_threads(model, pool.threads());

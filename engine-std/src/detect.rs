@@ -13,7 +13,7 @@ use crate::draw::Canvas;
 use crate::error::{Error, Result, EXIT_PARTIAL};
 use crate::frames::{collect_inputs, draw_scale, FramePixels, Window};
 use crate::json::{f32_value, write_pretty};
-use crate::model_file::{human_bytes, load_model_with, Weights};
+use crate::model_file::{human_bytes, WeightFile, Weights};
 use crate::progress::Progress;
 use crate::runner::{run_indexed, Worker};
 use crate::visual::{render_detections, render_priority};
@@ -210,7 +210,8 @@ pub fn detect(args: &DetectArgs) -> Result<DetectSummary> {
     for p in [&json_path, &record_path] {
         crate::writable::check_file(p)?;
     }
-    let lm = load_model_with(&args.weights, &engine_core::LoadOptions { winograd: args.winograd })?;
+    let wf = WeightFile::open(&args.weights)?;
+    let lm = wf.load_with(&engine_core::LoadOptions { winograd: args.winograd })?;
     let model = &lm.model;
     let cfg = model.config();
     let ids: Option<HashMap<String, Value>> = match &args.annotations {
@@ -333,7 +334,7 @@ pub fn detect(args: &DetectArgs) -> Result<DetectSummary> {
     Ok(summary)
 }
 
-fn print_summary(args: &DetectArgs, lm: &crate::model_file::LoadedModel, s: &DetectSummary) {
+fn print_summary(args: &DetectArgs, lm: &crate::model_file::LoadedModel<'_>, s: &DetectSummary) {
     let cfg = lm.model.config();
     let n = s.frames.len();
     let infer: f64 = s.frames.iter().map(|f| f.infer_s).sum();

@@ -10,7 +10,7 @@ use safetensors::tensor::{Dtype, TensorView};
 
 use crate::error::{Error, Result};
 use crate::frames::{FramePixels, Window};
-use crate::model_file::{load_model, Weights};
+use crate::model_file::{WeightFile, Weights};
 
 /// One captured stage.
 #[derive(Clone, Debug)]
@@ -75,7 +75,8 @@ pub fn write_stages(stages: &[Stage], metadata: HashMap<String, String>, out: &P
 
 /// Run `dump`; returns the stages written.
 pub fn dump(args: &DumpArgs) -> Result<Vec<Stage>> {
-    let lm = load_model(&args.weights)?;
+    let wf = WeightFile::open(&args.weights)?;
+    let lm = wf.load()?;
     let model = &lm.model;
     let mut pixels = FramePixels::load(&args.image)?;
     if let Some(w) = args.window {

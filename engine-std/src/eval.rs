@@ -406,7 +406,8 @@ fn detect_for_eval(
     dir: &Path,
     args: &EvalArgs,
 ) -> Result<LoadedDetections> {
-    let lm = crate::model_file::load_model(weights)?;
+    let wf = crate::model_file::WeightFile::open(weights)?;
+    let lm = wf.load()?;
     let mut jobs: Vec<(usize, PathBuf)> = Vec::new();
     let mut missing = Vec::new();
     for (i, im) in gt.images.iter().enumerate() {

@@ -5,7 +5,7 @@ use std::fmt::Write as _;
 use engine_core::Workspace;
 
 use crate::error::Result;
-use crate::model_file::{human_bytes, load_model, LoadedModel, Weights};
+use crate::model_file::{human_bytes, LoadedModel, WeightFile, Weights};
 
 /// The paper's name for a module set.
 pub fn module_set_meaning(set: &str) -> &'static str {
@@ -20,7 +20,7 @@ pub fn module_set_meaning(set: &str) -> &'static str {
 }
 
 /// The `info` text of a loaded model.
-pub fn describe(lm: &LoadedModel) -> String {
+pub fn describe(lm: &LoadedModel<'_>) -> String {
     let cfg = lm.model.config();
     let ws = Workspace::new(&lm.model);
     let m = &cfg.modules;
@@ -124,7 +124,8 @@ impl FloorCharBoundary for String {
 
 /// Run `info`.
 pub fn info(weights: &Weights) -> Result<()> {
-    let lm = load_model(weights)?;
+    let wf = WeightFile::open(weights)?;
+    let lm = wf.load()?;
     crate::out!("{}", describe(&lm));
     Ok(())
 }

@@ -13,11 +13,12 @@ use engine_core::{LoadOptions, Model};
 use crate::error::{Error, Result};
 use crate::safetensors_header;
 
-/// A loaded model and what its file says about itself.
+/// A loaded model and what its file says about itself (borrowing its
+/// weights from the [`WeightFile`] when the file is prepacked).
 #[derive(Debug)]
-pub struct LoadedModel {
+pub struct LoadedModel<'a> {
     /// The engine model.
-    pub model: Model,
+    pub model: Model<'a>,
     /// Where it came from.
     pub path: PathBuf,
     /// Size of the file.
@@ -78,6 +79,79 @@ fn convert_hint(path: &Path) -> String {
     format!("convert it first: gaze-detr-convert convert {} model.safetensors", path.display())
 }
 
+/// 64 bytes aligned to 64: the unit of [`AlignedBytes`].
+#[derive(Clone, Copy, bytemuck::Zeroable, bytemuck::Pod)]
+#[repr(C, align(64))]
+struct Block([u8; 64]);
+
+/// Bytes whose first one lies on a 64-byte boundary (what a prepacked
+/// file's model needs to borrow its weights, `format::packed::ALIGN`).
+pub struct AlignedBytes {
+    blocks: Vec<Block>,
+    len: usize,
+}
+
+impl std::fmt::Debug for AlignedBytes {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "AlignedBytes({} bytes)", self.len)
+    }
+}
+
+impl AlignedBytes {
+    /// `len` zero bytes, or `None` when the allocator has not that much.
+    pub fn zeroed(len: usize) -> Option<Self> {
+        let n = len.div_ceil(64);
+        let mut blocks = Vec::new();
+        blocks.try_reserve_exact(n).ok()?;
+        blocks.resize(n, Block([0; 64]));
+        Some(Self { blocks, len })
+    }
+    /// A copy of `b`, aligned.
+    pub fn copy_of(b: &[u8]) -> Option<Self> {
+        let mut a = Self::zeroed(b.len())?;
+        a.as_mut().copy_from_slice(b);
+        Some(a)
+    }
+    fn as_mut(&mut self) -> &mut [u8] {
+        let len = self.len;
+        let all: &mut [u8] = bytemuck::cast_slice_mut(&mut self.blocks);
+        &mut all[..len]
+    }
+}
+
+impl std::ops::Deref for AlignedBytes {
+    type Target = [u8];
+    fn deref(&self) -> &[u8] {
+        let all: &[u8] = bytemuck::cast_slice(&self.blocks);
+        &all[..self.len]
+    }
+}
+
+/// A weight file read into aligned memory; [`WeightFile::load`] gives the
+/// model, which borrows from it (a prepacked file) or not (a plain one).
+#[derive(Debug)]
+pub struct WeightFile {
+    /// Where it came from.
+    pub weights: Weights,
+    /// The whole file.
+    pub bytes: AlignedBytes,
+}
+
+impl WeightFile {
+    /// Read `w` (see [`read_weight_bytes`]).
+    pub fn open(w: &Weights) -> Result<Self> {
+        Ok(Self { weights: w.clone(), bytes: read_weight_bytes(w)? })
+    }
+    /// Validate and load the model (default options).
+    pub fn load(&self) -> Result<LoadedModel<'_>> {
+        self.load_with(&LoadOptions::default())
+    }
+    /// [`load`](Self::load) with the given options (`--no-winograd`).
+    pub fn load_with(&self, opts: &LoadOptions) -> Result<LoadedModel<'_>> {
+        load_from(&self.weights.path, &self.bytes, opts)
+    }
+}
+
 /// Read the whole of `r` into `buf` up to `len` bytes; fewer is an error.
 fn read_exact_into(r: &mut impl Read, buf: &mut Vec<u8>, len: u64, shown: &dyn std::fmt::Display) -> Result<()> {
     let want = usize::try_from(len)
@@ -102,7 +176,7 @@ fn read_exact_into(r: &mut impl Read, buf: &mut Vec<u8>, len: u64, shown: &dyn s
 /// prefix within the header cap (else: what the file is and how to convert
 /// it), a header whose tensors tile the data (each fault named), and then
 /// exactly the declared bytes, never more.
-pub fn read_weight_bytes(w: &Weights) -> Result<Vec<u8>> {
+pub fn read_weight_bytes(w: &Weights) -> Result<AlignedBytes> {
     let path = &w.path;
     let shown = path.display();
     let meta = std::fs::metadata(path).map_err(|e| Error::failed(format!("cannot read weights {shown}: {e}")))?;
@@ -159,21 +233,37 @@ pub fn read_weight_bytes(w: &Weights) -> Result<Vec<u8>> {
             convert_hint(path)
         )));
     }
-    read_exact_into(&mut f, &mut bytes, 8 + header_len + header.data_len, &shown)?;
-    Ok(bytes)
+    // The rest straight into aligned memory (the header bytes copied first).
+    let total = 8 + header_len + header.data_len;
+    let want = usize::try_from(total)
+        .map_err(|_| Error::failed(format!("weights {shown}: {total} bytes do not fit in memory")))?;
+    let mut out = AlignedBytes::zeroed(want)
+        .ok_or_else(|| Error::failed(format!("weights {shown}: cannot allocate {total} bytes")))?;
+    let dst = out.as_mut();
+    let have = bytes.len().min(want);
+    dst[..have].copy_from_slice(&bytes[..have]);
+    let mut at = have;
+    while at < want {
+        match f.read(&mut dst[at..]) {
+            Ok(0) => {
+                return Err(Error::failed(format!(
+                    "weights {shown}: not a usable gaze-detr weight file: the file ends after {at} bytes, its header \
+                     declares {total}"
+                )))
+            }
+            Ok(n) => at += n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(Error::failed(format!("cannot read weights {shown}: {e}"))),
+        }
+    }
+    Ok(out)
 }
 
-/// Read and validate a converted weight file (default load options).
-pub fn load_model(w: &Weights) -> Result<LoadedModel> {
-    load_model_with(w, &LoadOptions::default())
-}
-
-/// [`load_model`] with the given load options (`--no-winograd`).
-pub fn load_model_with(w: &Weights, opts: &LoadOptions) -> Result<LoadedModel> {
-    let path = &w.path;
+/// Validate and load a converted weight file read into `bytes` (a
+/// prepacked file's model borrows its weights from them).
+pub fn load_from<'a>(path: &Path, bytes: &'a [u8], opts: &LoadOptions) -> Result<LoadedModel<'a>> {
     let shown = path.display();
-    let bytes = read_weight_bytes(w)?;
-    let model = Model::from_bytes_with(&bytes, opts).map_err(|e| {
+    let model = Model::from_bytes_with(bytes, opts).map_err(|e| {
         let hint = match e {
             engine_core::LoadError::Metadata { .. } | engine_core::LoadError::Safetensors { .. } => {
                 " (expected a file written by `gaze-detr-convert convert CHECKPOINT OUT`; a PyTorch \
@@ -184,7 +274,7 @@ pub fn load_model_with(w: &Weights, opts: &LoadOptions) -> Result<LoadedModel> {
         Error::failed(format!("weights {shown}: not a usable gaze-detr weight file: {e}{hint}"))
     })?;
     let (mut tensors, mut weight_bytes, mut metadata) = (0, 0, HashMap::new());
-    if let Ok((_, meta)) = safetensors::SafeTensors::read_metadata(&bytes) {
+    if let Ok((_, meta)) = safetensors::SafeTensors::read_metadata(bytes) {
         let infos = meta.tensors();
         tensors = infos.len();
         weight_bytes = infos.values().map(|t| t.data_offsets.1.saturating_sub(t.data_offsets.0)).sum();

@@ -27,7 +27,7 @@ use crate::error::{Error, Result, EXIT_PARTIAL};
 use crate::frame_source::{FrameSource, SourceFrame};
 use crate::frames::Window;
 use crate::json::{f32_value, f64_value, write_pretty};
-use crate::model_file::load_model;
+use crate::model_file::WeightFile;
 use crate::progress::Progress;
 use crate::threads::{host_options, Pool};
 
@@ -238,7 +238,8 @@ pub fn watch(args: &WatchArgs) -> Result<WatchSummary> {
     };
     let src = FrameSource::open(&args.source, args.raw)?;
     let total = src.len_hint(&args.source);
-    let lm = load_model(&args.weights)?;
+    let wf = WeightFile::open(&args.weights)?;
+    let lm = wf.load()?;
     let model = &lm.model;
     let events_file = std::fs::File::create(&args.events)
         .map_err(|e| Error::failed(format!("cannot create {}: {e}", args.events.display())))?;
@@ -488,7 +489,7 @@ fn latency_line(v: &[f64]) -> String {
     )
 }
 
-fn print_summary(args: &WatchArgs, lm: &crate::model_file::LoadedModel, s: &WatchSummary) {
+fn print_summary(args: &WatchArgs, lm: &crate::model_file::LoadedModel<'_>, s: &WatchSummary) {
     let cfg = lm.model.config();
     let [ih, iw] = cfg.input_size;
     let t = &args.tracker;

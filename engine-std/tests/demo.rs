@@ -9,7 +9,8 @@ use common::*;
 #[test]
 fn demo_model_runs_the_readme_command() {
     let demo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo-tiny-m4.safetensors");
-    let model = engine_core::Model::from_bytes(&std::fs::read(&demo).unwrap()).unwrap_or_else(|e| {
+    let demo_bytes = std::fs::read(&demo).unwrap();
+    let model = engine_core::Model::from_bytes(&demo_bytes).unwrap_or_else(|e| {
         panic!(
             "{}: {e}\nregenerate it: gaze-detr-convert convert golden-tests/data/tiny/tiny_m4/model.safetensors \
              engine-std/assets/demo-tiny-m4.safetensors --nheads 4 --input-size 128x128 --num-select 40",
@@ -17,7 +18,8 @@ fn demo_model_runs_the_readme_command() {
         )
     });
     // It is tiny_m4 as the converter writes it today.
-    let fresh = engine_core::Model::from_bytes(&convert_case("tiny_m4", &tiny_options())).unwrap();
+    let fresh_bytes = convert_case("tiny_m4", &tiny_options());
+    let fresh = engine_core::Model::from_bytes(&fresh_bytes).unwrap();
     assert_eq!(model.config(), fresh.config(), "the demo model is stale: regenerate it (see above)");
     assert_eq!(model.config().modules.module_set(), "M4");
 

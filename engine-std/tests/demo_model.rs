@@ -27,7 +27,8 @@ fn iou(a: [f32; 4], b: [f32; 4]) -> f64 {
 #[test]
 fn demo_model_matches_pytorch_on_the_example_frames() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
-    let model = Model::from_bytes(&std::fs::read(dir.join("gaze-detr-demo-m4.safetensors")).unwrap()).unwrap();
+    let bytes = std::fs::read(dir.join("gaze-detr-demo-m4.safetensors")).unwrap();
+    let model = Model::from_bytes(&bytes).unwrap();
     let mut ws = Workspace::new(&model);
     let expected: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("expected.torch.json")).unwrap()).unwrap();

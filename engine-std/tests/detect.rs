@@ -37,8 +37,8 @@ fn as_frame(p: &Px) -> Frame<'_> {
     }
 }
 
-fn load(p: &Path) -> Model {
-    Model::from_bytes(&std::fs::read(p).unwrap()).unwrap()
+fn load(p: &Path) -> Model<'static> {
+    Model::from_plain_bytes(&std::fs::read(p).unwrap(), &engine_core::LoadOptions::default()).unwrap()
 }
 
 fn close(a: f64, b: f64, tol: f64) -> bool {
@@ -268,7 +268,7 @@ fn window_equals_the_engines_window() {
     let plain = weights("tiny_m2");
     let mut opts = tiny_options();
     opts.u16_window = Some([lo, hi]);
-    let windowed = Model::from_bytes(&convert_case("tiny_m2", &opts)).unwrap();
+    let windowed = Model::from_plain_bytes(&convert_case("tiny_m2", &opts), &engine_core::LoadOptions::default()).unwrap();
     let out = tmp("detect_window");
     let dump = out.join("stages.safetensors");
     gaze_detr(&[

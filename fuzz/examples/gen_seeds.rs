@@ -28,11 +28,20 @@ fn main() -> std::io::Result<()> {
         // Converted files: M0..M4 in f32 with shared heads, M4 also in f16
         // with per-layer heads.
         let cfg = small_config(modules, WeightDtype::F32, true);
-        write(&root.join("load_model"), &format!("{name}_f32.safetensors"), &converted_file(&cfg, seed))?;
+        let plain = converted_file(&cfg, seed);
+        write(&root.join("load_model"), &format!("{name}_f32.safetensors"), &plain)?;
+        if name == "m0" || name == "m4" {
+            // The same files prepacked, for the `prepacked` target.
+            let packed = engine_core::Model::prepack(&plain, true).map_err(std::io::Error::other)?;
+            write(&root.join("prepacked"), &format!("{name}_f32.safetensors"), &packed)?;
+        }
         if name == "m4" {
             let mut cfg = small_config(modules, WeightDtype::F16, false);
             cfg.u16_window = Some([1000.0, 9000.0]);
-            write(&root.join("load_model"), &format!("{name}_f16_unshared.safetensors"), &converted_file(&cfg, seed))?;
+            let plain = converted_file(&cfg, seed);
+            write(&root.join("load_model"), &format!("{name}_f16_unshared.safetensors"), &plain)?;
+            let packed = engine_core::Model::prepack(&plain, true).map_err(std::io::Error::other)?;
+            write(&root.join("prepacked"), &format!("{name}_f16_unshared.safetensors"), &packed)?;
         }
         // DINO-shaped state dicts for the converter.
         if name == "m0" || name == "m4" {

@@ -61,6 +61,36 @@ pub fn model_bytes(data: &[u8]) {
     // The converter's validator and `inspect` read converted files too.
     let _ = converters::check_converted(data);
     let _ = InputKind::detect(data);
+    run_loaded(data);
+}
+
+/// `data` copied to a 64-byte boundary plus `shift` bytes: what a
+/// prepacked file's loader needs, whatever alignment the fuzzer's buffer
+/// has. Returns the buffer and where the copy starts.
+fn aligned_copy(data: &[u8], shift: usize) -> (Vec<u8>, usize) {
+    let mut buf = vec![0u8; data.len() + shift + 128];
+    let start = buf.as_ptr().align_offset(64) + shift;
+    buf[start..start + data.len()].copy_from_slice(data);
+    (buf, start)
+}
+
+/// Target `prepacked`: arbitrary bytes as a prepacked weight file (seeds:
+/// prepacked tiny files, `Model::prepack`), loaded from 64-byte aligned
+/// memory: every offset, length, alignment and layout field a mutation
+/// reaches must give a typed `LoadError`, or a model that plans and runs.
+/// The same bytes 4 bytes off the boundary must never load as a prepacked
+/// model (they may load as a plain file, which is read at any alignment).
+pub fn prepacked(data: &[u8]) {
+    let (buf, start) = aligned_copy(data, 0);
+    run_loaded(&buf[start..start + data.len()]);
+    let (buf, start) = aligned_copy(data, 4);
+    if let Ok(m) = Model::from_bytes(&buf[start..start + data.len()]) {
+        assert!(!m.is_prepacked(), "a prepacked model loaded from misaligned bytes");
+    }
+}
+
+/// Load `data`; if it loads, plan a workspace and run a frame.
+fn run_loaded(data: &[u8]) {
     let Ok(model) = Model::from_bytes(data) else {
         return;
     };
@@ -244,7 +274,7 @@ pub fn stored_zip(entries: &[(&str, &[u8])]) -> Vec<u8> {
 }
 
 struct Loaded {
-    model: Model,
+    model: Model<'static>,
     ws: Workspace<'static>,
 }
 
@@ -256,7 +286,7 @@ fn tiny(which: usize) -> &'static Mutex<Loaded> {
                 Ok(c) => c.bytes,
                 Err(e) => panic!("tiny fixture does not convert: {e}"),
             };
-            let model = match Model::from_bytes(&file) {
+            let model = match Model::from_plain_bytes(&file, &engine_core::LoadOptions::default()) {
                 Ok(m) => m,
                 Err(e) => panic!("converted tiny fixture does not load: {e}"),
             };

@@ -162,7 +162,8 @@ fn bad_frames_are_typed_errors() {
     assert!(matches!(e, InferError::FrameTooLarge { .. }), "{e}");
     // A workspace planned for another model.
     let c = list_cases(Suite::Tiny).unwrap().into_iter().find(|c| c.name == "tiny_m0").unwrap();
-    let other = Model::from_bytes(&convert_case(&c, &c.model_safetensors_path()).unwrap()).unwrap();
+    let other_bytes = convert_case(&c, &c.model_safetensors_path()).unwrap();
+    let other = Model::from_bytes(&other_bytes).unwrap();
     let e = infer(&other, &mut ws, &Frame { width: 4, height: 3, pixels: Pixels::Gray8(&px) }).unwrap_err();
     assert_eq!(e, InferError::WorkspaceMismatch);
     // One-pixel and extreme-aspect frames work.

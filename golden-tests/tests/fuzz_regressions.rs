@@ -21,8 +21,9 @@ mod harness;
 type Target = fn(&[u8]);
 
 /// Every fuzz target and its harness entry point (`fuzz/fuzz_targets/*.rs`).
-const TARGETS: [(&str, Target); 6] = [
+const TARGETS: [(&str, Target); 7] = [
     ("load_model", harness::model_bytes),
+    ("prepacked", harness::prepacked),
     ("safetensors_convert", harness::safetensors),
     ("pth_reader", harness::pth),
     ("pth_pickle", |d| {
@@ -93,6 +94,13 @@ fn committed_seeds_are_valid_and_do_not_crash() {
         let e = Model::from_bytes(&std::fs::read(&f).unwrap()).err();
         assert!(e.is_none(), "{}: {e:?} (stale seed?)", f.display());
     }
+    // The prepacked seeds are what `Model::prepack` makes of the
+    // `load_model` seeds today (regenerate with gen_seeds otherwise).
+    for f in files_in(&seeds.join("prepacked")) {
+        let plain = seeds.join("load_model").join(f.file_name().unwrap());
+        let want = Model::prepack(&std::fs::read(&plain).unwrap(), true).unwrap();
+        assert!(std::fs::read(&f).unwrap() == want, "{}: stale prepacked seed", f.display());
+    }
     for f in files_in(&seeds.join("safetensors_convert")) {
         let r = converters::convert(
             &std::fs::read(&f).unwrap(),
@@ -116,7 +124,8 @@ fn committed_seeds_are_valid_and_do_not_crash() {
 #[test]
 fn huge_finite_weights_run_to_non_finite_scores_without_panicking() {
     let f = repo().join("golden-tests/tests/data/fuzz/load_model/huge_finite_weights.safetensors");
-    let model = Model::from_bytes(&std::fs::read(f).unwrap()).unwrap();
+    let bytes = std::fs::read(f).unwrap();
+    let model = Model::from_bytes(&bytes).unwrap();
     let mut ws = engine_core::Workspace::new(&model);
     let px = [97u8; 16 * 12];
     let out = engine_core::infer(

@@ -10,7 +10,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use engine_core::{infer, Model, Workspace};
+use engine_core::{infer, LoadOptions, Model, Workspace};
 use golden_tests::engine_check::{convert_case, write_full_source, FramePixels};
 use golden_tests::fixtures::{list_cases, Case, Suite};
 
@@ -112,7 +112,7 @@ fn inference_performs_no_heap_allocation() {
     drop(v);
     assert!(ALLOCS.load(Ordering::SeqCst) >= 1, "the counting allocator does not count");
 
-    let load = |c: &Case| Model::from_bytes(&weights(c)).unwrap();
+    let load = |c: &Case| Model::from_plain_bytes(&weights(c), &LoadOptions::default()).unwrap();
     let (n, gate) = allocations_of_infer(&load(&case("tiny_m0")), "thermal8");
     assert_eq!((n, gate), (0, None), "M0: allocations during infer");
     let (n, gate) = allocations_of_infer(&load(&case("tiny_m4")), "thermal8");

@@ -2,7 +2,7 @@
 //! Arguments are parsed with std only (a dozen `--flag value` options do not
 //! justify a dependency).
 
-use std::io::BufWriter;
+use std::io::{BufWriter, Write as _};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
@@ -58,6 +58,10 @@ re-zipped with deflate) or a .safetensors state dict, wrappers' key prefixes
 
 options (defaults from the inference contract):
   --dtype f32|f16            weight dtype of OUT (f32)
+  --layout plain|packed      tensor layout of OUT (plain): packed writes the
+                             kernels' panels (BN folded, Winograd filters,
+                             64-byte aligned), read in place by the engine
+  --no-winograd              with --layout packed: no Winograd filters
   --input-size HxW           model input, e.g. 512x512 (512x512)
   --num-select N             detections kept by post-processing (300)
   --select model|ema|KEY     which dict of a .pth holds the state dict (auto:
@@ -140,6 +144,7 @@ fn parse_args(args: &[String]) -> Result<Parsed, Usage> {
     let mut opts = ConvertOptions::default();
     let mut positional = Vec::new();
     let mut mean_std = (false, false);
+    let mut no_winograd = false;
     let mut i = 0;
     while i < args.len() {
         let arg = &args[i];
@@ -154,6 +159,10 @@ fn parse_args(args: &[String]) -> Result<Parsed, Usage> {
         };
         if flag == "--allow-unknown" {
             opts.allow_unknown = true;
+            continue;
+        }
+        if flag == "--no-winograd" {
+            no_winograd = true;
             continue;
         }
         let value = match inline {
@@ -171,6 +180,13 @@ fn parse_args(args: &[String]) -> Result<Parsed, Usage> {
                     "f32" | "F32" | "float32" => WeightDtype::F32,
                     "f16" | "F16" | "float16" => WeightDtype::F16,
                     _ => return Err(Usage(format!("--dtype: `{v}` is not f32 or f16"))),
+                }
+            }
+            "--layout" => {
+                opts.layout = match v {
+                    "plain" => converters::WeightLayout::Plain,
+                    "packed" => converters::WeightLayout::Packed { winograd: true },
+                    _ => return Err(Usage(format!("--layout: `{v}` is not plain or packed"))),
                 }
             }
             "--input-size" => opts.input_size = parse_size(&flag, v)?,
@@ -209,6 +225,12 @@ fn parse_args(args: &[String]) -> Result<Parsed, Usage> {
     if mean_std.0 != mean_std.1 {
         return Err(Usage("--mean and --std go together".into()));
     }
+    if no_winograd {
+        match opts.layout {
+            converters::WeightLayout::Packed { .. } => opts.layout = converters::WeightLayout::Packed { winograd: false },
+            converters::WeightLayout::Plain => return Err(Usage("--no-winograd goes with --layout packed".into())),
+        }
+    }
     Ok(Parsed { positional, opts })
 }
 
@@ -240,7 +262,17 @@ fn run_convert(input: &Path, output: &Path, mut opts: ConvertOptions) -> Result<
     let tmp = PathBuf::from(tmp);
     let result = (|| -> Result<_, Failure> {
         let file = std::fs::File::create(&tmp).map_err(|e| Failure::Io(format!("{}: {e}", tmp.display())))?;
-        let sink = BufWriter::with_capacity(1 << 20, file);
+        let mut sink = BufWriter::with_capacity(1 << 20, file);
+        if let converters::WeightLayout::Packed { .. } = opts.layout {
+            // Prepacking runs the engine's loaders over the whole plain
+            // file: built in memory, then written at once.
+            let sd = read_source(&bytes, kind, &opts)?;
+            let c = converters::convert_state_dict(sd, sha, &opts)?;
+            sink.write_all(&c.bytes)
+                .and_then(|()| sink.flush())
+                .map_err(|e| Failure::Io(format!("{}: {e}", tmp.display())))?;
+            return Ok((c.config, c.report));
+        }
         // The output streams to disk tensor by tensor.
         let (config, report, _) = match kind {
             // A .pth's tensors are copied out of the archive: free the file

@@ -69,6 +69,9 @@ pub use norm::{group_norm, layer_norm_rows, layer_norm_rows_into};
 pub use packed::{
     gemm, panels_from_kn, panels_from_nk, panels_len, AOp, BOp, Bias, Epilogue, PackedA, PackedB, Patches,
 };
+pub use prepack::StoreView;
+pub(crate) use micro::{MR, NR};
+pub(crate) use prepack::try_collect;
 pub use pool::{max_pool2d_3x3_s2_p1, max_pool2d_out_dim};
 pub use resize::{resize_bilinear, resize_bilinear_planned, ResizeAxis, ResizePlan};
 pub use sample::{sample_sum, Level};
@@ -88,6 +91,9 @@ pub enum KernelError {
     Shape { kernel: &'static str, what: &'static str, expected: usize, got: usize },
     /// A size computed from the dimensions does not fit in `usize`.
     Overflow { kernel: &'static str },
+    /// The allocator could not give `bytes` (a constructor packing a
+    /// plain weight file's operand at load; kernel calls never allocate).
+    OutOfMemory { bytes: usize },
 }
 
 impl fmt::Display for KernelError {
@@ -99,6 +105,7 @@ impl fmt::Display for KernelError {
             KernelError::Overflow { kernel } => {
                 write!(f, "{kernel}: size computation overflows usize")
             }
+            KernelError::OutOfMemory { bytes } => write!(f, "out of memory: cannot allocate {bytes} bytes"),
         }
     }
 }

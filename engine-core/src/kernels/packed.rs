@@ -116,7 +116,7 @@ pub enum AOp<'a> {
     /// `A[i][p] = a[i*lda + p]`.
     Rows { a: &'a [f32], lda: usize },
     /// Prepacked.
-    Packed(&'a PackedA),
+    Packed(&'a PackedA<'a>),
 }
 
 /// The `B` operand.
@@ -127,7 +127,7 @@ pub enum BOp<'a> {
     /// `B[p][j] = b[j*ldb + p]`.
     Nk { b: &'a [f32], ldb: usize },
     /// Prepacked.
-    Packed(&'a PackedB),
+    Packed(&'a PackedB<'a>),
     /// Already in the panel layout, written so by the caller (the Winograd
     /// input transform): panel `q` (columns `16q .. 16q+16`, zero past
     /// `n`) is `k` rows of 16 floats from `b[q * stride]`,

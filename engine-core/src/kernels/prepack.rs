@@ -5,7 +5,7 @@
 //! [`super::packed`]). The panel layout here is the one the microkernels
 //! read; the driver asks for micro-panels through `micro`.
 
-use alloc::vec;
+use alloc::borrow::Cow;
 use alloc::vec::Vec;
 
 use super::f16::pow2;
@@ -21,10 +21,12 @@ struct Aligned {
 }
 
 impl Aligned {
-    fn zeros(len: usize) -> Self {
-        let buf = vec![0.0f32; len + 16];
+    /// `len` zeros; a typed error, not an abort, when the allocator has
+    /// not that much (issue 17: plain files still allocate at load).
+    fn zeros(len: usize) -> Result<Self, KernelError> {
+        let buf = try_zeroed::<f32>(len.checked_add(16).ok_or(KernelError::Overflow { kernel: "Aligned::zeros" })?)?;
         let off = buf.as_ptr().align_offset(64).min(15);
-        Self { buf, off, len }
+        Ok(Self { buf, off, len })
     }
     fn as_slice(&self) -> &[f32] {
         &self.buf[self.off..self.off + self.len]
@@ -34,26 +36,87 @@ impl Aligned {
     }
 }
 
+/// `n` zeroed values, allocated fallibly ([`KernelError::OutOfMemory`]).
+pub(crate) fn try_zeroed<T: Clone + Default>(n: usize) -> Result<Vec<T>, KernelError> {
+    let mut v = Vec::new();
+    v.try_reserve_exact(n).map_err(|_| KernelError::OutOfMemory { bytes: n.saturating_mul(core::mem::size_of::<T>()) })?;
+    v.resize(n, T::default());
+    Ok(v)
+}
+
+/// The values of `it` (exactly `n` of them) collected fallibly.
+pub(crate) fn try_collect<T>(n: usize, it: impl Iterator<Item = T>) -> Result<Vec<T>, KernelError> {
+    let mut v = Vec::new();
+    v.try_reserve_exact(n).map_err(|_| KernelError::OutOfMemory { bytes: n.saturating_mul(core::mem::size_of::<T>()) })?;
+    v.extend(it.take(n));
+    Ok(v)
+}
+
 /// The values of a packed operand: f32, or IEEE half bits (an f16 weight
 /// file's weights, kept in half precision and widened block by block into
 /// the scratch by the driver, see [`super::f16`]) with power-of-two factors:
 /// one for a [`PackedA`], one per column for a [`PackedB`] (whose columns may
-/// come from several tensors, each with its own exponent).
+/// come from several tensors, each with its own exponent). Packed at load
+/// from a plain file (owned), or borrowed in place from a prepacked file
+/// (`format::packed`), whose tensors hold exactly these layouts.
 #[derive(Clone)]
-enum Store {
+enum Store<'a> {
     F32(Aligned),
+    /// A prepacked file's panels, borrowed.
+    F32Ref(&'a [f32]),
     /// `value = half * scale`.
     F16 {
-        bits: Vec<u16>,
-        scales: Vec<f32>,
+        bits: Cow<'a, [u16]>,
+        scales: Cow<'a, [f32]>,
     },
 }
 
-impl Store {
+/// The stored values of a packed operand, as they lie in memory (what a
+/// prepacked file holds, see `format::packed`).
+#[derive(Clone, Copy, Debug)]
+pub enum StoreView<'s> {
+    /// f32 panels.
+    F32(&'s [f32]),
+    /// Half bits and their power-of-two factors.
+    F16 { bits: &'s [u16], scales: &'s [f32] },
+}
+
+impl<'a> Store<'a> {
     fn bytes(&self) -> usize {
         match self {
             Store::F32(a) => a.len * 4,
+            Store::F32Ref(a) => a.len() * 4,
             Store::F16 { bits, scales } => bits.len() * 2 + scales.len() * 4,
+        }
+    }
+    fn view(&self) -> StoreView<'_> {
+        match self {
+            Store::F32(a) => StoreView::F32(a.as_slice()),
+            Store::F32Ref(a) => StoreView::F32(a),
+            Store::F16 { bits, scales } => StoreView::F16 { bits, scales },
+        }
+    }
+    /// Borrowed panels of `len` values (`scales`: `n_scales` factors for
+    /// half bits), checked against the layout.
+    fn borrowed(view: StoreView<'a>, len: usize, n_scales: usize) -> Result<Self, KernelError> {
+        const K: &str = "prepacked operand";
+        match view {
+            StoreView::F32(d) => {
+                exact(K, "panel values", len, d.len())?;
+                Ok(Store::F32Ref(d))
+            }
+            StoreView::F16 { bits, scales } => {
+                exact(K, "panel halves", len, bits.len())?;
+                exact(K, "scales", n_scales, scales.len())?;
+                Ok(Store::F16 { bits: Cow::Borrowed(bits), scales: Cow::Borrowed(scales) })
+            }
+        }
+    }
+    fn is_borrowed(&self) -> bool {
+        match self {
+            Store::F32(_) => false,
+            Store::F32Ref(_) => true,
+            Store::F16 { bits, scales } => matches!(bits, Cow::Borrowed(_)) && matches!(scales, Cow::Borrowed(_)),
         }
     }
     /// Element `i` of the packed layout, scaled by `scales[si]`. Only the
@@ -64,6 +127,7 @@ impl Store {
     fn get(&self, i: usize, si: usize) -> f32 {
         match self {
             Store::F32(a) => a.as_slice()[i],
+            Store::F32Ref(a) => a[i],
             Store::F16 { bits, scales } => half::f16::from_bits(bits[i]).to_f32() * scales[si],
         }
     }
@@ -72,6 +136,7 @@ impl Store {
     fn slice(&self, start: usize, len: usize, sc: core::ops::Range<usize>) -> Micro<'_> {
         match self {
             Store::F32(a) => Micro::F32(a.as_slice().get(start..start + len).unwrap_or(&[])),
+            Store::F32Ref(a) => Micro::F32(a.get(start..start + len).unwrap_or(&[])),
             Store::F16 { bits, scales } => {
                 Micro::F16(bits.get(start..start + len).unwrap_or(&[]), scales.get(sc).unwrap_or(&[]))
             }
@@ -80,20 +145,19 @@ impl Store {
     /// Store `value * 2^e(i)` rounded to half (nearest, ties to even), where
     /// `e(i)` = `exps[si(i)]`, and the factors `2^-e`: exact for values read
     /// from an f16 file with those exponents (`format::META_F16_EXPONENTS`).
-    fn into_f16(self, exps: &[i32], si: impl Fn(usize) -> usize) -> Self {
-        match self {
-            Store::F32(a) => {
-                let up: Vec<f32> = exps.iter().map(|&e| pow2(e)).collect();
-                let bits = a
-                    .as_slice()
-                    .iter()
-                    .enumerate()
-                    .map(|(i, &v)| half::f16::from_f32(v * up.get(si(i)).copied().unwrap_or(1.0)).to_bits())
-                    .collect();
-                Store::F16 { bits, scales: exps.iter().map(|&e| pow2(-e)).collect() }
-            }
-            h => h,
-        }
+    fn into_f16(self, exps: &[i32], si: impl Fn(usize) -> usize) -> Result<Self, KernelError> {
+        let src = match &self {
+            Store::F32(a) => a.as_slice(),
+            Store::F32Ref(a) => a,
+            Store::F16 { .. } => return Ok(self),
+        };
+        let up = try_collect(exps.len(), exps.iter().map(|&e| pow2(e)))?;
+        let bits = try_collect(
+            src.len(),
+            src.iter().enumerate().map(|(i, &v)| half::f16::from_f32(v * up.get(si(i)).copied().unwrap_or(1.0)).to_bits()),
+        )?;
+        let scales = try_collect(exps.len(), exps.iter().map(|&e| pow2(-e)))?;
+        Ok(Store::F16 { bits: Cow::Owned(bits), scales: Cow::Owned(scales) })
     }
 }
 
@@ -107,25 +171,53 @@ pub(super) enum Micro<'a> {
 /// A matrix `W` `[n, k]` (a PyTorch `Linear` weight `[out, in]`) packed as
 /// the `B = W^T` operand: `ceil(n / 16)` panels of `k x 16` (zero padded).
 #[derive(Clone)]
-pub struct PackedB {
-    data: Store,
+pub struct PackedB<'a> {
+    data: Store<'a>,
     n: usize,
     k: usize,
 }
 
-impl core::fmt::Debug for PackedB {
+impl core::fmt::Debug for PackedB<'_> {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         write!(f, "PackedB({} x {})", self.n, self.k)
     }
 }
 
-impl PackedB {
+impl<'a> PackedB<'a> {
+    /// Values in the packing of an `[n, k]` matrix: `ceil(n / 16)` panels
+    /// of `k x 16`.
+    pub fn packed_len(n: usize, k: usize) -> Result<usize, KernelError> {
+        const K: &str = "PackedB::packed_len";
+        mul(K, mul(K, n.div_ceil(NR), k)?, NR)
+    }
+
+    /// Factors of a half operand: one per column of its panels.
+    pub fn scales_len(n: usize) -> usize {
+        n.div_ceil(NR).saturating_mul(NR)
+    }
+
+    /// An `[n, k]` operand over values already in its packed layout (a
+    /// prepacked file's tensor, borrowed): [`packed_len`](Self::packed_len)
+    /// values, and for half bits [`scales_len`](Self::scales_len) factors.
+    pub fn from_packed(view: StoreView<'a>, n: usize, k: usize) -> Result<Self, KernelError> {
+        Ok(Self { data: Store::borrowed(view, Self::packed_len(n, k)?, Self::scales_len(n))?, n, k })
+    }
+
+    /// The stored values (the layout a prepacked file holds).
+    pub fn view(&self) -> StoreView<'_> {
+        self.data.view()
+    }
+
+    /// Whether the values are borrowed (from a prepacked file).
+    pub fn is_borrowed(&self) -> bool {
+        self.data.is_borrowed()
+    }
+
     /// Pack `w` `[n, k]` row-major (`B[p][j] = w[j*k + p]`).
     pub fn from_nk(w: &[f32], n: usize, k: usize) -> Result<Self, KernelError> {
         const K: &str = "PackedB::from_nk";
         exact(K, "w (n*k)", mul(K, n, k)?, w.len())?;
-        let panels = n.div_ceil(NR);
-        let mut data = Aligned::zeros(mul(K, mul(K, panels, k)?, NR)?);
+        let mut data = Aligned::zeros(Self::packed_len(n, k)?)?;
         let d = data.as_mut_slice();
         for (j, row) in w.chunks_exact(k.max(1)).enumerate().take(n) {
             let (q, jj) = (j / NR, j % NR);
@@ -142,22 +234,20 @@ impl PackedB {
     /// the driver widens a block; exact for weights read from an f16 file
     /// with exponent `e` (`format::META_F16_EXPONENTS`; 0: plain half).
     /// Products still accumulate in f32.
-    #[must_use]
-    pub fn into_f16(self, e: i32) -> Self {
+    pub fn into_f16(self, e: i32) -> Result<Self, KernelError> {
         let n = self.n;
-        self.into_f16_cols(&alloc::vec![e; n])
+        self.into_f16_cols(&try_collect(n, core::iter::repeat(e))?)
     }
 
     /// [`into_f16`](Self::into_f16) with an exponent per column of `B`
     /// (row of `W`): stacked layers from tensors with different exponents.
     /// Missing entries count as 0.
-    #[must_use]
-    pub fn into_f16_cols(self, col_exps: &[i32]) -> Self {
-        let (k, panels) = (self.k, self.n.div_ceil(NR));
-        let exps: Vec<i32> = (0..panels * NR).map(|j| col_exps.get(j).copied().unwrap_or(0)).collect();
+    pub fn into_f16_cols(self, col_exps: &[i32]) -> Result<Self, KernelError> {
+        let (k, cols) = (self.k, Self::scales_len(self.n));
+        let exps = try_collect(cols, (0..cols).map(|j| col_exps.get(j).copied().unwrap_or(0)))?;
         // Packed element i is column (i / (k*16))*16 + i % 16.
-        let data = self.data.into_f16(&exps, |i| (i / (k * NR).max(1)) * NR + i % NR);
-        Self { data, ..self }
+        let data = self.data.into_f16(&exps, |i| (i / (k * NR).max(1)) * NR + i % NR)?;
+        Ok(Self { data, ..self })
     }
 
     /// Whether the values are stored as half.
@@ -169,13 +259,12 @@ impl PackedB {
     /// layers that read the same input) into one `[sum n_i, k]` operand.
     pub fn from_nk_stacked(parts: &[(&[f32], usize)], k: usize) -> Result<Self, KernelError> {
         const K: &str = "PackedB::from_nk_stacked";
-        let mut all = Vec::new();
-        let mut n = 0;
+        let mut n = 0usize;
         for &(w, ni) in parts {
             exact(K, "part (n_i*k)", mul(K, ni, k)?, w.len())?;
-            all.extend_from_slice(w);
-            n += ni;
+            n = super::add(K, n, ni)?;
         }
+        let all = try_collect(mul(K, n, k)?, parts.iter().flat_map(|&(w, _)| w.iter().copied()))?;
         Self::from_nk(&all, n, k)
     }
 
@@ -204,25 +293,48 @@ impl PackedB {
 /// A matrix `[m, k]` (a convolution weight `[c_out, c_in*kh*kw]`) packed as
 /// the `A` operand: `ceil(m / 6)` panels of `k x 6` (zero padded).
 #[derive(Clone)]
-pub struct PackedA {
-    data: Store,
+pub struct PackedA<'a> {
+    data: Store<'a>,
     m: usize,
     k: usize,
 }
 
-impl core::fmt::Debug for PackedA {
+impl core::fmt::Debug for PackedA<'_> {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         write!(f, "PackedA({} x {})", self.m, self.k)
     }
 }
 
-impl PackedA {
+impl<'a> PackedA<'a> {
+    /// Values in the packing of an `[m, k]` matrix: `ceil(m / 6)` panels
+    /// of `k x 6`.
+    pub fn packed_len(m: usize, k: usize) -> Result<usize, KernelError> {
+        const K: &str = "PackedA::packed_len";
+        mul(K, mul(K, m.div_ceil(MR), k)?, MR)
+    }
+
+    /// An `[m, k]` operand over values already in its packed layout (a
+    /// prepacked file's tensor, borrowed): [`packed_len`](Self::packed_len)
+    /// values, and for half bits one factor.
+    pub fn from_packed(view: StoreView<'a>, m: usize, k: usize) -> Result<Self, KernelError> {
+        Ok(Self { data: Store::borrowed(view, Self::packed_len(m, k)?, 1)?, m, k })
+    }
+
+    /// The stored values (the layout a prepacked file holds).
+    pub fn view(&self) -> StoreView<'_> {
+        self.data.view()
+    }
+
+    /// Whether the values are borrowed (from a prepacked file).
+    pub fn is_borrowed(&self) -> bool {
+        self.data.is_borrowed()
+    }
+
     /// Pack `w` `[m, k]` row-major.
     pub fn from_rows(w: &[f32], m: usize, k: usize) -> Result<Self, KernelError> {
         const K: &str = "PackedA::from_rows";
         exact(K, "w (m*k)", mul(K, m, k)?, w.len())?;
-        let panels = m.div_ceil(MR);
-        let mut data = Aligned::zeros(mul(K, mul(K, panels, k)?, MR)?);
+        let mut data = Aligned::zeros(Self::packed_len(m, k)?)?;
         let d = data.as_mut_slice();
         for (i, row) in w.chunks_exact(k.max(1)).enumerate().take(m) {
             let (q, r) = (i / MR, i % MR);
@@ -234,9 +346,8 @@ impl PackedA {
         Ok(Self { data: Store::F32(data), m, k })
     }
     /// The same operand stored as IEEE half (see [`PackedB::into_f16`]).
-    #[must_use]
-    pub fn into_f16(self, e: i32) -> Self {
-        Self { data: self.data.into_f16(&[e], |_| 0), ..self }
+    pub fn into_f16(self, e: i32) -> Result<Self, KernelError> {
+        Ok(Self { data: self.data.into_f16(&[e], |_| 0)?, ..self })
     }
     /// Whether the values are stored as half.
     pub fn is_f16(&self) -> bool {

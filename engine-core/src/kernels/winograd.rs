@@ -38,18 +38,20 @@ use alloc::vec::Vec;
 use super::exec::Exec;
 use super::micro::NR;
 use super::packed::{gemm_batch, AOp, BOp, Bias, Epilogue, PackedA};
+use super::prepack::{try_collect, try_zeroed, StoreView};
 use super::{exact, mul, KernelError};
 
 /// Transformed 3x3 filters: `U_xi` `[c_out, c_in]` for `xi < 16`, packed
-/// as GEMM `A` operands.
+/// as GEMM `A` operands (built at load, or borrowed from a prepacked file:
+/// the 16 packings one after the other).
 #[derive(Clone)]
-pub struct Winograd3x3 {
-    u: Vec<PackedA>,
+pub struct Winograd3x3<'a> {
+    u: Vec<PackedA<'a>>,
     c_out: usize,
     c_in: usize,
 }
 
-impl core::fmt::Debug for Winograd3x3 {
+impl core::fmt::Debug for Winograd3x3<'_> {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         write!(f, "Winograd3x3({} x {})", self.c_out, self.c_in)
     }
@@ -77,13 +79,42 @@ fn filter_transform(g: &[f64; 9]) -> [f64; 16] {
     u
 }
 
-impl Winograd3x3 {
+impl<'a> Winograd3x3<'a> {
+    /// Values of the 16 packed `U_xi` of a `c_in -> c_out` convolution.
+    pub fn packed_len(c_out: usize, c_in: usize) -> Result<usize, KernelError> {
+        mul("Winograd3x3::packed_len", PackedA::packed_len(c_out, c_in)?, 16)
+    }
+
+    /// Filters over the 16 packings stored one after the other (a
+    /// prepacked file's tensor, borrowed): [`packed_len`](Self::packed_len)
+    /// values.
+    pub fn from_packed(u: &'a [f32], c_out: usize, c_in: usize) -> Result<Self, KernelError> {
+        const K: &str = "Winograd3x3::from_packed";
+        let one = PackedA::packed_len(c_out, c_in)?;
+        exact(K, "u (16 packings)", Self::packed_len(c_out, c_in)?, u.len())?;
+        let mut mats = Vec::new();
+        mats.try_reserve_exact(16).map_err(|_| KernelError::OutOfMemory { bytes: 16 * core::mem::size_of::<PackedA<'_>>() })?;
+        for xi in 0..16 {
+            let part = u.get(xi * one..(xi + 1) * one).unwrap_or(&[]);
+            mats.push(PackedA::from_packed(StoreView::F32(part), c_out, c_in)?);
+        }
+        Ok(Self { u: mats, c_out, c_in })
+    }
+
+    /// The 16 packed `U_xi` in order (what a prepacked file stores).
+    pub fn packings(&self) -> &[PackedA<'a>] {
+        &self.u
+    }
+
     /// Transform `w` `[c_out, c_in, 3, 3]` (OIHW, a PyTorch conv weight).
     pub fn from_oihw(w: &[f32], c_out: usize, c_in: usize) -> Result<Self, KernelError> {
         const K: &str = "Winograd3x3::from_oihw";
         let pairs = mul(K, c_out, c_in)?;
         exact(K, "w (c_out*c_in*9)", mul(K, pairs, 9)?, w.len())?;
-        let mut mats = alloc::vec![alloc::vec![0.0f32; pairs]; 16];
+        let mut mats = try_collect(16, core::iter::repeat_with(Vec::new))?;
+        for m in &mut mats {
+            *m = try_zeroed::<f32>(pairs)?;
+        }
         for (pair, g) in w.chunks_exact(9).enumerate() {
             let mut g64 = [0.0f64; 9];
             for (d, &s) in g64.iter_mut().zip(g) {
@@ -93,7 +124,10 @@ impl Winograd3x3 {
                 m[pair] = u as f32;
             }
         }
-        let u = mats.iter().map(|m| PackedA::from_rows(m, c_out, c_in)).collect::<Result<Vec<_>, _>>()?;
+        let mut u = try_collect(16, core::iter::empty())?;
+        for m in &mats {
+            u.push(PackedA::from_rows(m, c_out, c_in)?);
+        }
         Ok(Self { u, c_out, c_in })
     }
     /// Output channels.
@@ -149,7 +183,7 @@ pub fn winograd_scratch_lens(
 #[allow(clippy::too_many_arguments)]
 pub fn conv3x3_winograd(
     ex: &Exec<'_>,
-    wt: &Winograd3x3,
+    wt: &Winograd3x3<'_>,
     input: &[f32],
     h: usize,
     w: usize,

@@ -32,30 +32,30 @@ pub(crate) fn inverse_sigmoid(x: f32) -> f32 {
 }
 
 #[derive(Debug)]
-pub(crate) struct DecoderLayer {
-    cross_attn: DeformableAttention,
-    norm1: Norm,
+pub(crate) struct DecoderLayer<'w> {
+    cross_attn: DeformableAttention<'w>,
+    norm1: Norm<'w>,
     /// W_q and W_k of in_proj as one linear (both read tgt + query_pos):
     /// output columns 0..d = q, d..2d = k.
-    qk_proj: Linear,
+    qk_proj: Linear<'w>,
     /// W_v of in_proj (reads tgt).
-    v_proj: Linear,
-    out_proj: Linear,
-    norm2: Norm,
-    linear1: Linear,
-    linear2: Linear,
-    norm3: Norm,
+    v_proj: Linear<'w>,
+    out_proj: Linear<'w>,
+    norm2: Norm<'w>,
+    linear1: Linear<'w>,
+    linear2: Linear<'w>,
+    norm3: Norm<'w>,
 }
 
 /// Decoder weights.
 #[derive(Debug)]
-pub(crate) struct Decoder {
-    pub layers: Vec<DecoderLayer>,
-    pub norm: Norm,
-    pub ref_point_head: Mlp,
+pub(crate) struct Decoder<'w> {
+    pub layers: Vec<DecoderLayer<'w>>,
+    pub norm: Norm<'w>,
+    pub ref_point_head: Mlp<'w>,
     /// One per layer, or one shared by all.
-    pub bbox_heads: Vec<Mlp>,
-    pub class_head: Linear,
+    pub bbox_heads: Vec<Mlp<'w>>,
+    pub class_head: Linear<'w>,
     heads: usize,
     d: usize,
 }
@@ -97,28 +97,24 @@ impl DecoderScratch<usize> {
     }
 }
 
-impl Decoder {
-    pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig) -> Result<Self, LoadError> {
+impl<'w> Decoder<'w> {
+    pub(crate) fn load(st: &mut TensorStore<'_, 'w>, cfg: &ModelConfig) -> Result<Self, LoadError> {
         let d = cfg.d_model;
         let mut layers = Vec::new();
         for _ in 0..cfg.dec_layers {
             let cross_attn = DeformableAttention::load(st, cfg.nheads, cfg.num_levels, cfg.dec_points)?;
             let norm1 = Norm::load(st)?;
             // in_proj [3d, d] (q | k | v rows): q and k as one linear (both
-            // read tgt + query_pos), v apart (reads tgt).
-            let in_w = st.next_shaped(&[3 * d, d])?;
-            let in_b = st.next_shaped(&[3 * d])?;
-            let half = st.half_weights().then_some([in_w.e, in_w.e]);
-            let (in_w, in_b, dd) = (&in_w.data, &in_b.data, d * d);
+            // read tgt + query_pos), v apart (reads tgt); the table's split.
+            let [qk, v] = st.split_linear()?;
+            if qk.out != 2 * d || v.out != d || qk.inp != d || v.inp != d {
+                return Err(LoadError::Config { what: "in_proj does not split into [2d, d] and [d, d]" });
+            }
             layers.push(DecoderLayer {
                 cross_attn,
                 norm1,
-                qk_proj: Linear::stacked(
-                    &[(&in_w[..dd], &in_b[..d], d), (&in_w[dd..2 * dd], &in_b[d..2 * d], d)],
-                    d,
-                    half.as_ref().map(|h| &h[..]),
-                )?,
-                v_proj: Linear::stacked(&[(&in_w[2 * dd..], &in_b[2 * d..], d)], d, half.as_ref().map(|h| &h[..1]))?,
+                qk_proj: Linear::of(qk),
+                v_proj: Linear::of(v),
                 out_proj: Linear::load(st)?,
                 norm2: Norm::load(st)?,
                 linear1: Linear::load(st)?,
@@ -136,7 +132,7 @@ impl Decoder {
 
     /// Box head of layer `i` (the shared one, or layer i's: the loader
     /// builds one or `dec_layers`).
-    pub(crate) fn bbox_head(&self, i: usize) -> Result<&Mlp, KernelError> {
+    pub(crate) fn bbox_head(&self, i: usize) -> Result<&Mlp<'w>, KernelError> {
         let at = if self.bbox_heads.len() == 1 { 0 } else { i };
         self.bbox_heads.get(at).ok_or(KernelError::Shape {
             kernel: module_path!(),
@@ -255,7 +251,7 @@ impl Decoder {
     }
 }
 
-impl Decoder {
+impl<'w> Decoder<'w> {
     /// Every layer over the `nq` queries in `ws.tgt` with the initial
     /// references `ws.ref_unsig`, then the final heads (spec section 8:
     /// `dec.hs`, `dec.references`, `pred_logits`, `pred_boxes`).

@@ -27,13 +27,13 @@ pub(crate) enum Refs<'a> {
 
 /// Weights of one `MSDeformAttn`.
 #[derive(Debug)]
-pub(crate) struct DeformableAttention {
+pub(crate) struct DeformableAttention<'w> {
     /// `sampling_offsets` and `attention_weights` fused into one linear
     /// layer (one GEMM over the queries): columns `0 .. 2*hlp` are the
     /// offsets, `2*hlp .. 3*hlp` the attention logits.
-    query_proj: Linear,
-    value_proj: Linear,
-    output_proj: Linear,
+    query_proj: Linear<'w>,
+    value_proj: Linear<'w>,
+    output_proj: Linear<'w>,
     pub heads: usize,
     pub levels: usize,
     pub points: usize,
@@ -55,24 +55,21 @@ pub(crate) struct AttnBufs<'a> {
 /// Queries per parallel task of the sampling loop.
 const QUERY_CHUNK: usize = 32;
 
-impl DeformableAttention {
+impl<'w> DeformableAttention<'w> {
     /// The next four linears of the table: `sampling_offsets` [2 * hlp,
     /// d], `attention_weights` [hlp, d] (hlp = heads * levels * points),
     /// `value_proj` and `output_proj` [d, d].
-    pub(crate) fn load(st: &mut TensorStore, heads: usize, levels: usize, points: usize) -> Result<Self, LoadError> {
+    pub(crate) fn load(st: &mut TensorStore<'_, 'w>, heads: usize, levels: usize, points: usize) -> Result<Self, LoadError> {
         let hlp = heads * levels * points;
-        let (off_w, off_b) = Linear::take(st)?;
-        let [_, d] = off_w.dims()?;
-        let off_w = off_w.expect(&[hlp * 2, d])?;
-        let (att_w, att_b) = Linear::take(st)?;
-        let att_w = att_w.expect(&[hlp, d])?;
-        let half = st.half_weights().then_some([off_w.e, att_w.e]);
+        // sampling_offsets [2 * hlp, d] and attention_weights [hlp, d]: one
+        // stack in the table (both read the query).
+        let query_proj = Linear::load(st)?;
+        if query_proj.out != hlp * 3 {
+            return Err(LoadError::Config { what: "sampling_offsets + attention_weights != 3 * heads*levels*points" });
+        }
+        let d = query_proj.inp;
         Ok(Self {
-            query_proj: Linear::stacked(
-                &[(&off_w.data, &off_b.data, hlp * 2), (&att_w.data, &att_b.data, hlp)],
-                d,
-                half.as_ref().map(|h| &h[..]),
-            )?,
+            query_proj,
             value_proj: Linear::load(st)?,
             output_proj: Linear::load(st)?,
             heads,

@@ -13,12 +13,12 @@ use crate::format::ModelConfig;
 use crate::kernels::{add_into, Exec};
 
 #[derive(Debug)]
-pub(crate) struct EncoderLayer {
-    pub attn: DeformableAttention,
-    norm1: Norm,
-    linear1: Linear,
-    linear2: Linear,
-    norm2: Norm,
+pub(crate) struct EncoderLayer<'w> {
+    pub attn: DeformableAttention<'w>,
+    norm1: Norm<'w>,
+    linear1: Linear<'w>,
+    linear2: Linear<'w>,
+    norm2: Norm<'w>,
 }
 
 scratch! {
@@ -51,8 +51,8 @@ pub(crate) fn attention_plan(cfg: &ModelConfig, s: usize, nq: usize) -> [usize; 
     [s * d, rows * hlp * 3, rows * d]
 }
 
-impl EncoderLayer {
-    pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig) -> Result<Self, LoadError> {
+impl<'w> EncoderLayer<'w> {
+    pub(crate) fn load(st: &mut TensorStore<'_, 'w>, cfg: &ModelConfig) -> Result<Self, LoadError> {
         Ok(Self {
             attn: DeformableAttention::load(st, cfg.nheads, cfg.num_levels, cfg.enc_points)?,
             norm1: Norm::load(st)?,

@@ -1,10 +1,11 @@
 //! Weight-holding building blocks (convolution, linear, norm, MLP) and their
 //! loading from the tensor store under the format's names.
 
+use alloc::borrow::Cow;
 use alloc::vec::Vec;
 
 use super::fit;
-use super::weights::{Tensor, TensorStore};
+use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::kernels::{
     conv3x3_winograd, gemm, norm, winograd_scratch_lens, AOp, BOp, Epilogue, Exec, PackedA, PackedB, Patches, Path,
@@ -16,64 +17,33 @@ use crate::kernels::{
 /// in groups that fit, so the image size does not grow it.
 pub(crate) const WINOGRAD_SCRATCH_FLOATS: usize = 1 << 20;
 
-/// Input channels of the 3x3 stride-1 convolutions that get Winograd
-/// F(2x2, 3x3) filters (f32 weight files only). With 64 channels the
-/// transforms cost about what the saved products do; the 512-channel
-/// layer4 convolutions would gain as much per convolution as the others,
-/// but their transformed filters (16/9 of their weights) cost more memory
-/// than the small share of a frame they take is worth. The measurements
-/// behind both: benches/README.md ("Design decisions").
-const WINOGRAD_C_IN: core::ops::RangeInclusive<usize> = 128..=256;
-
 /// A 2-D convolution with bias (BN already folded in by the converter).
 /// The weight is packed at load as the GEMM's `A` operand; the patch
 /// matrix is packed straight from the input into the GEMM's panels.
 #[derive(Debug)]
-pub(crate) struct Conv {
+pub(crate) struct Conv<'a> {
     /// [c_out, c_in * k * k] (OIHW), packed.
-    pub w: PackedA,
+    pub w: PackedA<'a>,
     /// [c_out].
-    pub b: Vec<f32>,
+    pub b: Cow<'a, [f32]>,
     pub c_in: usize,
     pub c_out: usize,
     pub k: usize,
     pub stride: usize,
     pub pad: usize,
     /// Winograd F(2x2, 3x3) filters (3x3 stride-1 pad-1 convolutions with
-    /// [`WINOGRAD_C_IN`] input channels, f32 weights), used by
-    /// [`Conv::forward_ws`] on the fast paths.
-    pub wino: Option<Winograd3x3>,
+    /// `format::packed::WINOGRAD_C_IN` input channels, f32 weights), used
+    /// by [`Conv::forward_ws`] on the fast paths.
+    pub wino: Option<Winograd3x3<'a>>,
 }
 
-impl Conv {
+impl<'a> Conv<'a> {
     /// The next two tensors of the table: weight [c_out, c_in, k, k] (its
-    /// sizes are the convolution's) and bias [c_out].
-    pub(crate) fn load(st: &mut TensorStore, stride: usize, pad: usize) -> Result<Self, LoadError> {
-        let wt = st.next()?;
-        let [c_out, c_in, k, kw] = wt.dims()?;
-        if k != kw || k == 0 || stride == 0 {
-            return Err(wt.shape_error(&[c_out, c_in, k, k]));
-        }
-        let b = st.next_shaped(&[c_out])?.data;
-        let (w, e) = (wt.data, wt.e);
-        // f16 files keep the direct convolution: transformed filters are
-        // not f16 values, so they would be stored in f32 (3.6x the bytes).
-        let wino = if k == 3
-            && stride == 1
-            && pad == 1
-            && WINOGRAD_C_IN.contains(&c_in)
-            && !st.half_weights()
-            && st.winograd
-        {
-            Some(Winograd3x3::from_oihw(&w, c_out, c_in)?)
-        } else {
-            None
-        };
-        let mut w = PackedA::from_rows(&w, c_out, c_in * k * k)?;
-        if st.half_weights() {
-            w = w.into_f16(e);
-        }
-        Ok(Self { w, b, c_in, c_out, k, stride, pad, wino })
+    /// sizes are the convolution's) and bias [c_out] (packed, or borrowed
+    /// from a prepacked file).
+    pub(crate) fn load(st: &mut TensorStore<'_, 'a>, stride: usize, pad: usize) -> Result<Self, LoadError> {
+        let p = st.conv(stride, pad)?;
+        Ok(Self { w: p.w, b: p.b, c_in: p.c_in, c_out: p.c_out, k: p.k, stride, pad, wino: p.wino })
     }
 
     /// Output side for an input side (torch's floor rule).
@@ -159,54 +129,23 @@ impl Conv {
 /// A linear layer y = x W^T + b, W [out, in] (PyTorch layout), packed at
 /// load as the GEMM's `B` operand.
 #[derive(Debug)]
-pub(crate) struct Linear {
-    pub w: PackedB,
-    pub b: Vec<f32>,
+pub(crate) struct Linear<'a> {
+    pub w: PackedB<'a>,
+    pub b: Cow<'a, [f32]>,
     pub inp: usize,
     pub out: usize,
 }
 
-impl Linear {
-    /// The next two tensors of the table: weight [out, in] and bias [out].
-    pub(crate) fn load(st: &mut TensorStore) -> Result<Self, LoadError> {
-        let (w, b) = Self::take(st)?;
-        let [out, inp] = w.dims()?;
-        let (e, w, b) = (w.e, w.data, b.data);
-        let mut w = PackedB::from_nk(&w, out, inp)?;
-        if st.half_weights() {
-            w = w.into_f16(e);
-        }
-        Ok(Self { w, b, inp, out })
+impl<'a> Linear<'a> {
+    /// The next two tensors of the table: weight [out, in] and bias [out]
+    /// (or, where the table stacks layers over the same input, all of the
+    /// stack's: their outputs side by side).
+    pub(crate) fn load(st: &mut TensorStore<'_, 'a>) -> Result<Self, LoadError> {
+        Ok(Self::of(st.linear()?))
     }
 
-    /// A linear layer's weight [out, in] and bias [out], unpacked (for
-    /// [`stacked`](Self::stacked)).
-    pub(crate) fn take(st: &mut TensorStore) -> Result<(Tensor, Tensor), LoadError> {
-        let w = st.next()?;
-        let [out, _] = w.dims()?;
-        let b = st.next_shaped(&[out])?;
-        Ok((w, b))
-    }
-
-    /// Several linear layers over the same input as one (outputs side by
-    /// side: the first layer's columns, then the second's, ...).
-    /// `half`: keep the weights as IEEE half (an f16 file's), each part
-    /// with its tensor's exponent (`exps[i]` for part i).
-    pub(crate) fn stacked(
-        parts: &[(&[f32], &[f32], usize)],
-        inp: usize,
-        half: Option<&[i32]>,
-    ) -> Result<Self, LoadError> {
-        let ws: Vec<(&[f32], usize)> = parts.iter().map(|&(w, _, n)| (w, n)).collect();
-        let mut w = PackedB::from_nk_stacked(&ws, inp)?;
-        if let Some(exps) = half {
-            let cols: Vec<i32> =
-                parts.iter().zip(exps).flat_map(|(&(_, _, n), &e)| core::iter::repeat_n(e, n)).collect();
-            w = w.into_f16_cols(&cols);
-        }
-        let b: Vec<f32> = parts.iter().flat_map(|&(_, b, _)| b.iter().copied()).collect();
-        let out = b.len();
-        Ok(Self { w, b, inp, out })
+    pub(crate) fn of(p: super::weights::LinearParts<'a>) -> Self {
+        Self { w: p.w, b: p.b, inp: p.inp, out: p.out }
     }
 
     /// y[rows, out] = x[rows, in] W^T + b.
@@ -237,9 +176,9 @@ impl Linear {
 
 /// LayerNorm / GroupNorm affine parameters.
 #[derive(Debug)]
-pub(crate) struct Norm {
-    pub g: Vec<f32>,
-    pub b: Vec<f32>,
+pub(crate) struct Norm<'a> {
+    pub g: Cow<'a, [f32]>,
+    pub b: Cow<'a, [f32]>,
 }
 
 /// PyTorch LayerNorm / GroupNorm default epsilon.
@@ -248,9 +187,9 @@ pub(crate) const NORM_EPS: f32 = 1e-5;
 /// Rows per parallel task of a LayerNorm.
 const LN_ROWS: usize = 64;
 
-impl Norm {
+impl<'a> Norm<'a> {
     /// The next two tensors of the table: weight [d] and bias [d].
-    pub(crate) fn load(st: &mut TensorStore) -> Result<Self, LoadError> {
+    pub(crate) fn load(st: &mut TensorStore<'_, 'a>) -> Result<Self, LoadError> {
         let g = st.next()?;
         let [d] = g.dims()?;
         let b = st.next_shaped(&[d])?;
@@ -316,14 +255,14 @@ impl Norm {
 
 /// DINO's MLP: linears with ReLU between them (not after the last).
 #[derive(Debug)]
-pub(crate) struct Mlp {
-    pub layers: Vec<Linear>,
+pub(crate) struct Mlp<'a> {
+    pub layers: Vec<Linear<'a>>,
 }
 
-impl Mlp {
+impl<'a> Mlp<'a> {
     /// The next `n` linear layers of the table, each reading the one
     /// before's output.
-    pub(crate) fn load(st: &mut TensorStore, n: usize) -> Result<Self, LoadError> {
+    pub(crate) fn load(st: &mut TensorStore<'_, 'a>, n: usize) -> Result<Self, LoadError> {
         let mut layers: Vec<Linear> = Vec::with_capacity(n);
         for _ in 0..n {
             let l = Linear::load(st)?;

@@ -27,6 +27,7 @@ mod two_stage;
 pub(crate) mod weights;
 mod workspace;
 
+use alloc::borrow::Cow;
 use alloc::vec::Vec;
 
 pub use paqi::{GateStats, Peak};
@@ -161,19 +162,22 @@ pub struct Output<'w> {
     pub gate: Option<GateStats>,
 }
 
-/// A loaded model: configuration, weights and shape-only tables.
+/// A loaded model: configuration, weights and shape-only tables. From a
+/// prepacked file (`format::packed`) it borrows every weight from the
+/// caller's bytes (`'a`); from a plain file it owns them, decoded and
+/// packed at load.
 #[derive(Debug)]
-pub struct Model {
+pub struct Model<'a> {
     cfg: ModelConfig,
-    backbone: resnet::ResNet,
+    backbone: resnet::ResNet<'a>,
     backbone_plan: resnet::ResNetPlan,
-    neck: neck::Neck,
-    encoder: Vec<encoder::EncoderLayer>,
-    two_stage: two_stage::TwoStage,
-    tgt_embed: Vec<f32>,
-    paqi: Option<paqi::Paqi>,
-    decoder: decoder::Decoder,
-    plan: position::PositionPlan,
+    neck: neck::Neck<'a>,
+    encoder: Vec<encoder::EncoderLayer<'a>>,
+    two_stage: two_stage::TwoStage<'a>,
+    tgt_embed: Cow<'a, [f32]>,
+    paqi: Option<paqi::Paqi<'a>>,
+    decoder: decoder::Decoder<'a>,
+    plan: position::PositionPlan<'a>,
     /// The workspace plan (every buffer's length), fixed at load.
     lens: workspace::Lens,
 }
@@ -187,6 +191,8 @@ pub struct LoadOptions {
     /// 4 MiB of workspace scratch, and run
     /// those convolutions faster (benches/README.md); off, every
     /// convolution is direct (the memory of a board that cannot spare it).
+    /// A prepacked file carries the filters its converter built (or none):
+    /// on, they are used; off, they stay unused in the file.
     pub winograd: bool,
 }
 
@@ -196,37 +202,92 @@ impl Default for LoadOptions {
     }
 }
 
-impl Model {
+impl<'a> Model<'a> {
     /// Parse and validate a converted weight file (see `format`), with
-    /// the default [`LoadOptions`].
-    pub fn from_bytes(bytes: &[u8]) -> Result<Self, LoadError> {
+    /// the default [`LoadOptions`]. A prepacked file's weights are borrowed
+    /// from `bytes` (which must then start on a 64-byte boundary,
+    /// [`LoadError::Misaligned`] otherwise).
+    pub fn from_bytes(bytes: &'a [u8]) -> Result<Self, LoadError> {
         Self::from_bytes_with(bytes, &LoadOptions::default())
     }
 
     /// [`from_bytes`](Self::from_bytes) with the given options.
-    pub fn from_bytes_with(bytes: &[u8], opts: &LoadOptions) -> Result<Self, LoadError> {
+    pub fn from_bytes_with(bytes: &'a [u8], opts: &LoadOptions) -> Result<Self, LoadError> {
         let (cfg, mut st) = weights::read(bytes)?;
         st.winograd = opts.winograd;
+        Ok(Self::load(cfg, st)?.0)
+    }
+
+    /// Whether the model borrows its weights from a prepacked file.
+    pub fn is_prepacked(&self) -> bool {
+        self.backbone.stem_borrowed()
+    }
+
+    /// The model's loaders over the store, in table order (recording the
+    /// prepacked payloads when the store asks them to).
+    fn load(cfg: ModelConfig, mut st: weights::TensorStore<'_, 'a>) -> Result<(Self, Option<Vec<Vec<u8>>>), LoadError> {
         let shapes = cfg.level_shapes();
         let [ih, iw] = cfg.input_size;
         let backbone = resnet::ResNet::load(&mut st, &cfg)?;
         let backbone_plan = backbone.plan(ih, iw);
         let neck = neck::Neck::load(&mut st, &cfg, &shapes)?;
-        let level_embed = st.next_shaped(&[cfg.num_levels, cfg.d_model])?.data;
-        let encoder =
-            (0..cfg.enc_layers).map(|_| encoder::EncoderLayer::load(&mut st, &cfg)).collect::<Result<_, _>>()?;
+        let src = st.position(cfg.num_levels, cfg.d_model, cfg.num_tokens())?;
+        let plan = position::PositionPlan::build(&shapes, cfg.d_model, cfg.pe_temperature, src)?;
+        st.record_position(&plan.pos)?;
+        let mut encoder = Vec::new();
+        encoder.try_reserve_exact(cfg.enc_layers).map_err(|_| LoadError::OutOfMemory { bytes: cfg.enc_layers })?;
+        for _ in 0..cfg.enc_layers {
+            encoder.push(encoder::EncoderLayer::load(&mut st, &cfg)?);
+        }
         let two_stage = two_stage::TwoStage::load(&mut st)?;
         let tgt_embed = st.next_shaped(&[cfg.num_queries, cfg.d_model])?.data;
         let paqi = if cfg.modules.paqi { Some(paqi::Paqi::load(&mut st, &cfg)?) } else { None };
         let decoder = decoder::Decoder::load(&mut st, &cfg)?;
         // Every tensor of the file must have been used.
-        st.finish()?;
-        let plan = position::PositionPlan::new(&shapes, cfg.d_model, cfg.pe_temperature, &level_embed);
+        let record = st.finish()?;
         let lens = workspace::Lens::default();
         let mut model =
             Self { cfg, backbone, backbone_plan, neck, encoder, two_stage, tgt_embed, paqi, decoder, plan, lens };
         model.lens = workspace::Lens::new(&model);
-        Ok(model)
+        Ok((model, record))
+    }
+}
+
+impl Model<'static> {
+    /// [`from_bytes_with`](Model::from_bytes_with) for a plain file, whose
+    /// model owns its weights and so outlives `bytes`; a prepacked file is
+    /// [`LoadError::Layout`] (it is read in place, never copied: use
+    /// `from_bytes`).
+    pub fn from_plain_bytes(bytes: &[u8], opts: &LoadOptions) -> Result<Self, LoadError> {
+        let (cfg, st) = weights::read(bytes)?;
+        let mut st = st.into_plain().ok_or(LoadError::Layout {
+            what: "a prepacked file is read in place (Model::from_bytes), not copied into an owned model",
+        })?;
+        st.winograd = opts.winograd;
+        Ok(Model::load(cfg, st)?.0)
+    }
+}
+
+impl Model<'_> {
+    /// A plain weight file prepacked (`format::packed`): the same model's
+    /// weights in the layout its kernels read, BN folded, Winograd filters
+    /// where the engine builds them (`winograd`), every tensor aligned to
+    /// 64 bytes. Built by the loaders of the plain file themselves, so a
+    /// model from the result computes exactly what one from `plain` does.
+    /// Errors: those of loading `plain`; a prepacked `plain` is rejected
+    /// ([`LoadError::Layout`]).
+    pub fn prepack(plain: &[u8], winograd: bool) -> Result<Vec<u8>, LoadError> {
+        let (cfg, mut st) = weights::read(plain)?;
+        if st.is_packed() {
+            return Err(LoadError::Layout { what: "the file is prepacked already" });
+        }
+        st.winograd = winograd;
+        st.record = Some(Vec::new());
+        let (model, record) = Model::load(cfg, st)?;
+        let cfg = model.cfg.clone();
+        drop(model);
+        let layout = crate::format::packed::Layout::new(&cfg, winograd);
+        crate::format::packed::write(&cfg, &layout, &record.unwrap_or_default())
     }
 
     /// The model's configuration.
@@ -339,13 +400,13 @@ impl RangeNeed for core::ops::RangeFrom<usize> {
 }
 
 /// Run one frame.
-pub fn infer<'w>(model: &Model, ws: &'w mut Workspace<'_>, frame: &Frame<'_>) -> Result<Output<'w>, InferError> {
+pub fn infer<'w>(model: &Model<'_>, ws: &'w mut Workspace<'_>, frame: &Frame<'_>) -> Result<Output<'w>, InferError> {
     infer_with(model, ws, frame, &InferOptions::default(), None)
 }
 
 /// Run one frame, reporting every stage to `sink` when given.
 pub fn infer_with<'w>(
-    model: &Model,
+    model: &Model<'_>,
     ws: &'w mut Workspace<'_>,
     frame: &Frame<'_>,
     opts: &InferOptions<'_>,
@@ -361,7 +422,7 @@ pub fn infer_with<'w>(
 /// section 7). `ranking` holds N_d token indices below S.
 #[cfg(feature = "test-hooks")]
 pub fn infer_ranked<'w>(
-    model: &Model,
+    model: &Model<'_>,
     ws: &'w mut Workspace<'_>,
     frame: &Frame<'_>,
     opts: &InferOptions<'_>,
@@ -374,7 +435,7 @@ pub fn infer_ranked<'w>(
 /// The paper's pipeline, one call per stage; each stage reports its own
 /// taps.
 fn forward<'w>(
-    model: &Model,
+    model: &Model<'_>,
     ws: &'w mut Workspace<'_>,
     frame: &Frame<'_>,
     opts: &InferOptions<'_>,

@@ -27,22 +27,22 @@ const FLATTEN_TOKENS: usize = 64;
 
 /// `input_proj.{l}`: the convolution and its GroupNorm.
 #[derive(Debug)]
-struct InputProj {
-    conv: Conv,
-    gn: Norm,
+struct InputProj<'w> {
+    conv: Conv<'w>,
+    gn: Norm<'w>,
 }
 
 /// Projections, priority head and RPFM.
 #[derive(Debug)]
-pub(crate) struct Neck {
-    input_proj: Vec<InputProj>,
-    pub(crate) priority: Option<PriorityHead>,
-    rpfm: Option<Rpfm>,
+pub(crate) struct Neck<'w> {
+    input_proj: Vec<InputProj<'w>>,
+    pub(crate) priority: Option<PriorityHead<'w>>,
+    rpfm: Option<Rpfm<'w>>,
     groups: usize,
 }
 
-impl Neck {
-    pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig, shapes: &[(usize, usize)]) -> Result<Self, LoadError> {
+impl<'w> Neck<'w> {
+    pub(crate) fn load(st: &mut TensorStore<'_, 'w>, cfg: &ModelConfig, shapes: &[(usize, usize)]) -> Result<Self, LoadError> {
         // 1x1 for the backbone levels, 3x3 stride 2 for the extra ones.
         let mut input_proj = Vec::new();
         for l in 0..cfg.num_levels {

@@ -8,9 +8,10 @@
 //! queries: box (x, y, w_r, h_r), reference inverse_sigmoid(box), content
 //! anchor_embed[m*R + r] + type_embed[0].
 
-use alloc::vec::Vec;
+use alloc::borrow::Cow;
 
 use super::decoder::inverse_sigmoid;
+
 use super::weights::TensorStore;
 use super::{fit, shape_err, Buffers, Taps};
 use crate::error::{InferError, LoadError};
@@ -41,17 +42,17 @@ pub struct GateStats {
 }
 
 #[derive(Debug)]
-pub(crate) struct Paqi {
-    anchor_embed: Vec<f32>, // [K*R, d]
-    type_embed: Vec<f32>,   // [d]
-    size_priors: Vec<f32>,  // [R, 2]
+pub(crate) struct Paqi<'w> {
+    anchor_embed: Cow<'w, [f32]>, // [K*R, d]
+    type_embed: Cow<'w, [f32]>,   // [d]
+    size_priors: Cow<'w, [f32]>,  // [R, 2]
     cfg: PaqiConfig,
     grid: [usize; 2],
     d: usize,
 }
 
-impl Paqi {
-    pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig) -> Result<Self, LoadError> {
+impl<'w> Paqi<'w> {
+    pub(crate) fn load(st: &mut TensorStore<'_, 'w>, cfg: &ModelConfig) -> Result<Self, LoadError> {
         let (k, r, d) = (cfg.paqi.k, cfg.paqi.r, cfg.d_model);
         Ok(Self {
             anchor_embed: st.next_shaped(&[k * r, d])?.data,
@@ -137,7 +138,7 @@ impl Paqi {
                     *o = inverse_sigmoid(v);
                 }
                 let dst = &mut contents[a * d..(a + 1) * d];
-                for ((o, e), t) in dst.iter_mut().zip(&self.anchor_embed[a * d..(a + 1) * d]).zip(&self.type_embed) {
+                for ((o, e), t) in dst.iter_mut().zip(&self.anchor_embed[a * d..(a + 1) * d]).zip(self.type_embed.iter()) {
                     *o = e + t;
                 }
             }
@@ -146,7 +147,7 @@ impl Paqi {
     }
 }
 
-impl Paqi {
+impl<'w> Paqi<'w> {
     /// Peaks and gate on `ws.prio_map`; when the gate accepts, the K*R
     /// anchor queries are appended after the `nd` two-stage queries (spec
     /// section 4). Returns the decoder's query count N_q.
@@ -177,7 +178,6 @@ impl Paqi {
 mod tests {
     use super::{Paqi, Peak};
     use crate::format::PaqiConfig;
-    use std::vec;
 
     // From the PyTorch reference's `_paqi_peaks` (golden-tests/reference/
     // model_unit_values.py): a 6x6 map with a tie between (0, 0) and
@@ -283,9 +283,10 @@ mod tests {
     ];
     const Q_STATS: [f32; 3] = [0.21052631735801697, 0.7715451121330261, 2.0];
 
-    fn paqi() -> Paqi {
+    fn paqi() -> Paqi<'static> {
         let cfg = PaqiConfig { k: 3, r: 1, radius: 1, ..PaqiConfig::default() };
-        Paqi { anchor_embed: vec![], type_embed: vec![], size_priors: vec![], cfg, grid: [6, 6], d: 0 }
+        let none = || alloc::borrow::Cow::Borrowed(&[][..]);
+        Paqi { anchor_embed: none(), type_embed: none(), size_priors: none(), cfg, grid: [6, 6], d: 0 }
     }
 
     fn check(p: &[f32], uv: [(u32, u32); 3], xyv: &[f32; 9], stats: &[f32; 3], accepted: bool) {

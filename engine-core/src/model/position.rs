@@ -6,15 +6,20 @@
 //! Values are computed in f64 and rounded once, which is at least as close
 //! to the exact value as the reference's own f32 arithmetic.
 
+use alloc::borrow::Cow;
 use alloc::vec::Vec;
 use core::f64::consts::PI;
 
+use super::weights::PosSource;
+use crate::error::LoadError;
+
 /// Shape-only tables for one model.
 #[derive(Debug)]
-pub(crate) struct PositionPlan {
+pub(crate) struct PositionPlan<'w> {
     /// [S, d]: sine embedding (pos_y then pos_x) + level_embed[l], row-major
-    /// over tokens (level by level, row-major inside a level).
-    pub pos: Vec<f32>,
+    /// over tokens (level by level, row-major inside a level); a prepacked
+    /// file stores it (`format::packed`), borrowed then.
+    pub pos: Cow<'w, [f32]>,
     /// [S, 2]: encoder reference points ((j + 0.5) / W_l, (i + 0.5) / H_l).
     pub enc_ref: Vec<f32>,
     /// [S, 4]: proposals log(p / (1 - p)), +inf where invalid.
@@ -52,22 +57,50 @@ fn sine_embed_level(h: usize, w: usize, npf: usize, temperature: f64, level_embe
     }
 }
 
-impl PositionPlan {
+fn oom(bytes: usize) -> LoadError {
+    LoadError::OutOfMemory { bytes }
+}
+
+impl PositionPlan<'static> {
     /// `level_embed` is [L, d].
+    #[cfg(test)]
     pub(crate) fn new(shapes: &[(usize, usize)], d: usize, temperature: f32, level_embed: &[f32]) -> Self {
+        #[allow(clippy::unwrap_used)] // tests
+        Self::build(shapes, d, temperature, PosSource::LevelEmbed(level_embed.to_vec())).unwrap()
+    }
+}
+
+impl<'w> PositionPlan<'w> {
+    /// The tables for levels of `shapes`, the position table computed from
+    /// the level embedding or given (a prepacked file's, checked `[S, d]`).
+    pub(crate) fn build(
+        shapes: &[(usize, usize)],
+        d: usize,
+        temperature: f32,
+        src: PosSource<'w>,
+    ) -> Result<Self, LoadError> {
         let npf = d / 2;
         let s: usize = shapes.iter().map(|(h, w)| h * w).sum();
-        let mut pos = Vec::with_capacity(s * d);
-        let mut enc_ref = Vec::with_capacity(s * 2);
-        let mut proposals = Vec::with_capacity(s * 4);
-        let mut valid = Vec::with_capacity(s);
+        let mut pos = Vec::new();
+        let mut enc_ref = Vec::new();
+        let mut proposals = Vec::new();
+        let mut valid = Vec::new();
+        let f = core::mem::size_of::<f32>();
+        if let PosSource::LevelEmbed(_) = src {
+            pos.try_reserve_exact(s * d).map_err(|_| oom(s * d * f))?;
+        }
+        enc_ref.try_reserve_exact(s * 2).map_err(|_| oom(s * 2 * f))?;
+        proposals.try_reserve_exact(s * 4).map_err(|_| oom(s * 4 * f))?;
+        valid.try_reserve_exact(s).map_err(|_| oom(s))?;
         let mut starts = Vec::with_capacity(shapes.len());
         let mut start = 0;
         for (l, &(h, w)) in shapes.iter().enumerate() {
             starts.push(start);
             start += h * w;
-            let le = level_embed.get(l * d..(l + 1) * d).unwrap_or(&[]);
-            sine_embed_level(h, w, npf, f64::from(temperature), le, &mut pos);
+            if let PosSource::LevelEmbed(level_embed) = &src {
+                let le = level_embed.get(l * d..(l + 1) * d).unwrap_or(&[]);
+                sine_embed_level(h, w, npf, f64::from(temperature), le, &mut pos);
+            }
             let wh = 0.05 * libm::pow(2.0, l as f64);
             for i in 0..h {
                 for j in 0..w {
@@ -88,7 +121,14 @@ impl PositionPlan {
             }
         }
         let dec_dim_t = (0..npf).map(|k| libm::pow(10000.0, (2 * (k / 2)) as f64 / npf as f64) as f32).collect();
-        Self { pos, enc_ref, proposals, valid, dec_dim_t, shapes: shapes.to_vec(), starts }
+        let pos = match src {
+            PosSource::LevelEmbed(_) => Cow::Owned(pos),
+            PosSource::Table(t) if t.len() == s * d => Cow::Borrowed(t),
+            PosSource::Table(_) => {
+                return Err(LoadError::Config { what: "the prepacked position table is not [S, d]" });
+            }
+        };
+        Ok(Self { pos, enc_ref, proposals, valid, dec_dim_t, shapes: shapes.to_vec(), starts })
     }
 }
 

@@ -11,10 +11,10 @@ use crate::format::ModelConfig;
 use crate::kernels::{resize, softmax, Exec};
 
 #[derive(Debug)]
-pub(crate) struct PriorityHead {
-    conv0: Conv,
-    gn: Norm,
-    conv3: Conv,
+pub(crate) struct PriorityHead<'w> {
+    conv0: Conv<'w>,
+    gn: Norm<'w>,
+    conv3: Conv<'w>,
     groups: usize,
     /// Level-0 (H, W) -> grid resize, planned at load (None: same size).
     resize: Option<resize::ResizePlan>,
@@ -27,13 +27,13 @@ pub(crate) struct PriorityBufs<'a> {
     pub wino: &'a mut [f32],    // Winograd scratch for the 3x3 conv
 }
 
-impl PriorityHead {
+impl<'w> PriorityHead<'w> {
     /// Bytes of the Winograd filters (besides the direct ones).
     pub(crate) fn winograd_bytes(&self) -> usize {
         self.conv0.wino.as_ref().map_or(0, |w| w.bytes())
     }
 
-    pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig, level0: (usize, usize)) -> Result<Self, LoadError> {
+    pub(crate) fn load(st: &mut TensorStore<'_, 'w>, cfg: &ModelConfig, level0: (usize, usize)) -> Result<Self, LoadError> {
         let [hp, wp] = cfg.priority_grid;
         let resize = if level0 == (hp, wp) { None } else { Some(resize::ResizePlan::new(level0.0, level0.1, hp, wp)?) };
         Ok(Self {

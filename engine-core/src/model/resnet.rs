@@ -16,18 +16,18 @@ use crate::kernels::{pool, Exec, KernelError};
 use crate::mem::Mem;
 
 #[derive(Debug)]
-struct Bottleneck {
-    conv1: Conv,
-    conv2: Conv,
-    conv3: Conv,
-    downsample: Option<Conv>,
+struct Bottleneck<'a> {
+    conv1: Conv<'a>,
+    conv2: Conv<'a>,
+    conv3: Conv<'a>,
+    downsample: Option<Conv<'a>>,
 }
 
 /// The backbone's weights.
 #[derive(Debug)]
-pub(crate) struct ResNet {
-    stem: Conv,
-    stages: Vec<Vec<Bottleneck>>,
+pub(crate) struct ResNet<'a> {
+    stem: Conv<'a>,
+    stages: Vec<Vec<Bottleneck<'a>>>,
 }
 
 /// Buffer sizes (floats) the backbone needs for one input size.
@@ -69,7 +69,12 @@ impl ResNetPlan {
     }
 }
 
-impl ResNet {
+impl<'a> ResNet<'a> {
+    /// Whether the weights are borrowed (a prepacked file).
+    pub(crate) fn stem_borrowed(&self) -> bool {
+        self.stem.w.is_borrowed()
+    }
+
     /// Bytes of the Winograd filters (besides the direct ones).
     pub(crate) fn winograd_bytes(&self) -> usize {
         self.stages.iter().flatten().filter_map(|b| b.conv2.wino.as_ref()).map(|w| w.bytes()).sum()
@@ -78,7 +83,7 @@ impl ResNet {
     /// The stem (7x7 stride 2) and the four stages' bottlenecks, from the
     /// table (`backbone.0.body.*`): the first block of every stage has the
     /// downsample branch and, from layer2 on, stride 2 on its 3x3.
-    pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig) -> Result<Self, LoadError> {
+    pub(crate) fn load(st: &mut TensorStore<'_, 'a>, cfg: &ModelConfig) -> Result<Self, LoadError> {
         let stem = Conv::load(st, 2, 3)?;
         let mut stages = Vec::new();
         for (si, &nb) in cfg.backbone_blocks.iter().enumerate() {

@@ -5,20 +5,22 @@
 use alloc::vec::Vec;
 
 use super::fit;
+use alloc::borrow::Cow;
+
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
 use crate::format::ModelConfig;
 use crate::kernels::{resize, Exec};
 
 #[derive(Debug)]
-pub(crate) struct Rpfm {
-    gamma: Vec<f32>,
+pub(crate) struct Rpfm<'w> {
+    gamma: Cow<'w, [f32]>,
     /// Grid -> level l resize plans (None where the sizes agree).
     plans: Vec<Option<resize::ResizePlan>>,
 }
 
-impl Rpfm {
-    pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig, shapes: &[(usize, usize)]) -> Result<Self, LoadError> {
+impl<'w> Rpfm<'w> {
+    pub(crate) fn load(st: &mut TensorStore<'_, 'w>, cfg: &ModelConfig, shapes: &[(usize, usize)]) -> Result<Self, LoadError> {
         let gamma = st.next_shaped(&[shapes.len()])?.data;
         let [hp, wp] = cfg.priority_grid;
         let mut plans = Vec::new();

@@ -14,11 +14,11 @@ use crate::format::ModelConfig;
 use crate::kernels::Exec;
 
 #[derive(Debug)]
-pub(crate) struct TwoStage {
-    enc_output: Linear,
-    enc_output_norm: Norm,
-    class_embed: Linear,
-    bbox_embed: Mlp,
+pub(crate) struct TwoStage<'w> {
+    enc_output: Linear<'w>,
+    enc_output_norm: Norm<'w>,
+    class_embed: Linear<'w>,
+    bbox_embed: Mlp<'w>,
 }
 
 scratch! {
@@ -42,8 +42,8 @@ pub(crate) struct TwoStageBufs<'a> {
     pub scores: &'a mut [f32], // [S] max-class logit per token
 }
 
-impl TwoStage {
-    pub(crate) fn load(st: &mut TensorStore) -> Result<Self, LoadError> {
+impl<'w> TwoStage<'w> {
+    pub(crate) fn load(st: &mut TensorStore<'_, 'w>) -> Result<Self, LoadError> {
         Ok(Self {
             enc_output: Linear::load(st)?,
             enc_output_norm: Norm::load(st)?,
@@ -110,7 +110,7 @@ impl TwoStage {
     }
 }
 
-impl TwoStage {
+impl<'w> TwoStage<'w> {
     /// Select the N_d queries from `ws.memory` (into `ws.topk`) and set up
     /// the decoder's first N_d queries: references from the selected
     /// tokens' boxes, contents from `tgt_embed` (spec section 8:
