@@ -33,23 +33,47 @@ fn counted() -> bool {
     COUNTING.try_with(Cell::get).unwrap_or(false)
 }
 static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+/// Bytes asked for by the counted allocations (a realloc counts its new size).
+static BYTES: AtomicUsize = AtomicUsize::new(0);
+/// The largest counted allocation (what dominates a load's bytes).
+static LARGEST: AtomicUsize = AtomicUsize::new(0);
+/// Bytes live from counted allocations (frees of them subtracted), and
+/// its peak: the heap a loader needs at once.
+static LIVE: AtomicUsize = AtomicUsize::new(0);
+static PEAK: AtomicUsize = AtomicUsize::new(0);
+
+fn live_add(n: usize) {
+    let now = LIVE.fetch_add(n, Ordering::SeqCst) + n;
+    PEAK.fetch_max(now, Ordering::SeqCst);
+}
 
 // SAFETY: forwards every call unchanged to the system allocator; only counts.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         if counted() {
             ALLOCS.fetch_add(1, Ordering::SeqCst);
+            BYTES.fetch_add(layout.size(), Ordering::SeqCst);
+            LARGEST.fetch_max(layout.size(), Ordering::SeqCst);
+            live_add(layout.size());
         }
         // SAFETY: same contract as the caller's.
         unsafe { System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        if counted() {
+            // Saturating: a free of memory allocated before counting began.
+            let _ = LIVE.fetch_update(Ordering::SeqCst, Ordering::SeqCst, |l| Some(l.saturating_sub(layout.size())));
+        }
         // SAFETY: same contract as the caller's.
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
         if counted() {
             ALLOCS.fetch_add(1, Ordering::SeqCst);
+            BYTES.fetch_add(new_size, Ordering::SeqCst);
+            LARGEST.fetch_max(new_size, Ordering::SeqCst);
+            let _ = LIVE.fetch_update(Ordering::SeqCst, Ordering::SeqCst, |l| Some(l.saturating_sub(layout.size())));
+            live_add(new_size);
         }
         // SAFETY: same contract as the caller's.
         unsafe { System.realloc(ptr, layout, new_size) }
@@ -131,6 +155,96 @@ fn inference_performs_no_heap_allocation() {
     }
 
     caller_memory_workspace_allocates_nothing(&load(&case("tiny_m4")));
+}
+
+/// `bytes` copied to a 64-byte boundary (what a prepacked file needs).
+fn aligned(bytes: &[u8]) -> (Vec<u8>, usize) {
+    let mut buf = vec![0u8; bytes.len() + 64];
+    let start = buf.as_ptr().align_offset(64);
+    buf[start..start + bytes.len()].copy_from_slice(bytes);
+    (buf, start)
+}
+
+/// Heap bytes (and allocations) of loading `bytes`, the model kept.
+fn load_counted(bytes: &[u8]) -> (Model<'_>, usize, usize) {
+    ALLOCS.store(0, Ordering::SeqCst);
+    BYTES.store(0, Ordering::SeqCst);
+    LARGEST.store(0, Ordering::SeqCst);
+    LIVE.store(0, Ordering::SeqCst);
+    PEAK.store(0, Ordering::SeqCst);
+    counting(true);
+    let m = Model::from_bytes(bytes);
+    counting(false);
+    (m.unwrap(), BYTES.load(Ordering::SeqCst), ALLOCS.load(Ordering::SeqCst))
+}
+
+/// A prepacked file (issue 17): loading it allocates no weight bytes (the
+/// model's tables only: at most 1 MiB for the paper-size model, whose
+/// plain file's load allocates hundreds of MiB), and a workspace in caller
+/// memory plus a frame allocate nothing: the whole firmware path.
+#[test]
+fn prepacked_load_allocates_no_weights_and_infer_nothing() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let mut cases = vec![case("tiny_m4")];
+    if std::env::var_os("GAZE_NO_ALLOC_TINY_ONLY").is_none() {
+        cases.extend(list_cases(Suite::Full).unwrap());
+    }
+    for c in &cases {
+        for dtype in [engine_core::format::WeightDtype::F32, engine_core::format::WeightDtype::F16] {
+            let plain = if c.name.starts_with("full") {
+                let path = std::env::temp_dir()
+                    .join(format!("gaze-noalloc-packed-{}", std::process::id()))
+                    .join(format!("{}.safetensors", c.name));
+                write_full_source(c, &path).unwrap();
+                let b = golden_tests::engine_check::convert_case_as(c, &path, dtype).unwrap();
+                std::fs::remove_file(&path).ok();
+                b
+            } else {
+                golden_tests::engine_check::convert_case_as(c, &c.model_safetensors_path(), dtype).unwrap()
+            };
+            let packed = converters::prepack(&plain, true).unwrap();
+            let (buf, start) = aligned(&packed);
+            let bytes = &buf[start..start + packed.len()];
+            let (plain_model, plain_bytes, _) = load_counted(&plain);
+            drop(plain_model);
+            let (model, heap, n) = load_counted(bytes);
+            let (peak, kept) = (PEAK.load(Ordering::SeqCst), LIVE.load(Ordering::SeqCst));
+            assert!(model.is_prepacked());
+            eprintln!(
+                "{} {dtype:?}: prepacked load: {heap} bytes allocated in {n} allocations (largest {}, peak live \
+                 {peak}, kept by the model {kept}), file {} bytes; plain load: {plain_bytes} bytes allocated",
+                c.name,
+                LARGEST.load(Ordering::SeqCst),
+                packed.len()
+            );
+            // The heap a board needs to load it: at most 1 MiB live at once
+            // (the header's index, the tensor table, the model's tables);
+            // in all, the allocations of a load stay below 2 MiB (the
+            // header is parsed into maps of names), none of them weights.
+            assert!(peak <= 1 << 20, "{} {dtype:?}: loading a prepacked file needed {peak} live heap bytes", c.name);
+            assert!(heap <= 2 << 20, "{} {dtype:?}: loading a prepacked file allocated {heap} bytes", c.name);
+            assert!(LARGEST.load(Ordering::SeqCst) <= 128 << 10, "a load allocation larger than 128 KiB");
+            if c.name.starts_with("full") {
+                // The plain file's load allocates at least its weights.
+                assert!(plain_bytes > packed.len() / 2, "{plain_bytes}");
+            }
+            // Caller-memory workspace + one frame: no allocation at all.
+            let pixels = FramePixels::load(&Case::frame_png_path("thermal8", None).unwrap()).unwrap();
+            let f = pixels.frame();
+            let need = Workspace::required_bytes(&model, 1);
+            let mut wbuf = vec![0u8; need];
+            ALLOCS.store(0, Ordering::SeqCst);
+            counting(true);
+            let got = {
+                let mut ws = Workspace::in_buffer(&model, 1, &mut wbuf).unwrap();
+                let out = infer(&model, &mut ws, &f).unwrap();
+                counting(false);
+                out.detections.len()
+            };
+            assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "{}: in_buffer + infer on a prepacked model allocated", c.name);
+            assert!(got > 0);
+        }
+    }
 }
 
 /// A workspace in caller memory (issue 17): planning it in the caller's

@@ -115,7 +115,7 @@ fn full_size_case_prepacked_is_bit_identical_to_plain() {
                 // Claiming no Winograd filters while listing them, or
                 // listing them without the flag: a layout error.
                 l.winograd = false;
-                assert!(matches!(Layout::parse(&l.to_json(), pm_config(&packed)), Err(LoadError::Layout { .. })));
+                assert!(matches!(Layout::check(&l.to_json(), pm_config(&packed)), Err(LoadError::Layout { .. })));
             }
         }
         std::fs::remove_dir_all(&dir).ok();

@@ -50,6 +50,7 @@ const USAGE: &str = "\
 usage:
   gaze-detr-convert convert IN OUT [options]
   gaze-detr-convert inspect FILE [--nheads N] [--select S] [--key-map FILE]
+  gaze-detr-convert prepack CONVERTED OUT [--no-winograd]
 
 IN is a PyTorch checkpoint (.pth: the zip format of torch.save, stored or
 re-zipped with deflate) or a .safetensors state dict, wrappers' key prefixes
@@ -336,6 +337,21 @@ fn run(args: &[String]) -> Result<bool, Failure> {
                 return Err(Usage(format!("convert takes IN and OUT, got {} argument(s)", p.positional.len())).into());
             };
             run_convert(Path::new(input), Path::new(output), p.opts)?;
+            Ok(true)
+        }
+        "prepack" => {
+            // A converted (plain) file to a prepacked one: `--layout packed`
+            // for a file converted already.
+            let no_winograd = rest.iter().any(|a| a == "--no-winograd");
+            let pos: Vec<&String> = rest.iter().filter(|a| *a != "--no-winograd").collect();
+            let [input, output] = pos.as_slice() else {
+                return Err(Usage(format!("prepack takes CONVERTED and OUT, got {} argument(s)", pos.len())).into());
+            };
+            let t0 = Instant::now();
+            let bytes = read_file(Path::new(input.as_str()))?;
+            let packed = converters::prepack(&bytes, !no_winograd)?;
+            std::fs::write(output.as_str(), &packed).map_err(|e| Failure::Io(format!("{output}: {e}")))?;
+            sayln!("{input} -> {output} (prepacked, {} bytes) in {:.2} s", packed.len(), t0.elapsed().as_secs_f64());
             Ok(true)
         }
         "inspect" => {

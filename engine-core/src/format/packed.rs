@@ -166,10 +166,33 @@ impl Layout {
         if l.dtype != cfg.dtype {
             return bad("layout dtype differs from the configuration's");
         }
-        if l != Self::new(cfg, l.winograd) {
-            return bad("winograd_tensors differs from the convolutions that get Winograd filters");
-        }
         Ok(l)
+    }
+
+    /// [`parse`](Self::parse), and the Winograd list checked against the
+    /// rule (what the loader checks, in one call).
+    pub fn check(json: &str, cfg: &ModelConfig) -> Result<Self, LoadError> {
+        let l = Self::parse(json, cfg)?;
+        l.check_winograd_list(&packed_specs(cfg, l.winograd)?)?;
+        Ok(l)
+    }
+
+    /// Check [`winograd_tensors`](Self::winograd_tensors) against the
+    /// rule's tensors of the file (`specs`, from [`packed_specs`]).
+    fn check_winograd_list(&self, specs: &[PackedSpec]) -> Result<(), LoadError> {
+        let mut rule = specs.iter().filter(|s| matches!(s.kind, Kind::Winograd { .. })).map(|s| &s.name);
+        let mut listed = self.winograd_tensors.iter();
+        loop {
+            match (rule.next(), listed.next()) {
+                (None, None) => return Ok(()),
+                (Some(r), Some(l)) if r.strip_suffix(WINOGRAD) == Some(l.as_str()) => {}
+                _ => {
+                    return Err(LoadError::Layout {
+                        what: "winograd_tensors differs from the convolutions that get Winograd filters",
+                    })
+                }
+            }
+        }
     }
 }
 
@@ -279,7 +302,9 @@ impl Out {
 pub fn packed_specs(cfg: &ModelConfig, winograd: bool) -> Result<Vec<PackedSpec>, LoadError> {
     let specs = tensor_specs(cfg);
     let half = cfg.dtype == WeightDtype::F16;
-    let mut o = Out { v: Vec::with_capacity(specs.len()), half };
+    // At most two tensors per table entry more (panels, scales, Winograd,
+    // bias for a weight and its bias): one allocation.
+    let mut o = Out { v: Vec::with_capacity(specs.len().saturating_mul(2)), half };
     let broken = |what| LoadError::Config { what };
     let mut i = 0usize;
     while let Some(s) = specs.get(i) {
@@ -373,6 +398,7 @@ pub(crate) fn items<'a>(
         return Err(LoadError::Layout { what: "prepacked files are read in place by little-endian CPUs only" });
     }
     let specs = packed_specs(cfg, layout.winograd)?;
+    layout.check_winograd_list(&specs)?;
     for n in st.names() {
         if !specs.iter().any(|s| s.name == n) {
             return Err(LoadError::UnexpectedTensor { name: name(n) });
@@ -560,7 +586,7 @@ mod tests {
     fn layout_fields_are_checked() {
         let cfg = paper();
         let good = Layout::new(&cfg, true);
-        assert_eq!(Layout::parse(&good.to_json(), &cfg).unwrap(), good);
+        assert_eq!(Layout::check(&good.to_json(), &cfg).unwrap(), good);
         let cases: [fn(&mut Layout); 7] = [
             |l| l.version = 2,
             |l| l.mr = 8,
@@ -575,13 +601,13 @@ mod tests {
         for f in cases {
             let mut l = good.clone();
             f(&mut l);
-            assert!(matches!(Layout::parse(&l.to_json(), &cfg), Err(LoadError::Layout { .. })), "{l:?}");
+            assert!(matches!(Layout::check(&l.to_json(), &cfg), Err(LoadError::Layout { .. })), "{l:?}");
         }
         let mut l = good.clone();
         l.winograd = false;
-        assert!(Layout::parse(&l.to_json(), &cfg).is_err());
-        assert!(Layout::parse("{\"version\":1}", &cfg).is_err());
+        assert!(Layout::check(&l.to_json(), &cfg).is_err());
+        assert!(Layout::check("{\"version\":1}", &cfg).is_err());
         let extra = good.to_json().replacen('{', "{\"pad\":0,", 1);
-        assert!(Layout::parse(&extra, &cfg).is_err());
+        assert!(Layout::check(&extra, &cfg).is_err());
     }
 }

@@ -53,8 +53,10 @@ enum Src<'f, 'a> {
 /// borrowed (prepacked file).
 #[derive(Debug)]
 pub(crate) struct Tensor<'a> {
-    pub name: String,
-    pub shape: Vec<usize>,
+    /// Kept for errors (fixed capacity: taking a tensor allocates nothing
+    /// but a plain file's decoded values).
+    pub name: error::Name,
+    pub shape: error::Dims,
     pub data: Cow<'a, [f32]>,
     /// f16 files: `data * 2^e` are exactly the stored halves (0 for f32),
     /// for keeping them half in memory (`PackedA::into_f16`).
@@ -77,7 +79,7 @@ impl Tensor<'_> {
     }
 
     pub(crate) fn shape_error(&self, expected: &[usize]) -> LoadError {
-        LoadError::Shape { name: name(&self.name), expected: dims(expected), found: dims(&self.shape) }
+        LoadError::Shape { name: self.name.clone(), expected: dims(expected), found: self.shape.clone() }
     }
 }
 
@@ -178,7 +180,7 @@ impl<'f, 'a> TensorStore<'f, 'a> {
         let n = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
         let shape_err = || LoadError::Shape { name: error::name(name), expected: dims(shape), found: dims(shape) };
         let data = decode(bytes, self.dtype, n.ok_or_else(shape_err)?, *e)?.ok_or_else(shape_err)?;
-        Ok(Tensor { name: name.clone(), shape: shape.clone(), data: Cow::Owned(data), e: *e })
+        Ok(Tensor { name: error::name(name), shape: dims(shape), data: Cow::Owned(data), e: *e })
     }
 
     /// The next prepacked tensor, which must be of the kind `ok` accepts.
@@ -200,7 +202,7 @@ impl<'f, 'a> TensorStore<'f, 'a> {
     pub(crate) fn next(&mut self) -> Result<Tensor<'a>, LoadError> {
         if self.is_packed() {
             let it = self.item(|k| matches!(k, Kind::Values { .. }))?;
-            let (n, shape) = (it.spec.name.clone(), it.spec.shape.clone());
+            let (n, shape) = (error::name(&it.spec.name), dims(&it.spec.shape));
             let data = as_f32(it)?;
             return Ok(Tensor { name: n, shape, data: Cow::Borrowed(data), e: 0 });
         }
@@ -305,10 +307,13 @@ impl<'f, 'a> TensorStore<'f, 'a> {
 
     /// The panels (and an f16 operand's factors) of the next prepacked
     /// operand.
-    fn packed_view(&mut self, ok: impl Fn(&Kind) -> bool) -> Result<(StoreView<'a>, Kind, Vec<usize>, Option<(usize, usize)>), LoadError> {
+    fn packed_view(
+        &mut self,
+        ok: impl Fn(&Kind) -> bool,
+    ) -> Result<(StoreView<'a>, Kind, error::Dims, Option<(usize, usize)>), LoadError> {
         let half = self.half_weights();
         let it = self.item(ok)?;
-        let (kind, shape, conv) = (it.spec.kind, it.spec.shape.clone(), it.spec.conv);
+        let (kind, shape, conv) = (it.spec.kind, dims(&it.spec.shape), it.spec.conv);
         if !half {
             return Ok((StoreView::F32(as_f32(it)?), kind, shape, conv));
         }
@@ -442,6 +447,14 @@ impl<'f, 'a> TensorStore<'f, 'a> {
     }
 }
 
+/// The `__metadata__` of a safetensors header; the tensor entries are
+/// skipped (`serde` ignores unknown fields without building them).
+#[derive(serde::Deserialize)]
+struct OnlyMetadata {
+    #[serde(rename = "__metadata__")]
+    metadata: Option<alloc::collections::BTreeMap<String, String>>,
+}
+
 pub(crate) fn dtype_name(d: Dtype) -> heapless::String<16> {
     let mut s = heapless::String::new();
     let _ = core::fmt::Write::write_fmt(&mut s, format_args!("{d:?}"));
@@ -465,16 +478,20 @@ pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore<'_, '_>), L
             limit: limits::MAX_HEADER_BYTES,
         });
     }
-    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|_| LoadError::Safetensors {
-        reason: "malformed header (JSON, offsets or sizes do not match the bytes)",
-    })?;
     let st = SafeTensors::deserialize(bytes).map_err(|_| LoadError::Safetensors {
         reason: "malformed header (JSON, offsets or sizes do not match the bytes)",
     })?;
-    let md = meta
-        .metadata()
-        .as_ref()
-        .ok_or(LoadError::Metadata { what: "no __metadata__ (not a converted gaze-detr file)" })?;
+    // The crate keeps `__metadata__` to itself once deserialized; reading
+    // the header a second time for it only (every tensor entry skipped
+    // unparsed) costs far fewer allocations than a second full parse.
+    let header = usize::try_from(header_len)
+        .ok()
+        .and_then(|n| bytes.get(8..n.checked_add(8)?))
+        .and_then(|h| core::str::from_utf8(h).ok())
+        .ok_or(LoadError::Safetensors { reason: "malformed header (JSON, offsets or sizes do not match the bytes)" })?;
+    let meta: OnlyMetadata = serde_json::from_str(header)
+        .map_err(|_| LoadError::Safetensors { reason: "malformed header (JSON, offsets or sizes do not match the bytes)" })?;
+    let md = meta.metadata.as_ref().ok_or(LoadError::Metadata { what: "no __metadata__ (not a converted gaze-detr file)" })?;
     match md.get(format::META_FORMAT) {
         Some(v) if v == format::FORMAT_NAME => {}
         Some(_) => return Err(LoadError::Metadata { what: "gaze_detr.format names another format" }),
