@@ -105,7 +105,7 @@ fn median(v: &mut [f64]) -> f64 {
 
 /// Run the benchmark; prints the report on stdout.
 pub fn bench(args: &BenchArgs) -> Result<Value> {
-    let wf = WeightFile::open(&args.weights)?;
+    let mut wf = WeightFile::open(&args.weights)?;
     let lm = wf.load_with(&engine_core::LoadOptions { winograd: args.winograd })?;
     let model = &lm.model;
     let pool = Pool::new(args.threads.max(1));

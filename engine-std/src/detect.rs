@@ -210,7 +210,7 @@ pub fn detect(args: &DetectArgs) -> Result<DetectSummary> {
     for p in [&json_path, &record_path] {
         crate::writable::check_file(p)?;
     }
-    let wf = WeightFile::open(&args.weights)?;
+    let mut wf = WeightFile::open(&args.weights)?;
     let lm = wf.load_with(&engine_core::LoadOptions { winograd: args.winograd })?;
     let model = &lm.model;
     let cfg = model.config();

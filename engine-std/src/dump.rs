@@ -75,7 +75,7 @@ pub fn write_stages(stages: &[Stage], metadata: HashMap<String, String>, out: &P
 
 /// Run `dump`; returns the stages written.
 pub fn dump(args: &DumpArgs) -> Result<Vec<Stage>> {
-    let wf = WeightFile::open(&args.weights)?;
+    let mut wf = WeightFile::open(&args.weights)?;
     let lm = wf.load()?;
     let model = &lm.model;
     let mut pixels = FramePixels::load(&args.image)?;

@@ -406,7 +406,7 @@ fn detect_for_eval(
     dir: &Path,
     args: &EvalArgs,
 ) -> Result<LoadedDetections> {
-    let wf = crate::model_file::WeightFile::open(weights)?;
+    let mut wf = crate::model_file::WeightFile::open(weights)?;
     let lm = wf.load()?;
     let mut jobs: Vec<(usize, PathBuf)> = Vec::new();
     let mut missing = Vec::new();

@@ -124,7 +124,7 @@ impl FloorCharBoundary for String {
 
 /// Run `info`.
 pub fn info(weights: &Weights) -> Result<()> {
-    let wf = WeightFile::open(weights)?;
+    let mut wf = WeightFile::open(weights)?;
     let lm = wf.load()?;
     crate::out!("{}", describe(&lm));
     Ok(())

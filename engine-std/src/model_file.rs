@@ -143,12 +143,26 @@ impl WeightFile {
         Ok(Self { weights: w.clone(), bytes: read_weight_bytes(w)? })
     }
     /// Validate and load the model (default options).
-    pub fn load(&self) -> Result<LoadedModel<'_>> {
+    pub fn load(&mut self) -> Result<LoadedModel<'_>> {
         self.load_with(&LoadOptions::default())
     }
-    /// [`load`](Self::load) with the given options (`--no-winograd`).
-    pub fn load_with(&self, opts: &LoadOptions) -> Result<LoadedModel<'_>> {
-        load_from(&self.weights.path, &self.bytes, opts)
+    /// [`load`](Self::load) with the given options (`--no-winograd`). A
+    /// prepacked file's model borrows its weights from these bytes; a plain
+    /// file's model owns decoded copies, so its bytes are freed once it is
+    /// loaded (the file's weights are not held twice while frames run).
+    pub fn load_with(&mut self, opts: &LoadOptions) -> Result<LoadedModel<'_>> {
+        let prepacked = safetensors::SafeTensors::read_metadata(&self.bytes).ok().is_some_and(|(_, m)| {
+            m.metadata().as_ref().is_some_and(|m| m.contains_key(engine_core::format::packed::META_LAYOUT))
+        });
+        if prepacked {
+            return load_from(&self.weights.path, &self.bytes, opts);
+        }
+        let path = &self.weights.path;
+        let model = Model::from_plain_bytes(&self.bytes, opts).map_err(|e| load_error(path, &e))?;
+        let (tensors, weight_bytes, metadata) = file_info(&self.bytes);
+        let file_bytes = self.bytes.len();
+        self.bytes = AlignedBytes { blocks: Vec::new(), len: 0 };
+        Ok(LoadedModel { model, path: path.clone(), file_bytes, tensors, weight_bytes, metadata })
     }
 }
 
@@ -262,17 +276,25 @@ pub fn read_weight_bytes(w: &Weights) -> Result<AlignedBytes> {
 /// Validate and load a converted weight file read into `bytes` (a
 /// prepacked file's model borrows its weights from them).
 pub fn load_from<'a>(path: &Path, bytes: &'a [u8], opts: &LoadOptions) -> Result<LoadedModel<'a>> {
-    let shown = path.display();
-    let model = Model::from_bytes_with(bytes, opts).map_err(|e| {
-        let hint = match e {
-            engine_core::LoadError::Metadata { .. } | engine_core::LoadError::Safetensors { .. } => {
-                " (expected a file written by `gaze-detr-convert convert CHECKPOINT OUT`; a PyTorch \
-                 checkpoint or state dict must be converted first)"
-            }
-            _ => "",
-        };
-        Error::failed(format!("weights {shown}: not a usable gaze-detr weight file: {e}{hint}"))
-    })?;
+    let model = Model::from_bytes_with(bytes, opts).map_err(|e| load_error(path, &e))?;
+    let (tensors, weight_bytes, metadata) = file_info(bytes);
+    Ok(LoadedModel { model, path: path.to_path_buf(), file_bytes: bytes.len(), tensors, weight_bytes, metadata })
+}
+
+/// What a rejected file is, with a hint.
+fn load_error(path: &Path, e: &engine_core::LoadError) -> Error {
+    let hint = match e {
+        engine_core::LoadError::Metadata { .. } | engine_core::LoadError::Safetensors { .. } => {
+            " (expected a file written by `gaze-detr-convert convert CHECKPOINT OUT`; a PyTorch \
+             checkpoint or state dict must be converted first)"
+        }
+        _ => "",
+    };
+    Error::failed(format!("weights {}: not a usable gaze-detr weight file: {e}{hint}", path.display()))
+}
+
+/// Tensor count, tensor bytes and metadata of a (validated) file.
+fn file_info(bytes: &[u8]) -> (usize, usize, HashMap<String, String>) {
     let (mut tensors, mut weight_bytes, mut metadata) = (0, 0, HashMap::new());
     if let Ok((_, meta)) = safetensors::SafeTensors::read_metadata(bytes) {
         let infos = meta.tensors();
@@ -282,7 +304,7 @@ pub fn load_from<'a>(path: &Path, bytes: &'a [u8], opts: &LoadOptions) -> Result
             metadata = m.clone();
         }
     }
-    Ok(LoadedModel { model, path: path.to_path_buf(), file_bytes: bytes.len(), tensors, weight_bytes, metadata })
+    (tensors, weight_bytes, metadata)
 }
 
 /// Human-readable byte count.

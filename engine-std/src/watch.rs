@@ -238,7 +238,7 @@ pub fn watch(args: &WatchArgs) -> Result<WatchSummary> {
     };
     let src = FrameSource::open(&args.source, args.raw)?;
     let total = src.len_hint(&args.source);
-    let wf = WeightFile::open(&args.weights)?;
+    let mut wf = WeightFile::open(&args.weights)?;
     let lm = wf.load()?;
     let model = &lm.model;
     let events_file = std::fs::File::create(&args.events)
