@@ -20,6 +20,9 @@
 //! shapes; the converter builds files from it (where each tensor comes from
 //! in a PyTorch checkpoint is the converter's business: `converters::origin`).
 //! No name or shape is spelled anywhere else.
+//!
+//! A prepacked file ([`packed`]) holds the same model in the kernels' own
+//! layout, its tensors derived from this table by one rule.
 
 // Validation of untrusted metadata: no unchecked indexing. Size arithmetic
 // in the helpers saturates; `tensor_specs` runs on validated configurations
