@@ -171,6 +171,11 @@ typedef enum gd_status {
    * panic); the workspace holds no result afterwards.
    */
   GD_ERR_INTERNAL = 11,
+  /**
+   * The allocator could not give the memory a plain weight file's
+   * decoded weights need (`gd_model_open`).
+   */
+  GD_ERR_OUT_OF_MEMORY = 12,
 } gd_status;
 
 /**
@@ -383,15 +388,21 @@ enum gd_status gd_infer(const struct gd_model *model,
 
 /**
  * Open a model from a converted weight file (`gaze-detr-convert`) of `len`
- * bytes at `bytes` (any alignment); `*out` receives the model, or NULL on
- * failure (`GD_ERR_MODEL` with the reason in `gd_last_error`).
+ * bytes at `bytes`; `*out` receives the model, or NULL on failure
+ * (`GD_ERR_MODEL` with the reason in `gd_last_error`; `GD_ERR_OUT_OF_MEMORY`
+ * when a plain file's weights do not fit in the heap).
  *
  * Lifetime: the `len` bytes at `bytes` must stay valid and unchanged until
  * `gd_model_free` (a flash region, a mapped file, a buffer the caller
- * keeps). Today's engine copies the weights at open, but a later version
- * reads them in place, and this contract already allows that.
+ * keeps). A prepacked file (`gaze-detr-convert convert --layout packed`)
+ * is read in place: the model borrows every weight from these bytes and
+ * allocates only its small tables (well under 1 MiB for the paper model);
+ * its bytes must then start on a 64-byte boundary (e.g. a static array
+ * declared `_Alignas(64)`, a mapped file), or the open fails with
+ * `GD_ERR_ALIGNMENT` naming the misaligned tensor (never a silent copy). A
+ * plain file (any alignment) is decoded into allocated memory.
  *
- * Allocates the model (the decoded weights). `opts` may be NULL.
+ * `opts` may be NULL.
  *
  * # Safety
  * `bytes` points to `len` readable bytes; `opts` is NULL or a valid
