@@ -154,7 +154,7 @@ fn header(bytes: &[u8]) -> (serde_json::Map<String, serde_json::Value>, usize) {
 fn with_header(bytes: &[u8], h: &serde_json::Map<String, serde_json::Value>) -> Vec<u8> {
     let (_, data) = header(bytes);
     let mut json = serde_json::to_string(h).unwrap();
-    while (json.len() + 8) % 64 != 0 {
+    while !(json.len() + 8).is_multiple_of(64) {
         json.push(' ');
     }
     let mut out = (json.len() as u64).to_le_bytes().to_vec();
@@ -356,4 +356,22 @@ fn converter_writes_packed_files_with_layout_packed() {
     assert!(packed != plain);
     // Prepacking a prepacked file is refused.
     assert!(converters::prepack(&packed, true).is_err());
+}
+
+/// The README's firmware pattern: `include_bytes!` gives no alignment, a
+/// `#[repr(align(64))]` wrapper does; the model borrows the static bytes.
+#[repr(C, align(64))]
+struct Align64<Bytes: ?Sized>(Bytes);
+static SEED: &Align64<[u8]> = &Align64(*include_bytes!("../../fuzz/seeds/prepacked/m4_f32.safetensors"));
+
+#[test]
+fn include_bytes_in_an_aligned_wrapper_loads_in_place() {
+    let model: Model<'static> = Model::from_bytes(&SEED.0).unwrap();
+    assert!(model.is_prepacked());
+    let need = Workspace::required_bytes(&model, 1);
+    let mut region = vec![0u8; need];
+    let mut ws = Workspace::in_buffer(&model, 1, &mut region).unwrap();
+    let px = [97u8; 16 * 12];
+    let frame = engine_core::Frame { width: 16, height: 12, pixels: engine_core::Pixels::Gray8(&px) };
+    engine_core::infer(&model, &mut ws, &frame).unwrap();
 }

@@ -225,7 +225,7 @@ impl<'a> Model<'a> {
 
     /// The model's loaders over the store, in table order (recording the
     /// prepacked payloads when the store asks them to).
-    fn load(cfg: ModelConfig, mut st: weights::TensorStore<'_, 'a>) -> Result<(Self, Option<Vec<Vec<u8>>>), LoadError> {
+    fn load(cfg: ModelConfig, mut st: weights::TensorStore<'_, 'a>) -> Result<(Self, Option<weights::Payloads>), LoadError> {
         let shapes = cfg.level_shapes();
         let [ih, iw] = cfg.input_size;
         let backbone = resnet::ResNet::load(&mut st, &cfg)?;

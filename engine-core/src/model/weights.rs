@@ -36,7 +36,7 @@ pub(crate) struct TensorStore<'f, 'a> {
     pub(crate) winograd: bool,
     /// Prepacking a plain file (`Model::prepack`): the payload of every
     /// tensor of [`packed::packed_specs`], in order, as the loaders built it.
-    pub(crate) record: Option<Vec<Vec<u8>>>,
+    pub(crate) record: Option<Payloads>,
 }
 
 /// `'f`: the file's bytes; `'a`: what the model may borrow (a plain
@@ -44,10 +44,20 @@ pub(crate) struct TensorStore<'f, 'a> {
 #[derive(Debug)]
 enum Src<'f, 'a> {
     /// Table order: name, shape, role, bytes and (f16 files) the exponent.
-    Plain(Vec<(String, Vec<usize>, Role, &'f [u8], i32)>),
+    Plain(Vec<PlainTensor<'f>>),
     /// A prepacked file's tensors in the rule's order.
     Packed(Vec<Item<'a>>),
 }
+
+/// The payloads recorded for a prepacked file, in rule order.
+pub(crate) type Payloads = Vec<Vec<u8>>;
+
+/// A plain file's tensor: name, shape, role, bytes and the f16 exponent.
+type PlainTensor<'f> = (String, Vec<usize>, Role, &'f [u8], i32);
+
+/// The next prepacked operand: panels (with factors), kind, shape and a
+/// convolution's stride and pad.
+type PackedOperand<'a> = (StoreView<'a>, Kind, error::Dims, Option<(usize, usize)>);
 
 /// One tensor taken from the store as f32 values: decoded (plain file) or
 /// borrowed (prepacked file).
@@ -310,7 +320,7 @@ impl<'f, 'a> TensorStore<'f, 'a> {
     fn packed_view(
         &mut self,
         ok: impl Fn(&Kind) -> bool,
-    ) -> Result<(StoreView<'a>, Kind, error::Dims, Option<(usize, usize)>), LoadError> {
+    ) -> Result<PackedOperand<'a>, LoadError> {
         let half = self.half_weights();
         let it = self.item(ok)?;
         let (kind, shape, conv) = (it.spec.kind, dims(&it.spec.shape), it.spec.conv);
@@ -435,7 +445,7 @@ impl<'f, 'a> TensorStore<'f, 'a> {
     }
 
     /// Error if anything was not taken.
-    pub(crate) fn finish(self) -> Result<Option<Vec<Vec<u8>>>, LoadError> {
+    pub(crate) fn finish(self) -> Result<Option<Payloads>, LoadError> {
         let left = match self.src {
             Src::Plain(t) => t.into_iter().nth(self.next).map(|t| t.0),
             Src::Packed(t) => t.into_iter().nth(self.next).map(|t| t.spec.name),
