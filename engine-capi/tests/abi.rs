@@ -396,3 +396,34 @@ fn a_workspace_fits_only_its_model_and_absent_modules_have_no_result() {
         assert_eq!(gd_model_free(tiny), gd_status::GD_OK);
     }
 }
+
+/// A prepacked file (issue 17) opens in place from 64-byte aligned bytes,
+/// describes the same model as the plain file, and from bytes off the
+/// boundary is `GD_ERR_ALIGNMENT` naming the tensor (never a copy).
+#[test]
+fn prepacked_file_opens_in_place_and_misaligned_is_an_alignment_error() {
+    let plain = weights();
+    let packed = converters::prepack(&plain, true).unwrap();
+    let mut buf = vec![0u8; packed.len() + 128];
+    let start = buf.as_ptr().align_offset(64);
+    buf[start..start + packed.len()].copy_from_slice(&packed);
+    let (mp, mq) = (open(&buf[start..start + packed.len()]), open(&plain));
+    let (mut ip, mut iq) = (gd_model_info::default(), gd_model_info::default());
+    // SAFETY: live models, writable infos.
+    unsafe {
+        assert_eq!(gd_model_query(mp, &mut ip), gd_status::GD_OK);
+        assert_eq!(gd_model_query(mq, &mut iq), gd_status::GD_OK);
+    }
+    assert_eq!(format!("{ip:?}"), format!("{iq:?}"));
+    buf.copy_within(start..start + packed.len(), start + 4);
+    let mut m = null_mut();
+    // SAFETY: a valid buffer and out pointer.
+    let s = unsafe { gd_model_open(buf[start + 4..].as_ptr(), packed.len(), null(), &mut m) };
+    assert_eq!(s, gd_status::GD_ERR_ALIGNMENT);
+    assert!(m.is_null() && last_error().contains("64-byte aligned"), "{}", last_error());
+    // SAFETY: models from gd_model_open, freed once.
+    unsafe {
+        assert_eq!(gd_model_free(mp), gd_status::GD_OK);
+        assert_eq!(gd_model_free(mq), gd_status::GD_OK);
+    }
+}
