@@ -11,9 +11,9 @@ use engine_core::{infer_with, InferError, InferOptions, Model, TemporalError, Te
 use golden_tests::engine_check::{convert_case, Collect, FramePixels};
 use golden_tests::fixtures::{list_cases, Case, Suite};
 
-fn model(name: &str) -> Model {
+fn model(name: &str) -> Model<'static> {
     let c = list_cases(Suite::Tiny).unwrap().into_iter().find(|c| c.name == name).unwrap();
-    Model::from_bytes(&convert_case(&c, &c.model_safetensors_path()).unwrap()).unwrap()
+    Model::from_plain_bytes(&convert_case(&c, &c.model_safetensors_path()).unwrap(), &Default::default()).unwrap()
 }
 
 fn frame() -> FramePixels {

@@ -2,7 +2,7 @@
 //! Arguments are parsed with std only (a dozen `--flag value` options do not
 //! justify a dependency).
 
-use std::io::BufWriter;
+use std::io::{BufWriter, Write as _};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
@@ -50,6 +50,7 @@ const USAGE: &str = "\
 usage:
   gaze-detr-convert convert IN OUT [options]
   gaze-detr-convert inspect FILE [--nheads N] [--select S] [--key-map FILE]
+  gaze-detr-convert prepack CONVERTED OUT [--no-winograd]
 
 IN is a PyTorch checkpoint (.pth: the zip format of torch.save, stored or
 re-zipped with deflate) or a .safetensors state dict, wrappers' key prefixes
@@ -58,6 +59,10 @@ re-zipped with deflate) or a .safetensors state dict, wrappers' key prefixes
 
 options (defaults from the inference contract):
   --dtype f32|f16            weight dtype of OUT (f32)
+  --layout plain|packed      tensor layout of OUT (plain): packed writes the
+                             kernels' panels (BN folded, Winograd filters,
+                             64-byte aligned), read in place by the engine
+  --no-winograd              with --layout packed: no Winograd filters
   --input-size HxW           model input, e.g. 512x512 (512x512)
   --num-select N             detections kept by post-processing (300)
   --select model|ema|KEY     which dict of a .pth holds the state dict (auto:
@@ -140,6 +145,7 @@ fn parse_args(args: &[String]) -> Result<Parsed, Usage> {
     let mut opts = ConvertOptions::default();
     let mut positional = Vec::new();
     let mut mean_std = (false, false);
+    let mut no_winograd = false;
     let mut i = 0;
     while i < args.len() {
         let arg = &args[i];
@@ -154,6 +160,10 @@ fn parse_args(args: &[String]) -> Result<Parsed, Usage> {
         };
         if flag == "--allow-unknown" {
             opts.allow_unknown = true;
+            continue;
+        }
+        if flag == "--no-winograd" {
+            no_winograd = true;
             continue;
         }
         let value = match inline {
@@ -171,6 +181,13 @@ fn parse_args(args: &[String]) -> Result<Parsed, Usage> {
                     "f32" | "F32" | "float32" => WeightDtype::F32,
                     "f16" | "F16" | "float16" => WeightDtype::F16,
                     _ => return Err(Usage(format!("--dtype: `{v}` is not f32 or f16"))),
+                }
+            }
+            "--layout" => {
+                opts.layout = match v {
+                    "plain" => converters::WeightLayout::Plain,
+                    "packed" => converters::WeightLayout::Packed { winograd: true },
+                    _ => return Err(Usage(format!("--layout: `{v}` is not plain or packed"))),
                 }
             }
             "--input-size" => opts.input_size = parse_size(&flag, v)?,
@@ -209,6 +226,14 @@ fn parse_args(args: &[String]) -> Result<Parsed, Usage> {
     if mean_std.0 != mean_std.1 {
         return Err(Usage("--mean and --std go together".into()));
     }
+    if no_winograd {
+        match opts.layout {
+            converters::WeightLayout::Packed { .. } => {
+                opts.layout = converters::WeightLayout::Packed { winograd: false }
+            }
+            converters::WeightLayout::Plain => return Err(Usage("--no-winograd goes with --layout packed".into())),
+        }
+    }
     Ok(Parsed { positional, opts })
 }
 
@@ -240,7 +265,17 @@ fn run_convert(input: &Path, output: &Path, mut opts: ConvertOptions) -> Result<
     let tmp = PathBuf::from(tmp);
     let result = (|| -> Result<_, Failure> {
         let file = std::fs::File::create(&tmp).map_err(|e| Failure::Io(format!("{}: {e}", tmp.display())))?;
-        let sink = BufWriter::with_capacity(1 << 20, file);
+        let mut sink = BufWriter::with_capacity(1 << 20, file);
+        if let converters::WeightLayout::Packed { .. } = opts.layout {
+            // Prepacking runs the engine's loaders over the whole plain
+            // file: built in memory, then written at once.
+            let sd = read_source(&bytes, kind, &opts)?;
+            let c = converters::convert_state_dict(sd, sha, &opts)?;
+            sink.write_all(&c.bytes)
+                .and_then(|()| sink.flush())
+                .map_err(|e| Failure::Io(format!("{}: {e}", tmp.display())))?;
+            return Ok((c.config, c.report));
+        }
         // The output streams to disk tensor by tensor.
         let (config, report, _) = match kind {
             // A .pth's tensors are copied out of the archive: free the file
@@ -304,6 +339,21 @@ fn run(args: &[String]) -> Result<bool, Failure> {
                 return Err(Usage(format!("convert takes IN and OUT, got {} argument(s)", p.positional.len())).into());
             };
             run_convert(Path::new(input), Path::new(output), p.opts)?;
+            Ok(true)
+        }
+        "prepack" => {
+            // A converted (plain) file to a prepacked one: `--layout packed`
+            // for a file converted already.
+            let no_winograd = rest.iter().any(|a| a == "--no-winograd");
+            let pos: Vec<&String> = rest.iter().filter(|a| *a != "--no-winograd").collect();
+            let [input, output] = pos.as_slice() else {
+                return Err(Usage(format!("prepack takes CONVERTED and OUT, got {} argument(s)", pos.len())).into());
+            };
+            let t0 = Instant::now();
+            let bytes = read_file(Path::new(input.as_str()))?;
+            let packed = converters::prepack(&bytes, !no_winograd)?;
+            std::fs::write(output.as_str(), &packed).map_err(|e| Failure::Io(format!("{output}: {e}")))?;
+            sayln!("{input} -> {output} (prepacked, {} bytes) in {:.2} s", packed.len(), t0.elapsed().as_secs_f64());
             Ok(true)
         }
         "inspect" => {

@@ -14,9 +14,10 @@
 //! and grid cells (confirmed tracks' predicted centres) may take the slots
 //! of the lowest-ranked peaks, as anchors built exactly like a peak's.
 
-use alloc::vec::Vec;
+use alloc::borrow::Cow;
 
 use super::decoder::inverse_sigmoid;
+
 use super::weights::TensorStore;
 use super::{fit, shape_err, Buffers, Taps};
 use crate::error::{InferError, LoadError};
@@ -132,17 +133,17 @@ fn blended(v: f32, blend: Option<(&[f32], f32)>, i: usize) -> f32 {
 }
 
 #[derive(Debug)]
-pub(crate) struct Paqi {
-    anchor_embed: Vec<f32>, // [K*R, d]
-    type_embed: Vec<f32>,   // [d]
-    size_priors: Vec<f32>,  // [R, 2]
+pub(crate) struct Paqi<'w> {
+    anchor_embed: Cow<'w, [f32]>, // [K*R, d]
+    type_embed: Cow<'w, [f32]>,   // [d]
+    size_priors: Cow<'w, [f32]>,  // [R, 2]
     cfg: PaqiConfig,
     grid: [usize; 2],
     d: usize,
 }
 
-impl Paqi {
-    pub(crate) fn load(st: &mut TensorStore, cfg: &ModelConfig) -> Result<Self, LoadError> {
+impl<'w> Paqi<'w> {
+    pub(crate) fn load(st: &mut TensorStore<'_, 'w>, cfg: &ModelConfig) -> Result<Self, LoadError> {
         let (k, r, d) = (cfg.paqi.k, cfg.paqi.r, cfg.d_model);
         Ok(Self {
             anchor_embed: st.next_shaped(&[k * r, d])?.data,
@@ -251,7 +252,9 @@ impl Paqi {
                 *o = inverse_sigmoid(v);
             }
             let dst = &mut contents[r * d..(r + 1) * d];
-            for ((o, e), t) in dst.iter_mut().zip(fit!(self.anchor_embed, a * d..(a + 1) * d)?).zip(&self.type_embed) {
+            for ((o, e), t) in
+                dst.iter_mut().zip(fit!(self.anchor_embed, a * d..(a + 1) * d)?).zip(self.type_embed.iter())
+            {
                 *o = e + t;
             }
         }
@@ -311,7 +314,7 @@ impl Paqi {
     }
 }
 
-impl Paqi {
+impl<'w> Paqi<'w> {
     /// Peaks and gate on `ws.prio_map`; when the gate accepts, the K*R
     /// anchor queries are appended after the `nd` two-stage queries (spec
     /// section 4). With `temporal` on (checked by the caller), the peaks
@@ -391,7 +394,7 @@ impl Paqi {
 mod tests {
     use super::{Paqi, Peak};
     use crate::format::PaqiConfig;
-    use std::vec;
+    use alloc::vec;
 
     // From the PyTorch reference's `_paqi_peaks` (golden-tests/reference/
     // model_unit_values.py): a 6x6 map with a tie between (0, 0) and
@@ -497,9 +500,10 @@ mod tests {
     ];
     const Q_STATS: [f32; 3] = [0.21052631735801697, 0.7715451121330261, 2.0];
 
-    fn paqi() -> Paqi {
+    fn paqi() -> Paqi<'static> {
         let cfg = PaqiConfig { k: 3, r: 1, radius: 1, ..PaqiConfig::default() };
-        Paqi { anchor_embed: vec![], type_embed: vec![], size_priors: vec![], cfg, grid: [6, 6], d: 0 }
+        let none = || alloc::borrow::Cow::Borrowed(&[][..]);
+        Paqi { anchor_embed: none(), type_embed: none(), size_priors: none(), cfg, grid: [6, 6], d: 0 }
     }
 
     fn check(p: &[f32], uv: [(u32, u32); 3], xyv: &[f32; 9], stats: &[f32; 3], accepted: bool) {
@@ -536,9 +540,10 @@ mod tests {
         (p, q)
     }
 
-    fn paqi4() -> Paqi {
+    fn paqi4() -> Paqi<'static> {
         let cfg = PaqiConfig { k: 2, r: 1, radius: 0, ..PaqiConfig::default() };
-        Paqi { anchor_embed: vec![], type_embed: vec![], size_priors: vec![], cfg, grid: [4, 4], d: 0 }
+        let none = || alloc::borrow::Cow::Borrowed(&[][..]);
+        Paqi { anchor_embed: none(), type_embed: none(), size_priors: none(), cfg, grid: [4, 4], d: 0 }
     }
 
     #[test]
