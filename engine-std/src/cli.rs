@@ -404,6 +404,11 @@ fn run_watch(rest: &[String]) -> Result<u8> {
             _ => return Err(Error::usage(format!("--blend-alpha: `{v}` is not a number in [0, 1]"))),
         },
     };
+    if p.value("--blend-alpha").is_some() && !temporal.blends() {
+        // An alpha that nothing reads would silently run another experiment
+        // than the one asked for.
+        return Err(Error::usage("--blend-alpha needs --temporal-priority blend or both".to_string()));
+    }
     let args = crate::watch::WatchArgs {
         weights: weights_arg(&p, require(&p, "--weights", "watch")?),
         source,

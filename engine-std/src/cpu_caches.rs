@@ -28,10 +28,10 @@ pub fn data_cache_sizes(caches: &[CacheLevel]) -> [usize; 3] {
 }
 
 /// Decode one CPUID cache descriptor (leaf 4 / 0x8000_001D, registers
-/// EAX, EBX, ECX): type in EAX[4:0] (0 = no more caches, 1 data, 2
-/// instruction, 3 unified), level in EAX[7:5], and the size as
+/// EAX, EBX, ECX): type in `EAX[4:0]` (0 = no more caches, 1 data, 2
+/// instruction, 3 unified), level in `EAX[7:5]`, and the size as
 /// ways x partitions x line size x sets, each field stored minus one
-/// (EBX[31:22], EBX[21:12], EBX[11:0], ECX). `None` ends the list.
+/// (`EBX[31:22]`, `EBX[21:12]`, `EBX[11:0]`, ECX). `None` ends the list.
 pub fn decode_cpuid_descriptor(eax: u32, ebx: u32, ecx: u32) -> Option<CacheLevel> {
     let kind = eax & 0x1f;
     if kind == 0 {

@@ -74,6 +74,10 @@ impl TemporalMode {
     fn blend(self) -> bool {
         matches!(self, Self::Blend | Self::Both)
     }
+    /// Whether the mode blends the previous map (reads `--blend-alpha`).
+    pub(crate) fn blends(self) -> bool {
+        self.blend()
+    }
 }
 
 /// Default `--blend-alpha`: the previous map weighs as much as this one.

@@ -293,7 +293,7 @@ fn temporal_priority_is_off_by_default_and_changes_the_stream_when_on() {
     // x86-64 host that wrote it, the file is byte-identical).
     let before = include_str!("data/watch_tiny_m4_events_before_temporal.jsonl");
     assert!(same_events(&default, before, 1e-4), "default events differ from before:\n{default}");
-    let (off, _) = watch_raw(&dir, "off", &["--temporal-priority", "off", "--blend-alpha", "0.3"]);
+    let (off, _) = watch_raw(&dir, "off", &["--temporal-priority", "off"]);
     assert_eq!(off, default, "--temporal-priority off is the default, byte for byte");
     // Blend with alpha 0 runs the temporal branch and changes nothing.
     let (zero, out) = watch_raw(&dir, "zero", &["--temporal-priority", "blend", "--blend-alpha", "0"]);
@@ -320,4 +320,7 @@ fn temporal_priority_usage_errors() {
     gaze_detr(&with(&["--temporal-priority", "sometimes"])).fails(2, "--temporal-priority: `sometimes`");
     gaze_detr(&with(&["--temporal-priority", "blend", "--blend-alpha", "1.5"])).fails(2, "--blend-alpha: `1.5`");
     gaze_detr(&with(&["--temporal-priority", "blend", "--blend-alpha", "x"])).fails(2, "not a number in [0, 1]");
+    // An alpha no mode reads is a usage error, not silently ignored.
+    gaze_detr(&with(&["--blend-alpha", "0.3"])).fails(2, "--blend-alpha needs --temporal-priority blend or both");
+    gaze_detr(&with(&["--temporal-priority", "anchors", "--blend-alpha", "0.3"])).fails(2, "needs --temporal-priority");
 }
