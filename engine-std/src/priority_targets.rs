@@ -206,6 +206,30 @@ impl FrameBox {
     }
 }
 
+/// The frames grouped into sequences by their `seq` (a frame without one is
+/// a sequence of its own), in order of first appearance: (key, [(time,
+/// frame index)]) sorted by time, then index; the time is the image's
+/// `frame`, else its position among its sequence's frames.
+pub fn sequences(frames: &[Frame]) -> Vec<(String, Vec<(i64, usize)>)> {
+    let mut seqs: Vec<(String, Vec<(i64, usize)>)> = Vec::new();
+    let mut by_key: std::collections::HashMap<String, usize> = std::collections::HashMap::new();
+    for (i, f) in frames.iter().enumerate() {
+        let key = f.seq.clone().unwrap_or_else(|| format!("image:{i}"));
+        let k = *by_key.entry(key.clone()).or_insert_with(|| {
+            seqs.push((key, Vec::new()));
+            seqs.len() - 1
+        });
+        if let Some(s) = seqs.get_mut(k) {
+            let t = f.frame.unwrap_or(s.1.len() as i64);
+            s.1.push((t, i));
+        }
+    }
+    for (_, list) in &mut seqs {
+        list.sort_by_key(|&(t, i)| (t, i));
+    }
+    seqs
+}
+
 /// One image of the annotations with what the targets need.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Frame {

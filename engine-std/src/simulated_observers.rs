@@ -30,8 +30,6 @@
 //! with one stream per sequence (FNV-1a of its key), exponential draws by
 //! inversion, normal draws by Box-Muller.
 
-use std::collections::HashMap;
-
 use serde_json::{json, Value};
 
 use crate::json::f64_value;
@@ -94,22 +92,8 @@ type Fix = (f64, f64, f64);
 
 /// Simulate every frame; the fixation file's JSON (frames in the given order).
 pub fn simulate(frames: &[Frame], model: &ObserverModel, seed: u64) -> Value {
-    let mut seqs: Vec<(String, Vec<(i64, usize)>)> = Vec::new();
-    let mut by_key: HashMap<String, usize> = HashMap::new();
-    for (i, f) in frames.iter().enumerate() {
-        let key = f.seq.clone().unwrap_or_else(|| format!("image:{i}"));
-        let k = *by_key.entry(key.clone()).or_insert_with(|| {
-            seqs.push((key, Vec::new()));
-            seqs.len() - 1
-        });
-        if let Some(s) = seqs.get_mut(k) {
-            let t = f.frame.unwrap_or(s.1.len() as i64);
-            s.1.push((t, i));
-        }
-    }
     let mut out: Vec<Value> = vec![Value::Null; frames.len()];
-    for (key, list) in &mut seqs {
-        list.sort_by_key(|&(t, i)| (t, i));
+    for (key, list) in &crate::priority_targets::sequences(frames) {
         let mut rng = Rng::new(seed, fnv1a(key));
         let bias = [model.bias * rng.normal(), model.bias * rng.normal()];
         let mut tracking: Option<i64> = None;

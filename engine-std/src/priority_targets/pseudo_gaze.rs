@@ -240,24 +240,11 @@ fn fnv1a(bytes: impl IntoIterator<Item = u8>) -> u64 {
 /// Stage II for every frame (module docs), in the frames' order.
 pub fn targets(frames: &[Frame], pools: &Pools, grid: Grid, params: &PseudoParams) -> TResult<Targets> {
     params.check()?;
-    // Sequences: (key, [(time, frame index)]), time-ordered.
-    let mut seqs: Vec<(String, Vec<(i64, usize)>)> = Vec::new();
-    let mut by_key: HashMap<String, usize> = HashMap::new();
-    for (i, f) in frames.iter().enumerate() {
+    for f in frames {
         f.validate()?;
-        let key = f.seq.clone().unwrap_or_else(|| format!("image:{i}"));
-        let k = *by_key.entry(key.clone()).or_insert_with(|| {
-            seqs.push((key, Vec::new()));
-            seqs.len() - 1
-        });
-        if let Some(s) = seqs.get_mut(k) {
-            let t = f.frame.unwrap_or(s.1.len() as i64);
-            s.1.push((t, i));
-        }
     }
     let mut out: Vec<Option<(Vec<f64>, f64)>> = vec![None; frames.len()];
-    for (key, list) in &mut seqs {
-        list.sort_by_key(|&(t, i)| (t, i));
+    for (key, list) in &super::sequences(frames) {
         let mut state: HashMap<i64, (Smoother, Rng)> = HashMap::new();
         for &(t, i) in list.iter() {
             let Some(f) = frames.get(i) else { continue };
