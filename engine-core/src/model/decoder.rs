@@ -285,7 +285,7 @@ impl<'w> Decoder<'w> {
                 &ws.memory,
                 shapes,
                 starts,
-                &plan.dec_dim_t,
+                &ws.dec_dim_t,
                 scratch,
                 timer,
                 new_refs,

@@ -62,17 +62,19 @@ impl<'w> EncoderLayer<'w> {
         })
     }
 
-    /// One layer over src [S, d], in place. The residual adds are fused
+    /// One layer over src [S, d], in place, with the reference points
+    /// `enc_ref` [S, 2] (the workspace's). The residual adds are fused
     /// into the output projection and linear2, ReLU into linear1.
     pub(crate) fn forward(
         &self,
         ex: &Exec<'_>,
         src: &mut [f32],
         plan: &PositionPlan,
+        enc_ref: &[f32],
         scratch: EncoderScratch<&mut [f32]>,
         timer: Option<&dyn StageTimer>,
     ) -> Result<(), InferError> {
-        let s = plan.valid.len();
+        let s = plan.tokens;
         let EncoderScratch { query, tmp, hidden, value, proj, sampled } = scratch;
         let attn = AttnBufs { value, proj, sampled, timer };
         let n = src.len();
@@ -83,7 +85,7 @@ impl<'w> EncoderLayer<'w> {
             ex,
             query,
             s,
-            Refs::Points(&plan.enc_ref),
+            Refs::Points(fit!(enc_ref, ..s * 2)?),
             src,
             &plan.shapes,
             &plan.starts,

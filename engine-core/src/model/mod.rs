@@ -500,11 +500,11 @@ fn forward<'w>(
     // 4. Deformable encoder.
     clock.time(Stage::Encoder, || {
         for layer in &model.encoder {
-            layer.forward(ex, &mut ws.memory, plan, ws.plan.encoder.carve(&mut ws.arena), timer)?;
+            layer.forward(ex, &mut ws.memory, plan, &ws.enc_ref, ws.plan.encoder.carve(&mut ws.arena), timer)?;
         }
         Ok(())
     })?;
-    taps.f32("memory", &[plan.valid.len(), cfg.d_model], &ws.memory);
+    taps.f32("memory", &[plan.tokens, cfg.d_model], &ws.memory);
     // 5. Two-stage selection (+ PAQI anchor queries).
     let (nq, temporal_anchors) = clock.time(Stage::TwoStage, || {
         model.two_stage.select(ex, ws, plan, &model.tgt_embed, forced_topk, taps)?;

@@ -1,7 +1,9 @@
-//! Everything that depends only on shapes, computed once at load (spec
-//! section 6): sine position + level embeddings, encoder reference points,
-//! the two-stage proposal grid with its validity mask, and the frequency
-//! table of the decoder's 4-d sine embedding.
+//! Everything that depends only on shapes (spec section 6): the sine
+//! position embedding plus the level embedding, computed once at load and
+//! kept by the model; the encoder reference points, the two-stage proposal grid with its validity
+//! mask and the frequency table of the decoder's 4-d sine embedding, written
+//! into the workspace's own buffers when it is built ([`write_tables`]),
+//! so that a model loaded from a prepacked file allocates none of them.
 //!
 //! Values are computed in f64 and rounded once, which is at least as close
 //! to the exact value as the reference's own f32 arithmetic.
@@ -12,25 +14,66 @@ use core::f64::consts::PI;
 
 use super::weights::PosSource;
 use crate::error::LoadError;
+use crate::format::limits::MAX_LEVELS;
 
-/// Shape-only tables for one model.
+/// Shape-only tables the model keeps.
 #[derive(Debug)]
 pub(crate) struct PositionPlan<'w> {
     /// [S, d]: sine embedding (pos_y then pos_x) + level_embed[l], row-major
     /// over tokens (level by level, row-major inside a level); a prepacked
     /// file stores it (`format::packed`), borrowed then.
     pub pos: Cow<'w, [f32]>,
-    /// [S, 2]: encoder reference points ((j + 0.5) / W_l, (i + 0.5) / H_l).
-    pub enc_ref: Vec<f32>,
-    /// [S, 4]: proposals log(p / (1 - p)), +inf where invalid.
-    pub proposals: Vec<f32>,
-    /// [S]: proposal validity (all four in (0.01, 0.99)).
-    pub valid: Vec<bool>,
-    /// [d / 2]: temperature-10000 frequencies of the decoder sine embedding.
-    pub dec_dim_t: Vec<f32>,
+    /// S: tokens over every level.
+    pub tokens: usize,
     /// Level (H, W) and first token of each level.
-    pub shapes: Vec<(usize, usize)>,
-    pub starts: Vec<usize>,
+    pub shapes: heapless::Vec<(usize, usize), MAX_LEVELS>,
+    pub starts: heapless::Vec<usize, MAX_LEVELS>,
+}
+
+/// The workspace's shape-only tables (see [`write_tables`]).
+pub(crate) struct Tables<'a> {
+    /// [S, 2]: encoder reference points ((j + 0.5) / W_l, (i + 0.5) / H_l).
+    pub enc_ref: &'a mut [f32],
+    /// [S, 4]: proposals log(p / (1 - p)), +inf where invalid.
+    pub proposals: &'a mut [f32],
+    /// [S]: proposal validity, 1 where all four are in (0.01, 0.99), else 0.
+    pub valid: &'a mut [u8],
+    /// [d / 2]: temperature-10000 frequencies of the decoder sine embedding.
+    pub dec_dim_t: &'a mut [f32],
+}
+
+/// Write the tables of levels `shapes` into `t`, whose slices the
+/// workspace plan sized ([S, 2], [S, 4], [S], [d / 2]); writes nothing
+/// past a slice's end and allocates nothing.
+pub(crate) fn write_tables(shapes: &[(usize, usize)], t: Tables<'_>) {
+    let Tables { enc_ref, proposals, valid, dec_dim_t } = t;
+    let mut cells = enc_ref.chunks_exact_mut(2).zip(proposals.chunks_exact_mut(4)).zip(valid.iter_mut());
+    for (l, &(h, w)) in shapes.iter().enumerate() {
+        let wh = 0.05 * libm::pow(2.0, l as f64);
+        for i in 0..h {
+            for j in 0..w {
+                let Some(((er, pr), ok_out)) = cells.next() else {
+                    break;
+                };
+                // f32 exactly as the reference: (index + 0.5) / size.
+                let rx = (j as f32 + 0.5) / w as f32;
+                let ry = (i as f32 + 0.5) / h as f32;
+                er.copy_from_slice(&[rx, ry]);
+                let p = [f64::from(rx), f64::from(ry), wh, wh];
+                let ok = p.iter().all(|&v| v > 0.01 && v < 0.99);
+                *ok_out = u8::from(ok);
+                for (o, v) in pr.iter_mut().zip(p) {
+                    // The reference computes these in f32; `p` rounded to f32 first.
+                    let v32 = f64::from(v as f32);
+                    *o = if ok { libm::log(v32 / (1.0 - v32)) as f32 } else { f32::INFINITY };
+                }
+            }
+        }
+    }
+    let npf = dec_dim_t.len();
+    for (k, o) in dec_dim_t.iter_mut().enumerate() {
+        *o = libm::pow(10000.0, (2 * (k / 2)) as f64 / npf as f64) as f32;
+    }
 }
 
 /// DINO's PositionEmbeddingSineHW for an unpadded level: channel block
@@ -71,56 +114,32 @@ impl PositionPlan<'static> {
 }
 
 impl<'w> PositionPlan<'w> {
-    /// The tables for levels of `shapes`, the position table computed from
-    /// the level embedding or given (a prepacked file's, checked `[S, d]`).
+    /// The tables for levels of `shapes` (at most [`MAX_LEVELS`]), the
+    /// position table computed from the level embedding or given (a
+    /// prepacked file's, checked `[S, d]`).
     pub(crate) fn build(
         shapes: &[(usize, usize)],
         d: usize,
         temperature: f32,
         src: PosSource<'w>,
     ) -> Result<Self, LoadError> {
+        const LEVELS: LoadError = LoadError::Config { what: "more feature levels than the engine supports" };
         let npf = d / 2;
         let s: usize = shapes.iter().map(|(h, w)| h * w).sum();
         let mut pos = Vec::new();
-        let mut enc_ref = Vec::new();
-        let mut proposals = Vec::new();
-        let mut valid = Vec::new();
-        let f = core::mem::size_of::<f32>();
         if let PosSource::LevelEmbed(_) = src {
-            pos.try_reserve_exact(s * d).map_err(|_| oom(s * d * f))?;
+            pos.try_reserve_exact(s * d).map_err(|_| oom(s * d * core::mem::size_of::<f32>()))?;
         }
-        enc_ref.try_reserve_exact(s * 2).map_err(|_| oom(s * 2 * f))?;
-        proposals.try_reserve_exact(s * 4).map_err(|_| oom(s * 4 * f))?;
-        valid.try_reserve_exact(s).map_err(|_| oom(s))?;
-        let mut starts = Vec::with_capacity(shapes.len());
+        let mut starts = heapless::Vec::new();
         let mut start = 0;
         for (l, &(h, w)) in shapes.iter().enumerate() {
-            starts.push(start);
+            starts.push(start).map_err(|_| LEVELS)?;
             start += h * w;
             if let PosSource::LevelEmbed(level_embed) = &src {
                 let le = level_embed.get(l * d..(l + 1) * d).unwrap_or(&[]);
                 sine_embed_level(h, w, npf, f64::from(temperature), le, &mut pos);
             }
-            let wh = 0.05 * libm::pow(2.0, l as f64);
-            for i in 0..h {
-                for j in 0..w {
-                    // f32 exactly as the reference: (index + 0.5) / size.
-                    let rx = (j as f32 + 0.5) / w as f32;
-                    let ry = (i as f32 + 0.5) / h as f32;
-                    enc_ref.push(rx);
-                    enc_ref.push(ry);
-                    let p = [f64::from(rx), f64::from(ry), wh, wh];
-                    let ok = p.iter().all(|&v| v > 0.01 && v < 0.99);
-                    valid.push(ok);
-                    for v in p {
-                        // The reference computes these in f32; `p` rounded to f32 first.
-                        let v32 = f64::from(v as f32);
-                        proposals.push(if ok { libm::log(v32 / (1.0 - v32)) as f32 } else { f32::INFINITY });
-                    }
-                }
-            }
         }
-        let dec_dim_t = (0..npf).map(|k| libm::pow(10000.0, (2 * (k / 2)) as f64 / npf as f64) as f32).collect();
         let pos = match src {
             PosSource::LevelEmbed(_) => Cow::Owned(pos),
             PosSource::Table(t) if t.len() == s * d => Cow::Borrowed(t),
@@ -128,7 +147,8 @@ impl<'w> PositionPlan<'w> {
                 return Err(LoadError::Config { what: "the prepacked position table is not [S, d]" });
             }
         };
-        Ok(Self { pos, enc_ref, proposals, valid, dec_dim_t, shapes: shapes.to_vec(), starts })
+        let shapes = heapless::Vec::from_slice(shapes).map_err(|_| LEVELS)?;
+        Ok(Self { pos, tokens: s, shapes, starts })
     }
 }
 
@@ -153,7 +173,18 @@ pub(crate) fn sine_embed_boxes(boxes: &[f32], dim_t: &[f32], out: &mut [f32]) {
 #[cfg(test)]
 #[allow(clippy::excessive_precision)] // the reference's values as it printed them
 mod tests {
-    use super::PositionPlan;
+    use super::{write_tables, PositionPlan, Tables};
+    use std::vec;
+    use std::vec::Vec;
+
+    /// The workspace tables of levels `shapes` at width `d`:
+    /// (enc_ref, proposals, valid, dec_dim_t).
+    fn tables(shapes: &[(usize, usize)], d: usize) -> (Vec<f32>, Vec<f32>, Vec<u8>, Vec<f32>) {
+        let s: usize = shapes.iter().map(|(h, w)| h * w).sum();
+        let (mut e, mut p, mut v, mut t) = (vec![f32::NAN; s * 2], vec![f32::NAN; s * 4], vec![7; s], vec![0.0; d / 2]);
+        write_tables(shapes, Tables { enc_ref: &mut e, proposals: &mut p, valid: &mut v, dec_dim_t: &mut t });
+        (e, p, v, t)
+    }
 
     // Values from the PyTorch reference (golden-tests/reference/
     // model_unit_values.py: `sine_position_embedding` + level_embed, DINO's
@@ -245,28 +276,47 @@ mod tests {
         for (i, (&a, &b)) in plan.pos.iter().zip(&POS).enumerate() {
             assert!((a - b).abs() <= 1e-6, "pos[{i}]: {a} vs {b}");
         }
-        assert_eq!(plan.starts, [0, 6]);
+        assert_eq!(plan.starts[..], [0, 6]);
+        assert_eq!(plan.tokens, 7);
         // Reference points: pixel centres, x then y.
-        assert_eq!(&plan.enc_ref[..6], &[1.0 / 6.0, 0.25, 0.5, 0.25, 5.0 / 6.0, 0.25]);
-        assert_eq!(&plan.enc_ref[12..], &[0.5, 0.5]);
+        let (enc_ref, ..) = tables(&plan.shapes, 8);
+        assert_eq!(enc_ref.len(), 14);
+        assert_eq!(&enc_ref[..6], &[1.0 / 6.0, 0.25, 0.5, 0.25, 5.0 / 6.0, 0.25]);
+        assert_eq!(&enc_ref[12..], &[0.5, 0.5]);
     }
 
     #[test]
     fn proposals_and_validity_match_the_reference() {
         // A 1x60 level (its first and last centres fall below 0.01 / above
         // 0.99) and a 2x2 level (wh 0.1).
-        let plan = PositionPlan::new(&[(1, 60), (2, 2)], 8, 20.0, &[0.0; 16]);
-        let invalid: std::vec::Vec<usize> =
-            plan.valid.iter().enumerate().filter(|(_, v)| !**v).map(|(i, _)| i).collect();
+        let (_, proposals, valid, _) = tables(&[(1, 60), (2, 2)], 8);
+        assert!(valid.iter().all(|&v| v <= 1), "validity is a 0/1 flag");
+        let invalid: Vec<usize> = valid.iter().enumerate().filter(|(_, v)| **v == 0).map(|(i, _)| i).collect();
         assert_eq!(invalid, [0, 59]);
         for t in [0, 59] {
-            assert!(plan.proposals[t * 4..t * 4 + 4].iter().all(|v| *v == f32::INFINITY));
+            assert!(proposals[t * 4..t * 4 + 4].iter().all(|v| *v == f32::INFINITY));
         }
         for (k, t) in [1, 30, 60, 61].into_iter().enumerate() {
             for j in 0..4 {
-                let (a, b) = (plan.proposals[t * 4 + j], PROPOSALS_1_30_60_61[k * 4 + j]);
+                let (a, b) = (proposals[t * 4 + j], PROPOSALS_1_30_60_61[k * 4 + j]);
                 assert!((a - b).abs() <= 1e-6, "proposal {t}[{j}]: {a} vs {b}");
             }
         }
+    }
+
+    #[test]
+    fn decoder_frequencies_are_temperature_10000() {
+        // d 8: dim_t[k] = 10000^(2 floor(k/2) / 4) = 1, 1, 100, 100.
+        let (.., dim_t) = tables(&[(1, 1)], 8);
+        assert_eq!(dim_t, [1.0, 1.0, 100.0, 100.0]);
+    }
+
+    #[test]
+    fn more_levels_than_supported_is_a_config_error() {
+        let shapes = [(1, 1); crate::format::limits::MAX_LEVELS + 1];
+        let le = vec![0.0; shapes.len() * 8];
+        let src = super::PosSource::LevelEmbed(le);
+        let e = PositionPlan::build(&shapes, 8, 20.0, src).err();
+        assert!(matches!(e, Some(crate::error::LoadError::Config { .. })), "{e:?}");
     }
 }

@@ -55,26 +55,29 @@ impl<'w> TwoStage<'w> {
     /// Score every token and select the top `topk.len()` into `topk` (rank
     /// order, ties broken by the smaller token index) unless `forced` gives
     /// the order (for comparisons with a reference whose near-ties resolved
-    /// differently). Returns nothing; results live in `bufs` and `topk`.
+    /// differently). `tables` are the workspace's proposal validity flags
+    /// [S] and proposals [S, 4]. Returns nothing; results live in `bufs`
+    /// and `topk`.
     #[allow(clippy::too_many_arguments)] // scratch and outputs are separate borrows of the workspace
     pub(crate) fn forward(
         &self,
         ex: &Exec<'_>,
         memory: &[f32],
-        plan: &PositionPlan,
+        tables: (&[u8], &[f32]),
         scratch: TwoStageScratch<&mut [f32]>,
         bufs: TwoStageBufs<'_>,
         topk: &mut [u32],
         forced: Option<&[u32]>,
     ) -> Result<(), InferError> {
-        let s = plan.valid.len();
+        let (valid, proposals) = tables;
+        let s = valid.len();
         let d = self.enc_output.inp;
         let TwoStageScratch { out_mem, h1, h2 } = scratch;
         let TwoStageBufs { class, coord, order, scores } = bufs;
         let out_mem = fit!(mut out_mem, ..s * d)?;
         let memory = fit!(memory, ..s * d)?;
-        for ((o, m), ok) in out_mem.chunks_exact_mut(d).zip(memory.chunks_exact(d)).zip(&plan.valid) {
-            if *ok {
+        for ((o, m), ok) in out_mem.chunks_exact_mut(d).zip(memory.chunks_exact(d)).zip(valid) {
+            if *ok != 0 {
                 o.copy_from_slice(m);
             } else {
                 o.fill(0.0);
@@ -86,7 +89,7 @@ impl<'w> TwoStage<'w> {
         self.class_embed.forward(ex, h1, s, class)?;
         self.bbox_embed.forward(ex, h1, s, out_mem, h2, coord)?;
         let coord = fit!(mut coord, ..s * 4)?;
-        for (c, p) in coord.iter_mut().zip(&plan.proposals) {
+        for (c, p) in coord.iter_mut().zip(fit!(proposals, ..s * 4)?) {
             *c += p;
         }
         let nc = self.class_embed.out;
@@ -124,7 +127,7 @@ impl<'w> TwoStage<'w> {
         forced: Option<&[u32]>,
         taps: &mut Taps<'_>,
     ) -> Result<(), InferError> {
-        let (s, nd, d, classes) = (plan.valid.len(), ws.topk.len(), self.enc_output.inp, self.class_embed.out);
+        let (s, nd, d, classes) = (plan.tokens, ws.topk.len(), self.enc_output.inp, self.class_embed.out);
         let scratch = ws.plan.two_stage.carve(&mut ws.arena);
         let bufs = TwoStageBufs {
             class: &mut ws.ts_class,
@@ -132,7 +135,8 @@ impl<'w> TwoStage<'w> {
             order: &mut ws.ts_order,
             scores: &mut ws.ts_scores,
         };
-        self.forward(ex, &ws.memory, plan, scratch, bufs, &mut ws.topk, forced)?;
+        let tables = (fit!(ws.valid, ..s)?, &ws.proposals[..]);
+        self.forward(ex, &ws.memory, tables, scratch, bufs, &mut ws.topk, forced)?;
         let ref_unsig = fit!(mut ws.ref_unsig, ..nd * 4)?;
         let (coord, scores) = (fit!(ws.ts_coord, ..s * 4)?, fit!(ws.ts_scores, ..s)?);
         for (i, &t) in ws.topk.iter().enumerate() {
@@ -142,7 +146,7 @@ impl<'w> TwoStage<'w> {
             ref_unsig[i * 4..i * 4 + 4].copy_from_slice(&coord[t * 4..t * 4 + 4]);
         }
         fit!(mut ws.tgt, ..nd * d)?.copy_from_slice(fit!(tgt_embed, ..nd * d)?);
-        taps.f32("enc.output_proposals", &[s, 4], &plan.proposals);
+        taps.f32("enc.output_proposals", &[s, 4], &ws.proposals);
         taps.f32("enc.outputs_class", &[s, classes], &ws.ts_class);
         taps.f32("enc.outputs_coord_unsig", &[s, 4], &ws.ts_coord);
         taps.i64("enc.topk_indices", &[nd], &ws.topk_i64);

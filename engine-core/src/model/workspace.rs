@@ -8,6 +8,7 @@
 use super::decoder::DecoderScratch;
 use super::encoder::EncoderScratch;
 use super::paqi::{GateStats, Peak};
+use super::position::{write_tables, Tables};
 use super::postprocess::Detection;
 use super::preprocess::Tap;
 use super::resnet::ResNetScratch;
@@ -39,7 +40,7 @@ pub(crate) struct ArenaPlan {
 impl ArenaPlan {
     pub(crate) fn new(model: &Model) -> Self {
         let cfg = &model.cfg;
-        let (s, nq) = (model.plan.valid.len(), cfg.max_queries());
+        let (s, nq) = (model.plan.tokens, cfg.max_queries());
         let wino = if model.has_winograd() { layers::WINOGRAD_SCRATCH_FLOATS } else { 0 };
         let mut plan = Self {
             backbone: model.backbone_plan.scratch(wino),
@@ -77,6 +78,9 @@ macro_rules! buffers {
             pub srcs: [usize; MAX_LEVELS],
             /// The stages' scratch, see [`ArenaPlan`].
             pub plan: ArenaPlan,
+            /// Level (H, W) (unused levels (0, 0)): the shape-only tables'
+            /// values depend on them, not only their lengths.
+            pub levels: [(usize, usize); MAX_LEVELS],
         }
 
         /// The model's buffers: what crosses stages, and the stages' arena.
@@ -140,6 +144,14 @@ macro_rules! buffers {
 }
 
 buffers! {
+    /// Shape-only tables (spec section 6), written when the workspace is
+    /// built (`position::write_tables`): encoder reference points [S, 2],
+    /// two-stage proposals [S, 4] and their validity flags [S], the decoder
+    /// sine embedding's frequencies [d / 2].
+    enc_ref: f32,
+    proposals: f32,
+    valid: u8,
+    dec_dim_t: f32,
     /// Resize taps of the frame -> input resize: [H], [W].
     taps_y: Tap,
     taps_x: Tap,
@@ -193,7 +205,7 @@ impl Lens {
         let cfg = &model.cfg;
         let d = cfg.d_model;
         let [ih, iw] = cfg.input_size;
-        let s = model.plan.valid.len();
+        let s = model.plan.tokens;
         let nq = cfg.max_queries();
         let nd = cfg.num_queries;
         let [hp, wp] = cfg.priority_grid;
@@ -204,10 +216,16 @@ impl Lens {
         let classes = cfg.num_classes;
         let select = cfg.num_select.min(nq * classes);
         let mut srcs = [0; MAX_LEVELS];
-        for (o, (h, w)) in srcs.iter_mut().zip(&model.plan.shapes) {
+        let mut levels = [(0, 0); MAX_LEVELS];
+        for ((o, l), &(h, w)) in srcs.iter_mut().zip(&mut levels).zip(&model.plan.shapes) {
             *o = d * h * w;
+            *l = (h, w);
         }
         Self {
+            enc_ref: s * 2,
+            proposals: s * 4,
+            valid: s,
+            dec_dim_t: d / 2,
             taps_y: ih,
             taps_x: iw,
             input: 3 * ih * iw,
@@ -240,7 +258,21 @@ impl Lens {
             feats: model.backbone_plan.outs.map(|(c, h, w)| c * h * w),
             srcs,
             plan: ArenaPlan::new(model),
+            levels,
         }
+    }
+}
+
+impl Buffers<'_> {
+    /// The shape-only tables of `model`'s levels into their buffers.
+    fn write_tables(&mut self, model: &Model) {
+        let t = Tables {
+            enc_ref: &mut self.enc_ref,
+            proposals: &mut self.proposals,
+            valid: &mut self.valid,
+            dec_dim_t: &mut self.dec_dim_t,
+        };
+        write_tables(&model.plan.shapes, t);
     }
 }
 
@@ -269,7 +301,9 @@ impl Workspace<'static> {
     /// [`crate::SLOT_FLOATS`] * 4 per thread.
     pub fn with_threads(model: &Model, threads: usize) -> Self {
         let lens = model.lens;
-        Self { slots: Scratch::new(threads), bufs: lens.alloc(), lens }
+        let mut bufs = lens.alloc();
+        bufs.write_tables(model);
+        Self { slots: Scratch::new(threads), bufs, lens }
     }
 }
 
@@ -294,10 +328,11 @@ impl<'m> Workspace<'m> {
         let mut c = Carver::new(buf);
         let lens = model.lens;
         let scratch = c.take::<f32>(Scratch::floats(threads));
-        let bufs = lens.carve(&mut c);
+        let mut bufs = lens.carve(&mut c);
         if c.short() > 0 {
             return Err(LoadError::BufferTooSmall { needed: needed.saturating_add(c.short()), found: needed });
         }
+        bufs.write_tables(model);
         Ok(Self { slots: Scratch::over(scratch, threads.clamp(1, crate::kernels::MAX_SLOTS)), bufs, lens })
     }
 
@@ -309,5 +344,24 @@ impl<'m> Workspace<'m> {
     /// Bytes held by the workspace (all buffers).
     pub fn bytes(&self) -> usize {
         self.slots.bytes() + self.lens.held_bytes()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Lens;
+
+    #[test]
+    fn the_shape_tables_take_their_own_aligned_bytes() {
+        // Levels 2x3 and 1x1 (S = 7), d = 8: reference points 14 f32 (56
+        // bytes), proposals 28 f32 (112), validity 7 u8, decoder
+        // frequencies 4 f32 (16); carved, each rounded up to 64 bytes.
+        let base = Lens::default();
+        let lens = Lens { enc_ref: 14, proposals: 28, valid: 7, dec_dim_t: 4, ..base };
+        assert_eq!(lens.carved_bytes() - base.carved_bytes(), 64 + 128 + 64 + 64);
+        assert_eq!(lens.held_bytes() - base.held_bytes(), 56 + 112 + 7 + 16);
+        // Other level shapes with the same lengths are another plan.
+        let other = Lens { levels: [(1, 1); crate::format::limits::MAX_LEVELS], ..lens };
+        assert_ne!(lens, other);
     }
 }
