@@ -53,8 +53,7 @@ impl<'w> Neck<'w> {
             let conv = if l < 3 { Conv::load(st, 1, 0)? } else { Conv::load(st, 2, 1)? };
             input_proj.push(InputProj { conv, gn: Norm::load(st)? });
         }
-        let level0 = shapes.first().copied().unwrap_or((0, 0));
-        let priority = if cfg.modules.priority_head { Some(PriorityHead::load(st, cfg, level0)?) } else { None };
+        let priority = if cfg.modules.priority_head { Some(PriorityHead::load(st, cfg)?) } else { None };
         let rpfm = if cfg.modules.rpfm { Some(Rpfm::load(st, cfg, shapes)?) } else { None };
         Ok(Self { input_proj, priority, rpfm, groups: cfg.gn_groups })
     }
@@ -109,7 +108,7 @@ impl<'w> Neck<'w> {
         }
         if let Some(rp) = &self.rpfm {
             for (l, &(h, w)) in plan.shapes.iter().enumerate() {
-                rp.apply(ex, l, &ws.prio_map, &mut ws.srcs[l], h * w, &mut ws.rpfm_pl)?;
+                rp.apply(ex, l, &ws.prio_map, &mut ws.srcs[l], (h, w), &mut ws.rpfm_pl)?;
                 taps.f32(RPFM[l], &[d, h, w], &ws.srcs[l]);
             }
         }

@@ -16,8 +16,8 @@ pub(crate) struct PriorityHead<'w> {
     gn: Norm<'w>,
     conv3: Conv<'w>,
     groups: usize,
-    /// Level-0 (H, W) -> grid resize, planned at load (None: same size).
-    resize: Option<resize::ResizePlan>,
+    /// The priority grid (Hp, Wp) the level-0 logits are resized to.
+    grid: (usize, usize),
 }
 
 /// Scratch for the head at level 0 (H0 x W0).
@@ -33,19 +33,14 @@ impl<'w> PriorityHead<'w> {
         self.conv0.wino.as_ref().map_or(0, |w| w.bytes())
     }
 
-    pub(crate) fn load(
-        st: &mut TensorStore<'_, 'w>,
-        cfg: &ModelConfig,
-        level0: (usize, usize),
-    ) -> Result<Self, LoadError> {
+    pub(crate) fn load(st: &mut TensorStore<'_, 'w>, cfg: &ModelConfig) -> Result<Self, LoadError> {
         let [hp, wp] = cfg.priority_grid;
-        let resize = if level0 == (hp, wp) { None } else { Some(resize::ResizePlan::new(level0.0, level0.1, hp, wp)?) };
         Ok(Self {
             conv0: Conv::load(st, 1, 1)?,
             gn: Norm::load(st)?,
             conv3: Conv::load(st, 1, 0)?,
             groups: cfg.gn_groups,
-            resize,
+            grid: (hp, wp),
         })
     }
 
@@ -65,15 +60,15 @@ impl<'w> PriorityHead<'w> {
         self.conv0.forward_ws(ex, f1, h, w, hidden, false, None, wino)?;
         self.gn.group_norm(ex, hidden, h * w, self.groups)?;
         crate::kernels::activation::relu_inplace(fit!(mut hidden, ..self.conv0.c_out * h * w)?);
-        match &self.resize {
-            Some(plan) => {
-                let l0 = fit!(mut logits0, ..h * w)?;
-                self.conv3.forward(ex, hidden, h, w, l0, false, None)?;
-                resize::resize_bilinear_planned(plan, l0, 1, logits)?;
-            }
-            None => {
-                self.conv3.forward(ex, hidden, h, w, logits, false, None)?;
-            }
+        let (hp, wp) = self.grid;
+        if (h, w) == (hp, wp) {
+            self.conv3.forward(ex, hidden, h, w, logits, false, None)?;
+        } else {
+            // Taps computed as the resize goes (one plane: nothing to gain
+            // from keeping them), bit for bit those of a planned resize.
+            let l0 = fit!(mut logits0, ..h * w)?;
+            self.conv3.forward(ex, hidden, h, w, l0, false, None)?;
+            resize::resize_bilinear(l0, 1, h, w, logits, hp, wp)?;
         }
         if p.len() != logits.len() {
             return Err(shape_err!("priority map (Hp * Wp)", logits.len(), p.len()).into());

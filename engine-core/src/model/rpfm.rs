@@ -2,8 +2,6 @@
 //! with P_l = bilinear resize of P to level l (align_corners=False, no
 //! renormalization), broadcast over channels. It never depends on the gate.
 
-use alloc::vec::Vec;
-
 use super::fit;
 use alloc::borrow::Cow;
 
@@ -15,8 +13,8 @@ use crate::kernels::{resize, Exec};
 #[derive(Debug)]
 pub(crate) struct Rpfm<'w> {
     gamma: Cow<'w, [f32]>,
-    /// Grid -> level l resize plans (None where the sizes agree).
-    plans: Vec<Option<resize::ResizePlan>>,
+    /// The priority grid (Hp, Wp) that P lives on.
+    grid: (usize, usize),
 }
 
 impl<'w> Rpfm<'w> {
@@ -27,11 +25,7 @@ impl<'w> Rpfm<'w> {
     ) -> Result<Self, LoadError> {
         let gamma = st.next_shaped(&[shapes.len()])?.data;
         let [hp, wp] = cfg.priority_grid;
-        let mut plans = Vec::new();
-        for &(h, w) in shapes {
-            plans.push(if (h, w) == (hp, wp) { None } else { Some(resize::ResizePlan::new(hp, wp, h, w)?) });
-        }
-        Ok(Self { gamma, plans })
+        Ok(Self { gamma, grid: (hp, wp) })
     }
 
     /// Modulate level l (src [C, h*w]) in place; `pl` is [h*w] scratch.
@@ -41,14 +35,20 @@ impl<'w> Rpfm<'w> {
         l: usize,
         p: &[f32],
         src: &mut [f32],
-        hw: usize,
+        (h, w): (usize, usize),
         pl: &mut [f32],
     ) -> Result<(), InferError> {
         let g = *fit!(self.gamma, l)?;
+        let hw = h * w;
         let pl = fit!(mut pl, ..hw)?;
-        match fit!(self.plans, l)? {
-            Some(plan) => resize::resize_bilinear_planned(plan, p, 1, pl)?,
-            None => pl.copy_from_slice(fit!(p, ..hw)?),
+        let (hp, wp) = self.grid;
+        // The resize computes its taps as it goes (a single plane per
+        // level: nothing to gain from keeping them), bit for bit those of a
+        // planned resize.
+        if (h, w) == self.grid {
+            pl.copy_from_slice(fit!(p, ..hw)?);
+        } else {
+            resize::resize_bilinear(p, 1, hp, wp, pl, h, w)?;
         }
         let pl: &[f32] = pl;
         // Channels in tasks of 16 (elementwise: the split changes nothing).
