@@ -123,7 +123,9 @@ impl ResizeAxis {
 
 /// A planned `[C, h, w] -> [C, oh, ow]` bilinear resize: both axes' taps,
 /// computed once (allocates); [`resize_bilinear_planned`] then runs without
-/// allocating.
+/// allocating. The model does not keep plans: it resizes single planes
+/// (the priority map and logits), for which [`resize_bilinear`]'s taps
+/// computed on the fly cost nothing and need no memory.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ResizePlan {
     h: usize,

@@ -1,5 +1,8 @@
 //! Every activation buffer of one model, planned from its configuration at
-//! load and allocated once (spec section 6): inference writes only here.
+//! load and allocated once (spec section 6): inference writes only here. It
+//! also holds the shape-only tables the stages read (reference points,
+//! proposals, frequencies: `position::write_tables`), written when it is
+//! built, so that they live in the caller's memory with the rest.
 //!
 //! Buffers that carry a value from one stage to a later one have their own
 //! field; each stage's temporaries are a named scratch struct (see
@@ -318,8 +321,8 @@ impl<'m> Workspace<'m> {
 
     /// Every buffer for `model` (and scratch for `threads` threads) in the
     /// caller's `buf`, which must hold [`required_bytes`](Self::required_bytes):
-    /// nothing is allocated, the buffers are zeroed, and the workspace
-    /// borrows `buf` for as long as it lives.
+    /// nothing is allocated, the buffers are zeroed (the shape-only tables
+    /// written), and the workspace borrows `buf` for as long as it lives.
     pub fn in_buffer(model: &Model, threads: usize, buf: &'m mut [u8]) -> Result<Self, LoadError> {
         let needed = Self::required_bytes(model, threads);
         if buf.len() < needed {
