@@ -295,7 +295,7 @@ fn convert_with<W: Write>(
         ));
     }
     let mut cfg = derive_config(&sd, opts).map_err(|e| explain_missing(e, &sd))?;
-    cfg.source_sha256 = Some(source_sha256);
+    cfg.source_sha256 = source_sha256.as_str().try_into().ok();
     let specs = tensor_specs(&cfg);
     let plan = plan(&sd, &cfg, &specs, opts, &mut report).map_err(|e| explain_missing(e, &sd))?;
     // f16: each tensor's exponent from its largest magnitude (a first pass
@@ -847,8 +847,8 @@ fn header(
     for spec in specs {
         let end = offset + spec.numel() * esize;
         header.insert(
-            spec.name.clone(),
-            serde_json::json!({ "dtype": tag, "shape": spec.shape, "data_offsets": [offset, end] }),
+            spec.name.to_string(),
+            serde_json::json!({ "dtype": tag, "shape": spec.shape.as_slice(), "data_offsets": [offset, end] }),
         );
         offset = end;
     }
@@ -878,8 +878,8 @@ fn write_data<W: Write>(
         let mut v = values(step, report)?;
         if v.len() != spec.numel() {
             return Err(ConvertError::Shape {
-                name: spec.name.clone(),
-                expected: spec.shape.clone(),
+                name: spec.name.to_string(),
+                expected: spec.shape.to_vec(),
                 found: vec![v.len()],
             });
         }

@@ -98,7 +98,11 @@ mod tests {
     use engine_core::format::Modules;
 
     fn spec(name: &str) -> TensorSpec {
-        TensorSpec { name: name.to_string(), shape: vec![1], role: engine_core::format::Role::Values }
+        TensorSpec {
+            name: engine_core::error::name(name),
+            shape: engine_core::error::dims(&[1]),
+            role: engine_core::format::Role::Values,
+        }
     }
 
     #[test]

@@ -158,7 +158,7 @@ fn assert_valid(bytes: &[u8]) -> ModelConfig {
     let st = SafeTensors::deserialize(bytes).unwrap();
     let specs = tensor_specs(&cfg);
     let names: BTreeSet<String> = st.names().into_iter().map(str::to_owned).collect();
-    let spec_names: BTreeSet<String> = specs.iter().map(|s| s.name.clone()).collect();
+    let spec_names: BTreeSet<String> = specs.iter().map(|s| s.name.to_string()).collect();
     assert_eq!(names, spec_names, "tensor list differs from tensor_specs");
     assert_eq!(specs.len(), spec_names.len(), "tensor_specs has duplicate names");
     for s in &specs {
@@ -258,7 +258,7 @@ fn outputs_are_the_f64_folded_source_values() {
         let got = out_tensors(&out.bytes);
         let mut folded = 0;
         for spec in tensor_specs(&out.config) {
-            let g = got[&spec.name].f32s();
+            let g = got[spec.name.as_str()].f32s();
             let want: Vec<f64> = match &converters::origin::origin(&spec, &out.config) {
                 converters::origin::Origin::Copy { name, .. } => src[name].f64s(),
                 converters::origin::Origin::FoldedConvWeight { conv, bn } => {
@@ -647,7 +647,7 @@ fn f16_exponents(bytes: &[u8]) -> BTreeMap<String, i32> {
         serde_json::from_str(md.get(format::META_F16_EXPONENTS).expect("f16 file without exponents")).unwrap();
     let specs = tensor_specs(&cfg);
     assert_eq!(exps.len(), specs.len());
-    specs.into_iter().map(|s| s.name).zip(exps).collect()
+    specs.into_iter().map(|s| s.name.to_string()).zip(exps).collect()
 }
 
 #[test]

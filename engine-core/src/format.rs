@@ -29,13 +29,15 @@
 // only (every factor capped by `limits`, so no product reaches 2^50).
 #![deny(clippy::indexing_slicing)]
 
-use alloc::format;
-use alloc::string::String;
-use alloc::vec::Vec;
+#[cfg(feature = "alloc")]
+use alloc::{string::String, vec::Vec};
+use core::fmt;
+
 use serde::{Deserialize, Serialize};
 
-use crate::error::LoadError;
+use crate::error::{dims, Dims, LoadError, Name};
 
+pub mod header;
 pub mod packed;
 
 /// Value of the `gaze_detr.format` metadata key.
@@ -77,7 +79,8 @@ pub fn f16_exponent(max_abs: f64) -> i32 {
 }
 
 /// Parse [`META_F16_EXPONENTS`] for a file of `n` tensors: `n` integers,
-/// each within `+-F16_EXP_MAX`.
+/// each within `+-F16_EXP_MAX` (plain f16 files, read with `alloc`).
+#[cfg(feature = "alloc")]
 pub fn parse_f16_exponents(json: &str, n: usize) -> Result<Vec<i32>, LoadError> {
     let v: Vec<i64> = serde_json::from_str(json)
         .map_err(|_| LoadError::Metadata { what: "gaze_detr.f16_exponents is not an array of integers" })?;
@@ -105,6 +108,9 @@ pub mod limits {
     pub const MAX_DIM: usize = 8192;
     /// Encoder or decoder layers.
     pub const MAX_LAYERS: usize = 32;
+    /// ResNet bottleneck blocks, all stages together (ResNet-152 has 50):
+    /// the model keeps them in a fixed-capacity list.
+    pub const MAX_BACKBONE_BLOCKS: usize = 64;
     /// Two-stage queries.
     pub const MAX_QUERIES: usize = 10_000;
     /// Classes.
@@ -185,6 +191,9 @@ impl Default for PaqiConfig {
     }
 }
 
+/// The (H, W) of every feature level, at most [`limits::MAX_LEVELS`].
+pub type LevelShapes = heapless::Vec<(usize, usize), { limits::MAX_LEVELS }>;
+
 /// Every size and setting of a model. Stored as JSON in the file metadata;
 /// the converter derives the sizes from tensor shapes, never assumes them.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -242,9 +251,10 @@ pub struct ModelConfig {
     pub shared_heads: bool,
     /// Weight storage dtype.
     pub dtype: WeightDtype,
-    /// SHA-256 (hex) of the checkpoint this file was converted from.
+    /// SHA-256 (hex) of the checkpoint this file was converted from
+    /// (64 hex digits: fixed capacity, so reading a config allocates nothing).
     #[serde(default)]
-    pub source_sha256: Option<String>,
+    pub source_sha256: Option<heapless::String<64>>,
 }
 
 impl ModelConfig {
@@ -289,18 +299,20 @@ impl ModelConfig {
     /// Spatial size (H, W) of every feature level (strides 8, 16, 32, 64, ...),
     /// following the ResNet's own rounding: conv 7x7 s2 p3, max-pool 3x3 s2
     /// p1, then a stride-2 3x3 (p1) per stage and per extra level.
-    pub fn level_shapes(&self) -> Vec<(usize, usize)> {
+    pub fn level_shapes(&self) -> LevelShapes {
         // Every stride-2 op here (7x7 p3, 3x3 p1, 1x1 p0) maps n to ceil(n/2).
         let half = |n: usize| n.div_ceil(2);
         let [h, w] = self.input_size;
         // stem conv + max-pool (stride 4), layer1 (stride 4), layer2 (stride 8)
         let (mut h, mut w) = (half(half(half(h))), half(half(half(w))));
-        let mut out = Vec::with_capacity(self.num_levels);
-        out.push((h, w));
-        for _ in 1..self.num_levels {
+        let mut out = LevelShapes::new();
+        // At most MAX_LEVELS (validated): a push beyond is dropped, and
+        // `validate` rejects such a configuration before any use.
+        let _ = out.push((h, w));
+        for _ in 1..self.num_levels.min(limits::MAX_LEVELS) {
             h = half(h);
             w = half(w);
-            out.push((h, w));
+            let _ = out.push((h, w));
         }
         out
     }
@@ -357,6 +369,10 @@ impl ModelConfig {
                 return bad("backbone_blocks must be 1..=64 each");
             }
         }
+        let blocks: usize = self.backbone_blocks.iter().sum();
+        if blocks > MAX_BACKBONE_BLOCKS {
+            return Err(LoadError::Limit { what: "ResNet blocks (all stages)", value: blocks, limit: MAX_BACKBONE_BLOCKS });
+        }
         if !self.d_model.is_multiple_of(self.nheads) {
             return bad("d_model must be a multiple of nheads");
         }
@@ -412,10 +428,11 @@ impl ModelConfig {
 /// One tensor of a converted file.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TensorSpec {
-    /// Name in the converted file.
-    pub name: String,
+    /// Name in the converted file (fixed capacity: the table is walked
+    /// without an allocator, see [`walk_specs`]).
+    pub name: Name,
     /// Shape, row-major.
-    pub shape: Vec<usize>,
+    pub shape: Dims,
     /// How the model uses it (what a prepacked file stores in its place,
     /// see [`packed`]).
     pub role: Role,
@@ -453,13 +470,36 @@ impl TensorSpec {
     }
 }
 
-struct Specs(Vec<TensorSpec>);
+/// `args` written into a fixed-capacity name (the table's names are far
+/// shorter than [`crate::error::NAME_CAP`]).
+pub(crate) fn nm(args: fmt::Arguments<'_>) -> Name {
+    let mut n = Name::new();
+    let _ = fmt::Write::write_fmt(&mut n, args);
+    n
+}
 
-impl Specs {
-    fn push(&mut self, name: String, shape: &[usize], role: Role) {
-        self.0.push(TensorSpec { name, shape: shape.to_vec(), role });
+/// Most tensors in one [`Group`] (a decoder layer has 22).
+pub const GROUP_CAP: usize = 24;
+
+/// The tensors of one group of the table, in file order: a ResNet block, a
+/// projection, an encoder or decoder layer, a head. A weight and its bias
+/// (and a linear stack) never straddle two groups, so the prepacked rule
+/// ([`packed`]) applies group by group, and the table is generated one
+/// group at a time without an allocator ([`SpecIter`]).
+pub type Group = heapless::Vec<TensorSpec, GROUP_CAP>;
+
+/// Fills a [`Group`] (a push beyond [`GROUP_CAP`] marks it broken, reported
+/// as an error by [`spec_group`]: the table's own layout, never a file's).
+struct Specs<'g> {
+    v: &'g mut Group,
+    overflow: bool,
+}
+
+impl Specs<'_> {
+    fn push(&mut self, name: Name, shape: &[usize], role: Role) {
+        self.overflow |= self.v.push(TensorSpec { name, shape: dims(shape), role }).is_err();
     }
-    fn copy(&mut self, name: String, shape: &[usize]) {
+    fn copy(&mut self, name: Name, shape: &[usize]) {
         self.push(name, shape, Role::Values);
     }
     fn linear(&mut self, prefix: &str, out: usize, inp: usize) {
@@ -467,16 +507,16 @@ impl Specs {
     }
     /// A linear layer whose weight has role `Linear { stack }`.
     fn linear_in(&mut self, prefix: &str, out: usize, inp: usize, stack: usize) {
-        self.push(format!("{prefix}.weight"), &[out, inp], Role::Linear { stack });
-        self.push(format!("{prefix}.bias"), &[out], Role::Bias);
+        self.push(nm(format_args!("{prefix}.weight")), &[out, inp], Role::Linear { stack });
+        self.push(nm(format_args!("{prefix}.bias")), &[out], Role::Bias);
     }
     fn norm(&mut self, prefix: &str, d: usize) {
-        self.copy(format!("{prefix}.weight"), &[d]);
-        self.copy(format!("{prefix}.bias"), &[d]);
+        self.copy(nm(format_args!("{prefix}.weight")), &[d]);
+        self.copy(nm(format_args!("{prefix}.bias")), &[d]);
     }
     fn conv_bias(&mut self, prefix: &str, out: usize, inp: usize, k: usize, stride: usize, pad: usize) {
-        self.push(format!("{prefix}.weight"), &[out, inp, k, k], Role::Conv { stride, pad });
-        self.push(format!("{prefix}.bias"), &[out], Role::Bias);
+        self.push(nm(format_args!("{prefix}.weight")), &[out, inp, k, k], Role::Conv { stride, pad });
+        self.push(nm(format_args!("{prefix}.bias")), &[out], Role::Bias);
     }
     /// Convolution (no bias in PyTorch) with its frozen BN folded in by
     /// the converter: the weight, and the bias the folding creates.
@@ -486,152 +526,258 @@ impl Specs {
     fn mlp(&mut self, prefix: &str, dims: &[usize]) {
         for (j, w) in dims.windows(2).enumerate() {
             if let [i, o] = *w {
-                self.linear(&format!("{prefix}.layers.{j}"), o, i);
+                self.linear(&nm(format_args!("{prefix}.layers.{j}")), o, i);
             }
         }
     }
     /// Multi-scale deformable attention: the offsets and the attention
     /// logits read the same query, so the model stacks them into one GEMM.
     fn msda(&mut self, prefix: &str, d: usize, heads: usize, levels: usize, points: usize) {
-        self.linear_in(&format!("{prefix}.sampling_offsets"), heads * levels * points * 2, d, 2);
-        self.linear_in(&format!("{prefix}.attention_weights"), heads * levels * points, d, 0);
-        self.linear(&format!("{prefix}.value_proj"), d, d);
-        self.linear(&format!("{prefix}.output_proj"), d, d);
+        self.linear_in(&nm(format_args!("{prefix}.sampling_offsets")), heads * levels * points * 2, d, 2);
+        self.linear_in(&nm(format_args!("{prefix}.attention_weights")), heads * levels * points, d, 0);
+        self.linear(&nm(format_args!("{prefix}.value_proj")), d, d);
+        self.linear(&nm(format_args!("{prefix}.output_proj")), d, d);
     }
 }
 
 /// Name helpers shared by the loader and the converter.
 pub mod names {
-    use alloc::format;
-    use alloc::string::String;
+    use super::nm;
+    use crate::error::Name;
 
     /// ResNet body prefix.
     pub const BODY: &str = "backbone.0.body";
 
     /// `backbone.0.body.layer{stage}.{block}` (stage 1..=4).
-    pub fn block(stage: usize, block: usize) -> String {
-        format!("{BODY}.layer{stage}.{block}")
+    pub fn block(stage: usize, block: usize) -> Name {
+        nm(format_args!("{BODY}.layer{stage}.{block}"))
     }
     /// Encoder layer prefix.
-    pub fn enc_layer(i: usize) -> String {
-        format!("transformer.encoder.layers.{i}")
+    pub fn enc_layer(i: usize) -> Name {
+        nm(format_args!("transformer.encoder.layers.{i}"))
     }
     /// Decoder layer prefix.
-    pub fn dec_layer(i: usize) -> String {
-        format!("transformer.decoder.layers.{i}")
+    pub fn dec_layer(i: usize) -> Name {
+        nm(format_args!("transformer.decoder.layers.{i}"))
     }
     /// Box head used by decoder layer `i` in the converted file.
-    pub fn bbox_head(i: usize, shared: bool) -> String {
-        format!("bbox_embed.{}", if shared { 0 } else { i })
+    pub fn bbox_head(i: usize, shared: bool) -> Name {
+        nm(format_args!("bbox_embed.{}", if shared { 0 } else { i }))
     }
     /// Class head applied to the last decoder layer in the converted file.
-    pub fn class_head(dec_layers: usize, shared: bool) -> String {
-        format!("class_embed.{}", if shared { 0 } else { dec_layers.saturating_sub(1) })
+    pub fn class_head(dec_layers: usize, shared: bool) -> Name {
+        nm(format_args!("class_embed.{}", if shared { 0 } else { dec_layers.saturating_sub(1) }))
     }
     /// Input projection `l`: `.0` conv, `.1` GroupNorm.
-    pub fn input_proj(l: usize) -> String {
-        format!("input_proj.{l}")
+    pub fn input_proj(l: usize) -> Name {
+        nm(format_args!("input_proj.{l}"))
     }
 }
 
 /// Every tensor a converted file with this configuration holds, in file
 /// order. Config must be validated first.
+#[cfg(feature = "alloc")]
 pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
-    let mut s = Specs(Vec::new());
-    let d = cfg.d_model;
-    let w = cfg.backbone_width;
-    // ResNet-50 body with folded BN.
-    s.conv_bn(&format!("{}.conv1", names::BODY), w, 3, 7, 2, 3);
-    let mut inplanes = w;
-    for (si, &nb) in cfg.backbone_blocks.iter().enumerate() {
-        let planes = w << si;
-        for b in 0..nb {
-            let p = names::block(si + 1, b);
-            // torchvision's ResNet-50 (v1.5): the stride of a stage's first
-            // block sits on its 3x3 and on the downsample branch.
-            let st = if b == 0 && si > 0 { 2 } else { 1 };
-            s.conv_bn(&format!("{p}.conv1"), planes, inplanes, 1, 1, 0);
-            s.conv_bn(&format!("{p}.conv2"), planes, planes, 3, st, 1);
-            s.conv_bn(&format!("{p}.conv3"), planes * 4, planes, 1, 1, 0);
-            if b == 0 {
-                s.conv_bn(&format!("{p}.downsample.0"), planes * 4, inplanes, 1, st, 0);
-            }
-            inplanes = planes * 4;
-        }
+    let mut v = Vec::new();
+    let mut it = SpecIter::new(cfg);
+    // The table's groups fit GROUP_CAP (a test walks every configuration
+    // shape), so the walk does not fail on a validated configuration.
+    while let Ok(Some(t)) = it.next_spec() {
+        v.push(t);
     }
-    // Input projections: 1x1 for the backbone levels, 3x3 s2 for extra ones.
-    let chans = cfg.backbone_channels();
-    let mut inc = chans[2];
-    for l in 0..cfg.num_levels {
-        let p = names::input_proj(l);
-        if let Some(&c) = chans.get(l) {
-            s.conv_bias(&format!("{p}.0"), d, c, 1, 1, 0);
-        } else {
-            s.conv_bias(&format!("{p}.0"), d, inc, 3, 2, 1);
-            inc = d;
-        }
-        s.norm(&format!("{p}.1"), d);
-    }
-    if cfg.modules.priority_head {
-        s.conv_bias("priority_head.0", d, d, 3, 1, 1);
-        s.norm("priority_head.1", d);
-        s.conv_bias("priority_head.3", 1, d, 1, 1, 0);
-    }
-    if cfg.modules.rpfm {
-        s.copy(String::from("rpfm.gamma"), &[cfg.num_levels]);
-    }
-    s.push(String::from("transformer.level_embed"), &[cfg.num_levels, d], Role::LevelEmbed);
-    for i in 0..cfg.enc_layers {
-        let p = names::enc_layer(i);
-        s.msda(&format!("{p}.self_attn"), d, cfg.nheads, cfg.num_levels, cfg.enc_points);
-        s.norm(&format!("{p}.norm1"), d);
-        s.linear(&format!("{p}.linear1"), cfg.dim_feedforward, d);
-        s.linear(&format!("{p}.linear2"), d, cfg.dim_feedforward);
-        s.norm(&format!("{p}.norm2"), d);
-    }
-    s.linear("transformer.enc_output", d, d);
-    s.norm("transformer.enc_output_norm", d);
-    s.linear("transformer.enc_out_class_embed", cfg.num_classes, d);
-    s.mlp("transformer.enc_out_bbox_embed", &[d, d, d, 4]);
-    s.copy(String::from("transformer.tgt_embed.weight"), &[cfg.num_queries, d]);
-    if cfg.modules.paqi {
-        s.copy(String::from("paqi.anchor_embed.weight"), &[cfg.paqi.k * cfg.paqi.r, d]);
-        s.copy(String::from("paqi.type_embed.weight"), &[1, d]);
-        s.copy(String::from("paqi.size_priors"), &[cfg.paqi.r, 2]);
-    }
-    for i in 0..cfg.dec_layers {
-        let p = names::dec_layer(i);
-        s.msda(&format!("{p}.cross_attn"), d, cfg.nheads, cfg.num_levels, cfg.dec_points);
-        s.norm(&format!("{p}.norm1"), d);
-        s.push(format!("{p}.self_attn.in_proj_weight"), &[3 * d, d], Role::Split { first: 2 * d });
-        s.push(format!("{p}.self_attn.in_proj_bias"), &[3 * d], Role::Bias);
-        s.linear(&format!("{p}.self_attn.out_proj"), d, d);
-        s.norm(&format!("{p}.norm2"), d);
-        s.linear(&format!("{p}.linear1"), cfg.dim_feedforward, d);
-        s.linear(&format!("{p}.linear2"), d, cfg.dim_feedforward);
-        s.norm(&format!("{p}.norm3"), d);
-    }
-    s.norm("transformer.decoder.norm", d);
-    s.mlp("transformer.decoder.ref_point_head", &[2 * d, d, d]);
-    // Decoder heads: the shared box head (or one per layer) and the class
-    // head of the last layer (the converter merges DINO's alias names).
-    let n = cfg.dec_layers;
-    for i in 0..if cfg.shared_heads { 1 } else { n } {
-        s.mlp(&names::bbox_head(i, cfg.shared_heads), &[d, d, d, 4]);
-    }
-    s.linear(&names::class_head(n, cfg.shared_heads), cfg.num_classes, d);
-    s.0
+    v
 }
 
-/// Parse the config JSON stored in a file's metadata.
+/// The table one tensor at a time, without an allocator: [`tensor_specs`]
+/// as an iterator holding one [`Group`].
+#[derive(Debug, Clone)]
+pub struct SpecIter {
+    cfg: ModelConfig,
+    /// The next group to generate.
+    group: usize,
+    buf: Group,
+    pos: usize,
+}
+
+impl SpecIter {
+    /// The table of `cfg` (validated; a copy is kept).
+    pub fn new(cfg: &ModelConfig) -> Self {
+        Self { cfg: cfg.clone(), group: 0, buf: Group::new(), pos: 0 }
+    }
+
+    /// The configuration whose table this is.
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    /// The next group of the table (`None` after the last).
+    pub fn next_group(&mut self) -> Result<Option<&Group>, LoadError> {
+        self.buf.clear();
+        self.pos = 0;
+        // Groups may be empty (a module the configuration lacks).
+        loop {
+            let more = spec_group(&self.cfg, self.group, &mut self.buf)?;
+            self.group = self.group.saturating_add(1);
+            if !more {
+                return Ok(None);
+            }
+            if !self.buf.is_empty() {
+                return Ok(Some(&self.buf));
+            }
+        }
+    }
+
+    /// The next tensor of the table (`None` after the last).
+    pub fn next_spec(&mut self) -> Result<Option<TensorSpec>, LoadError> {
+        if self.pos >= self.buf.len() && self.next_group()?.is_none() {
+            return Ok(None);
+        }
+        let t = self.buf.get(self.pos).cloned();
+        self.pos = self.pos.saturating_add(1);
+        Ok(t)
+    }
+}
+
+/// Fill `out` with group `g` of the table; `false` when `g` is past the
+/// last group. The groups, in file order: the ResNet stem, each bottleneck
+/// block, each input projection, the priority head with RPFM's gamma and
+/// the level embedding, each encoder layer, the two-stage heads with the
+/// query embeddings (and PAQI's), each decoder layer, the decoder's norm
+/// and reference-point head, each box head, the class head.
+pub fn spec_group(cfg: &ModelConfig, g: usize, out: &mut Group) -> Result<bool, LoadError> {
+    out.clear();
+    let mut s = Specs { v: out, overflow: false };
+    let d = cfg.d_model;
+    let w = cfg.backbone_width;
+    let blocks: usize = cfg.backbone_blocks.iter().sum();
+    let heads = if cfg.shared_heads { 1 } else { cfg.dec_layers };
+    // Group index -> (section, index within it).
+    let sections = [1, blocks, cfg.num_levels, 1, cfg.enc_layers, 1, cfg.dec_layers, 1, heads, 1];
+    let mut rest = g;
+    let mut section = None;
+    for (k, &n) in sections.iter().enumerate() {
+        if rest < n {
+            section = Some((k, rest));
+            break;
+        }
+        rest -= n;
+    }
+    let Some((section, i)) = section else { return Ok(false) };
+    match section {
+        // ResNet-50 body with folded BN.
+        0 => s.conv_bn(&nm(format_args!("{}.conv1", names::BODY)), w, 3, 7, 2, 3),
+        1 => {
+            // Block i: stage si, block b (the stride of a stage's first
+            // block sits on its 3x3 and on the downsample branch, as in
+            // torchvision's ResNet-50 v1.5).
+            let (mut si, mut b) = (0usize, i);
+            while cfg.backbone_blocks.get(si).is_some_and(|&nb| b >= nb) {
+                b -= cfg.backbone_blocks.get(si).copied().unwrap_or(0);
+                si += 1;
+            }
+            let planes = w << si;
+            let inplanes = if b > 0 {
+                planes * 4
+            } else if si == 0 {
+                w
+            } else {
+                planes * 2
+            };
+            let p = names::block(si + 1, b);
+            let st = if b == 0 && si > 0 { 2 } else { 1 };
+            s.conv_bn(&nm(format_args!("{p}.conv1")), planes, inplanes, 1, 1, 0);
+            s.conv_bn(&nm(format_args!("{p}.conv2")), planes, planes, 3, st, 1);
+            s.conv_bn(&nm(format_args!("{p}.conv3")), planes * 4, planes, 1, 1, 0);
+            if b == 0 {
+                s.conv_bn(&nm(format_args!("{p}.downsample.0")), planes * 4, inplanes, 1, st, 0);
+            }
+        }
+        2 => {
+            // Input projections: 1x1 for the backbone levels, 3x3 s2 for
+            // extra ones (the first reads layer4, the next the one before).
+            let chans = cfg.backbone_channels();
+            let p = names::input_proj(i);
+            if let Some(&c) = chans.get(i) {
+                s.conv_bias(&nm(format_args!("{p}.0")), d, c, 1, 1, 0);
+            } else {
+                let inc = if i == chans.len() { chans.get(2).copied().unwrap_or(d) } else { d };
+                s.conv_bias(&nm(format_args!("{p}.0")), d, inc, 3, 2, 1);
+            }
+            s.norm(&nm(format_args!("{p}.1")), d);
+        }
+        3 => {
+            if cfg.modules.priority_head {
+                s.conv_bias("priority_head.0", d, d, 3, 1, 1);
+                s.norm("priority_head.1", d);
+                s.conv_bias("priority_head.3", 1, d, 1, 1, 0);
+            }
+            if cfg.modules.rpfm {
+                s.copy(nm(format_args!("rpfm.gamma")), &[cfg.num_levels]);
+            }
+            s.push(nm(format_args!("transformer.level_embed")), &[cfg.num_levels, d], Role::LevelEmbed);
+        }
+        4 => {
+            let p = names::enc_layer(i);
+            s.msda(&nm(format_args!("{p}.self_attn")), d, cfg.nheads, cfg.num_levels, cfg.enc_points);
+            s.norm(&nm(format_args!("{p}.norm1")), d);
+            s.linear(&nm(format_args!("{p}.linear1")), cfg.dim_feedforward, d);
+            s.linear(&nm(format_args!("{p}.linear2")), d, cfg.dim_feedforward);
+            s.norm(&nm(format_args!("{p}.norm2")), d);
+        }
+        5 => {
+            s.linear("transformer.enc_output", d, d);
+            s.norm("transformer.enc_output_norm", d);
+            s.linear("transformer.enc_out_class_embed", cfg.num_classes, d);
+            s.mlp("transformer.enc_out_bbox_embed", &[d, d, d, 4]);
+            s.copy(nm(format_args!("transformer.tgt_embed.weight")), &[cfg.num_queries, d]);
+            if cfg.modules.paqi {
+                s.copy(nm(format_args!("paqi.anchor_embed.weight")), &[cfg.paqi.k * cfg.paqi.r, d]);
+                s.copy(nm(format_args!("paqi.type_embed.weight")), &[1, d]);
+                s.copy(nm(format_args!("paqi.size_priors")), &[cfg.paqi.r, 2]);
+            }
+        }
+        6 => {
+            let p = names::dec_layer(i);
+            s.msda(&nm(format_args!("{p}.cross_attn")), d, cfg.nheads, cfg.num_levels, cfg.dec_points);
+            s.norm(&nm(format_args!("{p}.norm1")), d);
+            s.push(nm(format_args!("{p}.self_attn.in_proj_weight")), &[3 * d, d], Role::Split { first: 2 * d });
+            s.push(nm(format_args!("{p}.self_attn.in_proj_bias")), &[3 * d], Role::Bias);
+            s.linear(&nm(format_args!("{p}.self_attn.out_proj")), d, d);
+            s.norm(&nm(format_args!("{p}.norm2")), d);
+            s.linear(&nm(format_args!("{p}.linear1")), cfg.dim_feedforward, d);
+            s.linear(&nm(format_args!("{p}.linear2")), d, cfg.dim_feedforward);
+            s.norm(&nm(format_args!("{p}.norm3")), d);
+        }
+        7 => {
+            s.norm("transformer.decoder.norm", d);
+            s.mlp("transformer.decoder.ref_point_head", &[2 * d, d, d]);
+        }
+        // Decoder heads: the shared box head (or one per layer) and the
+        // class head of the last layer (the converter merges DINO's alias
+        // names).
+        8 => s.mlp(&names::bbox_head(i, cfg.shared_heads), &[d, d, d, 4]),
+        _ => s.linear(&names::class_head(cfg.dec_layers, cfg.shared_heads), cfg.num_classes, d),
+    }
+    if s.overflow {
+        return Err(LoadError::Config { what: "tensor table: a group holds more than GROUP_CAP tensors" });
+    }
+    Ok(true)
+}
+
+/// Parse the config JSON stored in a file's metadata (unescaped), without
+/// allocating: one JSON object, nothing but whitespace after it.
 pub fn parse_config(json: &str) -> Result<ModelConfig, LoadError> {
-    let cfg: ModelConfig =
-        serde_json::from_str(json).map_err(|_| LoadError::Metadata { what: "config JSON does not parse" })?;
+    let bad = LoadError::Metadata { what: "config JSON does not parse" };
+    let (cfg, used): (ModelConfig, usize) = serde_json_core::from_str(json).map_err(|_| bad.clone())?;
+    if !json.get(used..).is_some_and(|rest| rest.trim().is_empty()) {
+        return Err(bad);
+    }
     cfg.validate()?;
     Ok(cfg)
 }
 
 /// Serialize a config for a file's metadata.
+#[cfg(feature = "alloc")]
 pub fn config_json(cfg: &ModelConfig) -> String {
     // Serializing plain data with finite floats cannot fail; fall back to an
     // empty object (rejected at load) rather than panic.

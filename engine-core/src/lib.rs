@@ -4,10 +4,14 @@
 //! Kernels (`kernels/`) know nothing of the model; the model graph (`model/`)
 //! composes them one stage per file; the weight-file format lives in `format`.
 //!
-//! Allocation happens only while loading a model and planning its workspace;
-//! inference itself allocates nothing.
+//! Inference allocates nothing. With the default feature `alloc`, loading a
+//! plain weight file and [`Workspace::new`] allocate; without it (a firmware
+//! without a heap) the crate links no allocator at all and runs on a
+//! prepacked file borrowed in place ([`format::packed`]) with a workspace in
+//! caller memory ([`Workspace::in_buffer`]).
 #![no_std]
 
+#[cfg(feature = "alloc")]
 extern crate alloc;
 #[cfg(test)]
 extern crate std;

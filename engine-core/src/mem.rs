@@ -3,6 +3,7 @@
 //! ([`Mem::Borrowed`]: a static array, a linker section, a region the
 //! firmware reserved), so a board without a heap can still run the model.
 
+#[cfg(feature = "alloc")]
 use alloc::vec::Vec;
 use core::ops::{Deref, DerefMut};
 
@@ -15,14 +16,54 @@ pub const ALIGN: usize = 64;
 /// A buffer the engine allocated, or one borrowed from the caller.
 #[derive(Debug)]
 pub(crate) enum Mem<'a, T> {
+    #[cfg(feature = "alloc")]
     Owned(Vec<T>),
     Borrowed(&'a mut [T]),
+}
+
+/// Read-only values a model keeps: borrowed from the caller's weight bytes
+/// (a prepacked file) or, with `alloc`, decoded / computed at load (a plain
+/// file). What `Cow<[T]>` would be, without needing `alloc`.
+#[derive(Debug, Clone)]
+pub(crate) enum Buf<'a, T> {
+    Borrowed(&'a [T]),
+    #[cfg(feature = "alloc")]
+    Owned(Vec<T>),
+}
+
+impl<T> Deref for Buf<'_, T> {
+    type Target = [T];
+    fn deref(&self) -> &[T] {
+        match self {
+            Buf::Borrowed(s) => s,
+            #[cfg(feature = "alloc")]
+            Buf::Owned(v) => v,
+        }
+    }
+}
+
+#[cfg(feature = "alloc")]
+impl<T: Clone> Buf<'_, T> {
+    /// The values as an owned vector (copied if borrowed).
+    pub(crate) fn into_vec(self) -> Vec<T> {
+        match self {
+            Buf::Borrowed(s) => s.to_vec(),
+            Buf::Owned(v) => v,
+        }
+    }
+}
+
+impl<T> Default for Buf<'_, T> {
+    fn default() -> Self {
+        Buf::Borrowed(&[])
+    }
 }
 
 impl<T> Deref for Mem<'_, T> {
     type Target = [T];
     fn deref(&self) -> &[T] {
         match self {
+            #[cfg(feature = "alloc")]
             Mem::Owned(v) => v,
             Mem::Borrowed(s) => s,
         }
@@ -32,12 +73,14 @@ impl<T> Deref for Mem<'_, T> {
 impl<T> DerefMut for Mem<'_, T> {
     fn deref_mut(&mut self) -> &mut [T] {
         match self {
+            #[cfg(feature = "alloc")]
             Mem::Owned(v) => v,
             Mem::Borrowed(s) => s,
         }
     }
 }
 
+#[cfg(feature = "alloc")]
 impl<T: Pod> Mem<'_, T> {
     /// `n` zeroed elements, allocated.
     pub(crate) fn zeroed(n: usize) -> Mem<'static, T> {

@@ -86,7 +86,7 @@ pub fn prepacked(data: &[u8]) {
     let (buf, start) = aligned_copy(data, 4);
     if let Ok(m) = Model::from_bytes(&buf[start..start + data.len()]) {
         assert!(!m.is_prepacked(), "a prepacked model loaded from misaligned bytes");
-    }
+    };
 }
 
 /// Load `data`; if it loads, plan a workspace and run a frame.

@@ -76,7 +76,7 @@ pub fn converted_file(cfg: &ModelConfig, seed: u64) -> Vec<u8> {
         .map(|s| {
             let v: Vec<f32> = (0..s.numel()).map(|_| rng.next(0.2)).collect();
             let (d, b) = encode(&v, cfg.dtype);
-            (s.name, d, s.shape, b)
+            (s.name.to_string(), d, s.shape.to_vec(), b)
         })
         .collect();
     let md = HashMap::from([
@@ -102,13 +102,13 @@ pub fn checkpoint_state_dict(cfg: &ModelConfig, seed: u64) -> Vec<u8> {
             Origin::Copy { name, aliases } => {
                 let v: Vec<f32> = (0..n).map(|_| rng.next(0.2)).collect();
                 for a in aliases {
-                    put(a, spec.shape.clone(), v.clone());
+                    put(a, spec.shape.to_vec(), v.clone());
                 }
-                put(name, spec.shape, v);
+                put(name, spec.shape.to_vec(), v);
             }
             Origin::FoldedConvWeight { conv, bn } => {
                 let c = spec.shape.first().copied().unwrap_or(0);
-                put(format!("{conv}.weight"), spec.shape, (0..n).map(|_| rng.next(0.2)).collect());
+                put(format!("{conv}.weight"), spec.shape.to_vec(), (0..n).map(|_| rng.next(0.2)).collect());
                 put(format!("{bn}.weight"), vec![c], (0..c).map(|_| 1.0 + rng.next(0.1)).collect());
                 put(format!("{bn}.bias"), vec![c], (0..c).map(|_| rng.next(0.1)).collect());
                 put(format!("{bn}.running_mean"), vec![c], (0..c).map(|_| rng.next(0.1)).collect());

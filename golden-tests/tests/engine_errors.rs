@@ -138,7 +138,7 @@ fn byte_flips_never_panic() {
             let pixels = vec![7u8; 40 * 30];
             let r = infer(&m, &mut ws, &Frame { width: 40, height: 30, pixels: Pixels::Gray8(&pixels) });
             assert!(r.is_ok(), "flip at {pos}: {:?}", r.err());
-        }
+        };
     }
 }
 

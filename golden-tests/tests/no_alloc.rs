@@ -204,10 +204,10 @@ fn load_counted(bytes: &[u8]) -> (Model<'_>, usize, usize) {
     (m.unwrap(), BYTES.load(Ordering::SeqCst), ALLOCS.load(Ordering::SeqCst))
 }
 
-/// A prepacked file (issue 17): loading it allocates no weight bytes (the
-/// model's tables only: at most 1 MiB for the paper-size model, whose
-/// plain file's load allocates hundreds of MiB), and a workspace in caller
-/// memory plus a frame allocate nothing: the whole firmware path.
+/// A prepacked file (issue 17): loading it allocates nothing (the plain
+/// file's load allocates hundreds of MiB for the paper-size model), and a
+/// workspace in caller memory plus a frame allocate nothing: the whole
+/// firmware path.
 #[test]
 fn prepacked_load_allocates_no_weights_and_infer_nothing() {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
@@ -236,6 +236,7 @@ fn prepacked_load_allocates_no_weights_and_infer_nothing() {
             let (model, heap, n) = load_counted(bytes);
             let (peak, kept) = (PEAK.load(Ordering::SeqCst), LIVE.load(Ordering::SeqCst));
             assert!(model.is_prepacked());
+            eprintln!("size of Model: {} bytes", std::mem::size_of::<Model<'_>>());
             eprintln!(
                 "{} {dtype:?}: prepacked load: {heap} bytes allocated in {n} allocations (largest {}, peak live \
                  {peak}, kept by the model {kept}), file {} bytes; plain load: {plain_bytes} bytes allocated",
@@ -243,13 +244,12 @@ fn prepacked_load_allocates_no_weights_and_infer_nothing() {
                 LARGEST.load(Ordering::SeqCst),
                 packed.len()
             );
-            // The heap a board needs to load it: at most 1 MiB live at once
-            // (the header's index, the tensor table, the model's tables);
-            // in all, the allocations of a load stay below 2 MiB (the
-            // header is parsed into maps of names), none of them weights.
-            assert!(peak <= 1 << 20, "{} {dtype:?}: loading a prepacked file needed {peak} live heap bytes", c.name);
-            assert!(heap <= 2 << 20, "{} {dtype:?}: loading a prepacked file allocated {heap} bytes", c.name);
-            assert!(LARGEST.load(Ordering::SeqCst) <= 128 << 10, "a load allocation larger than 128 KiB");
+            // No heap at all (what lets a firmware without an allocator
+            // load it, see engine-core/no-std-check): the header is read in
+            // place, the tensor table generated group by group on the
+            // stack, the layer lists have fixed capacity and the shape-only
+            // tables live in the workspace.
+            assert_eq!((heap, n, peak), (0, 0, 0), "{} {dtype:?}: loading a prepacked file allocated", c.name);
             if c.name.starts_with("full") {
                 // The plain file's load allocates at least its weights.
                 assert!(plain_bytes > packed.len() / 2, "{plain_bytes}");

@@ -110,12 +110,12 @@ fn full_size_case_prepacked_is_bit_identical_to_plain() {
                 // 256-channel 3x3s) in the prepacked file.
                 let (_, meta) = safetensors::SafeTensors::read_metadata(&packed).unwrap();
                 let l = meta.metadata().as_ref().unwrap().get(META_LAYOUT).unwrap();
-                let mut l = serde_json::from_str::<Layout>(l).unwrap();
-                assert!(!l.winograd_tensors.is_empty());
-                // Claiming no Winograd filters while listing them, or
-                // listing them without the flag: a layout error.
-                l.winograd = false;
-                assert!(matches!(Layout::check(&l.to_json(), pm_config(&packed)), Err(LoadError::Layout { .. })));
+                let mut l = serde_json::from_str::<serde_json::Value>(l).unwrap();
+                assert!(!l["winograd_tensors"].as_array().unwrap().is_empty());
+                // Claiming no Winograd filters while listing them: a layout
+                // error.
+                l["winograd"] = false.into();
+                assert!(matches!(Layout::check(&l.to_string(), pm_config(&packed)), Err(LoadError::Layout { .. })));
             }
         }
         std::fs::remove_dir_all(&dir).ok();
@@ -152,8 +152,28 @@ fn header(bytes: &[u8]) -> (serde_json::Map<String, serde_json::Value>, usize) {
 /// The file with its header replaced (data kept; the header padded with
 /// spaces to keep the data 64-byte aligned).
 fn with_header(bytes: &[u8], h: &serde_json::Map<String, serde_json::Value>) -> Vec<u8> {
+    // `__metadata__` first, then the entries in the order of their data
+    // (what the prepacked layout prescribes; serde_json's map would sort
+    // the names).
+    let mut entries: Vec<(&String, &serde_json::Value)> = h.iter().filter(|(k, _)| *k != "__metadata__").collect();
+    entries.sort_by_key(|(_, t)| t["data_offsets"][0].as_u64());
+    let mut json = String::from("{");
+    if let Some(m) = h.get("__metadata__") {
+        json += &format!("\"__metadata__\":{m}");
+    }
+    for (k, t) in entries {
+        if json.len() > 1 {
+            json.push(',');
+        }
+        json += &format!("{}:{t}", serde_json::Value::String(k.clone()));
+    }
+    json.push('}');
+    json_file(bytes, json)
+}
+
+/// `json` as the header of a file with `bytes`' data.
+fn json_file(bytes: &[u8], mut json: String) -> Vec<u8> {
     let (_, data) = header(bytes);
-    let mut json = serde_json::to_string(h).unwrap();
     while !(json.len() + 8).is_multiple_of(64) {
         json.push(' ');
     }
@@ -213,9 +233,13 @@ fn prepacked_files_are_aligned_and_load_only_from_aligned_bytes() {
 fn mutated_layout_fields_are_typed_errors() {
     let p = tiny_packed(WeightDtype::F32);
     let (h, _) = header(&p);
+    // The header rewritten unchanged loads (the mutations below are then
+    // what fails).
+    load(&with_header(&p, &h)).unwrap();
     let good = layout_of(&h);
     let muts: Vec<(&str, serde_json::Value)> = vec![
-        ("version", 2.into()),
+        ("version", 1.into()),
+        ("version", 3.into()),
         ("version", 0.into()),
         ("mr", 8.into()),
         ("nr", 8.into()),
@@ -258,6 +282,7 @@ fn mutated_tensor_entries_are_typed_errors() {
         let (h, data) = header(&p);
         let ts = tensors(&h);
         assert!(ts.len() > 100);
+        load(&with_header(&p, &h)).unwrap();
         // Every tensor: its shape one element longer / shorter, its dtype
         // changed, its offsets moved by 4 bytes (contiguity or alignment),
         // its entry removed, renamed.
@@ -339,6 +364,83 @@ fn mutated_tensor_entries_are_typed_errors() {
             assert!(load(&p[..cut]).is_err(), "cut at {cut} loaded");
         }
     }
+}
+
+/// Layout version 2: the header lists the tensors in the rule's order and
+/// their data follows in that order, which lets the loader read the file
+/// in one pass without an allocator. A header in another order (version
+/// 1's sorted names, two entries swapped with their data kept) is a typed
+/// error naming what is out of place.
+#[test]
+fn header_order_is_the_rule_order() {
+    let p = tiny_packed(WeightDtype::F32);
+    let (h, _) = header(&p);
+    let ts = tensors(&h);
+    // The writer's header: __metadata__, then every tensor in data order.
+    let raw = std::str::from_utf8(&p[8..header(&p).1]).unwrap();
+    let mut at = raw.find("\"__metadata__\"").unwrap();
+    assert!(at < raw.find(&format!("\"{}\"", ts[0].0)).unwrap());
+    for (name, _, _) in &ts {
+        let i = raw.find(&format!("\"{name}\":")).unwrap();
+        assert!(i > at, "{name} listed out of data order");
+        at = i;
+    }
+    // Sorted by name (serde_json's map): data no longer in header order.
+    let sorted = json_file(&p, serde_json::to_string(&h).unwrap());
+    assert!(matches!(load(&sorted), Err(LoadError::Layout { .. })), "{:?}", load(&sorted));
+    // Two neighbours listed swapped, each keeping its data: out of order.
+    let mut json = String::from("{");
+    json += &format!("\"__metadata__\":{}", h["__metadata__"]);
+    let mut order: Vec<&String> = ts.iter().map(|t| &t.0).collect();
+    order.swap(10, 11);
+    for k in order {
+        json += &format!(",{}:{}", serde_json::Value::String(k.clone()), h[k]);
+    }
+    json.push('}');
+    assert!(matches!(load(&json_file(&p, json)), Err(LoadError::Layout { .. })));
+    // Two neighbours' names swapped (entries in data order): each name is
+    // now where the rule expects the other, a missing-tensor error.
+    let mut h2 = h.clone();
+    let (a, b) = (ts[10].0.clone(), ts[11].0.clone());
+    let (ta, tb) = (h2[&a].clone(), h2[&b].clone());
+    h2[&a] = tb;
+    h2[&b] = ta;
+    let r = load(&with_header(&p, &h2));
+    assert!(matches!(&r, Err(LoadError::MissingTensor { .. }) | Err(LoadError::Shape { .. })), "{r:?}");
+}
+
+/// The configuration every committed converted file carries is read the
+/// same by the allocation-free parser the loader uses (`serde-json-core`)
+/// as by serde_json (what the converter wrote it with).
+#[test]
+fn config_metadata_parses_alike_without_an_allocator() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut n = 0;
+    let mut dirs = vec![root.join("engine-std/assets"), root.join("golden-tests/data"), root.join("fuzz/seeds")];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let path = e.unwrap().path();
+            if path.is_dir() {
+                dirs.push(path);
+                continue;
+            }
+            if path.extension().is_none_or(|x| x != "safetensors") {
+                continue;
+            }
+            let bytes = std::fs::read(&path).unwrap();
+            let Ok((_, meta)) = safetensors::SafeTensors::read_metadata(&bytes) else { continue };
+            let Some(cfg) = meta.metadata().as_ref().and_then(|m| m.get(engine_core::format::META_CONFIG)) else {
+                continue;
+            };
+            let want: engine_core::format::ModelConfig = serde_json::from_str(cfg).unwrap();
+            let got = engine_core::format::parse_config(cfg).unwrap();
+            assert_eq!(got, want, "{}", path.display());
+            // Bitwise for the floats (PartialEq would let -0 == 0 pass).
+            assert_eq!(format!("{got:?}"), format!("{want:?}"));
+            n += 1;
+        }
+    }
+    assert!(n >= 10, "only {n} converted files found");
 }
 
 #[test]

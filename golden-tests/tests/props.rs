@@ -179,7 +179,7 @@ fn weight_file(cfg: &ModelConfig, seed: u64) -> Vec<u8> {
                         .collect(),
                 ),
             };
-            (s.name, dtype, s.shape, bytes)
+            (s.name.to_string(), dtype, s.shape.to_vec(), bytes)
         })
         .collect();
     let md = HashMap::from([
@@ -493,7 +493,7 @@ fn mutated_files_never_panic() {
                 prop_assert!(!e.to_string().is_empty());
                 prop_assert!(!matches!(e, LoadError::Kernel(_)), "{name}: internal error {e}");
             }
-        }
+        };
     });
     eprintln!("mutated files: {} of {CASES_FILES} still loaded (and ran a frame)", LOADED.load(Relaxed));
 }

@@ -1,60 +1,66 @@
-//! Links engine-core into a `#![no_std]` artifact (see Cargo.toml).
+//! Links engine-core into a `#![no_std]` artifact without a global
+//! allocator (see Cargo.toml): what a firmware without a heap links. The
+//! exported functions are the whole embedding: a prepacked weight file
+//! borrowed in place, the workspace carved from caller memory, one frame,
+//! the detections read back, and the warning-mode tracker.
 #![no_std]
 
-use core::alloc::{GlobalAlloc, Layout};
 use core::panic::PanicInfo;
-use core::sync::atomic::{AtomicUsize, Ordering};
 
-/// A fixed arena bump allocator: enough to show the crate links; firmware
-/// brings its own allocator.
-struct Bump;
-
-const ARENA: usize = 1 << 20;
-static mut HEAP: [u8; ARENA] = [0; ARENA];
-static NEXT: AtomicUsize = AtomicUsize::new(0);
-
-unsafe impl GlobalAlloc for Bump {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        let align = layout.align();
-        let mut cur = NEXT.load(Ordering::Relaxed);
-        loop {
-            let start = (cur + align - 1) & !(align - 1);
-            let end = match start.checked_add(layout.size()) {
-                Some(e) if e <= ARENA => e,
-                _ => return core::ptr::null_mut(),
-            };
-            match NEXT.compare_exchange(cur, end, Ordering::Relaxed, Ordering::Relaxed) {
-                // SAFETY: start..end lies inside HEAP and is handed out once.
-                Ok(_) => return unsafe { core::ptr::addr_of_mut!(HEAP).cast::<u8>().add(start) },
-                Err(c) => cur = c,
-            }
-        }
-    }
-    unsafe fn dealloc(&self, _ptr: *mut u8, _layout: Layout) {}
-}
-
-#[global_allocator]
-static ALLOC: Bump = Bump;
+use engine_core::{infer, Frame, Model, Pixels, Workspace};
 
 #[panic_handler]
 fn panic(_: &PanicInfo<'_>) -> ! {
     loop {}
 }
 
-/// Load a model from bytes; returns 0 on success, 1 on a typed error.
+/// Bytes of workspace a prepacked model needs for one thread, or 0 when the
+/// file does not load.
 ///
 /// # Safety
-/// `ptr` must point to `len` readable bytes.
+/// `model` must point to `len` readable bytes (64-byte aligned for a
+/// prepacked file).
 #[no_mangle]
-pub unsafe extern "C" fn gaze_detr_check_load(ptr: *const u8, len: usize) -> i32 {
-    // SAFETY: the caller guarantees ptr/len describe readable memory.
-    let bytes = unsafe { core::slice::from_raw_parts(ptr, len) };
-    match engine_core::Model::from_bytes(bytes) {
-        Ok(model) => {
-            let ws = engine_core::Workspace::new(&model);
-            i32::from(ws.bytes() == 0)
-        }
-        Err(_) => 1,
+pub unsafe extern "C" fn gaze_detr_check_workspace_bytes(model: *const u8, len: usize) -> usize {
+    // SAFETY: the caller guarantees model/len describe readable memory.
+    let bytes = unsafe { core::slice::from_raw_parts(model, len) };
+    match Model::from_bytes(bytes) {
+        Ok(m) => Workspace::required_bytes(&m, 1),
+        Err(_) => 0,
+    }
+}
+
+/// Load a prepacked model, carve its workspace from `ws`, run one 8-bit
+/// gray frame; returns the number of detections, or -1 (the file does not
+/// load), -2 (the workspace is too small), -3 (inference failed).
+///
+/// # Safety
+/// `model`, `ws` and `pixels` must point to `len`, `ws_len` and
+/// `width * height` bytes, readable (`ws`: writable), and not overlap.
+#[no_mangle]
+pub unsafe extern "C" fn gaze_detr_check_infer(
+    model: *const u8,
+    len: usize,
+    ws: *mut u8,
+    ws_len: usize,
+    pixels: *const u8,
+    width: usize,
+    height: usize,
+) -> i32 {
+    // SAFETY: the caller guarantees the three regions (see above).
+    let (bytes, ws, px) = unsafe {
+        (
+            core::slice::from_raw_parts(model, len),
+            core::slice::from_raw_parts_mut(ws, ws_len),
+            core::slice::from_raw_parts(pixels, width.saturating_mul(height)),
+        )
+    };
+    let Ok(m) = Model::from_bytes(bytes) else { return -1 };
+    let Ok(mut w) = Workspace::in_buffer(&m, 1, ws) else { return -2 };
+    let frame = Frame { width, height, pixels: Pixels::Gray8(px) };
+    match infer(&m, &mut w, &frame) {
+        Ok(out) => out.detections.len() as i32,
+        Err(_) => -3,
     }
 }
 

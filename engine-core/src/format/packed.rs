@@ -40,21 +40,24 @@
 // Validation of untrusted files: no unchecked indexing or arithmetic.
 #![deny(clippy::indexing_slicing, clippy::arithmetic_side_effects)]
 
-use alloc::format;
-use alloc::string::String;
-use alloc::vec::Vec;
+#[cfg(feature = "alloc")]
+use alloc::{string::String, vec::Vec};
 use core::ops::RangeInclusive;
 
 use serde::{Deserialize, Serialize};
 
-use super::{tensor_specs, ModelConfig, Role, WeightDtype};
-use crate::error::{name, LoadError};
+use super::header::TensorEntry;
+use super::{nm, ModelConfig, Role, SpecIter, TensorSpec, WeightDtype};
+use crate::error::{dims, Dims, LoadError, Name};
 use crate::kernels::{PackedA, PackedB, Winograd3x3};
 
 /// Metadata key of a prepacked file: the JSON of its [`Layout`].
 pub const META_LAYOUT: &str = "gaze_detr.layout";
 /// Version of the prepacked layout described here.
-pub const LAYOUT_VERSION: u32 = 1;
+/// 2: the header lists the tensors in the rule's order, their data
+/// tiling the data section in that order (what lets a loader without an
+/// allocator read the file in one pass); 1 had the header's keys sorted.
+pub const LAYOUT_VERSION: u32 = 2;
 /// Alignment of every tensor's data, in the file and in memory: a cache
 /// line, what the SIMD kernels' loads of packed panels want.
 pub const ALIGN: usize = 64;
@@ -93,10 +96,21 @@ const STACKED: &str = ".stacked";
 /// Suffix of the position table (on the level embedding's name).
 const POS: &str = ".pos";
 
+/// Most convolutions with Winograd filters in one model: 3x3 stride-1
+/// convolutions with [`WINOGRAD_C_IN`] input channels can only be the
+/// second convolutions of two adjacent ResNet stages (at most 64 blocks
+/// each, `ModelConfig::validate`) and the priority head's.
+pub const MAX_WINOGRAD: usize = 129;
+
+/// Longest `gaze_detr.layout` JSON a loader reads (unescaped onto the
+/// stack: every Winograd name listed, about 60 bytes each).
+pub const MAX_LAYOUT_JSON: usize = 12 << 10;
+
 /// The layout and kernel geometry of a prepacked file, stored as JSON under
-/// [`META_LAYOUT`] and checked field by field at load against this engine's.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+/// [`META_LAYOUT`] and checked field by field at load against this engine's
+/// (the list of Winograd convolutions, stored beside these fields as
+/// `winograd_tensors`, is checked against the rule).
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Layout {
     /// [`LAYOUT_VERSION`].
     pub version: u32,
@@ -112,23 +126,27 @@ pub struct Layout {
     pub dtype: WeightDtype,
     /// Whether the converter built Winograd filters where they apply.
     pub winograd: bool,
-    /// The convolution weights that carry them (the rule's list).
-    pub winograd_tensors: Vec<String>,
+}
+
+/// The JSON form of a [`Layout`]: its fields and the names of the
+/// convolution weights that carry Winograd filters (`S`: borrowed when
+/// read, owned when written).
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LayoutJson<S> {
+    version: u32,
+    mr: usize,
+    nr: usize,
+    align: usize,
+    winograd_tile: [usize; 2],
+    dtype: WeightDtype,
+    winograd: bool,
+    winograd_tensors: heapless::Vec<S, MAX_WINOGRAD>,
 }
 
 impl Layout {
     /// This engine's layout for `cfg`, with or without Winograd filters.
     pub fn new(cfg: &ModelConfig, winograd: bool) -> Self {
-        let winograd_tensors = tensor_specs(cfg)
-            .into_iter()
-            .filter(|s| match (s.role, s.shape.as_slice()) {
-                (Role::Conv { stride, pad }, &[_, c_in, k, _]) => {
-                    winograd && winograd_eligible(c_in, k, stride, pad, cfg.dtype)
-                }
-                _ => false,
-            })
-            .map(|s| s.name)
-            .collect();
         Self {
             version: LAYOUT_VERSION,
             mr: MR,
@@ -137,23 +155,51 @@ impl Layout {
             winograd_tile: WINOGRAD_TILE,
             dtype: cfg.dtype,
             winograd,
-            winograd_tensors,
         }
     }
 
-    /// The JSON stored under [`META_LAYOUT`].
-    pub fn to_json(&self) -> String {
-        serde_json::to_string(self).unwrap_or_default()
+    /// The names of the convolution weights that get Winograd filters
+    /// under this layout (the rule's list, in table order).
+    pub fn winograd_tensors(&self, cfg: &ModelConfig) -> Result<heapless::Vec<Name, MAX_WINOGRAD>, LoadError> {
+        let mut v = heapless::Vec::new();
+        let mut it = SpecIter::new(cfg);
+        while let Some(s) = it.next_spec()? {
+            if let (Role::Conv { stride, pad }, &[_, c_in, k, _]) = (s.role, s.shape.as_slice()) {
+                if self.winograd && winograd_eligible(c_in, k, stride, pad, cfg.dtype) {
+                    v.push(s.name).map_err(|_| LoadError::Layout { what: "more Winograd convolutions than MAX_WINOGRAD" })?;
+                }
+            }
+        }
+        Ok(v)
     }
 
-    /// Parse and check a file's layout against this engine and `cfg`.
-    pub fn parse(json: &str, cfg: &ModelConfig) -> Result<Self, LoadError> {
-        let l: Self = serde_json::from_str(json).map_err(|_| LoadError::Layout {
-            what: "gaze_detr.layout is not a layout object (or has unknown fields)",
-        })?;
+    /// The JSON stored under [`META_LAYOUT`].
+    #[cfg(feature = "alloc")]
+    pub fn to_json(&self, cfg: &ModelConfig) -> Result<String, LoadError> {
+        let j = LayoutJson {
+            version: self.version,
+            mr: self.mr,
+            nr: self.nr,
+            align: self.align,
+            winograd_tile: self.winograd_tile,
+            dtype: self.dtype,
+            winograd: self.winograd,
+            winograd_tensors: self.winograd_tensors(cfg)?,
+        };
+        serde_json::to_string(&j).map_err(|_| LoadError::Metadata { what: "prepacking: the layout does not serialize" })
+    }
+
+    /// Parse a file's layout (unescaped JSON) and check it against this
+    /// engine and `cfg`, its Winograd list against the rule.
+    pub fn check(json: &str, cfg: &ModelConfig) -> Result<Self, LoadError> {
+        let not_layout = LoadError::Layout { what: "gaze_detr.layout is not a layout object (or has unknown fields)" };
+        let (l, used): (LayoutJson<&str>, usize) = serde_json_core::from_str(json).map_err(|_| not_layout.clone())?;
+        if !json.get(used..).is_some_and(|r| r.trim().is_empty()) {
+            return Err(not_layout);
+        }
         let bad = |what| Err(LoadError::Layout { what });
         if l.version != LAYOUT_VERSION {
-            return bad("layout version is not the one this engine reads (1)");
+            return bad("layout version is not the one this engine reads (2): prepack the plain file again");
         }
         if l.mr != MR || l.nr != NR {
             return bad("panel geometry (mr, nr) differs from this engine's kernels (6, 16)");
@@ -167,33 +213,20 @@ impl Layout {
         if l.dtype != cfg.dtype {
             return bad("layout dtype differs from the configuration's");
         }
-        Ok(l)
-    }
-
-    /// [`parse`](Self::parse), and the Winograd list checked against the
-    /// rule (what the loader checks, in one call).
-    pub fn check(json: &str, cfg: &ModelConfig) -> Result<Self, LoadError> {
-        let l = Self::parse(json, cfg)?;
-        l.check_winograd_list(&packed_specs(cfg, l.winograd)?)?;
-        Ok(l)
-    }
-
-    /// Check [`winograd_tensors`](Self::winograd_tensors) against the
-    /// rule's tensors of the file (`specs`, from [`packed_specs`]).
-    fn check_winograd_list(&self, specs: &[PackedSpec]) -> Result<(), LoadError> {
-        let mut rule = specs.iter().filter(|s| matches!(s.kind, Kind::Winograd { .. })).map(|s| &s.name);
-        let mut listed = self.winograd_tensors.iter();
-        loop {
-            match (rule.next(), listed.next()) {
-                (None, None) => return Ok(()),
-                (Some(r), Some(l)) if r.strip_suffix(WINOGRAD) == Some(l.as_str()) => {}
-                _ => {
-                    return Err(LoadError::Layout {
-                        what: "winograd_tensors differs from the convolutions that get Winograd filters",
-                    })
-                }
-            }
+        let layout = Self {
+            version: l.version,
+            mr: l.mr,
+            nr: l.nr,
+            align: l.align,
+            winograd_tile: l.winograd_tile,
+            dtype: l.dtype,
+            winograd: l.winograd,
+        };
+        let rule = layout.winograd_tensors(cfg)?;
+        if rule.len() != l.winograd_tensors.len() || rule.iter().zip(&l.winograd_tensors).any(|(r, n)| r.as_str() != *n) {
+            return bad("winograd_tensors differs from the convolutions that get Winograd filters");
         }
+        Ok(layout)
     }
 }
 
@@ -216,12 +249,12 @@ pub enum Kind {
 #[derive(Clone, Debug, PartialEq)]
 pub struct PackedSpec {
     /// Name in the file.
-    pub name: String,
+    pub name: Name,
     /// What it holds.
     pub kind: Kind,
     /// The shape the model sees: the plain tensor's for values, `[c_out,
     /// c_in, k, k]` for a convolution's panels, `[n, k]` for a linear's.
-    pub shape: Vec<usize>,
+    pub shape: Dims,
     /// Stored as half bits (`F16`), else f32.
     pub half: bool,
     /// A convolution's stride and pad (panels of a convolution only).
@@ -266,46 +299,55 @@ impl PackedSpec {
     }
 }
 
-/// Builds the list, one rule per role.
-struct Out {
-    v: Vec<PackedSpec>,
+/// Most prepacked tensors one group of the table becomes (a decoder
+/// layer: 30 in an f16 file).
+pub const PACKED_GROUP_CAP: usize = 40;
+
+/// The prepacked tensors of one group of the table.
+pub type PackedGroup = heapless::Vec<PackedSpec, PACKED_GROUP_CAP>;
+
+/// Builds a group's list, one rule per role.
+struct Out<'o> {
+    v: &'o mut PackedGroup,
     half: bool,
+    overflow: bool,
 }
 
-impl Out {
-    fn values(&mut self, name: String, shape: &[usize]) {
+impl Out<'_> {
+    fn put(&mut self, s: PackedSpec) {
+        self.overflow |= self.v.push(s).is_err();
+    }
+    fn values(&mut self, name: Name, shape: &[usize]) {
         let len = shape.iter().product();
-        self.v.push(PackedSpec { name, kind: Kind::Values { len }, shape: shape.to_vec(), half: false, conv: None });
+        self.put(PackedSpec { name, kind: Kind::Values { len }, shape: dims(shape), half: false, conv: None });
     }
     /// A `B` operand (with its factors in an f16 file) and its bias.
-    fn linear(&mut self, w: String, n: usize, k: usize, bias: String) {
-        self.v.push(PackedSpec {
-            name: format!("{w}{PACKED}"),
+    fn linear(&mut self, w: &str, n: usize, k: usize, bias: Name) {
+        let half = self.half;
+        self.put(PackedSpec {
+            name: nm(format_args!("{w}{PACKED}")),
             kind: Kind::PanelsB { n, k },
-            shape: alloc::vec![n, k],
-            half: self.half,
+            shape: dims(&[n, k]),
+            half,
             conv: None,
         });
-        if self.half {
-            self.scales(format!("{w}{SCALES}"), PackedB::scales_len(n));
+        if half {
+            self.scales(nm(format_args!("{w}{SCALES}")), PackedB::scales_len(n));
         }
         self.values(bias, &[n]);
     }
-    fn scales(&mut self, name: String, len: usize) {
-        self.v.push(PackedSpec { name, kind: Kind::Scales { len }, shape: alloc::vec![len], half: false, conv: None });
+    fn scales(&mut self, name: Name, len: usize) {
+        self.put(PackedSpec { name, kind: Kind::Scales { len }, shape: dims(&[len]), half: false, conv: None });
     }
 }
 
-/// Every tensor of a prepacked file for `cfg` (validated), in the order the
-/// model's loaders take them; `winograd`: with the Winograd filters of the
-/// convolutions that get them ([`Layout::winograd`]). Errors only on a
-/// table that breaks its own role rules (an internal inconsistency).
-pub fn packed_specs(cfg: &ModelConfig, winograd: bool) -> Result<Vec<PackedSpec>, LoadError> {
-    let specs = tensor_specs(cfg);
+/// The prepacked tensors of one group of the table (`specs`), in the order
+/// the model's loaders take them. Errors only on a table that breaks its
+/// own role rules (an internal inconsistency).
+fn packed_group(cfg: &ModelConfig, winograd: bool, specs: &[TensorSpec], out: &mut PackedGroup) -> Result<(), LoadError> {
+    out.clear();
     let half = cfg.dtype == WeightDtype::F16;
-    // At most two tensors per table entry more (panels, scales, Winograd,
-    // bias for a weight and its bias): one allocation.
-    let mut o = Out { v: Vec::with_capacity(specs.len().saturating_mul(2)), half };
+    let mut o = Out { v: out, half, overflow: false };
     let broken = |what| LoadError::Config { what };
     let mut i = 0usize;
     while let Some(s) = specs.get(i) {
@@ -319,26 +361,26 @@ pub fn packed_specs(cfg: &ModelConfig, winograd: bool) -> Result<Vec<PackedSpec>
                 i = i.saturating_add(1);
             }
             (Role::LevelEmbed, &[_, d]) => {
-                o.values(format!("{}{POS}", s.name), &[cfg.num_tokens(), d]);
+                o.values(nm(format_args!("{}{POS}", s.name)), &[cfg.num_tokens(), d]);
                 i = i.saturating_add(1);
             }
             (Role::Conv { stride, pad }, &[c_out, c_in, k, _]) => {
                 let kdim = c_in.checked_mul(k).and_then(|v| v.checked_mul(k)).ok_or_else(overflow)?;
-                o.v.push(PackedSpec {
-                    name: format!("{}{PACKED}", s.name),
+                o.put(PackedSpec {
+                    name: nm(format_args!("{}{PACKED}", s.name)),
                     kind: Kind::PanelsA { m: c_out, k: kdim },
                     shape: s.shape.clone(),
                     half,
                     conv: Some((stride, pad)),
                 });
                 if half {
-                    o.scales(format!("{}{SCALES}", s.name), 1);
+                    o.scales(nm(format_args!("{}{SCALES}", s.name)), 1);
                 }
                 if winograd && winograd_eligible(c_in, k, stride, pad, cfg.dtype) {
-                    o.v.push(PackedSpec {
-                        name: format!("{}{WINOGRAD}", s.name),
+                    o.put(PackedSpec {
+                        name: nm(format_args!("{}{WINOGRAD}", s.name)),
                         kind: Kind::Winograd { c_out, c_in },
-                        shape: alloc::vec![c_out, c_in, 3, 3],
+                        shape: dims(&[c_out, c_in, 3, 3]),
                         half: false,
                         conv: Some((stride, pad)),
                     });
@@ -359,20 +401,79 @@ pub fn packed_specs(cfg: &ModelConfig, winograd: bool) -> Result<Vec<PackedSpec>
                     }
                 }
                 let b = bias(i.saturating_add(1))?;
-                let b = if stack > 1 { format!("{b}{STACKED}") } else { b };
-                o.linear(s.name.clone(), n, k, b);
+                let b = if stack > 1 { nm(format_args!("{b}{STACKED}")) } else { b };
+                o.linear(&s.name, n, k, b);
                 i = stack.checked_mul(2).and_then(|v| v.checked_add(i)).ok_or_else(overflow)?;
             }
             (Role::Split { first }, &[out, k]) if first <= out => {
                 let b = bias(i.saturating_add(1))?;
-                o.linear(format!("{}.0", s.name), first, k, format!("{b}.0"));
-                o.linear(format!("{}.1", s.name), out.saturating_sub(first), k, format!("{b}.1"));
+                o.linear(&nm(format_args!("{}.0", s.name)), first, k, nm(format_args!("{b}.0")));
+                o.linear(&nm(format_args!("{}.1", s.name)), out.saturating_sub(first), k, nm(format_args!("{b}.1")));
                 i = i.saturating_add(2);
             }
             _ => return Err(broken("tensor table: a tensor's role does not fit its shape or place")),
         }
     }
-    Ok(o.v)
+    if o.overflow {
+        return Err(broken("tensor table: a group has more prepacked tensors than PACKED_GROUP_CAP"));
+    }
+    Ok(())
+}
+
+/// The tensors of a prepacked file one at a time, without an allocator:
+/// [`packed_specs`] as an iterator holding one group.
+#[derive(Debug, Clone)]
+pub struct PackedIter {
+    winograd: bool,
+    specs: SpecIter,
+    buf: PackedGroup,
+    pos: usize,
+}
+
+impl PackedIter {
+    /// The prepacked tensors of `cfg` (validated), with or without the
+    /// Winograd filters.
+    pub fn new(cfg: &ModelConfig, winograd: bool) -> Self {
+        Self { winograd, specs: SpecIter::new(cfg), buf: PackedGroup::new(), pos: 0 }
+    }
+
+    /// The next tensor of the file without taking it.
+    pub fn peek(&mut self) -> Result<Option<&PackedSpec>, LoadError> {
+        self.fill()?;
+        Ok(self.buf.get(self.pos))
+    }
+
+    /// The next tensor of the file (`None` after the last).
+    pub fn next_spec(&mut self) -> Result<Option<PackedSpec>, LoadError> {
+        self.fill()?;
+        let s = self.buf.get(self.pos).cloned();
+        self.pos = self.pos.saturating_add(1);
+        Ok(s)
+    }
+
+    /// Generate groups until one has a tensor left (or the table ends).
+    fn fill(&mut self) -> Result<(), LoadError> {
+        while self.pos >= self.buf.len() {
+            let Some(g) = self.specs.next_group()?.cloned() else { return Ok(()) };
+            packed_group(self.specs.config(), self.winograd, &g, &mut self.buf)?;
+            self.pos = 0;
+        }
+        Ok(())
+    }
+}
+
+/// Every tensor of a prepacked file for `cfg` (validated), in the order the
+/// model's loaders take them; `winograd`: with the Winograd filters of the
+/// convolutions that get them ([`Layout::winograd`]). Errors only on a
+/// table that breaks its own role rules (an internal inconsistency).
+#[cfg(feature = "alloc")]
+pub fn packed_specs(cfg: &ModelConfig, winograd: bool) -> Result<Vec<PackedSpec>, LoadError> {
+    let mut v = Vec::new();
+    let mut it = PackedIter::new(cfg, winograd);
+    while let Some(s) = it.next_spec()? {
+        v.push(s);
+    }
+    Ok(v)
 }
 
 /// One validated tensor of a prepacked file: its spec and its payload
@@ -383,88 +484,67 @@ pub(crate) struct Item<'a> {
     pub bytes: &'a [u8],
 }
 
-/// Check every tensor of a prepacked file against the rule and return them
-/// in the rule's order: nothing missing or extra, each with the rule's
-/// dtype and stored length, its data aligned to [`ALIGN`] in memory, zero
-/// padding, finite values, and power-of-two factors within the f16
-/// exponent range.
-pub(crate) fn items<'a>(
-    st: &safetensors::SafeTensors<'a>,
-    cfg: &ModelConfig,
-    layout: &Layout,
-) -> Result<Vec<Item<'a>>, LoadError> {
-    if cfg!(target_endian = "big") {
-        // The stored values are little-endian; a big-endian CPU would have
-        // to convert them, i.e. copy.
-        return Err(LoadError::Layout { what: "prepacked files are read in place by little-endian CPUs only" });
+/// Check a header entry against the rule's tensor at its place: the rule's
+/// name, its stored length and dtype. Mismatched names are reported by the
+/// caller, which knows what the rule has elsewhere.
+pub(crate) fn check_entry(spec: &PackedSpec, entry: &TensorEntry<'_>) -> Result<(), LoadError> {
+    let stored = spec.stored()?;
+    if entry.shape.as_slice() != [stored] {
+        return Err(LoadError::Shape { name: spec.name.clone(), expected: dims(&[stored]), found: entry.shape.clone() });
     }
-    let specs = packed_specs(cfg, layout.winograd)?;
-    layout.check_winograd_list(&specs)?;
-    for n in st.names() {
-        if !specs.iter().any(|s| s.name == n) {
-            return Err(LoadError::UnexpectedTensor { name: name(n) });
-        }
+    let want = spec.dtype_name();
+    if entry.dtype != want {
+        let mut found = heapless::String::new();
+        let _ = found.push_str(entry.dtype.get(..16).unwrap_or("(long)"));
+        return Err(LoadError::DType { name: spec.name.clone(), expected: want, found });
     }
-    let mut out = Vec::new();
-    out.try_reserve_exact(specs.len())
-        .map_err(|_| LoadError::OutOfMemory { bytes: specs.len().saturating_mul(core::mem::size_of::<Item<'_>>()) })?;
-    for spec in specs {
-        let view = st.tensor(&spec.name).map_err(|_| LoadError::MissingTensor { name: name(&spec.name) })?;
-        let stored = spec.stored()?;
-        if view.shape() != [stored] {
-            return Err(LoadError::Shape {
-                name: name(&spec.name),
-                expected: crate::error::dims(&[stored]),
-                found: crate::error::dims(view.shape()),
-            });
-        }
-        let want = if spec.half { safetensors::Dtype::F16 } else { safetensors::Dtype::F32 };
-        if view.dtype() != want {
-            return Err(LoadError::DType {
-                name: name(&spec.name),
-                expected: spec.dtype_name(),
-                found: super::super::model::weights::dtype_name(view.dtype()),
-            });
-        }
-        let data = view.data();
-        let pay = spec.payload()?.checked_mul(spec.elem_bytes()).ok_or_else(overflow)?;
-        if stored.checked_mul(spec.elem_bytes()) != Some(data.len()) {
-            return Err(LoadError::Layout { what: "a tensor's bytes do not match its stored length" });
-        }
-        if !(data.as_ptr() as usize).is_multiple_of(ALIGN) {
-            return Err(LoadError::Misaligned { name: name(&spec.name), align: ALIGN });
-        }
-        let (bytes, pad) = data.split_at_checked(pay).ok_or_else(overflow)?;
-        if pad.iter().any(|&b| b != 0) {
-            return Err(LoadError::Padding { name: name(&spec.name) });
-        }
-        let finite = if spec.half {
-            super::super::model::weights::all_finite(bytes, WeightDtype::F16)
-        } else {
-            super::super::model::weights::all_finite(bytes, WeightDtype::F32)
+    if stored.checked_mul(spec.elem_bytes()) != Some(entry.data.len()) {
+        return Err(LoadError::Layout { what: "a tensor's bytes do not match its stored length" });
+    }
+    Ok(())
+}
+
+/// Bytes a tensor of the rule takes in the file (its stored length).
+pub(crate) fn stored_bytes(spec: &PackedSpec) -> Result<usize, LoadError> {
+    spec.stored()?.checked_mul(spec.elem_bytes()).ok_or_else(overflow)
+}
+
+/// Check a tensor's stored bytes (`data`, [`stored_bytes`] long, where the
+/// checked header puts it): aligned to [`ALIGN`] in memory, zero padding
+/// after the payload, finite values, and power-of-two factors within the
+/// f16 exponent range. Returns the payload.
+pub(crate) fn check_payload<'a>(spec: PackedSpec, data: &'a [u8]) -> Result<Item<'a>, LoadError> {
+    let pay = spec.payload()?.checked_mul(spec.elem_bytes()).ok_or_else(overflow)?;
+    if !(data.as_ptr() as usize).is_multiple_of(ALIGN) {
+        return Err(LoadError::Misaligned { name: spec.name, align: ALIGN });
+    }
+    let (bytes, pad) = data.split_at_checked(pay).ok_or_else(overflow)?;
+    if pad.iter().any(|&b| b != 0) {
+        return Err(LoadError::Padding { name: spec.name });
+    }
+    let dtype = if spec.half { WeightDtype::F16 } else { WeightDtype::F32 };
+    if !crate::model::weights::all_finite(bytes, dtype) {
+        return Err(LoadError::NonFinite { name: spec.name });
+    }
+    if let Kind::Scales { .. } = spec.kind {
+        let pow2 = |c: &[u8]| {
+            let b = <[u8; 4]>::try_from(c).map(u32::from_le_bytes).unwrap_or(1);
+            let e = i32::try_from((b >> 23) & 0xff).unwrap_or(0).saturating_sub(127);
+            b & 0x807f_ffff == 0 && (-super::F16_EXP_MAX..=super::F16_EXP_MAX).contains(&e)
         };
-        if !finite {
-            return Err(LoadError::NonFinite { name: name(&spec.name) });
+        if !bytes.chunks_exact(4).all(pow2) {
+            return Err(LoadError::Layout { what: "an f16 factor is not a power of two within 2^-40..2^40" });
         }
-        if let Kind::Scales { .. } = spec.kind {
-            let pow2 = |c: &[u8]| {
-                let b = <[u8; 4]>::try_from(c).map(u32::from_le_bytes).unwrap_or(1);
-                let e = i32::try_from((b >> 23) & 0xff).unwrap_or(0).saturating_sub(127);
-                b & 0x807f_ffff == 0 && (-super::F16_EXP_MAX..=super::F16_EXP_MAX).contains(&e)
-            };
-            if !bytes.chunks_exact(4).all(pow2) {
-                return Err(LoadError::Layout { what: "an f16 factor is not a power of two within 2^-40..2^40" });
-            }
-        }
-        out.push(Item { spec, bytes });
     }
-    Ok(out)
+    Ok(Item { spec, bytes })
 }
 
 /// Assemble a prepacked file: `cfg`'s configuration, `layout`, and the
 /// payload bytes of every tensor of [`packed_specs`] in order (as the
 /// loaders of a plain file built them, see `Model::prepack`). The header
-/// is padded with spaces and every tensor with zeros to [`ALIGN`] bytes.
+/// lists the tensors in that order (layout version 2) and is padded with
+/// spaces, every tensor with zeros, to [`ALIGN`] bytes.
+#[cfg(feature = "alloc")]
 pub fn write(cfg: &ModelConfig, layout: &Layout, payloads: &[Vec<u8>]) -> Result<Vec<u8>, LoadError> {
     let specs = packed_specs(cfg, layout.winograd)?;
     if specs.len() != payloads.len() {
@@ -472,43 +552,40 @@ pub fn write(cfg: &ModelConfig, layout: &Layout, payloads: &[Vec<u8>]) -> Result
             what: "prepacking: the loaders built another number of tensors than the rule",
         });
     }
-    let mut meta = serde_json::Map::new();
-    meta.insert(String::from(super::META_FORMAT), super::FORMAT_NAME.into());
-    meta.insert(String::from(super::META_CONFIG), super::config_json(cfg).into());
-    meta.insert(String::from(META_LAYOUT), layout.to_json().into());
-    let mut header = serde_json::Map::new();
-    header.insert(String::from("__metadata__"), meta.into());
+    let config = super::config_json(cfg);
+    let layout_json = layout.to_json(cfg)?;
+    let meta = [
+        (super::META_FORMAT, super::FORMAT_NAME),
+        (super::META_CONFIG, config.as_str()),
+        (META_LAYOUT, layout_json.as_str()),
+    ];
+    let mut entries = Vec::new();
+    entries.try_reserve_exact(specs.len()).map_err(|_| LoadError::OutOfMemory { bytes: specs.len() * 64 })?;
+    let mut lens = Vec::new();
+    lens.try_reserve_exact(specs.len()).map_err(|_| LoadError::OutOfMemory { bytes: specs.len() * 8 })?;
     let mut off = 0usize;
     for (spec, p) in specs.iter().zip(payloads) {
         let pay = spec.payload()?.checked_mul(spec.elem_bytes()).ok_or_else(overflow)?;
         if p.len() != pay {
-            return Err(LoadError::Shape {
-                name: name(&spec.name),
-                expected: crate::error::dims(&[pay]),
-                found: crate::error::dims(&[p.len()]),
-            });
+            return Err(LoadError::Shape { name: spec.name.clone(), expected: dims(&[pay]), found: dims(&[p.len()]) });
         }
-        let stored = spec.stored()?;
-        let end = stored.checked_mul(spec.elem_bytes()).and_then(|b| b.checked_add(off)).ok_or_else(overflow)?;
-        let mut t = serde_json::Map::new();
-        t.insert(String::from("dtype"), spec.dtype_name().into());
-        t.insert(String::from("shape"), serde_json::Value::from(alloc::vec![stored]));
-        t.insert(String::from("data_offsets"), serde_json::Value::from(alloc::vec![off, end]));
-        header.insert(spec.name.clone(), t.into());
+        lens.push([spec.stored()?]);
+        let end =
+            spec.stored()?.checked_mul(spec.elem_bytes()).and_then(|b| b.checked_add(off)).ok_or_else(overflow)?;
+        entries.push((off, end));
         off = end;
     }
-    let mut json = serde_json::to_string(&serde_json::Value::Object(header))
-        .map_err(|_| LoadError::Metadata { what: "prepacking: the header does not serialize" })?;
-    // 8 + header bytes: a multiple of ALIGN, so data offsets aligned in the
-    // data section are aligned in the file.
-    let total = json.len().checked_add(8).ok_or_else(overflow)?;
-    let padded = total.checked_next_multiple_of(ALIGN).ok_or_else(overflow)?;
-    json.extend(core::iter::repeat_n(' ', padded.saturating_sub(total)));
-    let size = padded.checked_add(off).ok_or_else(overflow)?;
+    let tensors: Vec<(&str, &str, &[usize], [usize; 2])> = specs
+        .iter()
+        .zip(&lens)
+        .zip(&entries)
+        .map(|((s, l), &(a, b))| (s.name.as_str(), s.dtype_name(), &l[..], [a, b]))
+        .collect();
+    let head = super::header::write_header(&meta, &tensors, ALIGN)?;
+    let size = head.len().checked_add(off).ok_or_else(overflow)?;
     let mut out = Vec::new();
     out.try_reserve_exact(size).map_err(|_| LoadError::OutOfMemory { bytes: size })?;
-    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
-    out.extend_from_slice(json.as_bytes());
+    out.extend_from_slice(&head);
     for (spec, p) in specs.iter().zip(payloads) {
         out.extend_from_slice(p);
         let stored = spec.stored()?.saturating_mul(spec.elem_bytes());
@@ -522,6 +599,8 @@ mod tests {
     #![allow(clippy::unwrap_used, clippy::panic, clippy::indexing_slicing, clippy::arithmetic_side_effects)] // tests
 
     use super::*;
+    use alloc::format;
+    use alloc::string::ToString;
     use crate::format::{ModelConfig, Modules};
 
     fn paper() -> ModelConfig {
@@ -580,35 +659,49 @@ mod tests {
         assert_eq!(specs[i + 1].name, "class_embed.0.weight.scales");
         // 32 halves per 64 bytes.
         assert_eq!(specs[i].stored().unwrap() % 32, 0);
-        assert!(Layout::new(&cfg, true).winograd_tensors.is_empty());
+        assert!(Layout::new(&cfg, true).winograd_tensors(&cfg).unwrap().is_empty());
     }
 
     #[test]
     fn layout_fields_are_checked() {
         let cfg = paper();
         let good = Layout::new(&cfg, true);
-        assert_eq!(Layout::check(&good.to_json(), &cfg).unwrap(), good);
-        let cases: [fn(&mut Layout); 7] = [
-            |l| l.version = 2,
-            |l| l.mr = 8,
-            |l| l.nr = 8,
-            |l| l.align = 32,
-            |l| l.winograd_tile = [4, 3],
-            |l| l.dtype = WeightDtype::F16,
-            |l| {
-                l.winograd_tensors.pop();
-            },
+        let json = good.to_json(&cfg).unwrap();
+        assert_eq!(Layout::check(&json, &cfg).unwrap(), good);
+        // The paper model's 9 Winograd convolutions: layer2.{1,2,3} and
+        // layer3.{1..5} conv2 (128 and 256 channels) and the priority head.
+        let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+        assert_eq!(v["winograd_tensors"].as_array().unwrap().len(), 9);
+        assert_eq!(v["winograd_tensors"][0], "backbone.0.body.layer2.1.conv2.weight");
+        assert_eq!(v["winograd_tensors"][8], "priority_head.0.weight");
+        let edits: [(&str, serde_json::Value); 8] = [
+            ("version", 1.into()),
+            ("version", 3.into()),
+            ("mr", 8.into()),
+            ("nr", 8.into()),
+            ("align", 32.into()),
+            ("winograd_tile", serde_json::json!([4, 3])),
+            ("dtype", "f16".into()),
+            ("winograd", false.into()),
         ];
-        for f in cases {
-            let mut l = good.clone();
-            f(&mut l);
-            assert!(matches!(Layout::check(&l.to_json(), &cfg), Err(LoadError::Layout { .. })), "{l:?}");
+        for (k, val) in edits {
+            let mut e = v.clone();
+            e[k] = val;
+            let r = Layout::check(&e.to_string(), &cfg);
+            assert!(matches!(r, Err(LoadError::Layout { .. })), "{k}: {r:?}");
         }
-        let mut l = good.clone();
-        l.winograd = false;
-        assert!(Layout::check(&l.to_json(), &cfg).is_err());
-        assert!(Layout::check("{\"version\":1}", &cfg).is_err());
-        let extra = good.to_json().replacen('{', "{\"pad\":0,", 1);
+        let mut e = v.clone();
+        e["winograd_tensors"].as_array_mut().unwrap().pop();
+        assert!(matches!(Layout::check(&e.to_string(), &cfg), Err(LoadError::Layout { .. })));
+        let mut e = v.clone();
+        e["winograd_tensors"].as_array_mut().unwrap().swap(0, 1);
+        assert!(matches!(Layout::check(&e.to_string(), &cfg), Err(LoadError::Layout { .. })));
+        assert!(Layout::check("{\"version\":2}", &cfg).is_err());
+        let extra = json.replacen('{', "{\"pad\":0,", 1);
         assert!(Layout::check(&extra, &cfg).is_err());
+        assert!(Layout::check(&(json.clone() + "x"), &cfg).is_err());
+        // Without Winograd filters: an empty list.
+        let off = Layout::new(&cfg, false);
+        assert_eq!(Layout::check(&off.to_json(&cfg).unwrap(), &cfg).unwrap(), off);
     }
 }

@@ -57,6 +57,7 @@
 
 use super::KernelError;
 use crate::mem::Mem;
+#[cfg(feature = "alloc")]
 use alloc::vec;
 use core::fmt;
 use core::marker::PhantomData;
@@ -326,6 +327,7 @@ pub struct Scratch<'m> {
     slots: usize,
 }
 
+#[cfg(feature = "alloc")]
 impl Scratch<'static> {
     /// Scratch for up to `threads` concurrent tasks (at least one slot, at
     /// most [`MAX_SLOTS`]).

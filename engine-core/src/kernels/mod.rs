@@ -71,9 +71,12 @@ pub use packed::{
     gemm, panels_from_kn, panels_from_nk, panels_len, AOp, BOp, Bias, Epilogue, PackedA, PackedB, Patches,
 };
 pub use pool::{max_pool2d_3x3_s2_p1, max_pool2d_out_dim};
+#[cfg(feature = "alloc")]
 pub(crate) use prepack::try_collect;
 pub use prepack::StoreView;
-pub use resize::{resize_bilinear, resize_bilinear_planned, ResizeAxis, ResizePlan};
+pub use resize::resize_bilinear;
+#[cfg(feature = "alloc")]
+pub use resize::{resize_bilinear_planned, ResizeAxis, ResizePlan};
 pub use sample::{sample_sum, Level};
 pub use softmax::{exp_fast, sigmoid, sigmoid_inplace, softmax_inplace, softmax_rows, softmax_rows_with, softmax_with};
 pub use winograd::{conv3x3_winograd, winograd_scratch_lens, Winograd3x3};

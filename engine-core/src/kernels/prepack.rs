@@ -5,14 +5,17 @@
 //! [`super::packed`]). The panel layout here is the one the microkernels
 //! read; the driver asks for micro-panels through `micro`.
 
-use alloc::borrow::Cow;
+#[cfg(feature = "alloc")]
 use alloc::vec::Vec;
+
+use crate::mem::Buf;
 
 use super::f16::pow2;
 use super::micro::{MR, NR};
 use super::{exact, mul, KernelError};
 
 /// A float buffer whose first element is 64-byte aligned.
+#[cfg(feature = "alloc")]
 #[derive(Clone)]
 struct Aligned {
     buf: Vec<f32>,
@@ -20,6 +23,7 @@ struct Aligned {
     len: usize,
 }
 
+#[cfg(feature = "alloc")]
 impl Aligned {
     /// `len` zeros; a typed error, not an abort, when the allocator has
     /// not that much (issue 17: plain files still allocate at load).
@@ -37,6 +41,7 @@ impl Aligned {
 }
 
 /// `n` zeroed values, allocated fallibly ([`KernelError::OutOfMemory`]).
+#[cfg(feature = "alloc")]
 pub(crate) fn try_zeroed<T: Clone + Default>(n: usize) -> Result<Vec<T>, KernelError> {
     let mut v = Vec::new();
     v.try_reserve_exact(n)
@@ -46,6 +51,7 @@ pub(crate) fn try_zeroed<T: Clone + Default>(n: usize) -> Result<Vec<T>, KernelE
 }
 
 /// The values of `it` (exactly `n` of them) collected fallibly.
+#[cfg(feature = "alloc")]
 pub(crate) fn try_collect<T>(n: usize, it: impl Iterator<Item = T>) -> Result<Vec<T>, KernelError> {
     let mut v = Vec::new();
     v.try_reserve_exact(n)
@@ -63,13 +69,15 @@ pub(crate) fn try_collect<T>(n: usize, it: impl Iterator<Item = T>) -> Result<Ve
 /// (`format::packed`), whose tensors hold exactly these layouts.
 #[derive(Clone)]
 enum Store<'a> {
+    /// Panels packed at load (a plain file).
+    #[cfg(feature = "alloc")]
     F32(Aligned),
     /// A prepacked file's panels, borrowed.
     F32Ref(&'a [f32]),
     /// `value = half * scale`.
     F16 {
-        bits: Cow<'a, [u16]>,
-        scales: Cow<'a, [f32]>,
+        bits: Buf<'a, u16>,
+        scales: Buf<'a, f32>,
     },
 }
 
@@ -86,6 +94,7 @@ pub enum StoreView<'s> {
 impl<'a> Store<'a> {
     fn bytes(&self) -> usize {
         match self {
+            #[cfg(feature = "alloc")]
             Store::F32(a) => a.len * 4,
             Store::F32Ref(a) => a.len() * 4,
             Store::F16 { bits, scales } => bits.len() * 2 + scales.len() * 4,
@@ -93,6 +102,7 @@ impl<'a> Store<'a> {
     }
     fn view(&self) -> StoreView<'_> {
         match self {
+            #[cfg(feature = "alloc")]
             Store::F32(a) => StoreView::F32(a.as_slice()),
             Store::F32Ref(a) => StoreView::F32(a),
             Store::F16 { bits, scales } => StoreView::F16 { bits, scales },
@@ -110,15 +120,16 @@ impl<'a> Store<'a> {
             StoreView::F16 { bits, scales } => {
                 exact(K, "panel halves", len, bits.len())?;
                 exact(K, "scales", n_scales, scales.len())?;
-                Ok(Store::F16 { bits: Cow::Borrowed(bits), scales: Cow::Borrowed(scales) })
+                Ok(Store::F16 { bits: Buf::Borrowed(bits), scales: Buf::Borrowed(scales) })
             }
         }
     }
     fn is_borrowed(&self) -> bool {
         match self {
+            #[cfg(feature = "alloc")]
             Store::F32(_) => false,
             Store::F32Ref(_) => true,
-            Store::F16 { bits, scales } => matches!(bits, Cow::Borrowed(_)) && matches!(scales, Cow::Borrowed(_)),
+            Store::F16 { bits, scales } => matches!(bits, Buf::Borrowed(_)) && matches!(scales, Buf::Borrowed(_)),
         }
     }
     /// Element `i` of the packed layout, scaled by `scales[si]`. Only the
@@ -128,6 +139,7 @@ impl<'a> Store<'a> {
     /// scales, as in the plain-slice operands it indexes beside this one.
     fn get(&self, i: usize, si: usize) -> f32 {
         match self {
+            #[cfg(feature = "alloc")]
             Store::F32(a) => a.as_slice()[i],
             Store::F32Ref(a) => a[i],
             Store::F16 { bits, scales } => half::f16::from_bits(bits[i]).to_f32() * scales[si],
@@ -137,6 +149,7 @@ impl<'a> Store<'a> {
     /// `scales`) of an f16 store.
     fn slice(&self, start: usize, len: usize, sc: core::ops::Range<usize>) -> Micro<'_> {
         match self {
+            #[cfg(feature = "alloc")]
             Store::F32(a) => Micro::F32(a.as_slice().get(start..start + len).unwrap_or(&[])),
             Store::F32Ref(a) => Micro::F32(a.get(start..start + len).unwrap_or(&[])),
             Store::F16 { bits, scales } => {
@@ -147,8 +160,10 @@ impl<'a> Store<'a> {
     /// Store `value * 2^e(i)` rounded to half (nearest, ties to even), where
     /// `e(i)` = `exps[si(i)]`, and the factors `2^-e`: exact for values read
     /// from an f16 file with those exponents (`format::META_F16_EXPONENTS`).
+    #[cfg(feature = "alloc")]
     fn into_f16(self, exps: &[i32], si: impl Fn(usize) -> usize) -> Result<Self, KernelError> {
         let src = match &self {
+            #[cfg(feature = "alloc")]
             Store::F32(a) => a.as_slice(),
             Store::F32Ref(a) => a,
             Store::F16 { .. } => return Ok(self),
@@ -161,7 +176,7 @@ impl<'a> Store<'a> {
                 .map(|(i, &v)| half::f16::from_f32(v * up.get(si(i)).copied().unwrap_or(1.0)).to_bits()),
         )?;
         let scales = try_collect(exps.len(), exps.iter().map(|&e| pow2(-e)))?;
-        Ok(Store::F16 { bits: Cow::Owned(bits), scales: Cow::Owned(scales) })
+        Ok(Store::F16 { bits: Buf::Owned(bits), scales: Buf::Owned(scales) })
     }
 }
 
@@ -217,6 +232,7 @@ impl<'a> PackedB<'a> {
         self.data.is_borrowed()
     }
 
+    #[cfg(feature = "alloc")]
     /// Pack `w` `[n, k]` row-major (`B[p][j] = w[j*k + p]`).
     pub fn from_nk(w: &[f32], n: usize, k: usize) -> Result<Self, KernelError> {
         const K: &str = "PackedB::from_nk";
@@ -233,6 +249,7 @@ impl<'a> PackedB<'a> {
         Ok(Self { data: Store::F32(data), n, k })
     }
 
+    #[cfg(feature = "alloc")]
     /// The same operand with its values stored as IEEE half: `value * 2^e`
     /// rounded to nearest (ties to even) and the factor `2^-e` applied when
     /// the driver widens a block; exact for weights read from an f16 file
@@ -243,6 +260,7 @@ impl<'a> PackedB<'a> {
         self.into_f16_cols(&try_collect(n, core::iter::repeat(e))?)
     }
 
+    #[cfg(feature = "alloc")]
     /// [`into_f16`](Self::into_f16) with an exponent per column of `B`
     /// (row of `W`): stacked layers from tensors with different exponents.
     /// Missing entries count as 0.
@@ -259,6 +277,7 @@ impl<'a> PackedB<'a> {
         matches!(self.data, Store::F16 { .. })
     }
 
+    #[cfg(feature = "alloc")]
     /// Stack the rows of several `[n_i, k]` matrices (e.g. two linear
     /// layers that read the same input) into one `[sum n_i, k]` operand.
     pub fn from_nk_stacked(parts: &[(&[f32], usize)], k: usize) -> Result<Self, KernelError> {
@@ -334,6 +353,7 @@ impl<'a> PackedA<'a> {
         self.data.is_borrowed()
     }
 
+    #[cfg(feature = "alloc")]
     /// Pack `w` `[m, k]` row-major.
     pub fn from_rows(w: &[f32], m: usize, k: usize) -> Result<Self, KernelError> {
         const K: &str = "PackedA::from_rows";
@@ -349,6 +369,7 @@ impl<'a> PackedA<'a> {
         }
         Ok(Self { data: Store::F32(data), m, k })
     }
+    #[cfg(feature = "alloc")]
     /// The same operand stored as IEEE half (see [`PackedB::into_f16`]).
     pub fn into_f16(self, e: i32) -> Result<Self, KernelError> {
         Ok(Self { data: self.data.into_f16(&[e], |_| 0)?, ..self })

@@ -19,8 +19,7 @@
 //!   channels — with 8+ channels torch's vector loop sums right to left):
 //!   `((x00*w00 + x01*w01) + x10*w10) + x11*w11` with `w00 = l0y*l0x` etc.
 
-extern crate alloc;
-
+#[cfg(feature = "alloc")]
 use alloc::vec::Vec;
 
 use super::{at_least, exact, mul, KernelError};
@@ -52,6 +51,7 @@ fn tap(inp: usize, out: usize, d: usize) -> Tap {
     Tap { i0, i1, l0: 1.0 - l1, l1 }
 }
 
+#[cfg(feature = "alloc")]
 /// Precomputed taps of one axis (`out` entries each). Built at plan time;
 /// read-only afterwards so the indices are always in range.
 #[derive(Debug, Clone, PartialEq)]
@@ -62,6 +62,7 @@ pub struct ResizeAxis {
     l1: Vec<f32>,
 }
 
+#[cfg(feature = "alloc")]
 impl ResizeAxis {
     /// Taps for resizing an axis of `input` samples to `output` samples.
     /// `input` must be >= 1 (unless `output == 0`) and fit in `u32`.
@@ -121,6 +122,7 @@ impl ResizeAxis {
     }
 }
 
+#[cfg(feature = "alloc")]
 /// A planned `[C, h, w] -> [C, oh, ow]` bilinear resize: both axes' taps,
 /// computed once (allocates); [`resize_bilinear_planned`] then runs without
 /// allocating. The model does not keep plans: it resizes single planes
@@ -135,6 +137,7 @@ pub struct ResizePlan {
     four_weight: bool,
 }
 
+#[cfg(feature = "alloc")]
 impl ResizePlan {
     /// Plan a resize from `h x w` to `oh x ow`.
     pub fn new(h: usize, w: usize, oh: usize, ow: usize) -> Result<Self, KernelError> {
@@ -218,6 +221,7 @@ fn check_io(
     Ok((plane, oplane))
 }
 
+#[cfg(feature = "alloc")]
 /// Resize with a precomputed [`ResizePlan`]: `input` `[c, h, w]` ->
 /// `out` `[c, oh, ow]` (sizes from the plan). No allocation.
 pub fn resize_bilinear_planned(plan: &ResizePlan, input: &[f32], c: usize, out: &mut [f32]) -> Result<(), KernelError> {

@@ -33,12 +33,16 @@
 //! `[xi][c_out][tiles]` (each product a plain row-major matrix; the output
 //! transform splits by output channel and reads 16 rows, one per `xi`).
 
+#[cfg(feature = "alloc")]
 use alloc::vec::Vec;
 
 use super::exec::Exec;
 use super::micro::NR;
 use super::packed::{gemm_batch, AOp, BOp, Bias, Epilogue, PackedA};
-use super::prepack::{try_collect, try_zeroed, StoreView};
+#[cfg(feature = "alloc")]
+use super::prepack::{try_collect, try_zeroed};
+use super::prepack::StoreView;
+use crate::mem::Buf;
 use super::{exact, mul, KernelError};
 
 /// Transformed 3x3 filters: `U_xi` `[c_out, c_in]` for `xi < 16`, packed
@@ -46,7 +50,8 @@ use super::{exact, mul, KernelError};
 /// the 16 packings one after the other).
 #[derive(Clone)]
 pub struct Winograd3x3<'a> {
-    u: Vec<PackedA<'a>>,
+    /// The 16 packings one after the other ([`PackedA`] layout each).
+    u: Buf<'a, f32>,
     c_out: usize,
     c_in: usize,
 }
@@ -92,22 +97,30 @@ impl<'a> Winograd3x3<'a> {
         const K: &str = "Winograd3x3::from_packed";
         let one = PackedA::packed_len(c_out, c_in)?;
         exact(K, "u (16 packings)", Self::packed_len(c_out, c_in)?, u.len())?;
-        let mut mats = Vec::new();
-        mats.try_reserve_exact(16)
-            .map_err(|_| KernelError::OutOfMemory { bytes: 16 * core::mem::size_of::<PackedA<'_>>() })?;
-        for xi in 0..16 {
-            let part = u.get(xi * one..(xi + 1) * one).unwrap_or(&[]);
-            mats.push(PackedA::from_packed(StoreView::F32(part), c_out, c_in)?);
-        }
-        Ok(Self { u: mats, c_out, c_in })
+        let _ = one;
+        Ok(Self { u: Buf::Borrowed(u), c_out, c_in })
     }
 
-    /// The 16 packed `U_xi` in order (what a prepacked file stores).
-    pub fn packings(&self) -> &[PackedA<'a>] {
+    /// The 16 packed `U_xi` in order, as operands over the stored values
+    /// (built per call: a few words each, nothing allocated).
+    pub fn packings(&self) -> Result<heapless::Vec<PackedA<'_>, 16>, KernelError> {
+        let one = PackedA::packed_len(self.c_out, self.c_in)?;
+        let mut v = heapless::Vec::new();
+        for xi in 0..16 {
+            let part = self.u.get(xi * one..(xi + 1) * one).unwrap_or(&[]);
+            let _ = v.push(PackedA::from_packed(StoreView::F32(part), self.c_out, self.c_in)?);
+        }
+        Ok(v)
+    }
+
+    /// The 16 packings' values one after the other (what a prepacked file
+    /// stores).
+    pub fn values(&self) -> &[f32] {
         &self.u
     }
 
     /// Transform `w` `[c_out, c_in, 3, 3]` (OIHW, a PyTorch conv weight).
+    #[cfg(feature = "alloc")]
     pub fn from_oihw(w: &[f32], c_out: usize, c_in: usize) -> Result<Self, KernelError> {
         const K: &str = "Winograd3x3::from_oihw";
         let pairs = mul(K, c_out, c_in)?;
@@ -125,11 +138,13 @@ impl<'a> Winograd3x3<'a> {
                 m[pair] = u as f32;
             }
         }
-        let mut u = try_collect(16, core::iter::empty())?;
+        let mut u = try_collect(Self::packed_len(c_out, c_in)?, core::iter::empty())?;
         for m in &mats {
-            u.push(PackedA::from_rows(m, c_out, c_in)?);
+            if let StoreView::F32(p) = PackedA::from_rows(m, c_out, c_in)?.view() {
+                u.extend_from_slice(p);
+            }
         }
-        Ok(Self { u, c_out, c_in })
+        Ok(Self { u: Buf::Owned(u), c_out, c_in })
     }
     /// Output channels.
     pub fn c_out(&self) -> usize {
@@ -141,7 +156,7 @@ impl<'a> Winograd3x3<'a> {
     }
     /// Bytes of the transformed filters.
     pub fn bytes(&self) -> usize {
-        self.u.iter().map(PackedA::bytes).sum()
+        self.u.len() * core::mem::size_of::<f32>()
     }
 }
 
@@ -247,12 +262,13 @@ pub fn conv3x3_winograd(
             ex.for_chunks(v, 16 * NR * c_in, &|q, dst| input_panel(input, &g, q, dst));
             let v = &*v;
             // The 16 products M_xi = U_xi V_xi in one parallel region.
-            let a = |xi: usize| match wt.u.get(xi) {
+            let us = wt.packings()?;
+            let a = |xi: usize| match us.get(xi) {
                 Some(u) => AOp::Packed(u),
                 None => AOp::Rows { a: &[], lda: c_in },
             };
             let b = |xi: usize| BOp::Panels { b: v.get(xi * NR * c_in..).unwrap_or(&[]), stride: 16 * NR * c_in };
-            gemm_batch(ex, wt.u.len(), c_out, nt, c_in, &a, &b, m, c_out * nt, nt)?;
+            gemm_batch(ex, us.len(), c_out, nt, c_in, &a, &b, m, c_out * nt, nt)?;
         }
         let m = &*m;
         ex.for_chunks(out, plane, &|co, dst| {

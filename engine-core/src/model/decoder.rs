@@ -10,7 +10,6 @@
 //! The final heads read the normed hs with the reference *before* the last
 //! layer (DINO's `outputs_coord_list`), which differs from ref' above.
 
-use alloc::vec::Vec;
 
 use super::deformable_attention::{AttnBufs, DeformableAttention, Refs};
 use super::encoder::attention_plan;
@@ -21,7 +20,7 @@ use super::weights::TensorStore;
 use super::StageTimer;
 use super::{fit, Buffers, Taps};
 use crate::error::{InferError, LoadError};
-use crate::format::ModelConfig;
+use crate::format::{limits, ModelConfig};
 use crate::kernels::{add_into, attention, softmax, Exec, KernelError, Strided};
 
 /// DINO's inverse_sigmoid: log(max(x, eps) / max(1 - x, eps)), x in [0, 1].
@@ -50,11 +49,11 @@ pub(crate) struct DecoderLayer<'w> {
 /// Decoder weights.
 #[derive(Debug)]
 pub(crate) struct Decoder<'w> {
-    pub layers: Vec<DecoderLayer<'w>>,
+    pub layers: heapless::Vec<DecoderLayer<'w>, { limits::MAX_LAYERS }>,
     pub norm: Norm<'w>,
     pub ref_point_head: Mlp<'w>,
     /// One per layer, or one shared by all.
-    pub bbox_heads: Vec<Mlp<'w>>,
+    pub bbox_heads: heapless::Vec<Mlp<'w>, { limits::MAX_LAYERS }>,
     pub class_head: Linear<'w>,
     heads: usize,
     d: usize,
@@ -100,7 +99,8 @@ impl DecoderScratch<usize> {
 impl<'w> Decoder<'w> {
     pub(crate) fn load(st: &mut TensorStore<'_, 'w>, cfg: &ModelConfig) -> Result<Self, LoadError> {
         let d = cfg.d_model;
-        let mut layers = Vec::new();
+        let too_many = || LoadError::Limit { what: "decoder layers", value: cfg.dec_layers, limit: limits::MAX_LAYERS };
+        let mut layers = heapless::Vec::new();
         for _ in 0..cfg.dec_layers {
             let cross_attn = DeformableAttention::load(st, cfg.nheads, cfg.num_levels, cfg.dec_points)?;
             let norm1 = Norm::load(st)?;
@@ -110,7 +110,7 @@ impl<'w> Decoder<'w> {
             if qk.out != 2 * d || v.out != d || qk.inp != d || v.inp != d {
                 return Err(LoadError::Config { what: "in_proj does not split into [2d, d] and [d, d]" });
             }
-            layers.push(DecoderLayer {
+            let layer = DecoderLayer {
                 cross_attn,
                 norm1,
                 qk_proj: Linear::of(qk),
@@ -120,12 +120,16 @@ impl<'w> Decoder<'w> {
                 linear1: Linear::load(st)?,
                 linear2: Linear::load(st)?,
                 norm3: Norm::load(st)?,
-            });
+            };
+            layers.push(layer).map_err(|_| too_many())?;
         }
         let norm = Norm::load(st)?;
         let ref_point_head = Mlp::load(st, 2)?;
         let n_heads = if cfg.shared_heads { 1 } else { cfg.dec_layers };
-        let bbox_heads = (0..n_heads).map(|_| Mlp::load(st, 3)).collect::<Result<Vec<_>, _>>()?;
+        let mut bbox_heads = heapless::Vec::new();
+        for _ in 0..n_heads {
+            bbox_heads.push(Mlp::load(st, 3)?).map_err(|_| too_many())?;
+        }
         let class_head = Linear::load(st)?;
         Ok(Self { layers, norm, ref_point_head, bbox_heads, class_head, heads: cfg.nheads, d })
     }

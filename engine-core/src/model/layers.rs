@@ -1,8 +1,7 @@
 //! Weight-holding building blocks (convolution, linear, norm, MLP) and their
 //! loading from the tensor store under the format's names.
 
-use alloc::borrow::Cow;
-use alloc::vec::Vec;
+use crate::mem::Buf;
 
 use super::fit;
 use super::weights::TensorStore;
@@ -25,7 +24,7 @@ pub(crate) struct Conv<'a> {
     /// [c_out, c_in * k * k] (OIHW), packed.
     pub w: PackedA<'a>,
     /// [c_out].
-    pub b: Cow<'a, [f32]>,
+    pub b: Buf<'a, f32>,
     pub c_in: usize,
     pub c_out: usize,
     pub k: usize,
@@ -131,7 +130,7 @@ impl<'a> Conv<'a> {
 #[derive(Debug)]
 pub(crate) struct Linear<'a> {
     pub w: PackedB<'a>,
-    pub b: Cow<'a, [f32]>,
+    pub b: Buf<'a, f32>,
     pub inp: usize,
     pub out: usize,
 }
@@ -177,8 +176,8 @@ impl<'a> Linear<'a> {
 /// LayerNorm / GroupNorm affine parameters.
 #[derive(Debug)]
 pub(crate) struct Norm<'a> {
-    pub g: Cow<'a, [f32]>,
-    pub b: Cow<'a, [f32]>,
+    pub g: Buf<'a, f32>,
+    pub b: Buf<'a, f32>,
 }
 
 /// PyTorch LayerNorm / GroupNorm default epsilon.
@@ -256,14 +255,17 @@ impl<'a> Norm<'a> {
 /// DINO's MLP: linears with ReLU between them (not after the last).
 #[derive(Debug)]
 pub(crate) struct Mlp<'a> {
-    pub layers: Vec<Linear<'a>>,
+    pub layers: heapless::Vec<Linear<'a>, MLP_LAYERS>,
 }
+
+/// Most layers of a DINO MLP (the box heads have 3).
+pub(crate) const MLP_LAYERS: usize = 3;
 
 impl<'a> Mlp<'a> {
     /// The next `n` linear layers of the table, each reading the one
     /// before's output.
     pub(crate) fn load(st: &mut TensorStore<'_, 'a>, n: usize) -> Result<Self, LoadError> {
-        let mut layers: Vec<Linear> = Vec::with_capacity(n);
+        let mut layers: heapless::Vec<Linear, MLP_LAYERS> = heapless::Vec::new();
         for _ in 0..n {
             let l = Linear::load(st)?;
             if let Some(prev) = layers.last() {
@@ -273,7 +275,7 @@ impl<'a> Mlp<'a> {
                     });
                 }
             }
-            layers.push(l);
+            layers.push(l).map_err(|_| LoadError::Config { what: "an MLP with more than 3 layers" })?;
         }
         Ok(Self { layers })
     }

@@ -27,8 +27,10 @@ mod two_stage;
 pub(crate) mod weights;
 mod workspace;
 
-use alloc::borrow::Cow;
+#[cfg(feature = "alloc")]
 use alloc::vec::Vec;
+
+use crate::mem::Buf;
 
 pub use paqi::{GateStats, Peak, TemporalError, TemporalPriority};
 pub use postprocess::Detection;
@@ -180,9 +182,9 @@ pub struct Model<'a> {
     backbone: resnet::ResNet<'a>,
     backbone_plan: resnet::ResNetPlan,
     neck: neck::Neck<'a>,
-    encoder: Vec<encoder::EncoderLayer<'a>>,
+    encoder: heapless::Vec<encoder::EncoderLayer<'a>, { crate::format::limits::MAX_LAYERS }>,
     two_stage: two_stage::TwoStage<'a>,
-    tgt_embed: Cow<'a, [f32]>,
+    tgt_embed: Buf<'a, f32>,
     paqi: Option<paqi::Paqi<'a>>,
     decoder: decoder::Decoder<'a>,
     plan: position::PositionPlan<'a>,
@@ -223,7 +225,10 @@ impl<'a> Model<'a> {
     pub fn from_bytes_with(bytes: &'a [u8], opts: &LoadOptions) -> Result<Self, LoadError> {
         let (cfg, mut st) = weights::read(bytes)?;
         st.winograd = opts.winograd;
-        Ok(Self::load(cfg, st)?.0)
+        let model = Self::load(cfg, &mut st)?;
+        // Every tensor of the file must have been used.
+        st.finish()?;
+        Ok(model)
     }
 
     /// Whether the model borrows its weights from a prepacked file.
@@ -233,37 +238,38 @@ impl<'a> Model<'a> {
 
     /// The model's loaders over the store, in table order (recording the
     /// prepacked payloads when the store asks them to).
-    fn load(
-        cfg: ModelConfig,
-        mut st: weights::TensorStore<'_, 'a>,
-    ) -> Result<(Self, Option<weights::Payloads>), LoadError> {
+    fn load(cfg: ModelConfig, st: &mut weights::TensorStore<'_, 'a>) -> Result<Self, LoadError> {
         let shapes = cfg.level_shapes();
         let [ih, iw] = cfg.input_size;
-        let backbone = resnet::ResNet::load(&mut st, &cfg)?;
+        let backbone = resnet::ResNet::load(st, &cfg)?;
         let backbone_plan = backbone.plan(ih, iw);
-        let neck = neck::Neck::load(&mut st, &cfg, &shapes)?;
+        let neck = neck::Neck::load(st, &cfg, &shapes)?;
         let src = st.position(cfg.num_levels, cfg.d_model, cfg.num_tokens())?;
         let plan = position::PositionPlan::build(&shapes, cfg.d_model, cfg.pe_temperature, src)?;
+        #[cfg(feature = "alloc")]
         st.record_position(&plan.pos)?;
-        let mut encoder = Vec::new();
-        encoder.try_reserve_exact(cfg.enc_layers).map_err(|_| LoadError::OutOfMemory { bytes: cfg.enc_layers })?;
+        let mut encoder = heapless::Vec::new();
         for _ in 0..cfg.enc_layers {
-            encoder.push(encoder::EncoderLayer::load(&mut st, &cfg)?);
+            let layer = encoder::EncoderLayer::load(st, &cfg)?;
+            encoder.push(layer).map_err(|_| LoadError::Limit {
+                what: "encoder layers",
+                value: cfg.enc_layers,
+                limit: crate::format::limits::MAX_LAYERS,
+            })?;
         }
-        let two_stage = two_stage::TwoStage::load(&mut st)?;
+        let two_stage = two_stage::TwoStage::load(st)?;
         let tgt_embed = st.next_shaped(&[cfg.num_queries, cfg.d_model])?.data;
-        let paqi = if cfg.modules.paqi { Some(paqi::Paqi::load(&mut st, &cfg)?) } else { None };
-        let decoder = decoder::Decoder::load(&mut st, &cfg)?;
-        // Every tensor of the file must have been used.
-        let record = st.finish()?;
+        let paqi = if cfg.modules.paqi { Some(paqi::Paqi::load(st, &cfg)?) } else { None };
+        let decoder = decoder::Decoder::load(st, &cfg)?;
         let lens = workspace::Lens::default();
         let mut model =
             Self { cfg, backbone, backbone_plan, neck, encoder, two_stage, tgt_embed, paqi, decoder, plan, lens };
         model.lens = workspace::Lens::new(&model);
-        Ok((model, record))
+        Ok(model)
     }
 }
 
+#[cfg(feature = "alloc")]
 impl Model<'static> {
     /// [`from_bytes_with`](Model::from_bytes_with) for a plain file, whose
     /// model owns its weights and so outlives `bytes`; a prepacked file is
@@ -275,7 +281,9 @@ impl Model<'static> {
             what: "a prepacked file is read in place (Model::from_bytes), not copied into an owned model",
         })?;
         st.winograd = opts.winograd;
-        Ok(Model::load(cfg, st)?.0)
+        let model = Model::load(cfg, &mut st)?;
+        st.finish()?;
+        Ok(model)
     }
 }
 
@@ -287,6 +295,7 @@ impl Model<'_> {
     /// model from the result computes exactly what one from `plain` does.
     /// Errors: those of loading `plain`; a prepacked `plain` is rejected
     /// ([`LoadError::Layout`]).
+    #[cfg(feature = "alloc")]
     pub fn prepack(plain: &[u8], winograd: bool) -> Result<Vec<u8>, LoadError> {
         let (cfg, mut st) = weights::read(plain)?;
         if st.is_packed() {
@@ -294,7 +303,9 @@ impl Model<'_> {
         }
         st.winograd = winograd;
         st.record = Some(Vec::new());
-        let (model, record) = Model::load(cfg, st)?;
+        let model = Model::load(cfg, &mut st)?;
+        let record = st.take_record();
+        st.finish()?;
         let cfg = model.cfg.clone();
         drop(model);
         let layout = crate::format::packed::Layout::new(&cfg, winograd);

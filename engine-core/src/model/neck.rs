@@ -4,7 +4,6 @@
 //! unmodulated level 0 (spec section 2) and RPFM on every level (section 3),
 //! and the flattening of the levels into the encoder's `[S, d]` tokens.
 
-use alloc::vec::Vec;
 
 use super::layers::{Conv, Norm};
 use super::position::PositionPlan;
@@ -35,7 +34,7 @@ struct InputProj<'w> {
 /// Projections, priority head and RPFM.
 #[derive(Debug)]
 pub(crate) struct Neck<'w> {
-    input_proj: Vec<InputProj<'w>>,
+    input_proj: heapless::Vec<InputProj<'w>, { crate::format::limits::MAX_LEVELS }>,
     pub(crate) priority: Option<PriorityHead<'w>>,
     rpfm: Option<Rpfm<'w>>,
     groups: usize,
@@ -48,10 +47,15 @@ impl<'w> Neck<'w> {
         shapes: &[(usize, usize)],
     ) -> Result<Self, LoadError> {
         // 1x1 for the backbone levels, 3x3 stride 2 for the extra ones.
-        let mut input_proj = Vec::new();
+        let mut input_proj = heapless::Vec::new();
         for l in 0..cfg.num_levels {
             let conv = if l < 3 { Conv::load(st, 1, 0)? } else { Conv::load(st, 2, 1)? };
-            input_proj.push(InputProj { conv, gn: Norm::load(st)? });
+            let p = InputProj { conv, gn: Norm::load(st)? };
+            input_proj.push(p).map_err(|_| LoadError::Limit {
+                what: "feature levels",
+                value: cfg.num_levels,
+                limit: crate::format::limits::MAX_LEVELS,
+            })?;
         }
         let priority = if cfg.modules.priority_head { Some(PriorityHead::load(st, cfg)?) } else { None };
         let rpfm = if cfg.modules.rpfm { Some(Rpfm::load(st, cfg, shapes)?) } else { None };

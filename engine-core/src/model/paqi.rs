@@ -14,7 +14,7 @@
 //! and grid cells (confirmed tracks' predicted centres) may take the slots
 //! of the lowest-ranked peaks, as anchors built exactly like a peak's.
 
-use alloc::borrow::Cow;
+use crate::mem::Buf;
 
 use super::decoder::inverse_sigmoid;
 
@@ -134,9 +134,9 @@ fn blended(v: f32, blend: Option<(&[f32], f32)>, i: usize) -> f32 {
 
 #[derive(Debug)]
 pub(crate) struct Paqi<'w> {
-    anchor_embed: Cow<'w, [f32]>, // [K*R, d]
-    type_embed: Cow<'w, [f32]>,   // [d]
-    size_priors: Cow<'w, [f32]>,  // [R, 2]
+    anchor_embed: Buf<'w, f32>, // [K*R, d]
+    type_embed: Buf<'w, f32>,   // [d]
+    size_priors: Buf<'w, f32>,  // [R, 2]
     cfg: PaqiConfig,
     grid: [usize; 2],
     d: usize,
@@ -501,8 +501,9 @@ mod tests {
     const Q_STATS: [f32; 3] = [0.21052631735801697, 0.7715451121330261, 2.0];
 
     fn paqi() -> Paqi<'static> {
+        use crate::mem::Buf;
         let cfg = PaqiConfig { k: 3, r: 1, radius: 1, ..PaqiConfig::default() };
-        let none = || alloc::borrow::Cow::Borrowed(&[][..]);
+        let none = || Buf::Borrowed(&[]);
         Paqi { anchor_embed: none(), type_embed: none(), size_priors: none(), cfg, grid: [6, 6], d: 0 }
     }
 
@@ -541,8 +542,9 @@ mod tests {
     }
 
     fn paqi4() -> Paqi<'static> {
+        use crate::mem::Buf;
         let cfg = PaqiConfig { k: 2, r: 1, radius: 0, ..PaqiConfig::default() };
-        let none = || alloc::borrow::Cow::Borrowed(&[][..]);
+        let none = || Buf::Borrowed(&[]);
         Paqi { anchor_embed: none(), type_embed: none(), size_priors: none(), cfg, grid: [4, 4], d: 0 }
     }
 

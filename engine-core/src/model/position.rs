@@ -8,9 +8,12 @@
 //! Values are computed in f64 and rounded once, which is at least as close
 //! to the exact value as the reference's own f32 arithmetic.
 
-use alloc::borrow::Cow;
+#[cfg(feature = "alloc")]
 use alloc::vec::Vec;
+#[cfg(feature = "alloc")]
 use core::f64::consts::PI;
+
+use crate::mem::Buf;
 
 use super::weights::PosSource;
 use crate::error::LoadError;
@@ -22,7 +25,7 @@ pub(crate) struct PositionPlan<'w> {
     /// [S, d]: sine embedding (pos_y then pos_x) + level_embed[l], row-major
     /// over tokens (level by level, row-major inside a level); a prepacked
     /// file stores it (`format::packed`), borrowed then.
-    pub pos: Cow<'w, [f32]>,
+    pub pos: Buf<'w, f32>,
     /// S: tokens over every level.
     pub tokens: usize,
     /// Level (H, W) and first token of each level.
@@ -76,6 +79,7 @@ pub(crate) fn write_tables(shapes: &[(usize, usize)], t: Tables<'_>) {
     }
 }
 
+#[cfg(feature = "alloc")]
 /// DINO's PositionEmbeddingSineHW for an unpadded level: channel block
 /// [pos_y | pos_x], each `npf` channels with sin at even and cos at odd
 /// index, argument (i + 1) / (H + 1e-6) * 2pi / T^(2 floor(k/2) / npf).
@@ -100,6 +104,7 @@ fn sine_embed_level(h: usize, w: usize, npf: usize, temperature: f64, level_embe
     }
 }
 
+#[cfg(feature = "alloc")]
 fn oom(bytes: usize) -> LoadError {
     LoadError::OutOfMemory { bytes }
 }
@@ -126,7 +131,9 @@ impl<'w> PositionPlan<'w> {
         const LEVELS: LoadError = LoadError::Config { what: "more feature levels than the engine supports" };
         let npf = d / 2;
         let s: usize = shapes.iter().map(|(h, w)| h * w).sum();
+        #[cfg(feature = "alloc")]
         let mut pos = Vec::new();
+        #[cfg(feature = "alloc")]
         if let PosSource::LevelEmbed(_) = src {
             pos.try_reserve_exact(s * d).map_err(|_| oom(s * d * core::mem::size_of::<f32>()))?;
         }
@@ -135,14 +142,17 @@ impl<'w> PositionPlan<'w> {
         for (l, &(h, w)) in shapes.iter().enumerate() {
             starts.push(start).map_err(|_| LEVELS)?;
             start += h * w;
+            #[cfg(feature = "alloc")]
             if let PosSource::LevelEmbed(level_embed) = &src {
                 let le = level_embed.get(l * d..(l + 1) * d).unwrap_or(&[]);
                 sine_embed_level(h, w, npf, f64::from(temperature), le, &mut pos);
             }
+            let _ = (l, npf, temperature);
         }
         let pos = match src {
-            PosSource::LevelEmbed(_) => Cow::Owned(pos),
-            PosSource::Table(t) if t.len() == s * d => Cow::Borrowed(t),
+            #[cfg(feature = "alloc")]
+            PosSource::LevelEmbed(_) => Buf::Owned(pos),
+            PosSource::Table(t) if t.len() == s * d => Buf::Borrowed(t),
             PosSource::Table(_) => {
                 return Err(LoadError::Config { what: "the prepacked position table is not [S, d]" });
             }

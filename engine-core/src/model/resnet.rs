@@ -3,15 +3,13 @@
 //! the layer2/3/4 outputs (strides 8, 16, 32), DINO's
 //! `return_interm_indices = [1, 2, 3]`.
 
-use alloc::vec::Vec;
-
 use super::fit;
 use super::layers::Conv;
 use super::scratch::scratch;
 use super::weights::TensorStore;
 use super::Taps;
 use crate::error::{InferError, LoadError};
-use crate::format::ModelConfig;
+use crate::format::{limits, ModelConfig};
 use crate::kernels::{pool, Exec, KernelError};
 use crate::mem::Mem;
 
@@ -27,7 +25,10 @@ struct Bottleneck<'a> {
 #[derive(Debug)]
 pub(crate) struct ResNet<'a> {
     stem: Conv<'a>,
-    stages: Vec<Vec<Bottleneck<'a>>>,
+    /// Every stage's bottlenecks one after the other (fixed capacity:
+    /// loading allocates nothing); `stage_blocks` says how many per stage.
+    blocks: heapless::Vec<Bottleneck<'a>, { limits::MAX_BACKBONE_BLOCKS }>,
+    stage_blocks: [usize; 4],
 }
 
 /// Buffer sizes (floats) the backbone needs for one input size.
@@ -77,7 +78,17 @@ impl<'a> ResNet<'a> {
 
     /// Bytes of the Winograd filters (besides the direct ones).
     pub(crate) fn winograd_bytes(&self) -> usize {
-        self.stages.iter().flatten().filter_map(|b| b.conv2.wino.as_ref()).map(|w| w.bytes()).sum()
+        self.blocks.iter().filter_map(|b| b.conv2.wino.as_ref()).map(|w| w.bytes()).sum()
+    }
+
+    /// The four stages' bottlenecks.
+    fn stages(&self) -> impl Iterator<Item = &[Bottleneck<'a>]> {
+        let mut rest = &self.blocks[..];
+        self.stage_blocks.iter().map(move |&nb| {
+            let (blocks, after) = rest.split_at(nb.min(rest.len()));
+            rest = after;
+            blocks
+        })
     }
 
     /// The stem (7x7 stride 2) and the four stages' bottlenecks, from the
@@ -85,21 +96,25 @@ impl<'a> ResNet<'a> {
     /// downsample branch and, from layer2 on, stride 2 on its 3x3.
     pub(crate) fn load(st: &mut TensorStore<'_, 'a>, cfg: &ModelConfig) -> Result<Self, LoadError> {
         let stem = Conv::load(st, 2, 3)?;
-        let mut stages = Vec::new();
+        let mut blocks = heapless::Vec::new();
         for (si, &nb) in cfg.backbone_blocks.iter().enumerate() {
-            let mut blocks = Vec::new();
             for b in 0..nb {
                 let s = if b == 0 && si > 0 { 2 } else { 1 };
-                blocks.push(Bottleneck {
+                let blk = Bottleneck {
                     conv1: Conv::load(st, 1, 0)?,
                     conv2: Conv::load(st, s, 1)?,
                     conv3: Conv::load(st, 1, 0)?,
                     downsample: if b == 0 { Some(Conv::load(st, s, 0)?) } else { None },
-                });
+                };
+                // `validate` caps the blocks at MAX_BACKBONE_BLOCKS.
+                blocks.push(blk).map_err(|_| LoadError::Limit {
+                    what: "ResNet blocks",
+                    value: cfg.backbone_blocks.iter().sum(),
+                    limit: limits::MAX_BACKBONE_BLOCKS,
+                })?;
             }
-            stages.push(blocks);
         }
-        Ok(Self { stem, stages })
+        Ok(Self { stem, blocks, stage_blocks: cfg.backbone_blocks })
     }
 
     /// Walk the shapes once and size every buffer.
@@ -112,7 +127,7 @@ impl<'a> ResNet<'a> {
         w = pool_side(w);
         let mut c = self.stem.c_out;
         p.act = p.act.max(c * h * w);
-        for (si, blocks) in self.stages.iter().enumerate() {
+        for (si, blocks) in self.stages().enumerate() {
             for blk in blocks {
                 p.t1 = p.t1.max(blk.conv1.c_out * h * w);
                 let (oh, ow) = (blk.conv2.out_side(h), blk.conv2.out_side(w));
@@ -153,7 +168,7 @@ impl<'a> ResNet<'a> {
         pool::max_pool2d_3x3_s2_p1(ex, fit!(a, ..c * h1 * w1)?, c, h1, w1, fit!(mut b, ..n)?)?;
         let (mut x, mut y) = (b, a);
         let mut outs = outs.iter_mut();
-        for (si, blocks) in self.stages.iter().enumerate() {
+        for (si, blocks) in self.stages().enumerate() {
             for blk in blocks {
                 let (h_, w_) = blk.conv1.forward(ex, x, h, w, t1, true, None)?;
                 let (oh, ow) = blk.conv2.forward_ws(ex, t1, h_, w_, t2, true, None, wino)?;

@@ -3,7 +3,7 @@
 //! renormalization), broadcast over channels. It never depends on the gate.
 
 use super::fit;
-use alloc::borrow::Cow;
+use crate::mem::Buf;
 
 use super::weights::TensorStore;
 use crate::error::{InferError, LoadError};
@@ -12,7 +12,7 @@ use crate::kernels::{resize, Exec};
 
 #[derive(Debug)]
 pub(crate) struct Rpfm<'w> {
-    gamma: Cow<'w, [f32]>,
+    gamma: Buf<'w, f32>,
     /// The priority grid (Hp, Wp) that P lives on.
     grid: (usize, usize),
 }

@@ -5,16 +5,26 @@
 // Parsing code: every index and every size read from a file is checked.
 #![deny(clippy::indexing_slicing, clippy::arithmetic_side_effects)]
 
-use alloc::borrow::Cow;
-use alloc::string::String;
+#[cfg(feature = "alloc")]
 use alloc::vec::Vec;
 
+#[cfg(feature = "alloc")]
 use safetensors::tensor::{Dtype, SafeTensors};
 
 use crate::error::{self, dims, name, LoadError};
-use crate::format::packed::{self, Item, Kind, Layout};
-use crate::format::{self, limits, ModelConfig, Role, WeightDtype};
-use crate::kernels::{try_collect, PackedA, PackedB, StoreView, Winograd3x3};
+use crate::format::header::Header;
+use crate::format::packed::{self, Item, Kind, Layout, PackedIter};
+#[cfg(feature = "alloc")]
+use crate::format::Role;
+use crate::format::{self, limits, ModelConfig, WeightDtype};
+#[cfg(feature = "alloc")]
+use crate::kernels::try_collect;
+use crate::kernels::{PackedA, PackedB, StoreView, Winograd3x3};
+use crate::mem::Buf;
+
+/// Longest `gaze_detr.config` JSON a loader reads (unescaped onto the
+/// stack; a paper configuration takes under 1 KiB).
+pub const MAX_CONFIG_JSON: usize = 4 << 10;
 
 /// The tensors of a validated file (borrowed from the caller's bytes) in
 /// the order of [`format::tensor_specs`], the one table of names and
@@ -36,6 +46,7 @@ pub(crate) struct TensorStore<'f, 'a> {
     pub(crate) winograd: bool,
     /// Prepacking a plain file (`Model::prepack`): the payload of every
     /// tensor of [`packed::packed_specs`], in order, as the loaders built it.
+    #[cfg(feature = "alloc")]
     pub(crate) record: Option<Payloads>,
 }
 
@@ -44,16 +55,22 @@ pub(crate) struct TensorStore<'f, 'a> {
 #[derive(Debug)]
 enum Src<'f, 'a> {
     /// Table order: name, shape, role, bytes and (f16 files) the exponent.
+    #[cfg(feature = "alloc")]
     Plain(Vec<PlainTensor<'f>>),
-    /// A prepacked file's tensors in the rule's order.
-    Packed(Vec<Item<'a>>),
+    /// A prepacked file: the rule's tensors generated one at a time, each
+    /// the next `stored_bytes` of the data section (`read` checked that
+    /// the header lists exactly the rule's tensors, in the rule's order,
+    /// tiling the data section); nothing is allocated.
+    Packed { rule: PackedIter, data: &'a [u8], off: usize, _file: core::marker::PhantomData<&'f [u8]> },
 }
 
 /// The payloads recorded for a prepacked file, in rule order.
+#[cfg(feature = "alloc")]
 pub(crate) type Payloads = Vec<Vec<u8>>;
 
 /// A plain file's tensor: name, shape, role, bytes and the f16 exponent.
-type PlainTensor<'f> = (String, Vec<usize>, Role, &'f [u8], i32);
+#[cfg(feature = "alloc")]
+type PlainTensor<'f> = (error::Name, error::Dims, Role, &'f [u8], i32);
 
 /// The next prepacked operand: panels (with factors), kind, shape and a
 /// convolution's stride and pad.
@@ -67,9 +84,10 @@ pub(crate) struct Tensor<'a> {
     /// but a plain file's decoded values).
     pub name: error::Name,
     pub shape: error::Dims,
-    pub data: Cow<'a, [f32]>,
+    pub data: Buf<'a, f32>,
     /// f16 files: `data * 2^e` are exactly the stored halves (0 for f32),
-    /// for keeping them half in memory (`PackedA::into_f16`).
+    /// for keeping them half in memory (`PackedA::into_f16`; plain files).
+    #[cfg_attr(not(feature = "alloc"), allow(dead_code))]
     pub e: i32,
 }
 
@@ -96,7 +114,7 @@ impl Tensor<'_> {
 /// A convolution's operands as the model keeps them.
 pub(crate) struct ConvParts<'a> {
     pub w: PackedA<'a>,
-    pub b: Cow<'a, [f32]>,
+    pub b: Buf<'a, f32>,
     pub wino: Option<Winograd3x3<'a>>,
     pub c_out: usize,
     pub c_in: usize,
@@ -106,7 +124,7 @@ pub(crate) struct ConvParts<'a> {
 /// A linear layer's (or a stack's) operands.
 pub(crate) struct LinearParts<'a> {
     pub w: PackedB<'a>,
-    pub b: Cow<'a, [f32]>,
+    pub b: Buf<'a, f32>,
     /// Outputs (all members of a stack together), inputs.
     pub out: usize,
     pub inp: usize,
@@ -115,6 +133,7 @@ pub(crate) struct LinearParts<'a> {
 /// The position table's source: the level embedding (plain file) or the
 /// table itself (prepacked file).
 pub(crate) enum PosSource<'a> {
+    #[cfg(feature = "alloc")]
     LevelEmbed(Vec<f32>),
     Table(&'a [f32]),
 }
@@ -123,10 +142,12 @@ fn table_error(what: &'static str) -> LoadError {
     LoadError::Config { what }
 }
 
+#[cfg(feature = "alloc")]
 fn f32_bytes(v: &[f32]) -> Result<Vec<u8>, LoadError> {
     Ok(try_collect(v.len().saturating_mul(4), v.iter().flat_map(|x| x.to_le_bytes()))?)
 }
 
+#[cfg(feature = "alloc")]
 fn u16_bytes(v: &[u16]) -> Result<Vec<u8>, LoadError> {
     Ok(try_collect(v.len().saturating_mul(2), v.iter().flat_map(|x| x.to_le_bytes()))?)
 }
@@ -143,6 +164,7 @@ fn as_u16<'b>(it: &Item<'b>) -> Result<&'b [u16], LoadError> {
 impl<'f, 'a> TensorStore<'f, 'a> {
     /// The same plain file's store for a model of any lifetime (it
     /// borrows nothing from the file); `None` for a prepacked file.
+    #[cfg(feature = "alloc")]
     pub(crate) fn into_plain<'o>(self) -> Option<TensorStore<'f, 'o>> {
         match self.src {
             Src::Plain(t) => Some(TensorStore {
@@ -152,16 +174,18 @@ impl<'f, 'a> TensorStore<'f, 'a> {
                 winograd: self.winograd,
                 record: self.record,
             }),
-            Src::Packed(_) => None,
+            Src::Packed { .. } => None,
         }
     }
 
     /// Whether the file is prepacked.
+    #[cfg(feature = "alloc")]
     pub(crate) fn is_packed(&self) -> bool {
-        matches!(self.src, Src::Packed(_))
+        matches!(self.src, Src::Packed { .. })
     }
 
     /// Record a prepacked payload (prepacking only).
+    #[cfg(feature = "alloc")]
     fn rec(&mut self, bytes: impl FnOnce() -> Result<Vec<u8>, LoadError>) -> Result<(), LoadError> {
         if let Some(r) = self.record.as_mut() {
             r.try_reserve(1).map_err(|_| LoadError::OutOfMemory { bytes: core::mem::size_of::<Vec<u8>>() })?;
@@ -171,15 +195,17 @@ impl<'f, 'a> TensorStore<'f, 'a> {
     }
 
     /// The role of the next tensor of a plain file.
+    #[cfg(feature = "alloc")]
     fn plain_role(&self) -> Option<Role> {
         match &self.src {
             Src::Plain(t) => t.get(self.next).map(|t| t.2),
-            Src::Packed(_) => None,
+            Src::Packed { .. } => None,
         }
     }
 
     /// The next tensor of a plain file, decoded to f32 (f16 widened
     /// exactly, then scaled by `2^-e`).
+    #[cfg(feature = "alloc")]
     fn plain_next(&mut self) -> Result<Tensor<'a>, LoadError> {
         let Src::Plain(t) = &self.src else {
             return Err(table_error("a plain tensor taken from a prepacked file"));
@@ -190,32 +216,52 @@ impl<'f, 'a> TensorStore<'f, 'a> {
         let n = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
         let shape_err = || LoadError::Shape { name: error::name(name), expected: dims(shape), found: dims(shape) };
         let data = decode(bytes, self.dtype, n.ok_or_else(shape_err)?, *e)?.ok_or_else(shape_err)?;
-        Ok(Tensor { name: error::name(name), shape: dims(shape), data: Cow::Owned(data), e: *e })
+        Ok(Tensor { name: error::name(name), shape: dims(shape), data: Buf::Owned(data), e: *e })
     }
 
-    /// The next prepacked tensor, which must be of the kind `ok` accepts.
-    fn item(&mut self, ok: impl Fn(&Kind) -> bool) -> Result<&Item<'a>, LoadError> {
-        let Src::Packed(items) = &self.src else {
+    /// The next prepacked tensor, which must be of the kind `ok` accepts:
+    /// the rule's next tensor, checked against the header's next entry.
+    // Without `alloc` a store is always prepacked (the pattern is then
+    // irrefutable).
+    #[allow(irrefutable_let_patterns)]
+    fn item(&mut self, ok: impl Fn(&Kind) -> bool) -> Result<Item<'a>, LoadError> {
+        let Src::Packed { rule, data, off, .. } = &mut self.src else {
             return Err(table_error("a prepacked tensor taken from a plain file"));
         };
-        let it = items.get(self.next).ok_or(table_error("the model reads past the end of its tensor table"))?;
+        let spec = rule.next_spec()?.ok_or(table_error("the model reads past the end of its tensor table"))?;
         self.next = self.next.saturating_add(1);
-        if ok(&it.spec.kind) {
-            Ok(it)
-        } else {
-            Err(table_error("the model's loaders and the prepacked rule disagree on a tensor's kind"))
+        if !ok(&spec.kind) {
+            return Err(table_error("the model's loaders and the prepacked rule disagree on a tensor's kind"));
+        }
+        let end = off.checked_add(packed::stored_bytes(&spec)?);
+        let bytes = end.and_then(|e| data.get(*off..e)).ok_or(LoadError::MissingTensor { name: spec.name.clone() })?;
+        *off = end.unwrap_or(usize::MAX);
+        packed::check_payload(spec, bytes)
+    }
+
+    /// The kind of the prepacked rule's next tensor.
+    fn peek_kind(&mut self) -> Result<Option<Kind>, LoadError> {
+        match &mut self.src {
+            Src::Packed { rule, .. } => Ok(rule.peek()?.map(|s| s.kind)),
+            #[cfg(feature = "alloc")]
+            Src::Plain(_) => Ok(None),
         }
     }
 
     /// The next tensor of the table as f32 values: a plain file's decoded,
     /// a prepacked file's borrowed.
     pub(crate) fn next(&mut self) -> Result<Tensor<'a>, LoadError> {
-        if self.is_packed() {
-            let it = self.item(|k| matches!(k, Kind::Values { .. }))?;
-            let (n, shape) = (error::name(&it.spec.name), dims(&it.spec.shape));
-            let data = as_f32(it)?;
-            return Ok(Tensor { name: n, shape, data: Cow::Borrowed(data), e: 0 });
+        #[cfg(feature = "alloc")]
+        if !self.is_packed() {
+            return self.plain_values();
         }
+        let it = self.item(|k| matches!(k, Kind::Values { .. }))?;
+        let data = as_f32(&it)?;
+        Ok(Tensor { name: it.spec.name, shape: it.spec.shape, data: Buf::Borrowed(data), e: 0 })
+    }
+
+    #[cfg(feature = "alloc")]
+    fn plain_values(&mut self) -> Result<Tensor<'a>, LoadError> {
         let role = self.plain_role();
         let t = self.plain_next()?;
         if role == Some(Role::Values) {
@@ -233,21 +279,24 @@ impl<'f, 'a> TensorStore<'f, 'a> {
     /// The level embedding `[levels, d]` (plain file), or the position
     /// table `[S, d]` it becomes (prepacked file).
     pub(crate) fn position(&mut self, levels: usize, d: usize, tokens: usize) -> Result<PosSource<'a>, LoadError> {
-        if self.is_packed() {
-            let it = self.item(|k| matches!(k, Kind::Values { .. }))?;
-            if it.spec.shape != [tokens, d] {
-                return Err(table_error("the prepacked position table has another shape than the model's"));
+        #[cfg(feature = "alloc")]
+        if !self.is_packed() {
+            if self.plain_role() != Some(Role::LevelEmbed) {
+                return Err(table_error("the model reads the level embedding where the table has another tensor"));
             }
-            return Ok(PosSource::Table(as_f32(it)?));
+            let t = self.plain_next()?.expect(&[levels, d])?;
+            return Ok(PosSource::LevelEmbed(t.data.into_vec()));
         }
-        if self.plain_role() != Some(Role::LevelEmbed) {
-            return Err(table_error("the model reads the level embedding where the table has another tensor"));
+        let _ = levels;
+        let it = self.item(|k| matches!(k, Kind::Values { .. }))?;
+        if it.spec.shape != [tokens, d] {
+            return Err(table_error("the prepacked position table has another shape than the model's"));
         }
-        let t = self.plain_next()?.expect(&[levels, d])?;
-        Ok(PosSource::LevelEmbed(t.data.into_owned()))
+        Ok(PosSource::Table(as_f32(&it)?))
     }
 
     /// Record the position table built from the level embedding.
+    #[cfg(feature = "alloc")]
     pub(crate) fn record_position(&mut self, pos: &[f32]) -> Result<(), LoadError> {
         self.rec(|| f32_bytes(pos))
     }
@@ -263,9 +312,15 @@ impl<'f, 'a> TensorStore<'f, 'a> {
     /// or borrowed (prepacked), with its Winograd filters where the engine
     /// uses them.
     pub(crate) fn conv(&mut self, stride: usize, pad: usize) -> Result<ConvParts<'a>, LoadError> {
-        if self.is_packed() {
-            return self.packed_conv(stride, pad);
+        #[cfg(feature = "alloc")]
+        if !self.is_packed() {
+            return self.plain_conv(stride, pad);
         }
+        self.packed_conv(stride, pad)
+    }
+
+    #[cfg(feature = "alloc")]
+    fn plain_conv(&mut self, stride: usize, pad: usize) -> Result<ConvParts<'a>, LoadError> {
         if self.plain_role() != Some(Role::Conv { stride, pad }) {
             return Err(table_error("a convolution's stride or pad differs from the tensor table's"));
         }
@@ -287,24 +342,14 @@ impl<'f, 'a> TensorStore<'f, 'a> {
         }
         self.rec_view(w.view())?;
         if let Some(wn) = &wino {
-            let u = wn.packings();
-            let n: usize = u.iter().map(PackedA::bytes).sum();
-            self.rec(|| {
-                let mut all = Vec::new();
-                all.try_reserve_exact(n).map_err(|_| LoadError::OutOfMemory { bytes: n })?;
-                for p in u {
-                    if let StoreView::F32(v) = p.view() {
-                        all.extend(v.iter().flat_map(|x| x.to_le_bytes()));
-                    }
-                }
-                Ok(all)
-            })?;
+            self.rec(|| f32_bytes(wn.values()))?;
         }
         self.rec(|| f32_bytes(&b))?;
         Ok(ConvParts { w, b, wino, c_out, c_in, k })
     }
 
     /// Record an operand's panels (and an f16 operand's factors).
+    #[cfg(feature = "alloc")]
     fn rec_view(&mut self, v: StoreView<'_>) -> Result<(), LoadError> {
         match v {
             StoreView::F32(d) => self.rec(|| f32_bytes(d)),
@@ -320,13 +365,13 @@ impl<'f, 'a> TensorStore<'f, 'a> {
     fn packed_view(&mut self, ok: impl Fn(&Kind) -> bool) -> Result<PackedOperand<'a>, LoadError> {
         let half = self.half_weights();
         let it = self.item(ok)?;
-        let (kind, shape, conv) = (it.spec.kind, dims(&it.spec.shape), it.spec.conv);
+        let (kind, conv) = (it.spec.kind, it.spec.conv);
         if !half {
-            return Ok((StoreView::F32(as_f32(it)?), kind, shape, conv));
+            return Ok((StoreView::F32(as_f32(&it)?), kind, it.spec.shape, conv));
         }
-        let bits = as_u16(it)?;
+        let bits = as_u16(&it)?;
         let sc = self.item(|k| matches!(k, Kind::Scales { .. }))?;
-        Ok((StoreView::F16 { bits, scales: as_f32(sc)? }, kind, shape, conv))
+        Ok((StoreView::F16 { bits, scales: as_f32(&sc)? }, kind, it.spec.shape, conv))
     }
 
     fn packed_conv(&mut self, stride: usize, pad: usize) -> Result<ConvParts<'a>, LoadError> {
@@ -339,13 +384,9 @@ impl<'f, 'a> TensorStore<'f, 'a> {
         }
         let w = PackedA::from_packed(view, c_out, c_in.saturating_mul(k).saturating_mul(k))?;
         let mut wino = None;
-        let next_is_wino = match &self.src {
-            Src::Packed(items) => items.get(self.next).is_some_and(|i| matches!(i.spec.kind, Kind::Winograd { .. })),
-            Src::Plain(_) => false,
-        };
-        if next_is_wino {
+        if matches!(self.peek_kind()?, Some(Kind::Winograd { .. })) {
             let it = self.item(|k| matches!(k, Kind::Winograd { .. }))?;
-            let u = as_f32(it)?;
+            let u = as_f32(&it)?;
             // LoadOptions::winograd off: the filters stay unused in the file.
             if self.winograd {
                 wino = Some(Winograd3x3::from_packed(u, c_out, c_in)?);
@@ -359,9 +400,15 @@ impl<'f, 'a> TensorStore<'f, 'a> {
     /// layers it heads in the table (outputs side by side): packed as the
     /// GEMM's `B` (plain file) or borrowed (prepacked).
     pub(crate) fn linear(&mut self) -> Result<LinearParts<'a>, LoadError> {
-        if self.is_packed() {
-            return self.packed_linear();
+        #[cfg(feature = "alloc")]
+        if !self.is_packed() {
+            return self.plain_linear();
         }
+        self.packed_linear()
+    }
+
+    #[cfg(feature = "alloc")]
+    fn plain_linear(&mut self) -> Result<LinearParts<'a>, LoadError> {
         let Some(Role::Linear { stack }) = self.plain_role() else {
             return Err(table_error("the model reads a linear layer where the table has another tensor"));
         };
@@ -393,7 +440,7 @@ impl<'f, 'a> TensorStore<'f, 'a> {
         let b = try_collect(out, parts.iter().flat_map(|(_, b)| b.data.iter().copied()))?;
         self.rec_view(w.view())?;
         self.rec(|| f32_bytes(&b))?;
-        Ok(LinearParts { w, b: Cow::Owned(b), out, inp })
+        Ok(LinearParts { w, b: Buf::Owned(b), out, inp })
     }
 
     fn packed_linear(&mut self) -> Result<LinearParts<'a>, LoadError> {
@@ -410,9 +457,15 @@ impl<'f, 'a> TensorStore<'f, 'a> {
     /// linear layers as the table says (`Role::Split`: attention's
     /// `in_proj`, q and k together, v apart).
     pub(crate) fn split_linear(&mut self) -> Result<[LinearParts<'a>; 2], LoadError> {
-        if self.is_packed() {
-            return Ok([self.packed_linear()?, self.packed_linear()?]);
+        #[cfg(feature = "alloc")]
+        if !self.is_packed() {
+            return self.plain_split_linear();
         }
+        Ok([self.packed_linear()?, self.packed_linear()?])
+    }
+
+    #[cfg(feature = "alloc")]
+    fn plain_split_linear(&mut self) -> Result<[LinearParts<'a>; 2], LoadError> {
         let Some(Role::Split { first }) = self.plain_role() else {
             return Err(table_error("the model splits a weight the table does not split"));
         };
@@ -436,32 +489,39 @@ impl<'f, 'a> TensorStore<'f, 'a> {
             let bias = try_collect(n, bs.iter().copied())?;
             self.rec_view(pw.view())?;
             self.rec(|| f32_bytes(&bias))?;
-            Ok(LinearParts { w: pw, b: Cow::Owned(bias), out: n, inp })
+            Ok(LinearParts { w: pw, b: Buf::Owned(bias), out: n, inp })
         };
         Ok([make(0..first)?, make(first..out)?])
     }
 
     /// Error if anything was not taken.
-    pub(crate) fn finish(self) -> Result<Option<Payloads>, LoadError> {
-        let left = match self.src {
-            Src::Plain(t) => t.into_iter().nth(self.next).map(|t| t.0),
-            Src::Packed(t) => t.into_iter().nth(self.next).map(|t| t.spec.name),
-        };
-        match left {
-            Some(n) => Err(LoadError::UnexpectedTensor { name: name(&n) }),
-            None => Ok(self.record),
+    pub(crate) fn finish(self) -> Result<(), LoadError> {
+        match self.src {
+            #[cfg(feature = "alloc")]
+            Src::Plain(t) => match t.into_iter().nth(self.next) {
+                Some(t) => Err(LoadError::UnexpectedTensor { name: name(&t.0) }),
+                None => Ok(()),
+            },
+            Src::Packed { mut rule, data, off, .. } => {
+                if let Some(s) = rule.next_spec()? {
+                    return Err(LoadError::UnexpectedTensor { name: s.name });
+                }
+                if off != data.len() {
+                    return Err(table_error("the model's loaders left prepacked data unread"));
+                }
+                Ok(())
+            }
         }
+    }
+
+    /// The payloads recorded while prepacking (taken once).
+    #[cfg(feature = "alloc")]
+    pub(crate) fn take_record(&mut self) -> Option<Payloads> {
+        self.record.take()
     }
 }
 
-/// The `__metadata__` of a safetensors header; the tensor entries are
-/// skipped (`serde` ignores unknown fields without building them).
-#[derive(serde::Deserialize)]
-struct OnlyMetadata {
-    #[serde(rename = "__metadata__")]
-    metadata: Option<alloc::collections::BTreeMap<String, String>>,
-}
-
+#[cfg(feature = "alloc")]
 pub(crate) fn dtype_name(d: Dtype) -> heapless::String<16> {
     let mut s = heapless::String::new();
     let _ = core::fmt::Write::write_fmt(&mut s, format_args!("{d:?}"));
@@ -469,64 +529,104 @@ pub(crate) fn dtype_name(d: Dtype) -> heapless::String<16> {
 }
 
 /// Parse and validate a converted file. Returns the configuration and the
-/// tensors; nothing is trusted from the file before it is checked.
+/// tensors; nothing is trusted from the file before it is checked. A
+/// prepacked file is read without allocating; a plain one needs `alloc`.
 pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore<'_, '_>), LoadError> {
-    // Cap the JSON header before the parser sees it (the crate's own cap is
-    // 100 MB).
-    let len_bytes: [u8; 8] = bytes
-        .get(..8)
-        .and_then(|b| b.try_into().ok())
-        .ok_or(LoadError::Safetensors { reason: "file shorter than the 8-byte header length" })?;
-    let header_len = u64::from_le_bytes(len_bytes);
-    if header_len > limits::MAX_HEADER_BYTES as u64 {
-        return Err(LoadError::Limit {
-            what: "safetensors header bytes",
-            value: usize::try_from(header_len).unwrap_or(usize::MAX),
-            limit: limits::MAX_HEADER_BYTES,
-        });
-    }
-    let st = SafeTensors::deserialize(bytes).map_err(|_| LoadError::Safetensors {
-        reason: "malformed header (JSON, offsets or sizes do not match the bytes)",
-    })?;
-    // The crate keeps `__metadata__` to itself once deserialized; reading
-    // the header a second time for it only (every tensor entry skipped
-    // unparsed) costs far fewer allocations than a second full parse.
-    let header = usize::try_from(header_len)
-        .ok()
-        .and_then(|n| bytes.get(8..n.checked_add(8)?))
-        .and_then(|h| core::str::from_utf8(h).ok())
-        .ok_or(LoadError::Safetensors { reason: "malformed header (JSON, offsets or sizes do not match the bytes)" })?;
-    let meta: OnlyMetadata = serde_json::from_str(header).map_err(|_| LoadError::Safetensors {
-        reason: "malformed header (JSON, offsets or sizes do not match the bytes)",
-    })?;
-    let md = meta
-        .metadata
-        .as_ref()
-        .ok_or(LoadError::Metadata { what: "no __metadata__ (not a converted gaze-detr file)" })?;
-    match md.get(format::META_FORMAT) {
-        Some(v) if v == format::FORMAT_NAME => {}
+    let header = Header::parse(bytes)?;
+    match header.meta(format::META_FORMAT) {
+        Some(v) if v.eq_str(format::FORMAT_NAME) => {}
         Some(_) => return Err(LoadError::Metadata { what: "gaze_detr.format names another format" }),
         None => return Err(LoadError::Metadata { what: "gaze_detr.format missing (not a converted gaze-detr file)" }),
     }
-    let cfg_json = md.get(format::META_CONFIG).ok_or(LoadError::Metadata { what: "gaze_detr.config missing" })?;
-    let cfg = format::parse_config(cfg_json)?;
-
-    if st.len() > limits::MAX_TENSORS {
-        return Err(LoadError::Limit { what: "tensor count", value: st.len(), limit: limits::MAX_TENSORS });
+    let cfg_json = header.meta(format::META_CONFIG).ok_or(LoadError::Metadata { what: "gaze_detr.config missing" })?;
+    let mut buf = [0u8; MAX_CONFIG_JSON];
+    let cfg = format::parse_config(cfg_json.unescape(&mut buf)?)?;
+    if header.tensor_count() > limits::MAX_TENSORS {
+        return Err(LoadError::Limit { what: "tensor count", value: header.tensor_count(), limit: limits::MAX_TENSORS });
     }
-    if let Some(l) = md.get(packed::META_LAYOUT) {
-        let layout = Layout::parse(l, &cfg)?;
-        if md.contains_key(format::META_F16_EXPONENTS) {
+    if let Some(l) = header.meta(packed::META_LAYOUT) {
+        if cfg!(target_endian = "big") {
+            // The stored values are little-endian; a big-endian CPU would
+            // have to convert them, i.e. copy.
+            return Err(LoadError::Layout { what: "prepacked files are read in place by little-endian CPUs only" });
+        }
+        let mut buf = [0u8; packed::MAX_LAYOUT_JSON];
+        let layout = Layout::check(l.unescape(&mut buf)?, &cfg)?;
+        if header.meta(format::META_F16_EXPONENTS).is_some() {
             // A prepacked f16 file keeps its factors in `.scales` tensors.
             return Err(LoadError::Metadata { what: "gaze_detr.f16_exponents in a prepacked file" });
         }
-        let items = packed::items(&st, &cfg, &layout)?;
-        let dtype = cfg.dtype;
-        return Ok((
-            cfg,
-            TensorStore { src: Src::Packed(items), next: 0, dtype, winograd: layout.winograd, record: None },
-        ));
+        if !header.contiguous_in_order() {
+            return Err(LoadError::Layout {
+                what: "the tensors' data does not follow the header's order (layout version 2 lists them in order)",
+            });
+        }
+        check_packed_entries(&header, &cfg, layout.winograd)?;
+        let src = Src::Packed {
+            rule: PackedIter::new(&cfg, layout.winograd),
+            data: header.data(),
+            off: 0,
+            _file: core::marker::PhantomData,
+        };
+        let store = TensorStore {
+            src,
+            next: 0,
+            dtype: cfg.dtype,
+            winograd: layout.winograd,
+            #[cfg(feature = "alloc")]
+            record: None,
+        };
+        return Ok((cfg, store));
     }
+    read_plain(bytes, &header, cfg)
+}
+
+/// The header of a prepacked file lists exactly the rule's tensors, in the
+/// rule's order (layout version 2), each with the rule's stored length and
+/// dtype: one pass over the header beside the rule, nothing allocated.
+fn check_packed_entries(header: &Header<'_>, cfg: &ModelConfig, winograd: bool) -> Result<(), LoadError> {
+    let mut rule = PackedIter::new(cfg, winograd);
+    header.for_each_tensor(|entry| {
+        let Some(spec) = rule.next_spec()? else {
+            return Err(LoadError::UnexpectedTensor { name: name(entry.name) });
+        };
+        if entry.name != spec.name.as_str() {
+            // Out of the rule's order: a tensor the rule has later (this
+            // one is then missing here), or one it does not have at all.
+            let mut ahead = rule.clone();
+            while let Some(later) = ahead.next_spec()? {
+                if later.name.as_str() == entry.name {
+                    return Err(LoadError::MissingTensor { name: spec.name });
+                }
+            }
+            return Err(LoadError::UnexpectedTensor { name: name(entry.name) });
+        }
+        packed::check_entry(&spec, &entry)
+    })?;
+    match rule.next_spec()? {
+        Some(s) => Err(LoadError::MissingTensor { name: s.name }),
+        None => Ok(()),
+    }
+}
+
+#[cfg(not(feature = "alloc"))]
+fn read_plain<'f>(_: &'f [u8], _: &Header<'f>, _: ModelConfig) -> Result<(ModelConfig, TensorStore<'f, 'f>), LoadError> {
+    Err(LoadError::Metadata {
+        what: "a plain (not prepacked) weight file needs the `alloc` feature: prepack it (gaze-detr-convert prepack)",
+    })
+}
+
+/// A plain file: every tensor checked against the table, decoded when the
+/// loaders take it.
+#[cfg(feature = "alloc")]
+fn read_plain<'f>(
+    bytes: &'f [u8],
+    header: &Header<'f>,
+    cfg: ModelConfig,
+) -> Result<(ModelConfig, TensorStore<'f, 'f>), LoadError> {
+    let st = SafeTensors::deserialize(bytes).map_err(|_| LoadError::Safetensors {
+        reason: "malformed header (JSON, offsets or sizes do not match the bytes)",
+    })?;
     let specs = format::tensor_specs(&cfg);
     // Anything in the file that the configuration does not use is an error
     // (never silently ignored).
@@ -540,8 +640,11 @@ pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore<'_, '_>), L
         WeightDtype::F16 => (Dtype::F16, "F16"),
     };
     // f16 files: the per-tensor exponents, in spec order (absent: plain half).
-    let exponents = match (cfg.dtype, md.get(format::META_F16_EXPONENTS)) {
-        (WeightDtype::F16, Some(j)) => format::parse_f16_exponents(j, specs.len())?,
+    let exponents = match (cfg.dtype, header.meta(format::META_F16_EXPONENTS)) {
+        (WeightDtype::F16, Some(j)) => {
+            let mut buf = alloc::vec![0u8; j.raw().len()];
+            format::parse_f16_exponents(j.unescape(&mut buf)?, specs.len())?
+        }
         (WeightDtype::F32, Some(_)) => {
             return Err(LoadError::Metadata { what: "gaze_detr.f16_exponents in an f32 file" })
         }
@@ -605,6 +708,7 @@ pub(crate) fn all_finite(bytes: &[u8], dtype: WeightDtype) -> bool {
 /// Little-endian bytes to f32 (f16 widened and scaled by `2^-e`, both
 /// exact), allocated fallibly. `Ok(None)` if the byte length does not
 /// match `n` elements.
+#[cfg(feature = "alloc")]
 fn decode(bytes: &[u8], dtype: WeightDtype, n: usize, e: i32) -> Result<Option<Vec<f32>>, LoadError> {
     let width = match dtype {
         WeightDtype::F32 => 4,
@@ -633,11 +737,12 @@ fn decode(bytes: &[u8], dtype: WeightDtype, n: usize, e: i32) -> Result<Option<V
 }
 
 /// IEEE half to single, exact (subnormals, inf and NaN included).
+#[cfg(feature = "alloc")]
 pub(crate) fn f16_to_f32(h: u16) -> f32 {
     half::f16::from_bits(h).to_f32()
 }
 
-#[cfg(test)]
+#[cfg(all(test, feature = "alloc"))]
 mod tests {
     use super::f16_to_f32;
 

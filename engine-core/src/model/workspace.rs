@@ -119,6 +119,7 @@ macro_rules! buffers {
             }
 
             /// Every buffer, allocated and zeroed.
+            #[cfg(feature = "alloc")]
             fn alloc(&self) -> Buffers<'static> {
                 Buffers {
                     $( $f: Mem::zeroed(self.$f), )+
@@ -292,6 +293,7 @@ pub struct Workspace<'m> {
     pub(crate) lens: Lens,
 }
 
+#[cfg(feature = "alloc")]
 impl Workspace<'static> {
     /// Plan and allocate every buffer for `model`, for one thread.
     pub fn new(model: &Model) -> Self {
