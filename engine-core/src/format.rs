@@ -36,6 +36,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::LoadError;
 
+pub mod header;
 pub mod packed;
 
 /// Value of the `gaze_detr.format` metadata key.
