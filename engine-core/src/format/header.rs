@@ -824,7 +824,10 @@ mod tests {
         file_padded(json, 0, data)
     }
 
-    fn entries(h: &Header<'_>) -> Vec<(String, String, Vec<usize>, [usize; 2], usize)> {
+    /// Name, dtype, shape, offsets and data length of each entry.
+    type Row = (String, String, Vec<usize>, [usize; 2], usize);
+
+    fn entries(h: &Header<'_>) -> Vec<Row> {
         let mut v = Vec::new();
         h.for_each_tensor(|t| {
             v.push((t.name.into(), t.dtype.into(), t.shape.to_vec(), t.offsets, t.data.len()));
@@ -872,7 +875,11 @@ mod tests {
         );
         // Each entry's data is the file's bytes in place.
         let mut ptrs = Vec::new();
-        h.for_each_tensor(|t| Ok(ptrs.push(t.data.as_ptr()))).unwrap();
+        h.for_each_tensor(|t| {
+            ptrs.push(t.data.as_ptr());
+            Ok(())
+        })
+        .unwrap();
         assert_eq!(ptrs, [bytes[h.data_start()..].as_ptr(), bytes[h.data_start() + 8..].as_ptr()]);
         assert_eq!(h.data()[8..], [8u8, 9, 10]);
     }
@@ -1102,7 +1109,11 @@ mod tests {
                 b[i] = c;
                 if let Ok(h) = Header::parse(&b) {
                     let mut n = 0;
-                    h.for_each_tensor(|_| Ok(n += 1)).unwrap();
+                    h.for_each_tensor(|_| {
+                        n += 1;
+                        Ok(())
+                    })
+                    .unwrap();
                     assert_eq!(n, h.tensor_count());
                     if let Some(v) = h.meta("k\"") {
                         let _ = v.unescape(&mut [0u8; 8]);
