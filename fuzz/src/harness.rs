@@ -4,7 +4,7 @@
 //! call these functions, and `golden-tests/tests/fuzz_regressions.rs`
 //! includes this file (`#[path]`) to replay every committed crash input on
 //! stable, without a fuzzer. It therefore depends only on crates both have:
-//! `engine-core`, `converters`, `safetensors`.
+//! `engine-core`, `converters`, `safetensors`, `serde`, `serde_json`.
 //!
 //! Every function must return normally for every input. A panic (including
 //! a failed `assert!` below, an arithmetic overflow, an out-of-bounds
@@ -14,7 +14,10 @@ use std::sync::{Mutex, OnceLock};
 
 use converters::pth::{self, PthLimits, Select};
 use converters::{ConvertOptions, InputKind};
+use engine_core::format::header::Header;
+use engine_core::format::limits;
 use engine_core::{infer, Frame, InferError, Model, Output, Pixels, Workspace};
+use safetensors::SafeTensors;
 
 /// The tiny M0 (plain DINO) and M4 (all modules) golden checkpoints, as
 /// plain DINO state dicts in safetensors.
@@ -81,11 +84,143 @@ fn aligned_copy(data: &[u8], shift: usize) -> (Vec<u8>, usize) {
 /// The same bytes 4 bytes off the boundary must never load as a prepacked
 /// model (they may load as a plain file, which is read at any alignment).
 pub fn prepacked(data: &[u8]) {
+    header(data);
     let (buf, start) = aligned_copy(data, 0);
     run_loaded(&buf[start..start + data.len()]);
     let (buf, start) = aligned_copy(data, 4);
     if let Ok(m) = Model::from_bytes(&buf[start..start + data.len()]) {
         assert!(!m.is_prepacked(), "a prepacked model loaded from misaligned bytes");
+    }
+}
+
+/// `format::header::Header` against the `safetensors` crate on the same
+/// bytes (part of target `prepacked`). Parsing never panics; when both
+/// accept, they agree on every tensor (name, dtype, shape, data slice in
+/// place) and every metadata value; when the crate accepts a header whose
+/// entries tile the data section in JSON order, ours must accept too,
+/// unless one of its documented stricter rules applies (module docs of
+/// `format::header`: escaped names or dtypes, fields other than the three,
+/// more than 8 dimensions, the tensor-count and header-size caps). JSON
+/// order and those rules are read here with `serde_json`, independently
+/// of both parsers.
+pub fn header(data: &[u8]) {
+    let ours = Header::parse(data);
+    let Ok(st) = SafeTensors::deserialize(data) else {
+        return;
+    };
+    let (_, md) = SafeTensors::read_metadata(data).unwrap_or_else(|e| panic!("deserialize accepted, read_metadata: {e}"));
+    let n = u64::from_le_bytes(data[..8].try_into().unwrap()) as usize;
+    let data_len = data.len() - 8 - n;
+    let order = HeaderOrder::read(&data[8..8 + n]).unwrap_or_else(|e| panic!("the crate accepted, serde_json: {e}"));
+    let tiles = order.offsets.iter().try_fold(0, |end, &(b, e)| (b == end).then_some(e)) == Some(data_len);
+    let h = match ours {
+        Ok(h) => h,
+        Err(e) if order.stricter || !tiles => {
+            let _ = e;
+            return;
+        }
+        Err(e) => panic!("the safetensors crate accepts a header whose tensors tile the data in order; ours: {e}"),
+    };
+    assert_eq!(h.tensor_count(), order.offsets.len(), "tensor entries");
+    assert_eq!(h.contiguous_in_order(), tiles, "contiguity in JSON order");
+    // Repeated names: the crate keeps the last, so does this map.
+    let mut entries = std::collections::HashMap::new();
+    h.for_each_tensor(|t| {
+        entries.insert(t.name, t);
+        Ok(())
+    })
+    .unwrap_or_else(|e| panic!("for_each_tensor after parse: {e}"));
+    assert_eq!(entries.len(), st.len(), "tensor names");
+    for (name, view) in st.tensors() {
+        let t = entries.get(name.as_str()).unwrap_or_else(|| panic!("tensor {name:?} only in the crate's reading"));
+        assert_eq!(t.dtype, format!("{:?}", view.dtype()), "{name}: dtype");
+        assert_eq!(t.shape.as_slice(), view.shape(), "{name}: shape");
+        assert_eq!((t.data.as_ptr(), t.data.len()), (view.data().as_ptr(), view.data().len()), "{name}: data");
+    }
+    let mut buf = vec![0u8; n];
+    for (k, v) in md.metadata().iter().flatten() {
+        let ours = h.meta(k).unwrap_or_else(|| panic!("metadata {k:?} only in the crate's reading"));
+        assert_eq!(ours.unescape(&mut buf).map_err(|e| e.to_string()).as_deref(), Ok(v.as_str()), "metadata {k:?}");
+        assert!(ours.eq_str(v), "metadata {k:?}: eq_str");
+    }
+    if md.metadata().is_none() {
+        assert!(h.meta("").is_none() && h.meta("gaze_detr.format").is_none(), "metadata only in ours");
+    }
+}
+
+/// A header as `serde_json` reads it: every tensor entry's offsets in JSON
+/// order, and whether a rule where `format::header` is documented to be
+/// stricter than the crate applies.
+#[derive(Default)]
+struct HeaderOrder {
+    offsets: Vec<(usize, usize)>,
+    stricter: bool,
+}
+
+impl HeaderOrder {
+    fn read(json: &[u8]) -> Result<Self, serde_json::Error> {
+        use serde::de::Deserializer as _;
+        let mut order = Self { stricter: json.len() > limits::MAX_HEADER_BYTES, ..Self::default() };
+        serde_json::Deserializer::from_slice(json).deserialize_map(OrderVisitor(&mut order))?;
+        order.stricter |= order.offsets.len() > limits::MAX_TENSORS;
+        Ok(order)
+    }
+}
+
+/// A string and whether it was written with escapes (serde_json hands an
+/// unescaped string out borrowed, an escaped one from its scratch buffer).
+#[derive(PartialEq, Eq, Hash)]
+struct Text(String, bool);
+
+impl<'de> serde::Deserialize<'de> for Text {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl<'de> serde::de::Visitor<'de> for V {
+            type Value = Text;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str("a string")
+            }
+            fn visit_borrowed_str<E>(self, s: &'de str) -> Result<Text, E> {
+                Ok(Text(s.to_owned(), false))
+            }
+            fn visit_str<E>(self, s: &str) -> Result<Text, E> {
+                Ok(Text(s.to_owned(), true))
+            }
+        }
+        d.deserialize_str(V)
+    }
+}
+
+struct OrderVisitor<'o>(&'o mut HeaderOrder);
+
+impl<'de> serde::de::Visitor<'de> for OrderVisitor<'_> {
+    type Value = ();
+    fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("a header object")
+    }
+    fn visit_map<A: serde::de::MapAccess<'de>>(self, mut map: A) -> Result<(), A::Error> {
+        use serde::de::IgnoredAny;
+        while let Some(Text(key, escaped)) = map.next_key::<Text>()? {
+            if key == "__metadata__" {
+                self.0.stricter |= escaped;
+                map.next_value::<IgnoredAny>()?;
+                continue;
+            }
+            self.0.stricter |= escaped;
+            let mut offsets = None;
+            let entry: std::collections::HashMap<Text, serde_json::Value> = map.next_value()?;
+            for (Text(field, escaped), v) in entry {
+                match field.as_str() {
+                    "data_offsets" => offsets = serde_json::from_value::<(usize, usize)>(v).ok(),
+                    "shape" => self.0.stricter |= v.as_array().is_some_and(|a| a.len() > 8),
+                    "dtype" => self.0.stricter |= serde_json::from_value::<Text>(v).map_or(true, |t| t.1),
+                    _ => self.0.stricter = true,
+                }
+                self.0.stricter |= escaped;
+            }
+            self.0.offsets.push(offsets.unwrap_or((usize::MAX, usize::MAX)));
+        }
+        Ok(())
     }
 }
 
