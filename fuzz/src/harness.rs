@@ -207,19 +207,44 @@ impl<'de> serde::de::Visitor<'de> for OrderVisitor<'_> {
                 continue;
             }
             self.0.stricter |= escaped;
-            let mut offsets = None;
-            let entry: std::collections::HashMap<Text, serde_json::Value> = map.next_value()?;
-            for (Text(field, escaped), v) in entry {
-                match field.as_str() {
-                    "data_offsets" => offsets = serde_json::from_value::<(usize, usize)>(v).ok(),
-                    "shape" => self.0.stricter |= v.as_array().is_some_and(|a| a.len() > 8),
-                    "dtype" => self.0.stricter |= serde_json::from_value::<Text>(v).map_or(true, |t| t.1),
-                    _ => self.0.stricter = true,
-                }
-                self.0.stricter |= escaped;
-            }
-            self.0.offsets.push(offsets.unwrap_or((usize::MAX, usize::MAX)));
+            map.next_value_seed(EntryVisitor(&mut *self.0))?;
         }
+        Ok(())
+    }
+}
+
+/// One tensor entry: its offsets, and whether it breaks a stricter rule.
+/// Typed reads throughout (a `serde_json::Value` would lose whether a
+/// string had escapes); the crate accepted the header, so they succeed.
+struct EntryVisitor<'o>(&'o mut HeaderOrder);
+
+impl<'de> serde::de::DeserializeSeed<'de> for EntryVisitor<'_> {
+    type Value = ();
+    fn deserialize<D: serde::Deserializer<'de>>(self, d: D) -> Result<(), D::Error> {
+        d.deserialize_map(self)
+    }
+}
+
+impl<'de> serde::de::Visitor<'de> for EntryVisitor<'_> {
+    type Value = ();
+    fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("a tensor entry")
+    }
+    fn visit_map<A: serde::de::MapAccess<'de>>(self, mut map: A) -> Result<(), A::Error> {
+        let mut offsets = (usize::MAX, usize::MAX);
+        while let Some(Text(field, escaped)) = map.next_key::<Text>()? {
+            self.0.stricter |= escaped;
+            match field.as_str() {
+                "data_offsets" => offsets = map.next_value()?,
+                "shape" => self.0.stricter |= map.next_value::<Vec<usize>>()?.len() > 8,
+                "dtype" => self.0.stricter |= map.next_value::<Text>()?.1,
+                _ => {
+                    self.0.stricter = true;
+                    map.next_value::<serde::de::IgnoredAny>()?;
+                }
+            }
+        }
+        self.0.offsets.push(offsets);
         Ok(())
     }
 }

@@ -172,9 +172,7 @@ impl<'a> Header<'a> {
         let json = core::str::from_utf8(json).map_err(|_| LoadError::Safetensors { reason: NOT_UTF8 })?;
         let mut walk = Walk::new(json, data, None);
         walk.run()?;
-        if walk.tensors > 0 || !data.is_empty() {
-            walk.contiguous &= walk.prev_end == data.len();
-        }
+        walk.contiguous &= walk.prev_end == data.len();
         let meta = match walk.meta_keys {
             Some((first, last)) => Some(object_span(json, first, last).ok_or(LoadError::Safetensors { reason: INTERNAL })?),
             None => None,
