@@ -105,6 +105,24 @@ pub fn prepacked(data: &[u8]) {
 /// of both parsers.
 pub fn header(data: &[u8]) {
     let ours = Header::parse(data);
+    if let Ok(h) = &ours {
+        // Whatever the crate says: the walk agrees with parse, and a
+        // metadata value's unescaping and comparison agree.
+        let mut count = 0;
+        h.for_each_tensor(|_| {
+            count += 1;
+            Ok(())
+        })
+        .unwrap_or_else(|e| panic!("for_each_tensor after parse: {e}"));
+        assert_eq!(count, h.tensor_count(), "for_each_tensor and tensor_count");
+        let mut buf = vec![0u8; data.len()];
+        for key in ["gaze_detr.format", "gaze_detr.config", "gaze_detr.layout", ""] {
+            if let Some(v) = h.meta(key) {
+                let s = v.unescape(&mut buf).unwrap_or_else(|e| panic!("a checked metadata value: {e}"));
+                assert!(v.eq_str(s), "unescape and eq_str disagree on {key:?}");
+            }
+        }
+    }
     let Ok(st) = SafeTensors::deserialize(data) else {
         return;
     };
@@ -115,10 +133,7 @@ pub fn header(data: &[u8]) {
     let tiles = order.offsets.iter().try_fold(0, |end, &(b, e)| (b == end).then_some(e)) == Some(data_len);
     let h = match ours {
         Ok(h) => h,
-        Err(e) if order.stricter || !tiles => {
-            let _ = e;
-            return;
-        }
+        Err(_) if order.stricter || !tiles => return,
         Err(e) => panic!("the safetensors crate accepts a header whose tensors tile the data in order; ours: {e}"),
     };
     assert_eq!(h.tensor_count(), order.offsets.len(), "tensor entries");
