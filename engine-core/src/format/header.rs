@@ -733,7 +733,6 @@ mod write {
     /// the data section starts on a multiple of `align` (>= 1). Names and
     /// dtypes must need no JSON escapes ([`super::Header::parse`] rejects
     /// escaped ones); metadata strings are escaped as needed.
-    #[allow(clippy::type_complexity, reason = "the tuple is the entry as written, documented above")]
     pub fn write_header(
         meta: &[(&str, &str)],
         tensors: &[(&str, &str, &[usize], [usize; 2])],
