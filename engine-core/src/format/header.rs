@@ -99,8 +99,10 @@ pub struct Header<'a> {
 }
 
 /// A JSON string of the header as written: the text between the quotes,
-/// escapes kept (checked well-formed).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// escapes kept (checked well-formed). Compare it with
+/// [`JsonStr::eq_str`]: two spellings of one string (`"\u0041"`, `"A"`)
+/// are equal.
+#[derive(Clone, Copy, Debug)]
 pub struct JsonStr<'a> {
     raw: &'a str,
 }
