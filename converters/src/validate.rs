@@ -77,7 +77,8 @@ fn check(bytes: &[u8], values: bool) -> Result<ConvertedFile, ConvertError> {
     if !extra.is_empty() {
         return Err(invalid(format!("tensors not part of this model: {}", list(&extra))));
     }
-    let missing: Vec<String> = specs.iter().filter(|s| st.tensor(&s.name).is_err()).map(|s| s.name.to_string()).collect();
+    let missing: Vec<String> =
+        specs.iter().filter(|s| st.tensor(&s.name).is_err()).map(|s| s.name.to_string()).collect();
     if !missing.is_empty() {
         return Err(invalid(format!("missing tensors: {}", list(&missing))));
     }

@@ -371,7 +371,11 @@ impl ModelConfig {
         }
         let blocks: usize = self.backbone_blocks.iter().sum();
         if blocks > MAX_BACKBONE_BLOCKS {
-            return Err(LoadError::Limit { what: "ResNet blocks (all stages)", value: blocks, limit: MAX_BACKBONE_BLOCKS });
+            return Err(LoadError::Limit {
+                what: "ResNet blocks (all stages)",
+                value: blocks,
+                limit: MAX_BACKBONE_BLOCKS,
+            });
         }
         if !self.d_model.is_multiple_of(self.nheads) {
             return bad("d_model must be a multiple of nheads");

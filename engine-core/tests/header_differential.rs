@@ -16,7 +16,11 @@ fn committed_files() -> Vec<PathBuf> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
     let out = Command::new("git").arg("-C").arg(root).args(["ls-files", "-z", "*.safetensors"]).output().unwrap();
     assert!(out.status.success(), "git ls-files failed");
-    out.stdout.split(|&b| b == 0).filter(|p| !p.is_empty()).map(|p| root.join(std::str::from_utf8(p).unwrap())).collect()
+    out.stdout
+        .split(|&b| b == 0)
+        .filter(|p| !p.is_empty())
+        .map(|p| root.join(std::str::from_utf8(p).unwrap()))
+        .collect()
 }
 
 #[test]
@@ -49,7 +53,8 @@ fn every_committed_file_reads_as_the_safetensors_crate_reads_it() {
             .collect();
         by_place.sort();
         let mut end = 0;
-        let tiles = by_place.iter().all(|&(_, (b, e))| std::mem::replace(&mut end, e) == b) && end == bytes.len() - 8 - n;
+        let tiles =
+            by_place.iter().all(|&(_, (b, e))| std::mem::replace(&mut end, e) == b) && end == bytes.len() - 8 - n;
         assert_eq!(h.contiguous_in_order(), tiles, "{name}");
         contiguous += usize::from(tiles);
         let mut seen = 0;
@@ -70,7 +75,9 @@ fn every_committed_file_reads_as_the_safetensors_crate_reads_it() {
         // reference for every value after unescaping.
         let json: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
         let want: HashMap<String, String> = match json.get("__metadata__") {
-            Some(m) => m.as_object().unwrap().iter().map(|(k, v)| (k.clone(), v.as_str().unwrap().to_owned())).collect(),
+            Some(m) => {
+                m.as_object().unwrap().iter().map(|(k, v)| (k.clone(), v.as_str().unwrap().to_owned())).collect()
+            }
             None => HashMap::new(),
         };
         let (_, md) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();

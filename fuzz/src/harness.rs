@@ -126,7 +126,8 @@ pub fn header(data: &[u8]) {
     let Ok(st) = SafeTensors::deserialize(data) else {
         return;
     };
-    let (_, md) = SafeTensors::read_metadata(data).unwrap_or_else(|e| panic!("deserialize accepted, read_metadata: {e}"));
+    let (_, md) =
+        SafeTensors::read_metadata(data).unwrap_or_else(|e| panic!("deserialize accepted, read_metadata: {e}"));
     let n = u64::from_le_bytes(data[..8].try_into().unwrap()) as usize;
     let data_len = data.len() - 8 - n;
     let order = HeaderOrder::read(&data[8..8 + n]).unwrap_or_else(|e| panic!("the crate accepted, serde_json: {e}"));

@@ -176,7 +176,9 @@ impl<'a> Header<'a> {
         walk.run()?;
         walk.contiguous &= walk.prev_end == data.len();
         let meta = match walk.meta_keys {
-            Some((first, last)) => Some(object_span(json, first, last).ok_or(LoadError::Safetensors { reason: INTERNAL })?),
+            Some((first, last)) => {
+                Some(object_span(json, first, last).ok_or(LoadError::Safetensors { reason: INTERNAL })?)
+            }
             None => None,
         };
         Ok(Self { json, data, data_start, tensors: walk.tensors, contiguous: walk.contiguous, meta })
@@ -349,7 +351,13 @@ impl<'a, 'f> Walk<'a, 'f> {
     }
 
     /// Check one entry's fields against the data section; hand it out.
-    fn entry<E: de::Error>(&mut self, name: &'a str, dtype: &'a str, shape: Dims, offsets: [usize; 2]) -> Result<(), E> {
+    fn entry<E: de::Error>(
+        &mut self,
+        name: &'a str,
+        dtype: &'a str,
+        shape: Dims,
+        offsets: [usize; 2],
+    ) -> Result<(), E> {
         let [begin, end] = offsets;
         if begin > end {
             return Err(self.fail(LoadError::Safetensors { reason: REVERSED }));
@@ -470,7 +478,8 @@ impl<'a> Visitor<'a> for Meta<'_, 'a, '_> {
             walk.at = At::Meta;
             checked(walk, value)?;
             if first.is_none() {
-                first = Some(walk.offset_of(key).ok_or_else(|| walk.fail(LoadError::Safetensors { reason: INTERNAL }))?);
+                first =
+                    Some(walk.offset_of(key).ok_or_else(|| walk.fail(LoadError::Safetensors { reason: INTERNAL }))?);
             }
             let end = walk.offset_of(value).and_then(|o| o.checked_add(value.len()));
             last = Some(end.ok_or_else(|| walk.fail(LoadError::Safetensors { reason: INTERNAL }))?);
@@ -1038,7 +1047,10 @@ mod tests {
             (format!(r#"{{"t":{}"#, deep(r#"{"t":"#, 100_000)), st(UNKNOWN_FIELD)),
             (format!(r#"{{"t":{{"shape":{}"#, deep("[", 100_000)), st(SHAPE)),
             (format!(r#"{{"t":{{"data_offsets":{}"#, deep("[", 100_000)), st(OFFSETS)),
-            (format!(r#"{{"__metadata__":{{"k":{}"#, deep("{\"k\":", 100_000)), LoadError::Metadata { what: META_VALUE }),
+            (
+                format!(r#"{{"__metadata__":{{"k":{}"#, deep("{\"k\":", 100_000)),
+                LoadError::Metadata { what: META_VALUE },
+            ),
             (format!(r#"{{"__metadata__":{}"#, deep("[", 100_000)), LoadError::Metadata { what: META_NOT_OBJECT }),
         ];
         for (json, want) in cases {
@@ -1130,7 +1142,11 @@ mod tests {
         let meta = [("gaze_detr.format", "gaze-detr-weights"), ("gaze_detr.config", cfg), ("x\"y", "")];
         let shapes: [&[usize]; 3] = [&[2, 3], &[], &[4]];
         // Out of name order, as a prepacked file lays them out.
-        let tensors = [("z.w", "F32", shapes[0], [0, 24]), ("a.b", "F32", shapes[1], [24, 28]), ("m", "F16", shapes[2], [28, 36])];
+        let tensors = [
+            ("z.w", "F32", shapes[0], [0, 24]),
+            ("a.b", "F32", shapes[1], [24, 28]),
+            ("m", "F16", shapes[2], [28, 36]),
+        ];
         for align in [1, 8, 64, 4096] {
             let mut bytes = write_header(&meta, &tensors, align).unwrap();
             assert_eq!(bytes.len() % align, 0, "align {align}");

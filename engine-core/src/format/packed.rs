@@ -166,7 +166,8 @@ impl Layout {
         while let Some(s) = it.next_spec()? {
             if let (Role::Conv { stride, pad }, &[_, c_in, k, _]) = (s.role, s.shape.as_slice()) {
                 if self.winograd && winograd_eligible(c_in, k, stride, pad, cfg.dtype) {
-                    v.push(s.name).map_err(|_| LoadError::Layout { what: "more Winograd convolutions than MAX_WINOGRAD" })?;
+                    v.push(s.name)
+                        .map_err(|_| LoadError::Layout { what: "more Winograd convolutions than MAX_WINOGRAD" })?;
                 }
             }
         }
@@ -223,7 +224,8 @@ impl Layout {
             winograd: l.winograd,
         };
         let rule = layout.winograd_tensors(cfg)?;
-        if rule.len() != l.winograd_tensors.len() || rule.iter().zip(&l.winograd_tensors).any(|(r, n)| r.as_str() != *n) {
+        if rule.len() != l.winograd_tensors.len() || rule.iter().zip(&l.winograd_tensors).any(|(r, n)| r.as_str() != *n)
+        {
             return bad("winograd_tensors differs from the convolutions that get Winograd filters");
         }
         Ok(layout)
@@ -344,7 +346,12 @@ impl Out<'_> {
 /// The prepacked tensors of one group of the table (`specs`), in the order
 /// the model's loaders take them. Errors only on a table that breaks its
 /// own role rules (an internal inconsistency).
-fn packed_group(cfg: &ModelConfig, winograd: bool, specs: &[TensorSpec], out: &mut PackedGroup) -> Result<(), LoadError> {
+fn packed_group(
+    cfg: &ModelConfig,
+    winograd: bool,
+    specs: &[TensorSpec],
+    out: &mut PackedGroup,
+) -> Result<(), LoadError> {
     out.clear();
     let half = cfg.dtype == WeightDtype::F16;
     let mut o = Out { v: out, half, overflow: false };
@@ -490,7 +497,11 @@ pub(crate) struct Item<'a> {
 pub(crate) fn check_entry(spec: &PackedSpec, entry: &TensorEntry<'_>) -> Result<(), LoadError> {
     let stored = spec.stored()?;
     if entry.shape.as_slice() != [stored] {
-        return Err(LoadError::Shape { name: spec.name.clone(), expected: dims(&[stored]), found: entry.shape.clone() });
+        return Err(LoadError::Shape {
+            name: spec.name.clone(),
+            expected: dims(&[stored]),
+            found: entry.shape.clone(),
+        });
     }
     let want = spec.dtype_name();
     if entry.dtype != want {
@@ -560,9 +571,11 @@ pub fn write(cfg: &ModelConfig, layout: &Layout, payloads: &[Vec<u8>]) -> Result
         (META_LAYOUT, layout_json.as_str()),
     ];
     let mut entries = Vec::new();
-    entries.try_reserve_exact(specs.len()).map_err(|_| LoadError::OutOfMemory { bytes: specs.len() * 64 })?;
+    entries
+        .try_reserve_exact(specs.len())
+        .map_err(|_| LoadError::OutOfMemory { bytes: specs.len().saturating_mul(64) })?;
     let mut lens = Vec::new();
-    lens.try_reserve_exact(specs.len()).map_err(|_| LoadError::OutOfMemory { bytes: specs.len() * 8 })?;
+    lens.try_reserve_exact(specs.len()).map_err(|_| LoadError::OutOfMemory { bytes: specs.len().saturating_mul(8) })?;
     let mut off = 0usize;
     for (spec, p) in specs.iter().zip(payloads) {
         let pay = spec.payload()?.checked_mul(spec.elem_bytes()).ok_or_else(overflow)?;
@@ -599,9 +612,9 @@ mod tests {
     #![allow(clippy::unwrap_used, clippy::panic, clippy::indexing_slicing, clippy::arithmetic_side_effects)] // tests
 
     use super::*;
+    use crate::format::{ModelConfig, Modules};
     use alloc::format;
     use alloc::string::ToString;
-    use crate::format::{ModelConfig, Modules};
 
     fn paper() -> ModelConfig {
         ModelConfig::paper(Modules { priority_head: true, rpfm: true, paqi: true })

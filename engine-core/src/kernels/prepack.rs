@@ -75,10 +75,7 @@ enum Store<'a> {
     /// A prepacked file's panels, borrowed.
     F32Ref(&'a [f32]),
     /// `value = half * scale`.
-    F16 {
-        bits: Buf<'a, u16>,
-        scales: Buf<'a, f32>,
-    },
+    F16 { bits: Buf<'a, u16>, scales: Buf<'a, f32> },
 }
 
 /// The stored values of a packed operand, as they lie in memory (what a

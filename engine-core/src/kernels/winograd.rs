@@ -39,11 +39,11 @@ use alloc::vec::Vec;
 use super::exec::Exec;
 use super::micro::NR;
 use super::packed::{gemm_batch, AOp, BOp, Bias, Epilogue, PackedA};
+use super::prepack::StoreView;
 #[cfg(feature = "alloc")]
 use super::prepack::{try_collect, try_zeroed};
-use super::prepack::StoreView;
-use crate::mem::Buf;
 use super::{exact, mul, KernelError};
+use crate::mem::Buf;
 
 /// Transformed 3x3 filters: `U_xi` `[c_out, c_in]` for `xi < 16`, packed
 /// as GEMM `A` operands (built at load, or borrowed from a prepacked file:
@@ -95,9 +95,7 @@ impl<'a> Winograd3x3<'a> {
     /// values.
     pub fn from_packed(u: &'a [f32], c_out: usize, c_in: usize) -> Result<Self, KernelError> {
         const K: &str = "Winograd3x3::from_packed";
-        let one = PackedA::packed_len(c_out, c_in)?;
         exact(K, "u (16 packings)", Self::packed_len(c_out, c_in)?, u.len())?;
-        let _ = one;
         Ok(Self { u: Buf::Borrowed(u), c_out, c_in })
     }
 

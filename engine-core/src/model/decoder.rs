@@ -10,7 +10,6 @@
 //! The final heads read the normed hs with the reference *before* the last
 //! layer (DINO's `outputs_coord_list`), which differs from ref' above.
 
-
 use super::deformable_attention::{AttnBufs, DeformableAttention, Refs};
 use super::encoder::attention_plan;
 use super::layers::{Linear, Mlp, Norm};

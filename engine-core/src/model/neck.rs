@@ -4,7 +4,6 @@
 //! unmodulated level 0 (spec section 2) and RPFM on every level (section 3),
 //! and the flattening of the levels into the encoder's `[S, d]` tokens.
 
-
 use super::layers::{Conv, Norm};
 use super::position::PositionPlan;
 use super::priority_head::{PriorityBufs, PriorityHead};

@@ -122,6 +122,9 @@ impl<'w> PositionPlan<'w> {
     /// The tables for levels of `shapes` (at most [`MAX_LEVELS`]), the
     /// position table computed from the level embedding or given (a
     /// prepacked file's, checked `[S, d]`).
+    // Without `alloc` only a prepacked file's table is taken (the level
+    // embedding's inputs stay unused).
+    #[cfg_attr(not(feature = "alloc"), allow(unused_variables))]
     pub(crate) fn build(
         shapes: &[(usize, usize)],
         d: usize,
@@ -147,7 +150,6 @@ impl<'w> PositionPlan<'w> {
                 let le = level_embed.get(l * d..(l + 1) * d).unwrap_or(&[]);
                 sine_embed_level(h, w, npf, f64::from(temperature), le, &mut pos);
             }
-            let _ = (l, npf, temperature);
         }
         let pos = match src {
             #[cfg(feature = "alloc")]

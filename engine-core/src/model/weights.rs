@@ -542,7 +542,11 @@ pub(crate) fn read(bytes: &[u8]) -> Result<(ModelConfig, TensorStore<'_, '_>), L
     let mut buf = [0u8; MAX_CONFIG_JSON];
     let cfg = format::parse_config(cfg_json.unescape(&mut buf)?)?;
     if header.tensor_count() > limits::MAX_TENSORS {
-        return Err(LoadError::Limit { what: "tensor count", value: header.tensor_count(), limit: limits::MAX_TENSORS });
+        return Err(LoadError::Limit {
+            what: "tensor count",
+            value: header.tensor_count(),
+            limit: limits::MAX_TENSORS,
+        });
     }
     if let Some(l) = header.meta(packed::META_LAYOUT) {
         if cfg!(target_endian = "big") {
@@ -610,7 +614,11 @@ fn check_packed_entries(header: &Header<'_>, cfg: &ModelConfig, winograd: bool) 
 }
 
 #[cfg(not(feature = "alloc"))]
-fn read_plain<'f>(_: &'f [u8], _: &Header<'f>, _: ModelConfig) -> Result<(ModelConfig, TensorStore<'f, 'f>), LoadError> {
+fn read_plain<'f>(
+    _: &'f [u8],
+    _: &Header<'f>,
+    _: ModelConfig,
+) -> Result<(ModelConfig, TensorStore<'f, 'f>), LoadError> {
     Err(LoadError::Metadata {
         what: "a plain (not prepacked) weight file needs the `alloc` feature: prepack it (gaze-detr-convert prepack)",
     })
