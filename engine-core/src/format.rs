@@ -433,7 +433,7 @@ impl ModelConfig {
 #[derive(Clone, Debug, PartialEq)]
 pub struct TensorSpec {
     /// Name in the converted file (fixed capacity: the table is walked
-    /// without an allocator, see [`walk_specs`]).
+    /// without an allocator, see [`SpecIter`]).
     pub name: Name,
     /// Shape, row-major.
     pub shape: Dims,
