@@ -353,3 +353,39 @@ fn tracker_performs_no_heap_allocation() {
     assert!(kinds.iter().all(|&k| k > 0), "events {kinds:?}");
     assert!(t.stats().births_refused > 0);
 }
+
+/// A firmware keeps a frame's detections and peaks after reusing the
+/// workspace for the next frame (issue 17, point 3): the fixed-capacity
+/// copies allocate nothing, hold the best `N` in order, and stay what the
+/// first frame gave while the workspace computes another one.
+#[test]
+fn owned_detections_outlive_the_workspace_and_allocate_nothing() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let c = case("tiny_m4");
+    let bytes = weights(&c);
+    let model = Model::from_bytes(&bytes).unwrap();
+    let first = FramePixels::load(&Case::frame_png_path("thermal8", None).unwrap()).unwrap();
+    let second = FramePixels::load(&Case::frame_png_path("thermal16", None).unwrap()).unwrap();
+    // What the first frame gives, from a workspace of its own.
+    let (want, want_peaks) = {
+        let mut ws = Workspace::new(&model);
+        let out = infer(&model, &mut ws, &first.frame()).unwrap();
+        (out.detections.to_vec(), out.peaks.to_vec())
+    };
+    assert!(want.len() > 3 && want_peaks.len() >= 2, "{} detections, {} peaks", want.len(), want_peaks.len());
+    let mut ws = Workspace::new(&model);
+    infer(&model, &mut ws, &first.frame()).unwrap();
+    ALLOCS.store(0, Ordering::SeqCst);
+    counting(true);
+    let (kept, peaks, all) = {
+        let out = infer(&model, &mut ws, &first.frame()).unwrap();
+        (out.detections_owned::<3>(), out.peaks_owned::<8>(), out.detections_owned::<512>())
+    };
+    counting(false);
+    assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "the owned copies allocated");
+    let other = infer(&model, &mut ws, &second.frame()).unwrap().detections.to_vec();
+    assert_ne!(other, want, "the second frame should give other detections");
+    assert_eq!(kept.as_slice(), &want[..3]);
+    assert_eq!(all.as_slice(), &want[..]);
+    assert_eq!(peaks.as_slice(), &want_peaks[..]);
+}

@@ -172,6 +172,22 @@ pub struct Output<'w> {
     pub temporal_anchors: usize,
 }
 
+impl Output<'_> {
+    /// The best `N` detections (best first) copied into a fixed-capacity
+    /// list the caller keeps after the workspace is reused for the next
+    /// frame: no allocation (issue 17). Beyond `N` the lowest-scoring ones
+    /// are left out; [`detections`](Self::detections)`.len()` says how many
+    /// there were.
+    pub fn detections_owned<const N: usize>(&self) -> heapless::Vec<Detection, N> {
+        self.detections.iter().copied().take(N).collect()
+    }
+
+    /// [`peaks`](Self::peaks) likewise (PAQI's `K` peaks, best first).
+    pub fn peaks_owned<const N: usize>(&self) -> heapless::Vec<Peak, N> {
+        self.peaks.iter().copied().take(N).collect()
+    }
+}
+
 /// A loaded model: configuration, weights and shape-only tables. From a
 /// prepacked file (`format::packed`) it borrows every weight from the
 /// caller's bytes (`'a`); from a plain file it owns them, decoded and
