@@ -241,10 +241,9 @@ impl<'a> Model<'a> {
     pub fn from_bytes_with(bytes: &'a [u8], opts: &LoadOptions) -> Result<Self, LoadError> {
         let (cfg, mut st) = weights::read(bytes)?;
         st.winograd = opts.winograd;
-        let model = Self::load(cfg, &mut st)?;
-        // Every tensor of the file must have been used.
-        st.finish()?;
-        Ok(model)
+        // Returned as it is built: the model is large (fixed-capacity
+        // layer lists), and every copy of it is stack a firmware pays.
+        Self::load(cfg, &mut st)
     }
 
     /// Whether the model borrows its weights from a prepacked file.
@@ -277,11 +276,13 @@ impl<'a> Model<'a> {
         let tgt_embed = st.next_shaped(&[cfg.num_queries, cfg.d_model])?.data;
         let paqi = if cfg.modules.paqi { Some(paqi::Paqi::load(st, &cfg)?) } else { None };
         let decoder = decoder::Decoder::load(st, &cfg)?;
-        let lens = workspace::Lens::default();
-        let mut model =
-            Self { cfg, backbone, backbone_plan, neck, encoder, two_stage, tgt_embed, paqi, decoder, plan, lens };
-        model.lens = workspace::Lens::new(&model);
-        Ok(model)
+        // Every tensor of the file must have been used.
+        st.finish()?;
+        let winograd = backbone.winograd_bytes() + neck.winograd_bytes() > 0;
+        let planned = workspace::Planned { cfg: &cfg, plan: &plan, backbone_plan: &backbone_plan, winograd };
+        let lens = workspace::Lens::new(&planned);
+        // Built where it is returned (no copy of the large struct).
+        Ok(Self { cfg, backbone, backbone_plan, neck, encoder, two_stage, tgt_embed, paqi, decoder, plan, lens })
     }
 }
 
@@ -297,9 +298,7 @@ impl Model<'static> {
             what: "a prepacked file is read in place (Model::from_bytes), not copied into an owned model",
         })?;
         st.winograd = opts.winograd;
-        let model = Model::load(cfg, &mut st)?;
-        st.finish()?;
-        Ok(model)
+        Model::load(cfg, &mut st)
     }
 }
 
@@ -321,7 +320,6 @@ impl Model<'_> {
         st.record = Some(Vec::new());
         let model = Model::load(cfg, &mut st)?;
         let record = st.take_record();
-        st.finish()?;
         let cfg = model.cfg.clone();
         drop(model);
         let layout = crate::format::packed::Layout::new(&cfg, winograd);
@@ -354,10 +352,6 @@ impl Model<'_> {
         }
         let cell = |p: f32, side: f32, n: usize| (libm::floorf(p / side * n as f32) as usize).min(n - 1) as u32;
         Some([cell(y, height, hp), cell(x, width, wp)])
-    }
-
-    fn has_winograd(&self) -> bool {
-        self.winograd_bytes() > 0
     }
 }
 

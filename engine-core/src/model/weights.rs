@@ -495,18 +495,18 @@ impl<'f, 'a> TensorStore<'f, 'a> {
     }
 
     /// Error if anything was not taken.
-    pub(crate) fn finish(self) -> Result<(), LoadError> {
-        match self.src {
+    pub(crate) fn finish(&mut self) -> Result<(), LoadError> {
+        match &mut self.src {
             #[cfg(feature = "alloc")]
-            Src::Plain(t) => match t.into_iter().nth(self.next) {
+            Src::Plain(t) => match t.get(self.next) {
                 Some(t) => Err(LoadError::UnexpectedTensor { name: name(&t.0) }),
                 None => Ok(()),
             },
-            Src::Packed { mut rule, data, off, .. } => {
+            Src::Packed { rule, data, off, .. } => {
                 if let Some(s) = rule.next_spec()? {
                     return Err(LoadError::UnexpectedTensor { name: s.name });
                 }
-                if off != data.len() {
+                if *off != data.len() {
                     return Err(table_error("the model's loaders left prepacked data unread"));
                 }
                 Ok(())

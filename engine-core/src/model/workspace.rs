@@ -11,14 +11,15 @@
 use super::decoder::DecoderScratch;
 use super::encoder::EncoderScratch;
 use super::paqi::{GateStats, Peak};
-use super::position::{write_tables, Tables};
+use super::position::{write_tables, PositionPlan, Tables};
 use super::postprocess::Detection;
 use super::preprocess::Tap;
-use super::resnet::ResNetScratch;
+use super::resnet::{ResNetPlan, ResNetScratch};
 use super::two_stage::TwoStageScratch;
 use super::{layers, Model};
 use crate::error::LoadError;
 use crate::format::limits::MAX_LEVELS;
+use crate::format::ModelConfig;
 use crate::kernels::Scratch;
 use crate::mem::{carved_bytes, Carver, Mem};
 
@@ -41,12 +42,12 @@ pub(crate) struct ArenaPlan {
 }
 
 impl ArenaPlan {
-    pub(crate) fn new(model: &Model) -> Self {
-        let cfg = &model.cfg;
-        let (s, nq) = (model.plan.tokens, cfg.max_queries());
-        let wino = if model.has_winograd() { layers::WINOGRAD_SCRATCH_FLOATS } else { 0 };
+    pub(crate) fn new(m: &Planned<'_>) -> Self {
+        let cfg = m.cfg;
+        let (s, nq) = (m.plan.tokens, cfg.max_queries());
+        let wino = if m.winograd { layers::WINOGRAD_SCRATCH_FLOATS } else { 0 };
         let mut plan = Self {
-            backbone: model.backbone_plan.scratch(wino),
+            backbone: m.backbone_plan.scratch(wino),
             encoder: EncoderScratch::plan(cfg, s, nq, 0),
             two_stage: TwoStageScratch::plan(cfg, s),
             decoder: DecoderScratch::plan(cfg, s, nq),
@@ -203,10 +204,20 @@ buffers! {
     post_i64: i64,
 }
 
+/// What the workspace plan depends on: the configuration, the shape-only
+/// plans of the model and whether it runs Winograd convolutions (passed
+/// apart from the model, which is planned before it is assembled).
+pub(crate) struct Planned<'p> {
+    pub cfg: &'p ModelConfig,
+    pub plan: &'p PositionPlan<'p>,
+    pub backbone_plan: &'p ResNetPlan,
+    pub winograd: bool,
+}
+
 impl Lens {
-    /// The plan for `model`.
-    pub(crate) fn new(model: &Model) -> Self {
-        let cfg = &model.cfg;
+    /// The plan for a model.
+    pub(crate) fn new(model: &Planned<'_>) -> Self {
+        let cfg = model.cfg;
         let d = cfg.d_model;
         let [ih, iw] = cfg.input_size;
         let s = model.plan.tokens;
