@@ -509,7 +509,7 @@ pub(crate) fn check_entry(spec: &PackedSpec, entry: &TensorEntry<'_>) -> Result<
         let _ = found.push_str(entry.dtype.get(..16).unwrap_or("(long)"));
         return Err(LoadError::DType { name: spec.name.clone(), expected: want, found });
     }
-    if stored.checked_mul(spec.elem_bytes()) != Some(entry.data.len()) {
+    if stored_bytes(spec)? != entry.data.len() {
         return Err(LoadError::Layout { what: "a tensor's bytes do not match its stored length" });
     }
     Ok(())
@@ -583,8 +583,7 @@ pub fn write(cfg: &ModelConfig, layout: &Layout, payloads: &[Vec<u8>]) -> Result
             return Err(LoadError::Shape { name: spec.name.clone(), expected: dims(&[pay]), found: dims(&[p.len()]) });
         }
         lens.push([spec.stored()?]);
-        let end =
-            spec.stored()?.checked_mul(spec.elem_bytes()).and_then(|b| b.checked_add(off)).ok_or_else(overflow)?;
+        let end = stored_bytes(spec)?.checked_add(off).ok_or_else(overflow)?;
         entries.push((off, end));
         off = end;
     }
@@ -601,8 +600,7 @@ pub fn write(cfg: &ModelConfig, layout: &Layout, payloads: &[Vec<u8>]) -> Result
     out.extend_from_slice(&head);
     for (spec, p) in specs.iter().zip(payloads) {
         out.extend_from_slice(p);
-        let stored = spec.stored()?.saturating_mul(spec.elem_bytes());
-        out.extend(core::iter::repeat_n(0u8, stored.saturating_sub(p.len())));
+        out.extend(core::iter::repeat_n(0u8, stored_bytes(spec)?.saturating_sub(p.len())));
     }
     Ok(out)
 }
