@@ -16,8 +16,8 @@ output is bit-identical across runs (frames.json records a sha256 of each frame'
 Box convention (spec section 9): pixel-edge coordinates [x0, y0, x1, y1); pixel (x, y) spans
 [x, x+1) x [y, y+1); the box is the bounding box of the pixels where the target's contribution is
 at least 10% of its peak contribution (x1/y1 exclusive). The committed golden-tests/data/frames
-were written under the earlier rule (every pixel the blob changes) and are kept as they are: the
-pixels are identical, only frames.json's target boxes would differ.
+were first written under an earlier rule (every pixel the blob changes); frames.json has since been
+regenerated under this one (the pixels, and their sha256, are unchanged).
 
 Usage: python frames.py --out DIR [--seed N]
 """
