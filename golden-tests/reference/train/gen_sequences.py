@@ -4,13 +4,15 @@
 Builds on ../frames.py (same noise primitives and scene units 0..1, same 16-bit counts
 20000..34000) but renders short video sequences:
 
-  * per sequence: a panorama background (sky with a zenith->horizon gradient, wavy horizon
+  * per sequence: a display polarity (white-hot, or black-hot for a quarter of the sequences),
+    a cloud cover from overcast to clear, a sensor-noise and a fixed-pattern level, and a panorama background (sky with a zenith->horizon gradient, wavy horizon
     at a random height, hills, perspective ground clutter, a warm road, buildings with warm
     windows, trees), a cloud layer that drifts, fixed-pattern noise (column offsets, bad
     columns, per-column gain), a global gain/offset, and a bit depth (8 or 16);
   * per frame: camera motion (smooth pan + jitter, integer crop of the panorama), temporal
     sensor noise, 1-3 UAV targets of 2-20 px (kinds: warm/bright, faint, cold-on-warm)
-    moving smoothly (constant velocity + slow turn; some fast), occluded by trees and
+    moving smoothly (constant velocity + slow turn; some fast), mostly against the sky, a fifth of the
+    warm ones against ground clutter, occluded by trees and
     buildings (foreground occluder mask) and leaving the view, plus distractors (warm birds
     drifting in the sky, hot spots on the ground) that are not annotated;
   * about 3% target-absent frames (forced blank frames plus targets that are out of view).
@@ -25,7 +27,9 @@ The paper's size bins (< 100, 100-400, > 400 px^2) come from `area` in the evalu
 
 Deterministic: numpy PCG64 streams seeded by (seed, split, sequence), no time or OS input.
 
-Usage: python gen_sequences.py --out DIR [--seed N] [--train-seqs 30] [--test-seqs 6] [--frames 20]
+Usage: python gen_sequences.py --out DIR [--seed N] [--train-seqs 60] [--test-seqs 8] [--frames 20]
+(the first demo model, issue 9, was trained on --seed 20261214 --train-seqs 30 --test-seqs 6 of the
+previous version, without polarity, cover, noise-level and ground-target variety)
 Writes DIR/{train,test}/*.png and DIR/{train,test}.json.
 """
 import argparse
@@ -39,7 +43,7 @@ from PIL import Image
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 from frames import bump, fractal, smoothstep, value_noise  # noqa: E402
 
-DEFAULT_SEED = 20261214
+DEFAULT_SEED = 20261218
 H, W = 512, 640
 MARGIN = 56
 COUNTS_LO, COUNTS_HI = 20000, 34000
@@ -129,6 +133,8 @@ def make_targets(rng, n_frames, horizon_frame):
         ang = rng.uniform(0, 2 * np.pi)
         if kind == "cold":  # cold-on-warm: over the (warmer) ground
             cy0 = rng.uniform(min(horizon_frame + 30, H - 40), H - 20)
+        elif rng.random() < 0.2:  # a flying target seen against the ground clutter
+            cy0 = rng.uniform(min(horizon_frame + 10, H - 40), H - 20)
         else:
             cy0 = rng.uniform(20, min(horizon_frame + 20, H - 20))
         cx0 = rng.uniform(20, W - 20)
@@ -155,26 +161,29 @@ def render_sequence(rng, n_frames, bits, absent_frames):
     cv = rng.uniform(-1.5, 1.5)
     cw = pw + int(abs(cv) * n_frames) + 4
     yy, xx = np.mgrid[0:ph, 0:cw].astype(np.float64)
-    cover = rng.uniform(0.35, 0.6)
+    # cloud cover from overcast (low threshold: the fractal is above it almost everywhere) to clear
+    cover = rng.uniform(0.1, 0.9)
     clouds = smoothstep(cover, cover + 0.3, fractal(rng, yy / 28.0, (xx + 0.6 * yy) / 110.0, 4))
-    cloud_amp = rng.uniform(0.05, 0.18)
+    cloud_amp = rng.uniform(0.03, 0.22)
     # camera: smooth pan + jitter
     pan = rng.uniform(-1.2, 1.2, size=2)
     jit = rng.uniform(0, 1.2)
     # fixed-pattern noise, gain, offset
-    cols = 0.008 * rng.standard_normal(W)
+    fpn = rng.uniform(0.3, 2.0)  # fixed-pattern level, from a well-calibrated to a poorly calibrated core
+    cols = fpn * 0.008 * rng.standard_normal(W)
     bad = rng.choice(W, size=5, replace=False)
     cols[bad] += rng.choice([-0.025, 0.025], size=5)
-    rows = 0.002 * rng.standard_normal(H)
-    colgain = 1.0 + 0.01 * rng.standard_normal(W)
+    rows = fpn * 0.002 * rng.standard_normal(H)
+    colgain = 1.0 + fpn * 0.01 * rng.standard_normal(W)
     gain, offset = rng.uniform(0.85, 1.1), rng.uniform(-0.05, 0.08)
-    tnoise = rng.uniform(0.004, 0.012)
+    tnoise = rng.uniform(0.003, 0.02)
+    black_hot = rng.random() < 0.25  # display polarity: black-hot inverts the scene (targets and all)
     oy0 = MARGIN + int(rng.integers(-8, 9))
     horizon_frame = float(np.mean(horizon)) - oy0
     targets = make_targets(rng, n_frames, horizon_frame)
     # distractors: birds in the sky (frame coordinates, moving) and hot spots (panorama, static)
     birds = []
-    for _ in range(int(rng.integers(0, 3))):
+    for _ in range(int(rng.integers(0, 5))):
         birds.append(dict(cx=rng.uniform(0, W), cy=rng.uniform(10, max(horizon_frame - 20, 30)), vx=rng.uniform(-3, 3),
                           vy=rng.uniform(-1, 1), r=rng.uniform(1.0, 3.0), amp=rng.uniform(0.08, 0.3), ph=rng.uniform(0, 6)))
     spots = []
@@ -248,12 +257,14 @@ def render_sequence(rng, n_frames, bits, absent_frames):
         noisy = (scene * colgain[None, :] + cols[None, :] + rows[:, None]) * gain + offset
         noisy = noisy + tnoise * rng.standard_normal((H, W))
         noisy = np.clip(noisy, 0.0, 1.0)
+        if black_hot:
+            noisy = 1.0 - noisy
         if bits == 8:
             pix = np.round(noisy * 255.0).astype(np.uint8)
         else:
             pix = np.round(COUNTS_LO + noisy * (COUNTS_HI - COUNTS_LO)).astype(np.uint16)
         frames.append((pix, anns))
-    return frames
+    return frames, black_hot
 
 
 def generate(out, seed, n_train, n_test, n_frames):
@@ -271,12 +282,13 @@ def generate(out, seed, n_train, n_test, n_frames):
             absent = set()
             if rng.random() < 0.6:
                 absent.add(int(rng.integers(0, n_frames)))
-            frames = render_sequence(rng, n_frames, bits, absent)
+            frames, black_hot = render_sequence(rng, n_frames, bits, absent)
             for t, (pix, anns) in enumerate(frames):
                 name = f"{split}_s{s:02d}_f{t:02d}_{bits}bit.png"
                 Image.fromarray(pix).save(os.path.join(d, name), format="PNG")
                 iid = len(coco["images"]) + 1
-                im = dict(id=iid, file_name=name, width=W, height=H, seq=s, frame=t, bit_depth=bits)
+                im = dict(id=iid, file_name=name, width=W, height=H, seq=s, frame=t, bit_depth=bits,
+                          polarity="black_hot" if black_hot else "white_hot")
                 if not anns:
                     im["attributes"] = ["target_absent"]
                 coco["images"].append(im)
@@ -302,8 +314,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True)
     ap.add_argument("--seed", type=int, default=DEFAULT_SEED)
-    ap.add_argument("--train-seqs", type=int, default=30)
-    ap.add_argument("--test-seqs", type=int, default=6)
+    ap.add_argument("--train-seqs", type=int, default=60)
+    ap.add_argument("--test-seqs", type=int, default=8)
     ap.add_argument("--frames", type=int, default=20)
     a = ap.parse_args()
     generate(a.out, a.seed, a.train_seqs, a.test_seqs, a.frames)
