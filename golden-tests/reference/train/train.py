@@ -9,7 +9,12 @@ the DINO / Gaze-DETR losses:
   * Hungarian matching per output set, cost = 2 * focal class cost + 5 * L1 + 2 * (-GIoU);
   * sigmoid focal loss (alpha 0.25, gamma 2) / num_boxes, L1 (x5) and GIoU (x2) losses,
     on every decoder layer (auxiliary) and on the two-stage encoder proposals (interm);
-  * no denoising queries (not implemented: `label_enc` is absent from the checkpoint);
+  * with --dn-number N > 0, DINO's contrastive denoising queries (training only): groups of a
+    positive and a negative noised copy of every ground-truth box (box noise up to half the box
+    size for positives, between half and one box size for negatives; label noise flips a label with
+    probability ratio / 2), content from the `label_enc` embedding (kept in the checkpoint as DINO's
+    are: the engine's converter drops it as training-only), masked so the matching queries never see
+    them and the groups never see each other; positives learn their box, negatives "no object";
   * priority loss (paper eq.): KL(G || P) + lambda_sim * (1 - SIM(G, P)), lambda_sim = 1,
     weighted per sample (weight 0 on target-absent frames), total += lambda_p * it,
     lambda_p = 0.5; G is the paper's box-derived anisotropic Gaussian on the Hp x Wp grid,
@@ -58,9 +63,9 @@ from gaze_detr_ref import Config, GazeDETR, inverse_sigmoid, sine_embed_4d, sine
 U16_WINDOW = (20000.0, 34000.0)
 
 
-def make_config(modules: str, input_size=(256, 320), width=16) -> Config:
+def make_config(modules: str, input_size=(256, 320), width=16, dn=False) -> Config:
     m4 = modules == "m4"
-    return Config(
+    return Config(label_enc_rows=3 if dn else None,
         num_classes=2, d_model=64, nheads=8, enc_layers=2, dec_layers=2, dim_feedforward=256, num_levels=4,
         enc_points=4, dec_points=4, num_queries=50, backbone_width=width, input_size=tuple(input_size),
         num_select=50, u16_window=U16_WINDOW, priority_head=m4, rpfm=m4, paqi=m4, priority_grid=(64, 64),
@@ -257,7 +262,66 @@ def msda(mod: ref.MSDeformAttn, query, refp, value_in, shapes):
     return mod.output_proj(out)
 
 
-def forward_train(model: GazeDETR, st: Static, x, paqi_on: bool):
+def prepare_dn(model: GazeDETR, tgt_boxes, dn_number: int, label_noise: float, box_noise: float, gen: torch.Generator):
+    """DINO-style contrastive denoising queries for a batch (training only).
+
+    Returns (content [B, P, d], ref_unsig [B, P, 4], attn_mask [P + Nq, P + Nq] built later, meta) or None
+    when the batch has no boxes. Group g occupies rows [2*g*S, 2*(g+1)*S) (S = the batch's largest box
+    count): S positive rows, then S negative rows; rows past a frame's box count are padding (zero
+    content, reference box at the frame centre) and count as background in the loss."""
+    B = len(tgt_boxes)
+    counts = [len(t) for t in tgt_boxes]
+    S = max(counts)
+    if S == 0 or dn_number <= 0:
+        return None
+    groups = max(dn_number // (2 * S), 1)
+    P = 2 * S * groups
+    d = model.cfg.d_model
+    labels = torch.zeros(B, P, dtype=torch.long)
+    boxes = torch.full((B, P, 4), 0.5)
+    real = torch.zeros(B, P, dtype=torch.bool)
+    pos = []  # (b, row, gt index)
+    for b, t in enumerate(tgt_boxes):
+        n = len(t)
+        if n == 0:
+            continue
+        for g in range(groups):
+            for neg in (0, 1):
+                rows = torch.arange(n) + 2 * g * S + neg * S
+                xyxy = cxcywh_to_xyxy(t)
+                half = torch.cat((t[:, 2:], t[:, 2:]), 1) * 0.5
+                sign = torch.randint(0, 2, (n, 4), generator=gen).float() * 2 - 1
+                part = torch.rand(n, 4, generator=gen) + float(neg)
+                nb = (xyxy + sign * part * half * box_noise).clamp(0.0, 1.0)
+                cxcy = (nb[:, :2] + nb[:, 2:]) * 0.5
+                wh = (nb[:, 2:] - nb[:, :2]).clamp(min=1e-4)
+                boxes[b, rows] = torch.cat((cxcy, wh), 1)
+                lab = torch.full((n,), UAV_LABEL, dtype=torch.long)
+                flip = torch.rand(n, generator=gen) < label_noise * 0.5
+                lab[flip] = torch.randint(0, model.cfg.num_classes, (int(flip.sum()),), generator=gen)
+                labels[b, rows] = lab
+                real[b, rows] = True
+                if not neg:
+                    pos.extend((b, int(r), k) for k, r in enumerate(rows.tolist()))
+    content = model.label_enc(labels) * real[..., None]
+    ref_unsig = inverse_sigmoid(boxes.clamp(1e-4, 1 - 1e-4))
+    return dict(content=content, ref_unsig=ref_unsig, P=P, S=S, groups=groups, pos=pos)
+
+
+def dn_attn_mask(dn, nq: int):
+    """True = may not attend: the matching (and PAQI) queries never see the denoising rows, and each
+    denoising group sees only itself and the matching queries."""
+    P, S = dn["P"], dn["S"]
+    m = torch.zeros(P + nq, P + nq, dtype=torch.bool)
+    m[P:, :P] = True
+    for g in range(dn["groups"]):
+        lo, hi = 2 * g * S, 2 * (g + 1) * S
+        m[lo:hi, :lo] = True
+        m[lo:hi, hi:P] = True
+    return m
+
+
+def forward_train(model: GazeDETR, st: Static, x, paqi_on: bool, dn=None):
     cfg = model.cfg
     d = cfg.d_model
     B = x.shape[0]
@@ -315,6 +379,12 @@ def forward_train(model: GazeDETR, st: Static, x, paqi_on: bool):
         tgt = torch.cat((tgt, a_tgt), 1)
         valid = torch.cat((valid, acc), 1)
         out["paqi_accept_rate"] = float(acc[:, 0].float().mean())
+    attn_mask = None
+    if dn is not None:
+        attn_mask = dn_attn_mask(dn, tgt.shape[1])
+        tgt = torch.cat((dn["content"], tgt), 1)
+        ref_unsig = torch.cat((dn["ref_unsig"], ref_unsig), 1)
+        valid = torch.cat((torch.ones(B, dn["P"], dtype=torch.bool), valid), 1)
     kpm = ~valid
     dec = tr.decoder
     refb = ref_unsig.sigmoid()
@@ -325,7 +395,8 @@ def forward_train(model: GazeDETR, st: Static, x, paqi_on: bool):
     for lid, layer in enumerate(dec.layers):
         query_pos = dec.ref_point_head(sine_embed_4d(refb.reshape(-1, 4), d).view(B, nq, 2 * d))
         q = (output + query_pos).transpose(0, 1)
-        sa = layer.self_attn(q, q, output.transpose(0, 1), key_padding_mask=kpm, need_weights=False)[0].transpose(0, 1)
+        sa = layer.self_attn(q, q, output.transpose(0, 1), key_padding_mask=kpm, attn_mask=attn_mask,
+                             need_weights=False)[0].transpose(0, 1)
         output = layer.norm2(output + sa)
         output = layer.norm1(output + msda(layer.cross_attn, output + query_pos, refb, memory, shapes))
         output = layer.norm3(output + layer.linear2(F.relu(layer.linear1(output))))
@@ -333,11 +404,14 @@ def forward_train(model: GazeDETR, st: Static, x, paqi_on: bool):
         hs.append(dec.norm(output))
         references.append(new_ref)
         refb = new_ref.detach()
-    out["layers"] = [
+    layers = [
         (model.class_embed[l](hs[l]), (model.bbox_embed[l](hs[l]) + inverse_sigmoid(references[l])).sigmoid())
         for l in range(cfg.dec_layers)
     ]
-    out["valid"] = valid
+    P = dn["P"] if dn is not None else 0
+    out["layers"] = [(lg[:, P:], bx[:, P:]) for lg, bx in layers]
+    out["dn_layers"] = [(lg[:, :P], bx[:, :P]) for lg, bx in layers] if P else []
+    out["valid"] = valid[:, P:]
     return out
 
 
@@ -416,6 +490,26 @@ def set_loss(logits, boxes, tgt_boxes, valid, num_boxes):
     return l_cls, l_l1, l_g
 
 
+def dn_loss(logits, boxes, dn, tgt_boxes, num_boxes):
+    """Denoising loss: positives are matched to their own box by construction; every other
+    denoising row (negatives, padding) is background."""
+    onehot = torch.zeros_like(logits)
+    bi = torch.tensor([p[0] for p in dn["pos"]], dtype=torch.long)
+    ri = torch.tensor([p[1] for p in dn["pos"]], dtype=torch.long)
+    onehot[bi, ri, UAV_LABEL] = 1.0
+    p = logits.sigmoid()
+    ce = F.binary_cross_entropy_with_logits(logits, onehot, reduction="none")
+    p_t = p * onehot + (1 - p) * (1 - onehot)
+    fl = ce * (1 - p_t) ** GAMMA * (ALPHA * onehot + (1 - ALPHA) * (1 - onehot))
+    norm = num_boxes * dn["groups"]
+    l_cls = fl.sum() / norm
+    src = boxes[bi, ri]
+    tgt = torch.stack([tgt_boxes[b][k] for b, _, k in dn["pos"]])
+    l_l1 = (src - tgt).abs().sum() / norm
+    l_g = (1 - torch.diag(giou(cxcywh_to_xyxy(src), cxcywh_to_xyxy(tgt)))).sum() / norm
+    return l_cls, l_l1, l_g
+
+
 def priority_loss(logp, gts, weights, lam_sim=1.0, eps=1e-8):
     p = logp.exp()
     g = gts.reshape(gts.shape[0], -1)
@@ -450,6 +544,15 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--max-minutes", type=float, default=1e9, help="safety stop: save and exit after this wall time")
     ap.add_argument("--log-every", type=int, default=25)
+    ap.add_argument("--dn-number", type=int, default=0, help="denoising queries per batch frame (DINO: 100); 0: none")
+    ap.add_argument("--dn-label-noise", type=float, default=0.5)
+    ap.add_argument("--dn-box-noise", type=float, default=1.0)
+    ap.add_argument("--resume", default=None, metavar="STATE.pt",
+                    help="continue a run from its resumable state (written every --save-every-min to OUT.resume.pt)")
+    ap.add_argument("--save-every-min", type=float, default=10.0)
+    ap.add_argument("--stop-after-min", type=float, default=1e9,
+                    help="save the resumable state and export after this wall time; unlike --max-minutes the "
+                         "phases stay defined by --steps, so a resumed run is the same recipe")
     ap.add_argument("--priority-targets", default=None, metavar="FILE.safetensors",
                     help="priority maps and weights from `gaze-detr priority-targets` (box-derived, real-gaze or "
                          "pseudo-gaze) instead of the built-in box-derived G")
@@ -458,7 +561,7 @@ def main():
     torch.manual_seed(a.seed)
     rng = np.random.default_rng(a.seed)
     hin, win = (int(v) for v in a.input_size.split("x"))
-    cfg = make_config(a.modules, (hin, win), a.width)
+    cfg = make_config(a.modules, (hin, win), a.width, dn=a.dn_number > 0)
     t0 = time.time()
     X, T, coco_train = load_split(a.data, "train", cfg)
     priors = size_priors(T, cfg.paqi_r)
@@ -485,9 +588,41 @@ def main():
     dropped = paqi_started = False
     order = []
     hist = []
+    dn_gen = torch.Generator().manual_seed(a.seed + 1)
+    start, done_s = 0, 0.0
+    if a.resume:
+        rs = torch.load(a.resume, weights_only=False)
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in rs["model"].items()})
+        osd = rs["opt"]
+        for st_ in osd["state"].values():
+            for k in ("exp_avg", "exp_avg_sq"):
+                st_[k] = st_[k].float()
+        opt.load_state_dict(osd)
+        rng.bit_generator.state = rs["np_rng"]
+        torch.set_rng_state(rs["torch_rng"])
+        dn_gen.set_state(rs["dn_rng"])
+        start, order, hist, done_s = rs["step"], rs["order"], rs["hist"], rs["train_seconds"]
+        warm, drop, dropped, paqi_started = rs["paqi_from_step"], rs["lr_drop_step"], rs["dropped"], rs["paqi_started"]
+        print(f"resumed {a.resume} at step {start} ({done_s / 60:.1f} min trained)", flush=True)
+
+    def save_resume(path, next_step, compact=False):
+        # Everything the loop's next step depends on: weights (train-time BN), AdamW moments, the three
+        # random streams, the epoch order, phases. compact: moments in bfloat16 (f32's range, so the
+        # second moments do not underflow), small enough to commit; resuming from it is not bit-exact.
+        osd = opt.state_dict()
+        if compact:
+            osd = dict(osd, state={i: {k: (v.bfloat16() if k in ("exp_avg", "exp_avg_sq") else v) for k, v in st_.items()}
+                                   for i, st_ in osd["state"].items()})
+        torch.save(dict(model=model.state_dict(), opt=osd, np_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
+                        dn_rng=dn_gen.get_state(), step=next_step, order=list(order), hist=hist,
+                        train_seconds=done_s + time.time() - t_start, paqi_from_step=warm, lr_drop_step=drop,
+                        dropped=dropped, paqi_started=paqi_started, args=vars(a)), path + ".tmp")
+        os.replace(path + ".tmp", path)
+
     t_start = time.time()
-    step = 0
-    for step in range(a.steps):
+    last_save = t_start
+    step = start
+    for step in range(start, a.steps):
         # Phases by step count, or by elapsed fraction of --max-minutes when that is the budget.
         frac = (time.time() - t_start) / 60 / a.max_minutes if a.max_minutes < 1e8 else step / a.steps
         if not dropped and frac >= a.lr_drop:
@@ -516,7 +651,8 @@ def main():
                     gb[k] = gb[k].flip(-1) if a.priority_targets else gaussian_target(tb[k], hp, wp)
         x = normalize(xb, cfg)
         paqi_on = paqi_started
-        out = forward_train(model, st, x, paqi_on)
+        dn = prepare_dn(model, tb, a.dn_number, a.dn_label_noise, a.dn_box_noise, dn_gen) if a.dn_number > 0 else None
+        out = forward_train(model, st, x, paqi_on, dn)
         num_boxes = max(float(sum(len(t) for t in tb)), 1.0)
         losses = {}
         total = 0
@@ -524,6 +660,10 @@ def main():
         for l, (lg, bx) in enumerate(out["layers"]):
             c, l1, g = set_loss(lg, bx, tb, nq_valid, num_boxes)
             losses[f"d{l}"] = (c.item(), l1.item(), g.item())
+            total = total + W_CLS * c + W_L1 * l1 + W_GIOU * g
+        for l, (lg, bx) in enumerate(out["dn_layers"]):
+            c, l1, g = dn_loss(lg, bx, dn, tb, num_boxes)
+            losses[f"dn{l}"] = (c.item(), l1.item(), g.item())
             total = total + W_CLS * c + W_L1 * l1 + W_GIOU * g
         ev = torch.ones(a.batch, cfg.num_queries, dtype=torch.bool)
         c, l1, g = set_loss(out["enc"][0], out["enc"][1], tb, ev, num_boxes)
@@ -558,7 +698,15 @@ def main():
         if (time.time() - t_start) / 60 > a.max_minutes:
             print(f"max-minutes reached at step {step}: stopping", flush=True)
             break
-    train_s = time.time() - t_start
+        if (time.time() - t_start) / 60 > a.stop_after_min:
+            print(f"stop-after-min reached at step {step}: saving (resume with --resume)", flush=True)
+            break
+        if (time.time() - last_save) / 60 > a.save_every_min:
+            save_resume(a.out + ".resume.pt", step + 1)
+            last_save = time.time()
+    save_resume(a.out + ".resume.pt", step + 1)
+    save_resume(a.out + ".resume-compact.pt", step + 1, compact=True)
+    train_s = done_s + time.time() - t_start
     model.eval()
     sd = export_state_dict(model)
     args = dict(vars(a), steps_done=step + 1, train_seconds=round(train_s, 1), paqi_from_step=warm, lr_drop_step=drop,
