@@ -27,7 +27,9 @@ The paper's size bins (< 100, 100-400, > 400 px^2) come from `area` in the evalu
 
 Deterministic: numpy PCG64 streams seeded by (seed, split, sequence), no time or OS input.
 
-Usage: python gen_sequences.py --out DIR [--seed N] [--train-seqs 60] [--test-seqs 8] [--frames 20]
+Usage: python gen_sequences.py --out DIR [--seed N] [--train-seqs 60] [--test-seqs 8] [--frames 20] [--optics]
+(--optics adds a Gaussian optics PSF, quadcopter / fixed-wing / disc target shapes and motion smear, from a
+random stream of their own: without it the output is unchanged)
 (the first demo model, issue 9, was trained on --seed 20261214 --train-seqs 30 --test-seqs 6 of the
 previous version, without polarity, cover, noise-level and ground-target variety)
 Writes DIR/{train,test}/*.png and DIR/{train,test}.json.
@@ -119,6 +121,35 @@ def quad_blob(yy, xx, cy, cx, ry, rx):
     return b
 
 
+
+def wing_blob(yy, xx, cy, cx, ry, rx, heading):
+    """A fixed-wing UAV: a fuselage bar along the heading and a wing bar across it, a little ahead
+    of the middle (bump's polynomial profile on each bar)."""
+    c, s = np.cos(heading), np.sin(heading)
+    u = (xx - cx) * c + (yy - cy) * s
+    v = -(xx - cx) * s + (yy - cy) * c
+    r = max(rx, ry)
+    fuselage = bump(v, u, 0.0, 0.0, max(0.22 * r, 0.7), r)
+    wing = bump(v, u, 0.0, 0.15 * r, r, max(0.2 * r, 0.7))
+    return np.maximum(fuselage, 0.9 * wing)
+
+
+def target_profile(yy, xx, cy, cx, tg, smear):
+    """The target's emission before the optics: its shape, averaged over the positions it passes
+    during the exposure (motion smear, the displacement `smear` = (dy, dx) in px)."""
+    n = max(int(np.ceil(np.hypot(*smear))) + 1, 1)
+    acc = 0.0
+    for k in range(n):
+        f = k / (n - 1) - 0.5 if n > 1 else 0.0
+        y, x = cy + f * smear[0], cx + f * smear[1]
+        if tg["shape"] == "wing":
+            acc = acc + wing_blob(yy, xx, y, x, tg["ry"], tg["rx"], tg["heading"])
+        elif tg["shape"] == "disc":
+            acc = acc + bump(yy, xx, y, x, tg["ry"], tg["rx"])
+        else:
+            acc = acc + quad_blob(yy, xx, y, x, tg["ry"], tg["rx"])
+    return acc / n
+
 def make_targets(rng, n_frames, horizon_frame):
     targets = []
     for _ in range(int(rng.choice([1, 1, 2, 2, 3]))):
@@ -154,7 +185,57 @@ def make_targets(rng, n_frames, horizon_frame):
     return targets
 
 
-def render_sequence(rng, n_frames, bits, absent_frames):
+
+def optical_target(scene, occ_f, horizon_frame, tg, k, t, psf, distract):
+    """Adds target `tg` at frame t to `scene` through the optics; returns its annotation or None.
+
+    The emission (shape, motion smear) is occluded where it passes behind trees and buildings, then
+    blurred by the PSF (occlusion happens in the scene, the blur in the lens). Box (spec section 9):
+    the pixels where this rendered contribution is >= 10% of the peak of the unoccluded one."""
+    from scipy.ndimage import gaussian_filter
+
+    path = tg["path"]
+    cx, cy = path[t]
+    nx, ny = path[t + 1] if t + 1 < len(path) else (2 * cx - path[t - 1][0], 2 * cy - path[t - 1][1])
+    smear = (tg["exposure"] * (ny - cy), tg["exposure"] * (nx - cx))
+    m = int(np.ceil(max(tg["rx"], tg["ry"]) + 3.0 * psf + 0.5 * np.hypot(*smear))) + 2
+    x0, y0 = int(np.floor(cx)) - m, int(np.floor(cy)) - m
+    n = 2 * m + 1
+    yy, xx = np.mgrid[y0:y0 + n, x0:x0 + n].astype(np.float64)
+    sharp = target_profile(yy, xx, cy, cx, tg, smear)
+    fy0, fy1, fx0, fx1 = max(y0, 0), min(y0 + n, H), max(x0, 0), min(x0 + n, W)
+    if fy0 >= fy1 or fx0 >= fx1:
+        return None
+    inside = (slice(fy0 - y0, fy1 - y0), slice(fx0 - x0, fx1 - x0))
+    behind = np.zeros((n, n))
+    if tg["kind"] == "cold" or cy > horizon_frame - 40:
+        behind[inside] = occ_f[fy0:fy1, fx0:fx1]
+    full = gaussian_filter(sharp, psf, mode="constant")
+    vis = gaussian_filter(sharp * (1.0 - behind), psf, mode="constant")
+    scene[fy0:fy1, fx0:fx1] += tg["amp"] * vis[inside]
+    peak = float(full.max())
+    if peak <= 0.0:
+        return None
+    mask = vis[inside] >= 0.1 * peak
+    if not mask.any():
+        return None
+    ys, xs = np.nonzero(mask)
+    box = [fx0 + int(xs.min()), fy0 + int(ys.min()), fx0 + int(xs.max()) + 1, fy0 + int(ys.max()) + 1]
+    tags = []
+    total = max(float(full.sum()), 1e-9)
+    in_view = float(full[inside].sum())
+    if in_view / total < 0.98:
+        tags.append("out_of_view")
+    if 1.0 - float(vis[inside].sum()) / max(in_view, 1e-9) >= 0.2:
+        tags.append("occlusion")
+    if tg["speed"] >= 6.0:
+        tags.append("fast_motion")
+    if any((dx - cx) ** 2 + (dy - cy) ** 2 < 48 ** 2 for dx, dy in distract):
+        tags.append("distractor")
+    hidden = 1.0 - float(vis.sum()) / total
+    return dict(box=box, kind=tg["kind"], target=k, tags=tags, hidden=round(hidden, 3), shape=tg["shape"])
+
+def render_sequence(rng, n_frames, bits, absent_frames, optics=None):
     ph, pw = H + 2 * MARGIN, W + 2 * MARGIN
     bg, skymask, occ, horizon = make_background(rng, ph, pw)
     # drifting clouds: a wider layer, cropped at an offset growing with time
@@ -181,6 +262,18 @@ def render_sequence(rng, n_frames, bits, absent_frames):
     oy0 = MARGIN + int(rng.integers(-8, 9))
     horizon_frame = float(np.mean(horizon)) - oy0
     targets = make_targets(rng, n_frames, horizon_frame)
+    psf = None
+    if optics is not None:
+        # --optics: a Gaussian PSF over the whole scene and the targets, target shapes (quadcopter,
+        # fixed-wing, plain disc) and motion smear, drawn from a stream of their own, so the frames
+        # without --optics stay what they were
+        from scipy.ndimage import gaussian_filter
+
+        psf = optics.uniform(0.4, 1.3)
+        for tg in targets:
+            tg["shape"] = str(optics.choice(["quad", "quad", "wing", "disc"]))
+            tg["heading"] = optics.uniform(0, np.pi)
+            tg["exposure"] = optics.uniform(0.3, 0.7)
     # distractors: birds in the sky (frame coordinates, moving) and hot spots (panorama, static)
     birds = []
     for _ in range(int(rng.integers(0, 5))):
@@ -215,7 +308,14 @@ def render_sequence(rng, n_frames, bits, absent_frames):
                 scene = scene + b["amp"] * flap * bump(fy, fx, cy, cx, b["r"] * 0.6, b["r"] * 1.6)
                 distract.append((cx, cy))
         anns = []
-        if t not in absent_frames:
+        if psf is not None:
+            scene = gaussian_filter(scene, psf, mode="nearest")
+        if t not in absent_frames and psf is not None:
+            for k, tg in enumerate(targets):
+                ann = optical_target(scene, occ_f, horizon_frame, tg, k, t, psf, distract)
+                if ann is not None:
+                    anns.append(ann)
+        elif t not in absent_frames:
             for k, tg in enumerate(targets):
                 cx, cy = tg["path"][t]
                 rx, ry = tg["rx"], tg["ry"]
@@ -267,7 +367,7 @@ def render_sequence(rng, n_frames, bits, absent_frames):
     return frames, black_hot
 
 
-def generate(out, seed, n_train, n_test, n_frames):
+def generate(out, seed, n_train, n_test, n_frames, optics=False):
     for split, nseq in (("train", n_train), ("test", n_test)):
         d = os.path.join(out, split)
         os.makedirs(d, exist_ok=True)
@@ -282,7 +382,8 @@ def generate(out, seed, n_train, n_test, n_frames):
             absent = set()
             if rng.random() < 0.6:
                 absent.add(int(rng.integers(0, n_frames)))
-            frames, black_hot = render_sequence(rng, n_frames, bits, absent)
+            orng = np.random.default_rng([seed, SPLIT_ID[split], s, 1]) if optics else None
+            frames, black_hot = render_sequence(rng, n_frames, bits, absent, orng)
             for t, (pix, anns) in enumerate(frames):
                 name = f"{split}_s{s:02d}_f{t:02d}_{bits}bit.png"
                 Image.fromarray(pix).save(os.path.join(d, name), format="PNG")
@@ -296,7 +397,8 @@ def generate(out, seed, n_train, n_test, n_frames):
                     x0, y0, x1, y1 = a["box"]
                     coco["annotations"].append(dict(id=aid, image_id=iid, category_id=1, bbox=[x0, y0, x1 - x0, y1 - y0],
                                                     area=(x1 - x0) * (y1 - y0), iscrowd=0, attributes=a["tags"],
-                                                    kind=a["kind"], track_id=s * 10 + a["target"]))
+                                                    kind=a["kind"], track_id=s * 10 + a["target"],
+                                                    **({"shape": a["shape"]} if "shape" in a else {})))
                     aid += 1
         with open(os.path.join(out, f"{split}.json"), "w") as f:
             json.dump(coco, f)
@@ -317,8 +419,11 @@ def main():
     ap.add_argument("--train-seqs", type=int, default=60)
     ap.add_argument("--test-seqs", type=int, default=8)
     ap.add_argument("--frames", type=int, default=20)
+    ap.add_argument("--optics", action="store_true",
+                    help="Gaussian PSF (0.4-1.3 px) over scene and targets, target shapes (quadcopter, fixed-wing, "
+                         "disc) and motion smear; without it the frames are those the shipped model was trained on")
     a = ap.parse_args()
-    generate(a.out, a.seed, a.train_seqs, a.test_seqs, a.frames)
+    generate(a.out, a.seed, a.train_seqs, a.test_seqs, a.frames, a.optics)
 
 
 if __name__ == "__main__":

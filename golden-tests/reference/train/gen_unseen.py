@@ -31,7 +31,8 @@ here.
 Deterministic: numpy PCG64 seeded by (seed, frame index).
 Usage: python gen_unseen.py --out DIR [--seed 77] [--frames 120]
 Writes DIR/unseen/*.png and DIR/unseen.json (COCO, category 1 "uav"; images carry `scene`,
-`bit_depth`, `polarity`, and the tag `target_absent` when empty).
+`bit_depth`, `polarity` and the same as tags, plus `target_absent` when empty; annotations carry the
+tags kind (bright / faint / dark), shape (quad / wing / disc) and `against_ground`).
 """
 import argparse
 import json
@@ -236,13 +237,15 @@ def main():
         name = f"unseen_{i:03d}_{info['scene']}_{info['bit_depth']}bit.png"
         Image.fromarray(pix).save(os.path.join(d, name), format="PNG")
         im = dict(id=i + 1, file_name=name, width=W, height=H, **info)
-        if not anns:
-            im["attributes"] = ["target_absent"]
+        # image tags, so `gaze-detr eval` breaks the scores down by scene, polarity and bit depth
+        im["attributes"] = [info["scene"], info["polarity"], f"{info['bit_depth']}bit"] + ([] if anns else ["target_absent"])
         coco["images"].append(im)
         for an in anns:
             x, y, w, h = an["bbox"]
             coco["annotations"].append(dict(id=len(coco["annotations"]) + 1, image_id=i + 1, category_id=1, bbox=[x, y, w, h],
-                                            area=w * h, iscrowd=0, attributes=[], shape=an["shape"], kind=an["kind"],
+                                            area=w * h, iscrowd=0,
+                                            attributes=[an["kind"], an["shape"]] + (["against_ground"] if an["against_ground"] else []),
+                                            shape=an["shape"], kind=an["kind"],
                                             against_ground=an["against_ground"]))
     with open(os.path.join(a.out, "unseen.json"), "w") as f:
         json.dump(coco, f)

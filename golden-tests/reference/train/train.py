@@ -603,6 +603,10 @@ def main():
         dn_gen.set_state(rs["dn_rng"])
         start, order, hist, done_s = rs["step"], rs["order"], rs["hist"], rs["train_seconds"]
         warm, drop, dropped, paqi_started = rs["paqi_from_step"], rs["lr_drop_step"], rs["dropped"], rs["paqi_started"]
+        if rs.get("n_frames", len(X)) != len(X):
+            # resumed on another data set (e.g. more varied frames): start a fresh epoch over it
+            print(f"resume: the data has {len(X)} frames, the state's epoch order {rs.get('n_frames')}: new order", flush=True)
+            order = []
         print(f"resumed {a.resume} at step {start} ({done_s / 60:.1f} min trained)", flush=True)
 
     def save_resume(path, next_step, compact=False):
@@ -616,7 +620,7 @@ def main():
         torch.save(dict(model=model.state_dict(), opt=osd, np_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
                         dn_rng=dn_gen.get_state(), step=next_step, order=list(order), hist=hist,
                         train_seconds=done_s + time.time() - t_start, paqi_from_step=warm, lr_drop_step=drop,
-                        dropped=dropped, paqi_started=paqi_started, args=vars(a)), path + ".tmp")
+                        dropped=dropped, paqi_started=paqi_started, args=vars(a), n_frames=len(X)), path + ".tmp")
         os.replace(path + ".tmp", path)
 
     t_start = time.time()
@@ -627,6 +631,11 @@ def main():
         frac = (time.time() - t_start) / 60 / a.max_minutes if a.max_minutes < 1e8 else step / a.steps
         if not dropped and frac >= a.lr_drop:
             dropped, drop = True, step
+        elif dropped and frac < a.lr_drop and a.max_minutes >= 1e8:
+            # a resumed run given a longer --steps: the drop moves to 85% of the new length, so the
+            # learning rate goes back up until then (a warm restart of the schedule)
+            dropped, drop = False, None
+            print(f"step {step}: --steps {a.steps} puts the LR drop at step {int(a.lr_drop * a.steps)}", flush=True)
         if not paqi_started and frac >= a.paqi_warmup and cfg.paqi:
             paqi_started, warm = True, step
             print(f"PAQI on from step {step}", flush=True)
