@@ -120,8 +120,8 @@ fn model_info_is_the_demo_models() {
         assert_eq!(gd_model_query(m, &mut info), gd_status::GD_OK);
         assert_eq!(gd_model_free(m), gd_status::GD_OK);
     }
-    // engine-std/assets/demo/README.md: M4, input 256x320, num_select 50.
-    assert_eq!((info.input_width, info.input_height, info.max_detections), (320, 256, 50));
+    // engine-std/assets/demo/README.md: M4, input 512x640 (the frames' native size), num_select 50.
+    assert_eq!((info.input_width, info.input_height, info.max_detections), (640, 512, 50));
     assert_eq!((info.has_priority_head, info.has_rpfm, info.has_paqi), (1, 1, 1));
     assert!(info.priority_width > 0 && info.priority_height > 0 && info.max_peaks > 0);
 }

@@ -129,3 +129,68 @@ fn demo_model_f16_matches_f32_on_the_example_frames() {
         "demo model f16 vs f32: {checked} top detections, min IoU {worst_iou:.4}, max |score diff| {worst_score:.2e}"
     );
 }
+
+/// The shipped model detects (issue 20): on the example frames, against
+/// their COCO ground truth (`annotations.json`, boxes by the generator's
+/// 10%-of-peak rule, independent of the model), the detections a user is
+/// shown (score >= the CLI's 0.3) find most targets at IoU >= 0.5, and the
+/// target-absent frames stay quiet. The bounds are below what the model
+/// does (README "Demo model"), so a retrained model that detects as well
+/// passes, and a model that does not detect fails (the first demo model,
+/// issue 9's, finds 1 of these 11 targets with 8 false detections).
+/// Bounds of `demo_model_finds_the_annotated_targets`: the shipped model
+/// finds 5 of the 11 targets with 3 false detections, none on the two
+/// target-absent frames.
+const MIN_RECALL_PERCENT: usize = 40;
+const MAX_FALSE: usize = 5;
+const MAX_FALSE_ON_ABSENT: usize = 1;
+
+#[test]
+fn demo_model_finds_the_annotated_targets() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo");
+    let bytes = std::fs::read(dir.join("gaze-detr-demo-m4.safetensors")).unwrap();
+    let model = Model::from_bytes(&bytes).unwrap();
+    let mut ws = Workspace::new(&model);
+    let gt: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("annotations.json")).unwrap()).unwrap();
+    let (mut targets, mut found, mut false_dets, mut absent_false) = (0usize, 0usize, 0usize, 0usize);
+    for im in gt["images"].as_array().unwrap() {
+        let id = im["id"].as_u64().unwrap();
+        let name = im["file_name"].as_str().unwrap();
+        let boxes: Vec<[f32; 4]> = gt["annotations"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|a| a["image_id"].as_u64() == Some(id))
+            .map(|a| {
+                let b: Vec<f32> = a["bbox"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap() as f32).collect();
+                [b[0], b[1], b[0] + b[2], b[1] + b[3]]
+            })
+            .collect();
+        let pixels = FramePixels::load(&dir.join("frames").join(name)).unwrap();
+        let out = infer(&model, &mut ws, &pixels.frame()).unwrap();
+        let mut matched = vec![false; boxes.len()];
+        for d in out.detections.iter().filter(|d| d.score >= 0.3) {
+            let best = (0..boxes.len()).filter(|&k| !matched[k]).max_by(|&a, &b| {
+                iou(d.bbox, boxes[a]).total_cmp(&iou(d.bbox, boxes[b]))
+            });
+            match best {
+                Some(k) if iou(d.bbox, boxes[k]) >= 0.5 => matched[k] = true,
+                _ => {
+                    false_dets += 1;
+                    if boxes.is_empty() {
+                        absent_false += 1;
+                    }
+                }
+            }
+        }
+        targets += boxes.len();
+        found += matched.iter().filter(|m| **m).count();
+        println!("{name}: {} of {} targets found", matched.iter().filter(|m| **m).count(), boxes.len());
+    }
+    println!("demo model: {found} of {targets} targets found, {false_dets} false detections ({absent_false} on target-absent frames)");
+    assert!(targets >= 8, "the example frames carry {targets} targets");
+    assert!(found * 100 >= targets * MIN_RECALL_PERCENT, "{found} of {targets} targets found");
+    assert!(false_dets <= MAX_FALSE, "{false_dets} false detections");
+    assert!(absent_false <= MAX_FALSE_ON_ABSENT, "{absent_false} false detections on target-absent frames");
+}

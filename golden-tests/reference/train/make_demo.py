@@ -21,9 +21,11 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 import gaze_detr_ref as ref  # noqa: E402
 
 U16_WINDOW = (20000.0, 34000.0)
-# test-split frames: 8-bit with 1/3/2 targets + one target-absent, 16-bit with 2/1/2 + one absent
-FRAMES = ["test_s00_f10_8bit.png", "test_s02_f10_8bit.png", "test_s04_f10_8bit.png", "test_s00_f08_8bit.png",
-          "test_s01_f10_16bit.png", "test_s03_f10_16bit.png", "test_s05_f10_16bit.png", "test_s01_f02_16bit.png"]
+# frames of the synthetic test split (gen_sequences.py, seed 20261218): 8-bit: a black-hot frame with a
+# cold target, a warm target, two cold ones (one 4x3 px), a target-absent frame; 16-bit: three targets,
+# a faint and a cold one, a black-hot frame with a 2x2 px and an 8x6 px target, a target-absent frame
+FRAMES = ["test_s00_f10_8bit.png", "test_s04_f10_8bit.png", "test_s06_f10_8bit.png", "test_s00_f16_8bit.png",
+          "test_s01_f10_16bit.png", "test_s03_f10_16bit.png", "test_s07_f10_16bit.png", "test_s05_f04_16bit.png"]
 
 
 def main():
@@ -31,7 +33,7 @@ def main():
     ap.add_argument("--data", required=True)
     ap.add_argument("--ckpt", required=True)
     ap.add_argument("--out", required=True)
-    ap.add_argument("--input-size", default="256x320")
+    ap.add_argument("--input-size", default="512x640")
     ap.add_argument("--num-select", type=int, default=50)
     a = ap.parse_args()
     torch.set_num_threads(2)
