@@ -171,9 +171,9 @@ fn demo_model_finds_the_annotated_targets() {
         let out = infer(&model, &mut ws, &pixels.frame()).unwrap();
         let mut matched = vec![false; boxes.len()];
         for d in out.detections.iter().filter(|d| d.score >= 0.3) {
-            let best = (0..boxes.len()).filter(|&k| !matched[k]).max_by(|&a, &b| {
-                iou(d.bbox, boxes[a]).total_cmp(&iou(d.bbox, boxes[b]))
-            });
+            let best = (0..boxes.len())
+                .filter(|&k| !matched[k])
+                .max_by(|&a, &b| iou(d.bbox, boxes[a]).total_cmp(&iou(d.bbox, boxes[b])));
             match best {
                 Some(k) if iou(d.bbox, boxes[k]) >= 0.5 => matched[k] = true,
                 _ => {
