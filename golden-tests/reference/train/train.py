@@ -265,8 +265,8 @@ def msda(mod: ref.MSDeformAttn, query, refp, value_in, shapes):
 def prepare_dn(model: GazeDETR, tgt_boxes, dn_number: int, label_noise: float, box_noise: float, gen: torch.Generator):
     """DINO-style contrastive denoising queries for a batch (training only).
 
-    Returns (content [B, P, d], ref_unsig [B, P, 4], attn_mask [P + Nq, P + Nq] built later, meta) or None
-    when the batch has no boxes. Group g occupies rows [2*g*S, 2*(g+1)*S) (S = the batch's largest box
+    Returns a dict (content [B, P, d], ref_unsig [B, P, 4], P, S, groups, pos = the positive rows as
+    (frame, row, box index)), or None when the batch has no boxes; `dn_attn_mask` builds the mask. Group g occupies rows [2*g*S, 2*(g+1)*S) (S = the batch's largest box
     count): S positive rows, then S negative rows; rows past a frame's box count are padding (zero
     content, reference box at the frame centre) and count as background in the loss."""
     B = len(tgt_boxes)
