@@ -3,7 +3,10 @@
 //! model and frames: its detections, PAQI gate and peaks must equal the
 //! Rust CLI's (`gaze-detr detect`, run through `engine_std::cli::run`) on
 //! the same frames, and under valgrind it must show no memory error and no
-//! leak (issue 17).
+//! leak (issue 17). The valgrind run uses the tiny M4 fixture
+//! (golden-tests/data/tiny/tiny_m4, converted here): the same library
+//! paths (gate, peaks, priority map, pool, workspace) at a 128 x 128 input,
+//! where the 640 x 512 demo model took minutes under valgrind.
 //!
 //! The demo frames are PNG; C has no PNG decoder here, so the test writes
 //! them as binary PGM (P5, 16-bit samples big-endian as PGM defines) first.
@@ -118,8 +121,31 @@ fn model() -> PathBuf {
     demo().join("gaze-detr-demo-m4.safetensors")
 }
 
-/// Run the example; its stdout.
+/// `golden-tests/data/tiny/tiny_m4` (priority head, RPFM, PAQI) converted
+/// with its fixture's options, written beside the example.
+fn tiny_m4() -> PathBuf {
+    let src = root().join("golden-tests/data/tiny/tiny_m4/model.safetensors");
+    let opts = converters::ConvertOptions {
+        nheads: Some(4),
+        input_size: [128, 128],
+        priority_grid: [64, 64],
+        num_select: 40,
+        paqi_radius: 2,
+        ..Default::default()
+    };
+    let out = converters::convert(&std::fs::read(src).unwrap(), converters::InputKind::Safetensors, &opts).unwrap();
+    let path = setup().dir.join("tiny_m4.safetensors");
+    std::fs::write(&path, out.bytes).unwrap();
+    path
+}
+
+/// Run the example on the demo model; its stdout.
 fn run_example(tool: Option<&[&str]>, threads: &str, frames: &[PathBuf]) -> String {
+    run_example_on(&model(), tool, threads, frames)
+}
+
+/// Run the example on `weights`; its stdout.
+fn run_example_on(weights: &Path, tool: Option<&[&str]>, threads: &str, frames: &[PathBuf]) -> String {
     let s = setup();
     let mut cmd = match tool {
         Some([prog, args @ ..]) => {
@@ -129,7 +155,7 @@ fn run_example(tool: Option<&[&str]>, threads: &str, frames: &[PathBuf]) -> Stri
         }
         _ => Command::new(&s.exe),
     };
-    let out = cmd.args(["--threshold", THRESHOLD, "--threads", threads]).arg(model()).args(frames).output().unwrap();
+    let out = cmd.args(["--threshold", THRESHOLD, "--threads", threads]).arg(weights).args(frames).output().unwrap();
     assert!(
         out.status.success(),
         "detect failed ({}):\nstdout:\n{}\nstderr:\n{}",
@@ -289,11 +315,18 @@ fn c_example_is_valgrind_clean() {
         return;
     }
     let s = setup();
-    // One frame (valgrind runs the engine some hundred times slower), with
-    // the pool: threads started, used and joined, the workspace in malloc'd
-    // memory, the model opened and freed.
+    // Two frames of the tiny M4 (valgrind runs the engine some hundred
+    // times slower), with the pool: threads started, used and joined, the
+    // workspace in malloc'd memory reused across frames, the model opened
+    // and freed.
     let vg: &[&str] =
         &["valgrind", "-q", "--error-exitcode=1", "--leak-check=full", "--errors-for-leak-kinds=definite,indirect"];
-    let out = parse(&run_example(Some(vg), "2", &s.pgms[..1]));
-    assert_eq!(out.len(), 1, "the frame ran under valgrind");
+    let out = parse(&run_example_on(&tiny_m4(), Some(vg), "2", &s.pgms[..2]));
+    assert_eq!(out.len(), 2, "both frames ran under valgrind");
+    for f in &out {
+        // The frames keep their size (boxes are in frame pixels); the
+        // tiny model's results are there (its gate and priority map).
+        assert_eq!((f.width, f.height), (640, 512), "{f:?}");
+        assert!(f.gate.is_some() && f.prio.is_some(), "{f:?}");
+    }
 }

@@ -1,8 +1,9 @@
 //! Quick GEMM rates (no criterion): the model's main shapes on one thread
 //! (or `--threads N`), AVX2 and (where the CPU has it) AVX-512 kernels, best of `--iters`
 //! (default 5) runs, next to both FMA peaks measured in the same process.
-//! `cargo run --release -p benches --bin gemm-rates [-- --iters N] [--threads N] [--linear] [--conv C_IN,C_OUT,SIDE] [--gemm M,N,K] [--pad P]`
+//! `cargo run --release -p benches --bin gemm-rates [-- --iters N] [--threads N] [--linear] [--attention] [--ffn] [--conv C_IN,C_OUT,SIDE] [--gemm M,N,K] [--pad P]`
 //! (`--linear`: the linear shapes, attention (per head and fused) and pool only; `--conv`: that convolution only;
+//! `--attention`: the decoder self-attention only (per head and fused); `--ffn`: the encoder FFN blocks only;
 //! `--gemm`: that linear shape only, `x W^T + b` with `x` `M x K`, `W` `N x K`;
 //! `--pad P`: the linear shapes' input and output row strides P floats longer)
 #![allow(clippy::unwrap_used, clippy::expect_used)] // a developer tool: fail loudly
@@ -83,6 +84,11 @@ fn main() {
     }
     if args.iter().any(|a| a == "--ffn") {
         ffn_blocks(&mut cx);
+        return;
+    }
+    if args.iter().any(|a| a == "--attention") {
+        attention_heads(&mut cx);
+        attention_fused(&mut cx);
         return;
     }
     if only.is_none() {
