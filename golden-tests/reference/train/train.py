@@ -36,6 +36,17 @@ Input pipeline = the engine's: u8 / 255 or u16 through the window (20000, 34000)
 resize (align_corners=False, no antialias) of the full frame to the model input,
 ImageNet mean/std on the gray value replicated to 3 channels. Augmentation: horizontal flip.
 
+Crop training (--crop HxW, issue 20: the compute here is two CPU cores): most steps train on HxW
+windows cut from the model-input frames at their native pixel scale (no resize, so a 3 px target
+stays 3 px), a window around one of the frame's targets for most frames that have any, re-drawn
+when it would cut a box (boxes cut anyway are clipped, kept when at least half is inside). A
+256x320 window costs about a quarter of a 512x640 frame in the backbone and the encoder. The
+geometry the model sees at inference is restored where it matters: the PAQI anchors' size priors
+(normalized to the full frame) are rescaled to the window during crop steps, every --full-every-th
+step and every step after the LR drop run on whole frames, and the priority target is the paper's
+box-derived G of the window (the built-in G; --priority-targets maps are whole-frame maps and are
+refused with --crop).
+
 Usage (see README.md here):
   nice -n 19 python train.py --data DIR --modules m4 --out m4.pth --steps 1400
 """
@@ -105,6 +116,38 @@ def load_split(data_dir: str, split: str, cfg: Config):
         cxcywh = np.stack([(b[:, 0] + b[:, 2] / 2) / W0, (b[:, 1] + b[:, 3] / 2) / H0, b[:, 2] / W0, b[:, 3] / H0], 1)
         targets.append(torch.from_numpy(cxcywh))
     return torch.from_numpy(x), targets, coco
+
+
+def crop_sample(x: torch.Tensor, t: torch.Tensor, ch: int, cw: int, rng, tries: int = 8):
+    """An ch x cw window of the model-input frame x [1, H, W] and its boxes (t: normalized cxcywh of the
+    frame; returned normalized to the window). With probability 0.85 a frame with targets gets a window
+    around one of them (the target anywhere in its central 80 %); a window that cuts a box is re-drawn up
+    to `tries` times; boxes still cut are clipped to the window and kept when at least half of their area
+    is inside (a sliver of a target is neither a target nor background: dropped with the rest)."""
+    H, W = x.shape[-2:]
+    if len(t):
+        px = torch.stack([(t[:, 0] - t[:, 2] / 2) * W, (t[:, 1] - t[:, 3] / 2) * H,
+                          (t[:, 0] + t[:, 2] / 2) * W, (t[:, 1] + t[:, 3] / 2) * H], 1)
+    else:
+        px = torch.zeros(0, 4)
+    area = ((px[:, 2] - px[:, 0]) * (px[:, 3] - px[:, 1])).clamp(min=1e-6)
+    for _ in range(tries):
+        if len(t) and rng.random() < 0.85:
+            i = int(rng.integers(len(t)))
+            cx, cy = float(px[i, 0] + px[i, 2]) / 2, float(px[i, 1] + px[i, 3]) / 2
+            x0 = int(np.clip(round(cx - rng.uniform(0.1, 0.9) * cw), 0, W - cw))
+            y0 = int(np.clip(round(cy - rng.uniform(0.1, 0.9) * ch), 0, H - ch))
+        else:
+            x0, y0 = int(rng.integers(0, W - cw + 1)), int(rng.integers(0, H - ch + 1))
+        c = torch.stack([px[:, 0].clamp(x0, x0 + cw), px[:, 1].clamp(y0, y0 + ch),
+                         px[:, 2].clamp(x0, x0 + cw), px[:, 3].clamp(y0, y0 + ch)], 1)
+        inside = ((c[:, 2] - c[:, 0]) * (c[:, 3] - c[:, 1])) / area
+        if not ((inside > 1e-6) & (inside < 1 - 1e-6)).any():
+            break
+    c = c[inside >= 0.5]
+    boxes = torch.stack([((c[:, 0] + c[:, 2]) / 2 - x0) / cw, ((c[:, 1] + c[:, 3]) / 2 - y0) / ch,
+                         (c[:, 2] - c[:, 0]) / cw, (c[:, 3] - c[:, 1]) / ch], 1)
+    return x[:, y0:y0 + ch, x0:x0 + cw], boxes
 
 
 def normalize(x1: torch.Tensor, cfg: Config) -> torch.Tensor:
@@ -321,7 +364,9 @@ def dn_attn_mask(dn, nq: int):
     return m
 
 
-def forward_train(model: GazeDETR, st: Static, x, paqi_on: bool, dn=None):
+def forward_train(model: GazeDETR, st: Static, x, paqi_on: bool, dn=None, prior_scale=(1.0, 1.0)):
+    """prior_scale: (sx, sy) the PAQI size priors (normalized to the whole frame) are multiplied by, for an
+    input that is a window of the frame (frame width / window width, height alike)."""
     cfg = model.cfg
     d = cfg.d_model
     B = x.shape[0]
@@ -371,8 +416,9 @@ def forward_train(model: GazeDETR, st: Static, x, paqi_on: bool, dn=None):
                 rows = []
                 for (u, v, _s) in peaks:
                     for r in range(cfg.paqi_r):
-                        rows.append(torch.tensor([(v + 0.5) / wp, (u + 0.5) / hp, float(model.paqi.size_priors[r, 0]),
-                                                  float(model.paqi.size_priors[r, 1])]))
+                        pw = min(float(model.paqi.size_priors[r, 0]) * prior_scale[0], 0.99)
+                        ph = min(float(model.paqi.size_priors[r, 1]) * prior_scale[1], 0.99)
+                        rows.append(torch.tensor([(v + 0.5) / wp, (u + 0.5) / hp, pw, ph]))
                 anchors[b] = inverse_sigmoid(torch.stack(rows))
         ref_unsig = torch.cat((ref_unsig, anchors), 1)
         a_tgt = (model.paqi.anchor_embed.weight + model.paqi.type_embed.weight[0])[None].expand(B, -1, -1)
@@ -556,6 +602,11 @@ def main():
     ap.add_argument("--priority-targets", default=None, metavar="FILE.safetensors",
                     help="priority maps and weights from `gaze-detr priority-targets` (box-derived, real-gaze or "
                          "pseudo-gaze) instead of the built-in box-derived G")
+    ap.add_argument("--crop", default=None, metavar="HxW",
+                    help="train most steps on HxW windows of the frames at native scale (module docstring)")
+    ap.add_argument("--crop-batch", type=int, default=None, help="frames per crop step (default --batch)")
+    ap.add_argument("--full-every", type=int, default=4,
+                    help="with --crop: every N-th step (and every step after the LR drop) on whole frames")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(a.seed)
@@ -572,6 +623,22 @@ def main():
     with torch.no_grad():
         _, srcs = model._feature_levels(normalize(X[:1], cfg))
     st = Static(model, [tuple(s.shape[-2:]) for s in srcs])
+    crop = st_crop = None
+    if a.crop:
+        ch, cw = (int(v) for v in a.crop.split("x"))
+        if not (0 < ch <= hin and 0 < cw <= win) or ch % 32 or cw % 32:
+            raise SystemExit(f"--crop {a.crop}: a window inside the {hin}x{win} input, sides multiples of 32")
+        if a.priority_targets:
+            raise SystemExit("--crop uses the built-in box-derived G of each window; --priority-targets maps "
+                             "are whole-frame maps")
+        if a.full_every < 1:
+            raise SystemExit("--full-every: at least 1")
+        crop = (ch, cw)
+        with torch.no_grad():
+            _, srcs_c = model._feature_levels(normalize(X[:1, :, :ch, :cw], cfg))
+        st_crop = Static(model, [tuple(s.shape[-2:]) for s in srcs_c])
+        print(f"crop training: {ch}x{cw} windows, {a.crop_batch or a.batch} a step; whole frames every "
+              f"{a.full_every}th step and after the LR drop", flush=True)
     bb = [p for n, p in model.named_parameters() if n.startswith("backbone.")]
     rest = [p for n, p in model.named_parameters() if not n.startswith("backbone.")]
     opt = torch.optim.AdamW([{"params": rest, "lr": a.lr}, {"params": bb, "lr": a.lr_backbone}], weight_decay=1e-4)
@@ -642,14 +709,22 @@ def main():
         lin = min(1.0, (step + 1) / 50)  # short linear LR warm-up
         for g, base in zip(opt.param_groups, (a.lr, a.lr_backbone)):
             g["lr"] = base * lin * (0.1 if dropped else 1.0)
-        if len(order) < a.batch:
+        cropped = crop is not None and not dropped and step % a.full_every != 0
+        bs = (a.crop_batch or a.batch) if cropped else a.batch
+        if len(order) < bs:
             order = list(rng.permutation(len(X)))
-        idx = [order.pop() for _ in range(a.batch)]
-        xb = X[idx].clone()
-        tb = [T[i].clone() for i in idx]
-        gb = G[idx].clone() if G is not None else None
-        flip = rng.random(a.batch) < 0.5
-        for k in range(a.batch):
+        idx = [order.pop() for _ in range(bs)]
+        if cropped:
+            pairs = [crop_sample(X[i], T[i], crop[0], crop[1], rng) for i in idx]
+            xb = torch.stack([p[0] for p in pairs]).clone()
+            tb = [p[1] for p in pairs]
+            gb = torch.stack([gaussian_target(t, hp, wp) for t in tb]) if G is not None else None
+        else:
+            xb = X[idx].clone()
+            tb = [T[i].clone() for i in idx]
+            gb = G[idx].clone() if G is not None else None
+        flip = rng.random(bs) < 0.5
+        for k in range(bs):
             if flip[k]:
                 xb[k] = xb[k].flip(-1)
                 if len(tb[k]):
@@ -661,7 +736,10 @@ def main():
         x = normalize(xb, cfg)
         paqi_on = paqi_started
         dn = prepare_dn(model, tb, a.dn_number, a.dn_label_noise, a.dn_box_noise, dn_gen) if a.dn_number > 0 else None
-        out = forward_train(model, st, x, paqi_on, dn)
+        if cropped:
+            out = forward_train(model, st_crop, x, paqi_on, dn, (win / crop[1], hin / crop[0]))
+        else:
+            out = forward_train(model, st, x, paqi_on, dn)
         num_boxes = max(float(sum(len(t) for t in tb)), 1.0)
         losses = {}
         total = 0
@@ -674,12 +752,14 @@ def main():
             c, l1, g = dn_loss(lg, bx, dn, tb, num_boxes)
             losses[f"dn{l}"] = (c.item(), l1.item(), g.item())
             total = total + W_CLS * c + W_L1 * l1 + W_GIOU * g
-        ev = torch.ones(a.batch, cfg.num_queries, dtype=torch.bool)
+        ev = torch.ones(bs, cfg.num_queries, dtype=torch.bool)
         c, l1, g = set_loss(out["enc"][0], out["enc"][1], tb, ev, num_boxes)
         losses["enc"] = (c.item(), l1.item(), g.item())
         total = total + W_CLS * c + W_L1 * l1 + W_GIOU * g
         if cfg.priority_head:
-            lp, kl, sim = priority_loss(out["priority_logp"], gb, Wt[idx], a.lambda_sim)
+            # a window without a target is a target-absent frame: weight 0 (paper III-C)
+            wb = torch.tensor([1.0 if len(t) else 0.0 for t in tb]) if cropped else Wt[idx]
+            lp, kl, sim = priority_loss(out["priority_logp"], gb, wb, a.lambda_sim)
             losses["pri"] = (lp.item(), kl, sim)
             total = total + a.lambda_p * lp
         opt.zero_grad(set_to_none=True)
