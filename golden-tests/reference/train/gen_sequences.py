@@ -222,6 +222,31 @@ def make_targets(rng, n_frames, horizon_frame):
 
 
 
+def box_record(vis, full, inside, fx0, fy0, peak, tg, k, cx, cy, distract):
+    """A rendered target's annotation (spec section 9): the box of the pixels whose visible contribution
+    `vis` is >= 10 % of the unoccluded peak `peak`, in frame pixel edges (the window starts at fx0, fy0;
+    `inside` is its part within the frame), and the tags from the unoccluded contribution `full`.
+    None when no pixel qualifies."""
+    mask = vis[inside] >= 0.1 * peak
+    if not mask.any():
+        return None
+    ys, xs = np.nonzero(mask)
+    box = [fx0 + int(xs.min()), fy0 + int(ys.min()), fx0 + int(xs.max()) + 1, fy0 + int(ys.max()) + 1]
+    tags = []
+    total = max(float(full.sum()), 1e-9)
+    in_view = float(full[inside].sum())
+    if in_view / total < 0.98:
+        tags.append("out_of_view")
+    if 1.0 - float(vis[inside].sum()) / max(in_view, 1e-9) >= 0.2:
+        tags.append("occlusion")
+    if tg["speed"] >= 6.0:
+        tags.append("fast_motion")
+    if any((dx - cx) ** 2 + (dy - cy) ** 2 < 48 ** 2 for dx, dy in distract):
+        tags.append("distractor")
+    hidden = 1.0 - float(vis.sum()) / total
+    return dict(box=box, kind=tg["kind"], target=k, tags=tags, hidden=round(hidden, 3), shape=tg["shape"])
+
+
 def optical_target(scene, occ_f, horizon_frame, tg, k, t, psf, distract):
     """Adds target `tg` at frame t to `scene` through the optics; returns its annotation or None.
 
@@ -252,24 +277,7 @@ def optical_target(scene, occ_f, horizon_frame, tg, k, t, psf, distract):
     peak = float(full.max())
     if peak <= 0.0:
         return None
-    mask = vis[inside] >= 0.1 * peak
-    if not mask.any():
-        return None
-    ys, xs = np.nonzero(mask)
-    box = [fx0 + int(xs.min()), fy0 + int(ys.min()), fx0 + int(xs.max()) + 1, fy0 + int(ys.max()) + 1]
-    tags = []
-    total = max(float(full.sum()), 1e-9)
-    in_view = float(full[inside].sum())
-    if in_view / total < 0.98:
-        tags.append("out_of_view")
-    if 1.0 - float(vis[inside].sum()) / max(in_view, 1e-9) >= 0.2:
-        tags.append("occlusion")
-    if tg["speed"] >= 6.0:
-        tags.append("fast_motion")
-    if any((dx - cx) ** 2 + (dy - cy) ** 2 < 48 ** 2 for dx, dy in distract):
-        tags.append("distractor")
-    hidden = 1.0 - float(vis.sum()) / total
-    return dict(box=box, kind=tg["kind"], target=k, tags=tags, hidden=round(hidden, 3), shape=tg["shape"])
+    return box_record(vis, full, inside, fx0, fy0, peak, tg, k, cx, cy, distract)
 
 def render_sequence(rng, n_frames, bits, absent_frames, optics=None):
     ph, pw = H + 2 * MARGIN, W + 2 * MARGIN
@@ -835,25 +843,10 @@ def variety_target(scene, occ_f, tg, k, t, kern, tnoise, distract, floor):
         if -amp * peak < 2.0 * tnoise:  # nothing warm enough behind it to show a cold target: leave it out
             return None
     scene[fy0:fy1, fx0:fx1] += amp * vis[inside]
-    mask = vis[inside] >= 0.1 * peak
-    if not mask.any():
-        return None
-    ys, xs = np.nonzero(mask)
-    box = [fx0 + int(xs.min()), fy0 + int(ys.min()), fx0 + int(xs.max()) + 1, fy0 + int(ys.max()) + 1]
-    tags = []
-    total = max(float(full.sum()), 1e-9)
-    in_view = float(full[inside].sum())
-    if in_view / total < 0.98:
-        tags.append("out_of_view")
-    if 1.0 - float(vis[inside].sum()) / max(in_view, 1e-9) >= 0.2:
-        tags.append("occlusion")
-    if tg["speed"] >= 6.0:
-        tags.append("fast_motion")
-    if any((dx - cx) ** 2 + (dy - cy) ** 2 < 48 ** 2 for dx, dy in distract):
-        tags.append("distractor")
-    hidden = 1.0 - float(vis.sum()) / total
-    return dict(box=box, kind=tg["kind"], target=k, tags=tags, hidden=round(hidden, 3), shape=tg["shape"],
-                contrast=round(amp * peak / tnoise, 2))
+    rec = box_record(vis, full, inside, fx0, fy0, peak, tg, k, cx, cy, distract)
+    if rec is not None:
+        rec["contrast"] = round(amp * peak / tnoise, 2)
+    return rec
 
 
 def _splat(img, cy, cx, ry, rx, amp, blur=0.0):
