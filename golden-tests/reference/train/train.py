@@ -70,16 +70,28 @@ from scipy.optimize import linear_sum_assignment
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import gaze_detr_ref as ref  # noqa: E402
 from gaze_detr_ref import Config, GazeDETR, inverse_sigmoid, sine_embed_4d, sine_position_embedding  # noqa: E402
+import msda_cpu  # noqa: E402
 
 U16_WINDOW = (20000.0, 34000.0)
 
 
+# The paper's module ablation rows (Table "module_ablation_full"): which of the priority head
+# (trained with the priority loss), RPFM and PAQI a run has.
+MODULE_ROWS = {
+    "m0": (False, False, False),
+    "m1": (True, False, False),
+    "m2": (True, True, False),
+    "m3": (True, False, True),
+    "m4": (True, True, True),
+}
+
+
 def make_config(modules: str, input_size=(256, 320), width=16, dn=False) -> Config:
-    m4 = modules == "m4"
+    head, rpfm, paqi = MODULE_ROWS[modules]
     return Config(label_enc_rows=3 if dn else None,
         num_classes=2, d_model=64, nheads=8, enc_layers=2, dec_layers=2, dim_feedforward=256, num_levels=4,
         enc_points=4, dec_points=4, num_queries=50, backbone_width=width, input_size=tuple(input_size),
-        num_select=50, u16_window=U16_WINDOW, priority_head=m4, rpfm=m4, paqi=m4, priority_grid=(64, 64),
+        num_select=50, u16_window=U16_WINDOW, priority_head=head, rpfm=rpfm, paqi=paqi, priority_grid=(64, 64),
         paqi_k=2, paqi_r=3, paqi_radius=2, gn_groups=32,
     )
 
@@ -279,6 +291,11 @@ class Static:
         self.props_unsig = torch.log(props / (1 - props)).masked_fill(~self.valid, math.inf)
 
 
+# --msda fused (default): msda_cpu's one-pass kernel; --msda torch: the grid_sample formulation below
+# (the same function up to rounding: check_msda.py).
+FUSED_MSDA = True
+
+
 def msda(mod: ref.MSDeformAttn, query, refp, value_in, shapes):
     """Batched MSDeformAttn with the reference module's weights and semantics."""
     B, Q, C = query.shape
@@ -287,11 +304,20 @@ def msda(mod: ref.MSDeformAttn, query, refp, value_in, shapes):
     value = mod.value_proj(value_in)
     off = mod.sampling_offsets(query).view(B, Q, nh, nl, npt, 2)
     attn = F.softmax(mod.attention_weights(query).view(B, Q, nh, nl * npt), -1).view(B, Q, nh, nl, npt)
+    if FUSED_MSDA and refp.shape[-1] == 2:
+        # the kernel adds the pixel offsets to the reference points itself
+        out = msda_cpu.msda_core(value.view(B, -1, nh, hd), shapes, off, attn, ref=refp.expand(B, -1, -1))
+        return mod.output_proj(out)
     if refp.shape[-1] == 2:
+        # refp + off / (w_l, h_l) element by element, laid out with an inner dimension of
+        # heads * levels * points * 2 (a broadcast over an inner dimension of 2 is slow on CPU)
         norm = torch.tensor([[w, h] for (h, w) in shapes], dtype=query.dtype)
-        loc = refp[:, :, None, None, None, :] + off / norm[None, None, None, :, None, :]
+        div = norm[None, :, None, :].expand(nh, nl, npt, 2).reshape(-1)
+        loc = (refp.repeat(1, 1, nh * nl * npt) + off.reshape(B, Q, -1) / div).view(B, Q, nh, nl, npt, 2)
     else:
         loc = refp[:, :, None, None, None, :2] + off / npt * refp[:, :, None, None, None, 2:] * 0.5
+    if FUSED_MSDA:
+        return mod.output_proj(msda_cpu.msda_core(value.view(B, -1, nh, hd), shapes, loc, attn))
     out = 0
     start = 0
     for l, (h, w) in enumerate(shapes):
@@ -574,7 +600,8 @@ def priority_loss(logp, gts, weights, lam_sim=1.0, eps=1e-8):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True)
-    ap.add_argument("--modules", choices=["m4", "m0"], default="m4")
+    ap.add_argument("--modules", choices=sorted(MODULE_ROWS), default="m4",
+                    help="the paper's ablation row: m0 plain DINO, m1 + priority loss, m2 + RPFM, m3 + PAQI, m4 all")
     ap.add_argument("--out", required=True)
     ap.add_argument("--steps", type=int, default=100000)
     ap.add_argument("--batch", type=int, default=4)
@@ -602,6 +629,8 @@ def main():
     ap.add_argument("--priority-targets", default=None, metavar="FILE.safetensors",
                     help="priority maps and weights from `gaze-detr priority-targets` (box-derived, real-gaze or "
                          "pseudo-gaze) instead of the built-in box-derived G")
+    ap.add_argument("--msda", choices=["fused", "torch"], default="fused",
+                    help="deformable attention: msda_cpu's fused kernel, or the grid_sample formulation")
     ap.add_argument("--crop", default=None, metavar="HxW",
                     help="train most steps on HxW windows of the frames at native scale (module docstring)")
     ap.add_argument("--crop-batch", type=int, default=None, help="frames per crop step (default --batch)")
@@ -609,6 +638,14 @@ def main():
                     help="with --crop: every N-th step (and every step after the LR drop) on whole frames")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    global FUSED_MSDA  # noqa: PLW0603
+    FUSED_MSDA = a.msda == "fused"
+    if FUSED_MSDA:
+        try:
+            msda_cpu.extension()  # compiled on first use (about a minute), cached by torch
+        except Exception as e:  # noqa: BLE001 (compiler, ninja or headers missing: say so, do not crash later)
+            raise SystemExit(f"--msda fused: could not build msda_cpu ({type(e).__name__}: {e}); it needs a C++ "
+                             "compiler and ninja (train-requirements.txt), or run with --msda torch") from e
     torch.manual_seed(a.seed)
     rng = np.random.default_rng(a.seed)
     hin, win = (int(v) for v in a.input_size.split("x"))
