@@ -12,26 +12,9 @@ Usage: python check_msda.py  (prints the differences, exits 1 on a failure)"""
 import sys
 
 import torch
-import torch.nn.functional as F
 
 import msda_cpu
-
-
-def grid_sample_path(value, shapes, loc, attn):
-    """The grid_sample formulation of train.msda (per level, then the weighted sum of the points)."""
-    B, S, nh, hd = value.shape
-    Q = loc.shape[1]
-    npt = loc.shape[4]
-    out = 0
-    start = 0
-    for l, (h, w) in enumerate(shapes):
-        v = value[:, start:start + h * w].reshape(B, h, w, nh, hd).permute(0, 3, 4, 1, 2).reshape(B * nh, hd, h, w)
-        start += h * w
-        grid = (2 * loc[:, :, :, l] - 1).permute(0, 2, 1, 3, 4).reshape(B * nh, Q, npt, 2)
-        s = F.grid_sample(v, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-        a = attn[:, :, :, l].permute(0, 2, 1, 3).reshape(B * nh, 1, Q, npt)
-        out = out + (s * a).sum(-1)
-    return out.view(B, nh, hd, Q).permute(0, 3, 1, 2).reshape(B, Q, nh * hd)
+from train import grid_sample_core as grid_sample_path  # the formulation --msda torch trains with
 
 
 def inputs(B, Q, nh, hd, shapes, npt, dtype, seed):

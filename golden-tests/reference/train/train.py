@@ -316,8 +316,15 @@ def msda(mod: ref.MSDeformAttn, query, refp, value_in, shapes):
         loc = (refp.repeat(1, 1, nh * nl * npt) + off.reshape(B, Q, -1) / div).view(B, Q, nh, nl, npt, 2)
     else:
         loc = refp[:, :, None, None, None, :2] + off / npt * refp[:, :, None, None, None, 2:] * 0.5
-    if FUSED_MSDA:
-        return mod.output_proj(msda_cpu.msda_core(value.view(B, -1, nh, hd), shapes, loc, attn))
+    core = msda_cpu.msda_core if FUSED_MSDA else grid_sample_core
+    return mod.output_proj(core(value.view(B, -1, nh, hd), shapes, loc, attn))
+
+
+def grid_sample_core(value, shapes, loc, attn):
+    """msda_cpu.msda_core's function with F.grid_sample per level (value [B, S, heads, hd], loc
+    [B, Q, heads, L, P, 2] in [0, 1], attn [B, Q, heads, L, P]; returns [B, Q, heads * hd])."""
+    B, S, nh, hd = value.shape
+    Q, npt = loc.shape[1], loc.shape[4]
     out = 0
     start = 0
     for l, (h, w) in enumerate(shapes):
@@ -327,8 +334,7 @@ def msda(mod: ref.MSDeformAttn, query, refp, value_in, shapes):
         s = F.grid_sample(v, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
         a = attn[:, :, :, l].permute(0, 2, 1, 3).reshape(B * nh, 1, Q, npt)
         out = out + (s * a).sum(-1)
-    out = out.view(B, nh, hd, Q).permute(0, 3, 1, 2).reshape(B, Q, C)
-    return mod.output_proj(out)
+    return out.view(B, nh, hd, Q).permute(0, 3, 1, 2).reshape(B, Q, nh * hd)
 
 
 def prepare_dn(model: GazeDETR, tgt_boxes, dn_number: int, label_noise: float, box_noise: float, gen: torch.Generator):
