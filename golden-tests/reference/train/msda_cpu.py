@@ -52,6 +52,21 @@ static inline T coord(const T* loc, const T* ref, int64_t i, int64_t bq, int64_t
   return ref ? ref[2 * bq + c] * (T)n + loc[2 * i + c] - (T)0.5 : loc[2 * i + c] * (T)n - (T)0.5;
 }
 
+// Sample i's 2x2 neighbourhood: its top-left pixel (x0, y0) and the bilinear weights along each
+// axis; false when no pixel of it is inside the level.
+template <typename T>
+static inline bool taps(const T* loc, const T* ref, int64_t i, int64_t bq, int64_t hl, int64_t wl,
+                        int64_t& x0, int64_t& y0, T wx[2], T wy[2]) {
+  T dx, dy;
+  if (!tap(coord(loc, ref, i, bq, wl, 0), wl, x0, dx) || !tap(coord(loc, ref, i, bq, hl, 1), hl, y0, dy))
+    return false;
+  wx[0] = (T)1 - dx;
+  wx[1] = dx;
+  wy[0] = (T)1 - dy;
+  wy[1] = dy;
+  return true;
+}
+
 // value [B, H, S, D] (head-major: one (frame, head) slice is contiguous and stays in L2);
 // shapes [L, 2] (h, w) int64; starts [L] int64; loc [B, Q, H, L, P, 2] (see coord);
 // ref [B, Q, 2] or null; attn [B, Q, H, L, P]. Writes out [B, Q, H, D].
@@ -77,11 +92,8 @@ static void fwd(const T* v, const int64_t* shp, const int64_t* st, const T* loc,
             const int64_t i = base + l * P + p;
             const T a = at[i];
             int64_t x0, y0;
-            T dx, dy;
-            if (!tap(coord(loc, ref, i, b * Q + q, wl, 0), wl, x0, dx) ||
-                !tap(coord(loc, ref, i, b * Q + q, hl, 1), hl, y0, dy))
-              continue;
-            const T wx[2] = {(T)1 - dx, dx}, wy[2] = {(T)1 - dy, dy};
+            T wx[2], wy[2];
+            if (!taps(loc, ref, i, b * Q + q, hl, wl, x0, y0, wx, wy)) continue;
             for (int cy = 0; cy < 2; ++cy) {
               const int64_t yy = y0 + cy;
               if (yy < 0 || yy >= hl) continue;
@@ -120,11 +132,8 @@ static void bwd(const T* v, const int64_t* shp, const int64_t* st, const T* loc,
             const int64_t i = base + l * P + p;
             const T a = at[i];
             int64_t x0, y0;
-            T dx, dy;
-            if (!tap(coord(loc, ref, i, b * Q + q, wl, 0), wl, x0, dx) ||
-                !tap(coord(loc, ref, i, b * Q + q, hl, 1), hl, y0, dy))
-              continue;
-            const T wx[2] = {(T)1 - dx, dx}, wy[2] = {(T)1 - dy, dy};
+            T wx[2], wy[2];
+            if (!taps(loc, ref, i, b * Q + q, hl, wl, x0, y0, wx, wy)) continue;
             T ga = 0, gx = 0, gy = 0;
             for (int cy = 0; cy < 2; ++cy) {
               const int64_t yy = y0 + cy;
