@@ -35,6 +35,17 @@ import torch.nn.functional as F
 TRAINING_ONLY_PREFIXES = ("label_enc.",)
 
 
+# The paper's module ablation rows (Table "module_ablation_full"): (priority head trained with the
+# priority loss, RPFM, PAQI) per row name.
+MODULE_SETS = {
+    "M0": (False, False, False),
+    "M1": (True, False, False),
+    "M2": (True, True, False),
+    "M3": (True, False, True),
+    "M4": (True, True, True),
+}
+
+
 @dataclasses.dataclass
 class Config:
     """Every size of the model. Defaults are the paper's configuration."""
@@ -87,13 +98,7 @@ class Config:
     def module_set(self) -> str:
         """Name of the paper's ablation row (M0..M4) for these modules."""
         key = (self.priority_head, self.rpfm, self.paqi)
-        return {
-            (False, False, False): "M0",
-            (True, False, False): "M1",
-            (True, True, False): "M2",
-            (True, False, True): "M3",
-            (True, True, True): "M4",
-        }.get(key, "custom")
+        return next((name for name, mods in MODULE_SETS.items() if mods == key), "custom")
 
     def to_json(self) -> dict:
         d = dataclasses.asdict(self)

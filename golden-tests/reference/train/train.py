@@ -75,15 +75,8 @@ import msda_cpu  # noqa: E402
 U16_WINDOW = (20000.0, 34000.0)
 
 
-# The paper's module ablation rows (Table "module_ablation_full"): which of the priority head
-# (trained with the priority loss), RPFM and PAQI a run has.
-MODULE_ROWS = {
-    "m0": (False, False, False),
-    "m1": (True, False, False),
-    "m2": (True, True, False),
-    "m3": (True, False, True),
-    "m4": (True, True, True),
-}
+# --modules m0..m4: the reference's ablation rows (priority head, RPFM, PAQI)
+MODULE_ROWS = {name.lower(): mods for name, mods in ref.MODULE_SETS.items()}
 
 
 def make_config(modules: str, input_size=(256, 320), width=16, dn=False) -> Config:
