@@ -587,8 +587,10 @@ def priority_loss(logp, gts, weights, lam_sim=1.0, eps=1e-8):
     kl = (g * (torch.log(g + eps) - torch.log(p + eps))).sum(-1)
     sim = torch.min(g, p).sum(-1)
     per = kl + lam_sim * (1 - sim)
-    return (weights * per).sum() / (weights.sum() + 1e-8), float((weights * kl).sum() / (weights.sum() + 1e-8)), \
-        float((weights * sim).sum() / (weights.sum() + 1e-8))
+    # kl and sim are only logged: detached, so float() neither warns nor keeps the graph
+    wsum = weights.sum() + 1e-8
+    return (weights * per).sum() / wsum, float((weights * kl).detach().sum() / wsum.detach()), \
+        float((weights * sim).detach().sum() / wsum.detach())
 
 
 # --------------------------------------------------------------------------
