@@ -47,6 +47,15 @@ step and every step after the LR drop run on whole frames, and the priority targ
 box-derived G of the window (the built-in G; --priority-targets maps are whole-frame maps and are
 refused with --crop).
 
+Device (--device, default cpu): on a CUDA GPU (the project's lent `device` machine, README.md here)
+everything runs there: torch.set_default_device makes the factory calls of this file and of the
+reference model allocate on it, the frames, boxes and maps move there once after loading, the
+random streams stay on the CPU (the denoising noise is drawn there and moved, so a run draws the
+same noise on either device), the Hungarian assignment copies its cost matrix back (scipy), the
+fused CPU kernel gives way to the grid_sample formulation, and the saved states and the export are
+written as CPU tensors. Results differ from a CPU run by rounding (other kernels), so a GPU run is
+its own run, not a bit-identical copy of a CPU one.
+
 Usage (see README.md here):
   nice -n 19 python train.py --data DIR --modules m4 --out m4.pth --steps 1400
 """
@@ -259,9 +268,21 @@ def build_model(cfg: Config, priors=None, seed=42) -> GazeDETR:
     return model
 
 
+def on_cpu(obj):
+    """obj (tensors in dicts / lists) with every tensor on the CPU: what a state written on another
+    device must be to load anywhere (the identity for CPU tensors)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.cpu()
+    if isinstance(obj, dict):
+        return {k: on_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(on_cpu(v) for v in obj)
+    return obj
+
+
 def export_state_dict(model: GazeDETR):
     """State dict in the reference's (DINO) key layout: BN -> FrozenBN buffers."""
-    return {k: v.detach().clone() for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}
+    return {k: v.detach().cpu().clone() for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}
 
 
 class Static:
@@ -358,15 +379,16 @@ def prepare_dn(model: GazeDETR, tgt_boxes, dn_number: int, label_noise: float, b
                 rows = torch.arange(n) + 2 * g * S + neg * S
                 xyxy = cxcywh_to_xyxy(t)
                 half = torch.cat((t[:, 2:], t[:, 2:]), 1) * 0.5
-                sign = torch.randint(0, 2, (n, 4), generator=gen).float() * 2 - 1
-                part = torch.rand(n, 4, generator=gen) + float(neg)
+                sign = torch.randint(0, 2, (n, 4), generator=gen, device=gen.device).to(t.device).float() * 2 - 1
+                part = torch.rand(n, 4, generator=gen, device=gen.device).to(t.device) + float(neg)
                 nb = (xyxy + sign * part * half * box_noise).clamp(0.0, 1.0)
                 cxcy = (nb[:, :2] + nb[:, 2:]) * 0.5
                 wh = (nb[:, 2:] - nb[:, :2]).clamp(min=1e-4)
                 boxes[b, rows] = torch.cat((cxcy, wh), 1)
                 lab = torch.full((n,), UAV_LABEL, dtype=torch.long)
-                flip = torch.rand(n, generator=gen) < label_noise * 0.5
-                lab[flip] = torch.randint(0, model.cfg.num_classes, (int(flip.sum()),), generator=gen)
+                flip = torch.rand(n, generator=gen, device=gen.device).to(t.device) < label_noise * 0.5
+                lab[flip] = torch.randint(0, model.cfg.num_classes, (int(flip.sum()),), generator=gen,
+                                          device=gen.device).to(t.device)
                 labels[b, rows] = lab
                 real[b, rows] = True
                 if not neg:
@@ -536,7 +558,7 @@ def hungarian(logits, boxes, tgt_boxes, valid):
         c_l1 = torch.cdist(boxes[b, vi], t, p=1)
         c_g = -giou(cxcywh_to_xyxy(boxes[b, vi]), cxcywh_to_xyxy(t))
         c = C_L1 * c_l1 + C_CLS * c_cls + C_GIOU * c_g
-        r, g = linear_sum_assignment(c.numpy())
+        r, g = linear_sum_assignment(c.cpu().numpy())
         res.append((vi[torch.as_tensor(r, dtype=torch.long)], torch.as_tensor(g, dtype=torch.long)))
     return res
 
@@ -630,8 +652,10 @@ def main():
     ap.add_argument("--priority-targets", default=None, metavar="FILE.safetensors",
                     help="priority maps and weights from `gaze-detr priority-targets` (box-derived, real-gaze or "
                          "pseudo-gaze) instead of the built-in box-derived G")
-    ap.add_argument("--msda", choices=["fused", "torch"], default="fused",
-                    help="deformable attention: msda_cpu's fused kernel, or the grid_sample formulation")
+    ap.add_argument("--msda", choices=["fused", "torch"], default=None,
+                    help="deformable attention: msda_cpu's fused kernel (the default on the CPU), or the "
+                         "grid_sample formulation (the default, and the only choice, on another device)")
+    ap.add_argument("--device", default="cpu", help="cpu, or a torch device such as cuda (module docstring)")
     ap.add_argument("--crop", default=None, metavar="HxW",
                     help="train most steps on HxW windows of the frames at native scale (module docstring)")
     ap.add_argument("--crop-batch", type=int, default=None, help="frames per crop step (default --batch)")
@@ -639,6 +663,14 @@ def main():
                     help="with --crop: every N-th step (and every step after the LR drop) on whole frames")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    dev = torch.device(a.device)
+    if dev.type != "cpu":
+        if a.msda == "fused":
+            raise SystemExit("--msda fused is msda_cpu's CPU kernel: on another device use --msda torch")
+        if dev.type == "cuda" and not torch.cuda.is_available():
+            raise SystemExit(f"--device {a.device}: this torch sees no CUDA device")
+        torch.set_default_device(dev)
+    a.msda = a.msda or ("fused" if dev.type == "cpu" else "torch")
     global FUSED_MSDA  # noqa: PLW0603
     FUSED_MSDA = a.msda == "fused"
     if FUSED_MSDA:
@@ -656,7 +688,9 @@ def main():
     priors = size_priors(T, cfg.paqi_r)
     print(f"data: {len(X)} frames {tuple(X.shape[-2:])}, {sum(len(t) for t in T)} boxes, priors {priors.tolist()}, "
           f"load {time.time() - t0:.1f}s", flush=True)
-    model = build_model(cfg, priors, a.seed)
+    model = build_model(cfg, priors, a.seed).to(dev)
+    # the frames, boxes and maps live where the model does (no-ops on the CPU)
+    X, T = X.to(dev), [t.to(dev) for t in T]
     model.train()
     with torch.no_grad():
         _, srcs = model._feature_levels(normalize(X[:1], cfg))
@@ -687,6 +721,7 @@ def main():
     Wt = torch.tensor([1.0 if len(t) else 0.0 for t in T])
     if a.priority_targets and cfg.priority_head:
         G, Wt, scheme = load_priority_targets(a.priority_targets, coco_train, hp, wp)
+        G, Wt = G.to(dev), Wt.to(dev)
         print(f"priority targets: {scheme} from {a.priority_targets}, {int((Wt > 0).sum())} of {len(Wt)} frames "
               f"weighted, mean weight {float(Wt.mean()):.3f}", flush=True)
     warm = drop = None
@@ -696,7 +731,7 @@ def main():
     dn_gen = torch.Generator().manual_seed(a.seed + 1)
     start, done_s = 0, 0.0
     if a.resume:
-        rs = torch.load(a.resume, weights_only=False)
+        rs = torch.load(a.resume, weights_only=False, map_location="cpu")
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in rs["model"].items()})
         osd = rs["opt"]
         for st_ in osd["state"].values():
@@ -722,7 +757,7 @@ def main():
         if compact:
             osd = dict(osd, state={i: {k: (v.bfloat16() if k in ("exp_avg", "exp_avg_sq") else v) for k, v in st_.items()}
                                    for i, st_ in osd["state"].items()})
-        torch.save(dict(model=model.state_dict(), opt=osd, np_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
+        torch.save(dict(model=on_cpu(model.state_dict()), opt=on_cpu(osd), np_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
                         dn_rng=dn_gen.get_state(), step=next_step, order=list(order), hist=hist,
                         train_seconds=done_s + time.time() - t_start, paqi_from_step=warm, lr_drop_step=drop,
                         dropped=dropped, paqi_started=paqi_started, args=vars(a), n_frames=len(X)), path + ".tmp")
@@ -804,7 +839,7 @@ def main():
         total.backward()
         gn = float(torch.nn.utils.clip_grad_norm_(model.parameters(), 0.1))
         opt.step()
-        rec = dict(step=step, total=float(total), gnorm=gn, **{k: v for k, v in losses.items()})
+        rec = dict(step=step, total=float(total.detach()), gnorm=gn, **{k: v for k, v in losses.items()})
         if "paqi_accept_rate" in out:
             rec["paqi_accept"] = out["paqi_accept_rate"]
         hist.append(rec)
@@ -843,6 +878,11 @@ def main():
         json.dump(dict(args=args, history=hist), f)
     # strict reload into the unmodified reference + agreement with the training forward
     m2 = ref.load_checkpoint(a.out, input_size=(hin, win), num_select=cfg.num_select, u16_window=U16_WINDOW)
+    if dev.type != "cpu":
+        # the reference runs on the CPU: so does this check
+        torch.set_default_device("cpu")
+        model, X = model.cpu(), X.cpu()
+        st = Static(model, st.shapes)
     with torch.no_grad():
         x = normalize(X[:1], cfg)
         o_ref = m2(x, (512, 640))
