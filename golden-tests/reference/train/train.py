@@ -877,12 +877,12 @@ def main():
     with open(os.path.splitext(a.out)[0] + ".log.json", "w") as f:
         json.dump(dict(args=args, history=hist), f)
     # strict reload into the unmodified reference + agreement with the training forward
-    m2 = ref.load_checkpoint(a.out, input_size=(hin, win), num_select=cfg.num_select, u16_window=U16_WINDOW)
     if dev.type != "cpu":
-        # the reference runs on the CPU: so does this check
+        # the reference runs on the CPU (it is built under the default device): so does this check
         torch.set_default_device("cpu")
         model, X = model.cpu(), X.cpu()
         st = Static(model, st.shapes)
+    m2 = ref.load_checkpoint(a.out, input_size=(hin, win), num_select=cfg.num_select, u16_window=U16_WINDOW)
     with torch.no_grad():
         x = normalize(X[:1], cfg)
         o_ref = m2(x, (512, 640))
