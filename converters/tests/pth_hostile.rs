@@ -295,12 +295,33 @@ fn read_pickle(pkl: &[u8]) -> Result<Vec<PthTensor>, PthError> {
     read_pickle_with(pkl, &PthLimits::default())
 }
 
-/// Runs `f`, asserting it finishes within a few seconds.
+/// Runs `f`, asserting it does not hang: at most 10 s of this thread's CPU
+/// time (a linear pass over these inputs takes well under one; the
+/// quadratic or exponential pass this guards against takes hours). CPU
+/// time, not wall time, so a loaded machine (CI beside other jobs, the
+/// tests' own threads) cannot fail it: wall time measured 16 s for a pass
+/// of a fraction of a second on a busy 2-core machine. Wall time where the
+/// OS does not tell (no `/proc/thread-self/stat`).
 fn quick<R>(what: &str, f: impl FnOnce() -> R) -> R {
-    let start = Instant::now();
+    let (wall, cpu) = (Instant::now(), thread_cpu());
     let r = f();
-    assert!(start.elapsed() < Duration::from_secs(5), "{what} took {:?}", start.elapsed());
+    let spent = match (cpu, thread_cpu()) {
+        (Some(a), Some(b)) => b.saturating_sub(a),
+        _ => wall.elapsed(),
+    };
+    assert!(spent < Duration::from_secs(10), "{what} took {spent:?} of CPU");
     r
+}
+
+/// User + system CPU time of the calling thread (Linux `/proc/thread-self/stat`,
+/// fields 14 and 15, in USER_HZ = 100 ticks a second).
+fn thread_cpu() -> Option<Duration> {
+    let stat = std::fs::read_to_string("/proc/thread-self/stat").ok()?;
+    // the command name (field 2) may hold spaces and parentheses: count from the last ')'
+    let mut fields = stat.get(stat.rfind(')')? + 1..)?.split_whitespace().skip(11);
+    let utime: u64 = fields.next()?.parse().ok()?;
+    let stime: u64 = fields.next()?.parse().ok()?;
+    Some(Duration::from_millis(utime.checked_add(stime)?.checked_mul(10)?))
 }
 
 fn grid() -> Vec<u8> {
