@@ -29,7 +29,6 @@ fi
 RESUME=()
 if [ -f "$RUN/$M.pth.resume.pt" ]; then RESUME=(--resume "$RUN/$M.pth.resume.pt"); fi
 cd golden-tests/reference/train
-set -o pipefail
 "$PY" train.py --device "${DEVICE:-cuda}" --data "$DATA" --modules "$M" --out "$RUN/$M.pth" --steps "$STEPS" \
   --input-size 512x640 --lr 2e-4 --lr-backbone 2e-4 --log-every 100 --save-every-min 2 \
   --stop-after-min "$MIN" "${RESUME[@]}" "$@" 2>&1 | tee -a "$OUT/$M.train.log"
