@@ -34,7 +34,11 @@ running_var; no num_batches_tracked), so the checkpoint loads strictly into the 
 
 Input pipeline = the engine's: u8 / 255 or u16 through the window (20000, 34000), bilinear
 resize (align_corners=False, no antialias) of the full frame to the model input,
-ImageNet mean/std on the gray value replicated to 3 channels. Augmentation: horizontal flip.
+ImageNet mean/std on the gray value replicated to 3 channels. Augmentation: horizontal flip;
+with --invert P also a polarity switch (white-hot <-> black-hot: the unit frame x becomes 1 - x,
+exactly the frame the camera's other display polarity gives through the same 8-bit scale or
+16-bit window) with probability P per frame, from a random stream of its own (seed + 2), so
+P = 0 leaves every other draw, and so the run, as it was.
 
 Crop training (--crop HxW, issue 20: the compute here is two CPU cores): most steps train on HxW
 windows cut from the model-input frames at their native pixel scale (no resize, so a 3 px target
@@ -658,6 +662,8 @@ def main():
     ap.add_argument("--device", default="cpu", help="cpu, or a torch device such as cuda (module docstring)")
     ap.add_argument("--crop", default=None, metavar="HxW",
                     help="train most steps on HxW windows of the frames at native scale (module docstring)")
+    ap.add_argument("--invert", type=float, default=0.0, metavar="P",
+                    help="polarity augmentation: each frame x -> 1 - x with probability P (module docstring)")
     ap.add_argument("--crop-batch", type=int, default=None, help="frames per crop step (default --batch)")
     ap.add_argument("--full-every", type=int, default=4,
                     help="with --crop: every N-th step (and every step after the LR drop) on whole frames")
@@ -729,6 +735,9 @@ def main():
     order = []
     hist = []
     dn_gen = torch.Generator().manual_seed(a.seed + 1)
+    if not 0.0 <= a.invert <= 1.0:
+        raise SystemExit(f"--invert {a.invert}: a probability in [0, 1]")
+    inv_rng = np.random.default_rng(a.seed + 2)
     start, done_s = 0, 0.0
     if a.resume:
         rs = torch.load(a.resume, weights_only=False, map_location="cpu")
@@ -741,6 +750,8 @@ def main():
         rng.bit_generator.state = rs["np_rng"]
         torch.set_rng_state(rs["torch_rng"])
         dn_gen.set_state(rs["dn_rng"])
+        if "inv_rng" in rs:  # states written before --invert existed start its stream fresh
+            inv_rng.bit_generator.state = rs["inv_rng"]
         start, order, hist, done_s = rs["step"], rs["order"], rs["hist"], rs["train_seconds"]
         warm, drop, dropped, paqi_started = rs["paqi_from_step"], rs["lr_drop_step"], rs["dropped"], rs["paqi_started"]
         if rs.get("n_frames", len(X)) != len(X):
@@ -758,7 +769,7 @@ def main():
             osd = dict(osd, state={i: {k: (v.bfloat16() if k in ("exp_avg", "exp_avg_sq") else v) for k, v in st_.items()}
                                    for i, st_ in osd["state"].items()})
         torch.save(dict(model=on_cpu(model.state_dict()), opt=on_cpu(osd), np_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
-                        dn_rng=dn_gen.get_state(), step=next_step, order=list(order), hist=hist,
+                        dn_rng=dn_gen.get_state(), inv_rng=inv_rng.bit_generator.state, step=next_step, order=list(order), hist=hist,
                         train_seconds=done_s + time.time() - t_start, paqi_from_step=warm, lr_drop_step=drop,
                         dropped=dropped, paqi_started=paqi_started, args=vars(a), n_frames=len(X)), path + ".tmp")
         os.replace(path + ".tmp", path)
@@ -806,6 +817,10 @@ def main():
                     # A loaded map is flipped along its columns: exactly the map of the flipped frame (the
                     # grid's cell centres are symmetric, x -> W - x is v -> Wp - 1 - v).
                     gb[k] = gb[k].flip(-1) if a.priority_targets else gaussian_target(tb[k], hp, wp)
+        if a.invert > 0:
+            # boxes and priority maps are those of the un-inverted frame: polarity moves no target
+            inv = torch.from_numpy(inv_rng.random(bs) < a.invert).to(xb.device)
+            xb = torch.where(inv[:, None, None, None], 1.0 - xb, xb)
         x = normalize(xb, cfg)
         paqi_on = paqi_started
         dn = prepare_dn(model, tb, a.dn_number, a.dn_label_noise, a.dn_box_noise, dn_gen) if a.dn_number > 0 else None
@@ -853,7 +868,7 @@ def main():
             if cfg.priority_head:
                 msg += f" pri {avg('pri', 0):.3f} kl {avg('pri', 1):.3f} sim {avg('pri', 2):.3f}"
             if cfg.rpfm:
-                msg += f" gamma {[round(float(v), 3) for v in model.rpfm.gamma]}"
+                msg += f" gamma {[round(float(v), 3) for v in model.rpfm.gamma.detach()]}"
             if "paqi_accept" in rec:
                 msg += f" paqi_acc {np.mean([h.get('paqi_accept', 0) for h in last]):.2f}"
             print(msg, flush=True)
