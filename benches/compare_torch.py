@@ -10,6 +10,7 @@ torch) and, optionally, `pip install onnxruntime onnx`.
     cargo run --release -p benches --bin full-weights      # writes target/gaze-bench/*
     python3 -m venv golden-tests/.venv && golden-tests/.venv/bin/pip install -r golden-tests/reference/requirements.txt
     golden-tests/.venv/bin/python benches/compare_torch.py [--threads 1,2] [--iters 5] [--no-onnx]
+    golden-tests/.venv/bin/python benches/compare_torch.py --flops PEAK   # the frame's FLOP floor
 
 The checkpoint is the golden generator's full-size M4 state dict
 (`full_m4.source.safetensors`); the engine runs its conversion
@@ -76,6 +77,38 @@ def export_onnx(model, x, orig, path: Path, timeout_s: int) -> str | None:
         signal.signal(signal.SIGALRM, old)
 
 
+def count_flops(model, x, orig, peak: float) -> int:
+    """The frame's multiply-adds (x2) by operator (torch's FLOP counter on the reference forward),
+    the share the engine runs as Winograd F(2x2, 3x3) (its rule: 3x3 stride 1 pad 1 with 128..256
+    input channels, 4/9 of the multiply-adds), and the seconds that work takes at `peak` GFLOP/s:
+    a floor for one thread, before any memory-bound work (sampling, norms, softmax)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    wino = []
+
+    def hook(mod, inp, out):
+        if mod.kernel_size == (3, 3) and mod.stride == (1, 1) and mod.padding == (1, 1) and 128 <= mod.in_channels <= 256:
+            wino.append(2 * out.numel() * mod.in_channels // mod.groups * 9)
+
+    hooks = [m.register_forward_hook(hook) for m in model.modules() if isinstance(m, torch.nn.Conv2d)]
+    try:
+        with torch.inference_mode(), FlopCounterMode(display=False) as fc:
+            model(x, orig)
+    finally:
+        for h in hooks:
+            h.remove()
+    by_op = {str(k).split(".")[-1]: v for k, v in fc.get_flop_counts()["Global"].items()}
+    total = fc.get_total_flops()
+    executed = total - sum(wino) * 5 / 9
+    print(f"FLOPs per frame (multiply-add = 2): {total / 1e9:.1f} G ("
+          + ", ".join(f"{k} {v / 1e9:.1f}" for k, v in sorted(by_op.items(), key=lambda kv: -kv[1])) + ")")
+    print(f"Winograd F(2x2,3x3) in the engine: {len(wino)} convolutions, {sum(wino) / 1e9:.1f} G direct -> "
+          f"{sum(wino) * 4 / 9 / 1e9:.1f} G; the engine executes {executed / 1e9:.1f} G")
+    print(f"at {peak:.1f} GFLOP/s: {executed / peak / 1e9:.3f} s for the engine's products alone "
+          f"({total / peak / 1e9:.3f} s for the direct ones)")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     bench_dir = ROOT / "target" / "gaze-bench"
@@ -90,6 +123,9 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=1,
                     help="after the table, repeat ORT-then-engine pairs this many more times per thread count and "
                          "print each pair's ratio and their median (the machine's load drifts between runs)")
+    ap.add_argument("--flops", type=float, metavar="PEAK", default=None,
+                    help="count the frame's floating-point work instead of timing (PEAK: one thread's FMA peak in "
+                         "GFLOP/s, the first line of `gemm-rates`) and print the time it takes at that peak")
     ap.add_argument("--avx2", action="store_true",
                     help="also time the engine with --kernels avx2 (the deployment CPU's kernels on an AVX-512 machine)")
     a = ap.parse_args()
@@ -103,6 +139,8 @@ def main() -> int:
     pix = np.array(Image.open(a.frame))
     x = ref.preprocess(pix, cfg, torch.float32)
     orig = (pix.shape[0], pix.shape[1])
+    if a.flops is not None:
+        return count_flops(model, x, orig, a.flops)
 
     ort_sess_for = None
     onnx_note = "skipped (--no-onnx)"

@@ -24,7 +24,8 @@ mkdir -p "$RUN"
 export PYTHONUNBUFFERED=1
 "$PY" -c 'import torch; print("torch", torch.__version__, "cuda", torch.cuda.is_available(), torch.cuda.get_device_name(0) if torch.cuda.is_available() else "-")'
 if [ ! -f "$DATA/test.json" ]; then
-  time "$PY" golden-tests/reference/train/gen_sequences.py --out "$DATA" | tail -2
+  # one process per core (the same bytes as a serial run): about 2 minutes on one core
+  time "$PY" golden-tests/reference/train/gen_sequences.py --out "$DATA" --jobs "$(nproc)" | tail -2
 fi
 RESUME=()
 if [ -f "$RUN/$M.pth.resume.pt" ]; then RESUME=(--resume "$RUN/$M.pth.resume.pt"); fi

@@ -72,6 +72,7 @@ Writes DIR/{train,test}/*.png and DIR/{train,test}.json.
 """
 import argparse
 import json
+import multiprocessing
 import os
 import sys
 
@@ -1052,55 +1053,81 @@ def agc_8bit(x, agc, state):
     return np.round(np.clip(y, 0.0, 1.0) * 255.0).astype(np.uint8), state
 
 
-def generate(out, seed, n_train, n_test, n_frames, optics=False, variety=False):
-    for split, nseq in (("train", n_train), ("test", n_test)):
-        d = os.path.join(out, split)
-        os.makedirs(d, exist_ok=True)
-        coco = dict(info=dict(description="Gaze-DETR synthetic thermal-IR UAV sequences", generator=
-                              "golden-tests/reference/train/gen_sequences.py", seed=seed, split=split,
-                              u16_counts=[COUNTS_LO, COUNTS_HI]),
-                    images=[], annotations=[], categories=[dict(id=1, name="uav", supercategory="uav")])
-        aid = 1
-        for s in range(nseq):
-            rng = np.random.default_rng([seed, SPLIT_ID[split], s])
-            bits = 8 if s % 2 == 0 else 16
-            absent = set()
-            if rng.random() < 0.6:
-                absent.add(int(rng.integers(0, n_frames)))
-            meta = {}
-            if variety:
-                vrng = np.random.default_rng([seed, SPLIT_ID[split], s, 2])
-                frames, black_hot, meta = render_variety(rng, vrng, n_frames, bits, absent)
-            else:
-                orng = np.random.default_rng([seed, SPLIT_ID[split], s, 1]) if optics else None
-                frames, black_hot = render_sequence(rng, n_frames, bits, absent, orng)
-            for t, (pix, anns) in enumerate(frames):
-                name = f"{split}_s{s:02d}_f{t:02d}_{bits}bit.png"
-                Image.fromarray(pix).save(os.path.join(d, name), format="PNG")
-                iid = len(coco["images"]) + 1
-                im = dict(id=iid, file_name=name, width=W, height=H, seq=s, frame=t, bit_depth=bits,
-                          polarity="black_hot" if black_hot else "white_hot", **meta)
-                if not anns:
-                    im["attributes"] = ["target_absent"]
-                coco["images"].append(im)
-                for a in anns:
-                    x0, y0, x1, y1 = a["box"]
-                    coco["annotations"].append(dict(id=aid, image_id=iid, category_id=1, bbox=[x0, y0, x1 - x0, y1 - y0],
-                                                    area=(x1 - x0) * (y1 - y0), iscrowd=0, attributes=a["tags"],
-                                                    kind=a["kind"], track_id=s * 10 + a["target"],
-                                                    **({"shape": a["shape"]} if "shape" in a else {}),
-                                                    **({"contrast": a["contrast"]} if "contrast" in a else {})))
-                    aid += 1
-        with open(os.path.join(out, f"{split}.json"), "w") as f:
-            json.dump(coco, f)
-        n_abs = sum(1 for im in coco["images"] if im.get("attributes"))
-        areas = np.array([a["area"] for a in coco["annotations"]])
-        tags = {}
-        for a in coco["annotations"]:
-            for tg in a["attributes"]:
-                tags[tg] = tags.get(tg, 0) + 1
-        print(f"{split}: {len(coco['images'])} images, {len(coco['annotations'])} boxes, {n_abs} target-absent, "
-              f"area bins <100/100-400/>400: {(areas < 100).sum()}/{((areas >= 100) & (areas <= 400)).sum()}/{(areas > 400).sum()}, tags {tags}")
+def render_one(job):
+    """Sequence `s` of `split`: renders it, writes its PNGs into `d` and returns, per frame, the
+    file name, the image record's fields (no id yet) and the annotations. It depends on nothing
+    but its arguments (every random stream is seeded by (seed, split, s)), so sequences can be
+    rendered in any order or in parallel and give the same bytes."""
+    d, seed, split, s, n_frames, optics, variety = job
+    rng = np.random.default_rng([seed, SPLIT_ID[split], s])
+    bits = 8 if s % 2 == 0 else 16
+    absent = set()
+    if rng.random() < 0.6:
+        absent.add(int(rng.integers(0, n_frames)))
+    meta = {}
+    if variety:
+        vrng = np.random.default_rng([seed, SPLIT_ID[split], s, 2])
+        frames, black_hot, meta = render_variety(rng, vrng, n_frames, bits, absent)
+    else:
+        orng = np.random.default_rng([seed, SPLIT_ID[split], s, 1]) if optics else None
+        frames, black_hot = render_sequence(rng, n_frames, bits, absent, orng)
+    out = []
+    for t, (pix, anns) in enumerate(frames):
+        name = f"{split}_s{s:02d}_f{t:02d}_{bits}bit.png"
+        Image.fromarray(pix).save(os.path.join(d, name), format="PNG")
+        im = dict(file_name=name, width=W, height=H, seq=s, frame=t, bit_depth=bits,
+                  polarity="black_hot" if black_hot else "white_hot", **meta)
+        out.append((im, anns))
+    return out
+
+
+def generate(out, seed, n_train, n_test, n_frames, optics=False, variety=False, jobs=1):
+    pool = multiprocessing.Pool(jobs) if jobs > 1 else None
+    try:
+        for split, nseq in (("train", n_train), ("test", n_test)):
+            _generate_split(out, seed, split, nseq, n_frames, optics, variety, pool)
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+
+
+def _generate_split(out, seed, split, nseq, n_frames, optics, variety, pool):
+    d = os.path.join(out, split)
+    os.makedirs(d, exist_ok=True)
+    coco = dict(info=dict(description="Gaze-DETR synthetic thermal-IR UAV sequences", generator=
+                          "golden-tests/reference/train/gen_sequences.py", seed=seed, split=split,
+                          u16_counts=[COUNTS_LO, COUNTS_HI]),
+                images=[], annotations=[], categories=[dict(id=1, name="uav", supercategory="uav")])
+    aid = 1
+    jobs = [(d, seed, split, s, n_frames, optics, variety) for s in range(nseq)]
+    # imap keeps the sequence order, so the ids below are those of a serial run
+    for seq_frames in (pool.imap(render_one, jobs) if pool is not None else map(render_one, jobs)):
+        for im, anns in seq_frames:
+            s = im["seq"]
+            iid = len(coco["images"]) + 1
+            im = dict(id=iid, **im)
+            if not anns:
+                im["attributes"] = ["target_absent"]
+            coco["images"].append(im)
+            for a in anns:
+                x0, y0, x1, y1 = a["box"]
+                coco["annotations"].append(dict(id=aid, image_id=iid, category_id=1, bbox=[x0, y0, x1 - x0, y1 - y0],
+                                                area=(x1 - x0) * (y1 - y0), iscrowd=0, attributes=a["tags"],
+                                                kind=a["kind"], track_id=s * 10 + a["target"],
+                                                **({"shape": a["shape"]} if "shape" in a else {}),
+                                                **({"contrast": a["contrast"]} if "contrast" in a else {})))
+                aid += 1
+    with open(os.path.join(out, f"{split}.json"), "w") as f:
+        json.dump(coco, f)
+    n_abs = sum(1 for im in coco["images"] if im.get("attributes"))
+    areas = np.array([a["area"] for a in coco["annotations"]])
+    tags = {}
+    for a in coco["annotations"]:
+        for tg in a["attributes"]:
+            tags[tg] = tags.get(tg, 0) + 1
+    print(f"{split}: {len(coco['images'])} images, {len(coco['annotations'])} boxes, {n_abs} target-absent, "
+          f"area bins <100/100-400/>400: {(areas < 100).sum()}/{((areas >= 100) & (areas <= 400)).sum()}/{(areas > 400).sum()}, tags {tags}")
 
 
 def main():
@@ -1117,8 +1144,12 @@ def main():
                     help="domain randomisation (implies --optics): PSF families, sensor artefacts, 8-bit AGC and "
                          "16-bit count windows, five target shapes with contrast in units of the noise, more scene "
                          "types and distractors, from a random stream of its own (see the module docstring)")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="render sequences in N processes (the same files and JSON as one process)")
     a = ap.parse_args()
-    generate(a.out, a.seed, a.train_seqs, a.test_seqs, a.frames, a.optics or a.variety, a.variety)
+    if a.jobs < 1:
+        ap.error("--jobs: at least 1")
+    generate(a.out, a.seed, a.train_seqs, a.test_seqs, a.frames, a.optics or a.variety, a.variety, a.jobs)
 
 
 if __name__ == "__main__":
