@@ -79,8 +79,9 @@ def export_onnx(model, x, orig, path: Path, timeout_s: int) -> str | None:
 
 def count_flops(model, x, orig, peak: float) -> int:
     """The frame's multiply-adds (x2) by operator (torch's FLOP counter on the reference forward),
-    the share the engine runs as Winograd F(2x2, 3x3) (its rule: 3x3 stride 1 pad 1 with 128..256
-    input channels, 4/9 of the multiply-adds), and the seconds that work takes at `peak` GFLOP/s:
+    the share the engine runs as Winograd F(2x2, 3x3) (its rule, `winograd_eligible` in
+    engine-core/src/format/packed.rs: 3x3 stride 1 pad 1 with 128..256 input channels, 4/9 of the
+    multiply-adds), and the seconds that work takes at `peak` GFLOP/s:
     a floor for one thread, before any memory-bound work (sampling, norms, softmax)."""
     from torch.utils.flop_counter import FlopCounterMode
 

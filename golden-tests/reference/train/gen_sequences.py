@@ -1055,7 +1055,7 @@ def agc_8bit(x, agc, state):
 
 def render_one(job):
     """Sequence `s` of `split`: renders it, writes its PNGs into `d` and returns, per frame, the
-    file name, the image record's fields (no id yet) and the annotations. It depends on nothing
+    image record's fields (file name included, no id yet) and the annotations. It depends on nothing
     but its arguments (every random stream is seeded by (seed, split, s)), so sequences can be
     rendered in any order or in parallel and give the same bytes."""
     d, seed, split, s, n_frames, optics, variety = job
