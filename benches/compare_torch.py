@@ -131,7 +131,8 @@ def main() -> int:
                     help="also time the engine with --kernels avx2 (the deployment CPU's kernels on an AVX-512 machine)")
     a = ap.parse_args()
 
-    for p in (a.source, a.weights, a.gaze, a.frame):
+    # --flops runs only the reference: it needs neither the engine binary nor its weight file
+    for p in (a.source, a.frame) if a.flops is not None else (a.source, a.weights, a.gaze, a.frame):
         if not p.exists():
             print(f"missing {p} (see the usage at the top of this script)", file=sys.stderr)
             return 2
