@@ -69,8 +69,21 @@ pub fn write_stages(stages: &[Stage], metadata: HashMap<String, String>, out: &P
         std::fs::create_dir_all(parent)
             .map_err(|e| Error::failed(format!("cannot create {}: {e}", parent.display())))?;
     }
-    safetensors::serialize_to_file(views, Some(metadata), out)
-        .map_err(|e| Error::failed(format!("cannot write {}: {e}", out.display())))
+    // `safetensors::serialize_to_file` writes through a temporary file that
+    // keeps its owner-only mode (0600), so a dump or a targets file made for
+    // a training job under another account could not be read there. The
+    // bytes go to `OUT.partial` (created like any file, under the umask) and
+    // are renamed when complete, as the converter does: OUT is never partial.
+    let bytes = safetensors::serialize(views, Some(metadata))
+        .map_err(|e| Error::failed(format!("cannot write {}: {e}", out.display())))?;
+    let mut partial = out.as_os_str().to_owned();
+    partial.push(".partial");
+    let partial = PathBuf::from(partial);
+    std::fs::write(&partial, &bytes).and_then(|()| std::fs::rename(&partial, out)).map_err(|e| {
+        // Best effort: a leftover partial file is only clutter.
+        let _ = std::fs::remove_file(&partial);
+        Error::failed(format!("cannot write {}: {e}", out.display()))
+    })
 }
 
 /// Run `dump`; returns the stages written.

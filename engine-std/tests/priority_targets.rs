@@ -114,6 +114,17 @@ fn box_derived_maps_peak_at_the_box_centres() {
         }
     }
     assert!(single > 20, "{single} single-target frames");
+    // The file is made like any other (under the umask), not owner-only as
+    // a temporary file would leave it; and no partial file stays behind.
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let plain = d.join("plain.txt");
+        write(&plain, &json!(1));
+        let mode = |p: &Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode(&out), mode(&plain), "targets file mode");
+    }
+    assert!(!d.join("box.safetensors.partial").exists());
 }
 
 #[test]
