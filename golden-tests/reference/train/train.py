@@ -46,7 +46,9 @@ stays 3 px), a window around one of the frame's targets for most frames that hav
 when it would cut a box (boxes cut anyway are clipped, kept when at least half is inside). A
 256x320 window costs about a quarter of a 512x640 frame in the backbone and the encoder. The
 geometry the model sees at inference is restored where it matters: the PAQI anchors' size priors
-(normalized to the full frame) are rescaled to the window during crop steps, every --full-every-th
+(normalized to the full frame) and the two-stage proposals' sizes (0.05 * 2^l of the input, DINO's
+rule) are rescaled to the window during crop steps, so both keep their pixel size (until 2026-12-18
+the proposals were not: see Static), every --full-every-th
 step and every step after the LR drop run on whole frames, and the priority target is the paper's
 box-derived G of the window (the built-in G; --priority-targets maps are whole-frame maps and are
 refused with --crop).
@@ -107,9 +109,11 @@ def make_config(modules: str, input_size=(256, 320), width=16, dn=False) -> Conf
 # --------------------------------------------------------------------------
 
 
-def load_split(data_dir: str, split: str, cfg: Config):
+def load_split(data_dir: str, split: str, cfg: Config, min_contrast: float = 0.0):
     """Frames as [N, 1, H, W] float32 in [0, 1] at the model input size (the engine's resize),
-    boxes normalized cxcywh per frame. Cached next to the data."""
+    boxes normalized cxcywh per frame. Cached next to the data. min_contrast > 0: boxes whose
+    annotation states a `contrast` (gen_sequences.py --variety: in units of the temporal noise std)
+    below it in magnitude are left out (see --min-contrast)."""
     coco = json.load(open(os.path.join(data_dir, f"{split}.json")))
     h, w = cfg.input_size
     cache = os.path.join(data_dir, f"{split}_cache_{h}x{w}.npy")
@@ -126,6 +130,8 @@ def load_split(data_dir: str, split: str, cfg: Config):
         np.save(cache, x)
     boxes = {im["id"]: [] for im in coco["images"]}
     for a in coco["annotations"]:
+        if min_contrast > 0 and abs(a.get("contrast", math.inf)) < min_contrast:
+            continue
         boxes[a["image_id"]].append(a["bbox"])
     targets = []
     for im in coco["images"]:
@@ -292,7 +298,15 @@ def export_state_dict(model: GazeDETR):
 class Static:
     """Shape-only tensors (spec 6), computed once."""
 
-    def __init__(self, model: GazeDETR, shapes):
+    def __init__(self, model: GazeDETR, shapes, wh_scale=(1.0, 1.0)):
+        """wh_scale: (sx, sy) the two-stage proposals' normalized size 0.05 * 2^l is multiplied by. For a
+        window of the frame it is frame side / window side, so a level-l proposal keeps its pixel size
+        (0.05 * 2^l of the frame, as at inference). Without it a proposal in a 256x320 window is half
+        as many pixels wide as on the whole frame, and the same encoder output (the features of a
+        target do not know whether they are in a window) would mean a box of half the size: a model
+        trained mostly on windows then draws its boxes too large on whole frames. What stays different
+        in a window: the sine position embedding is normalized to the input (DINO's), so it spans the
+        window, not the frame."""
         cfg = model.cfg
         d = cfg.d_model
         self.shapes = shapes
@@ -302,7 +316,8 @@ class Static:
             yy, xx = torch.meshgrid((torch.arange(h) + 0.5) / h, (torch.arange(w) + 0.5) / w, indexing="ij")
             c = torch.stack((xx.reshape(-1), yy.reshape(-1)), -1)
             refs.append(c)
-            props.append(torch.cat((c, torch.full_like(c, 0.05 * 2.0**l)), -1))
+            wh = torch.tensor([0.05 * 2.0**l * wh_scale[0], 0.05 * 2.0**l * wh_scale[1]]).expand_as(c)
+            props.append(torch.cat((c, wh), -1))
         self.enc_ref = torch.cat(refs, 0)
         props = torch.cat(props, 0)
         self.valid = ((props > 0.01) & (props < 0.99)).all(-1, keepdim=True)
@@ -626,7 +641,9 @@ def priority_loss(logp, gts, weights, lam_sim=1.0, eps=1e-8):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", required=True)
+    ap.add_argument("--data", required=True, nargs="+", metavar="DIR",
+                    help="one or more gen_sequences.py outputs; several are one training set (their train "
+                         "frames in the order given), e.g. the plain and the --variety frames mixed")
     ap.add_argument("--modules", choices=sorted(MODULE_ROWS), default="m4",
                     help="the paper's ablation row: m0 plain DINO, m1 + priority loss, m2 + RPFM, m3 + PAQI, m4 all")
     ap.add_argument("--out", required=True)
@@ -665,6 +682,10 @@ def main():
     ap.add_argument("--invert", type=float, default=0.0, metavar="P",
                     help="polarity augmentation: each frame x -> 1 - x with probability P (module docstring)")
     ap.add_argument("--crop-batch", type=int, default=None, help="frames per crop step (default --batch)")
+    ap.add_argument("--min-contrast", type=float, default=0.0, metavar="C",
+                    help="leave out training boxes whose annotation gives |contrast| < C (noise std units; "
+                         "--variety data: a third of its boxes are below 4, many invisible in their frame); "
+                         "a frame left without boxes trains as target-absent. Boxes without the field stay")
     ap.add_argument("--full-every", type=int, default=4,
                     help="with --crop: every N-th step (and every step after the LR drop) on whole frames")
     a = ap.parse_args()
@@ -690,7 +711,13 @@ def main():
     hin, win = (int(v) for v in a.input_size.split("x"))
     cfg = make_config(a.modules, (hin, win), a.width, dn=a.dn_number > 0)
     t0 = time.time()
-    X, T, coco_train = load_split(a.data, "train", cfg)
+    if a.priority_targets and len(a.data) > 1:
+        raise SystemExit("--priority-targets: the maps of one --data directory's train.json (give only that one)")
+    parts = [load_split(d_, "train", cfg, a.min_contrast) for d_ in a.data]
+    X = torch.cat([p_[0] for p_ in parts]) if len(parts) > 1 else parts[0][0]
+    T = [t for p_ in parts for t in p_[1]]
+    coco_train = parts[0][2]
+    del parts
     priors = size_priors(T, cfg.paqi_r)
     print(f"data: {len(X)} frames {tuple(X.shape[-2:])}, {sum(len(t) for t in T)} boxes, priors {priors.tolist()}, "
           f"load {time.time() - t0:.1f}s", flush=True)
@@ -714,7 +741,7 @@ def main():
         crop = (ch, cw)
         with torch.no_grad():
             _, srcs_c = model._feature_levels(normalize(X[:1, :, :ch, :cw], cfg))
-        st_crop = Static(model, [tuple(s.shape[-2:]) for s in srcs_c])
+        st_crop = Static(model, [tuple(s.shape[-2:]) for s in srcs_c], wh_scale=(win / cw, hin / ch))
         print(f"crop training: {ch}x{cw} windows, {a.crop_batch or a.batch} a step; whole frames every "
               f"{a.full_every}th step and after the LR drop", flush=True)
     bb = [p for n, p in model.named_parameters() if n.startswith("backbone.")]
