@@ -19,16 +19,23 @@ Writes COCO results JSON for `gaze-detr eval --annotations A --detections OUT`.
 import argparse
 import json
 import os
+import sys
+import types
 
 import numpy as np
+import torch
 from PIL import Image
 from scipy import ndimage as nd
 
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import gaze_detr_ref as ref  # noqa: E402
+
+# the demo model's input conversion (the reference's frame_to_unit reads only the window from its config)
+UNIT_CFG = types.SimpleNamespace(u16_window=(20000.0, 34000.0))
+
 
 def unit(pix: np.ndarray) -> np.ndarray:
-    if pix.dtype == np.uint8:
-        return pix.astype(np.float64) / 255
-    return np.clip((pix.astype(np.float64) - 20000) / 14000, 0, 1)
+    return ref.frame_to_unit(pix, UNIT_CFG, torch.float64)[0, 0].numpy()
 
 
 def detect(u: np.ndarray, top: int = 50):

@@ -47,9 +47,9 @@ when it would cut a box (boxes cut anyway are clipped, kept when at least half i
 256x320 window costs about a quarter of a 512x640 frame in the backbone and the encoder. The
 geometry the model sees at inference is restored where it matters: the PAQI anchors' size priors
 (normalized to the full frame) and the two-stage proposals' sizes (0.05 * 2^l of the input, DINO's
-rule) are rescaled to the window during crop steps, so both keep their pixel size (until 2026-12-18
-the proposals were not: see Static), every --full-every-th
-step and every step after the LR drop run on whole frames, and the priority target is the paper's
+rule) are rescaled to the window during crop steps, so both keep their pixel size (the proposals
+were not until 2026-12-18: see Static); every --full-every-th step and every step after the LR
+drop run on whole frames; and the priority target is the paper's
 box-derived G of the window (the built-in G; --priority-targets maps are whole-frame maps and are
 refused with --crop).
 
