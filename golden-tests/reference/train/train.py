@@ -48,7 +48,11 @@ when it would cut a box (boxes cut anyway are clipped, kept when at least half i
 geometry the model sees at inference is restored where it matters: the PAQI anchors' size priors
 (normalized to the full frame) and the two-stage proposals' sizes (0.05 * 2^l of the input, DINO's
 rule) are rescaled to the window during crop steps, so both keep their pixel size (the proposals
-were not until 2026-12-18: see Static); every --full-every-th step and every step after the LR
+were not until 2026-12-18: see Static); with --crop-geometry frame (not the default, which keeps
+the earlier runs reproducible) the encoder's position embedding and the decoder's embedding of its
+reference boxes are computed in frame coordinates from the window's place in the frame
+(frame_position_embedding; check_crop_geometry.py), so a window's token at frame position p gets
+the embedding the frame's token at p gets; every --full-every-th step and every step after the LR
 drop run on whole frames; and the priority target is the paper's
 box-derived G of the window (the built-in G; --priority-targets maps are whole-frame maps and are
 refused with --crop).
@@ -171,7 +175,50 @@ def crop_sample(x: torch.Tensor, t: torch.Tensor, ch: int, cw: int, rng, tries: 
     c = c[inside >= 0.5]
     boxes = torch.stack([((c[:, 0] + c[:, 2]) / 2 - x0) / cw, ((c[:, 1] + c[:, 3]) / 2 - y0) / ch,
                          (c[:, 2] - c[:, 0]) / cw, (c[:, 3] - c[:, 1]) / ch], 1)
-    return x[:, y0:y0 + ch, x0:x0 + cw], boxes
+    return x[:, y0:y0 + ch, x0:x0 + cw], boxes, (x0, y0)
+
+
+def frame_position_embedding(shapes, geom: torch.Tensor, num_pos_feats: int, temperature: float) -> torch.Tensor:
+    """sine_position_embedding of each level as the whole frame gives it, for inputs that are windows
+    of the frame (--crop-geometry frame). geom [B, 4] = (ox, oy, sx, sy): frame-normalized coordinate =
+    o + s * window-normalized coordinate (o: the window's origin / frame side, s: window side / frame
+    side). DINO normalizes row index + 1 by the map's height; with window height h = s * H (the crop
+    sides are multiples of the largest stride), oy + sy * (r + 1) / h = (y0 / stride + r + 1) / (H /
+    stride), the frame's value at that feature row. Returns [B, sum h*w, 2 * num_pos_feats], the
+    layout of Static.pos ([pos_y, pos_x], sin / cos interleaved)."""
+    eps = 1e-6
+    scale = 2 * math.pi
+    dim_t = torch.arange(num_pos_feats, dtype=torch.float32)
+    dim_t = temperature ** (2 * torch.div(dim_t, 2, rounding_mode="floor") / num_pos_feats)
+    ox, oy, sx, sy = (geom[:, i][:, None, None] for i in range(4))
+    out = []
+    for h, w in shapes:
+        yw = (torch.arange(1, h + 1, dtype=torch.float32) / (h + eps))[None, :, None]
+        xw = (torch.arange(1, w + 1, dtype=torch.float32) / (w + eps))[None, None, :]
+        y = ((oy + sy * yw) * scale).expand(-1, h, w)
+        x = ((ox + sx * xw) * scale).expand(-1, h, w)
+        py = y[..., None] / dim_t
+        px = x[..., None] / dim_t
+        py = torch.stack((py[..., 0::2].sin(), py[..., 1::2].cos()), dim=4).flatten(3)
+        px = torch.stack((px[..., 0::2].sin(), px[..., 1::2].cos()), dim=4).flatten(3)
+        out.append(torch.cat((py, px), dim=3).flatten(1, 2))
+    return torch.cat(out, 1)
+
+
+def window_geometry(origins, flipped, crop, frame) -> torch.Tensor:
+    """geom [B, 4] of frame_position_embedding for windows of size crop (h, w) cut at origins [(x0, y0)]
+    from frames of size frame (H, W), flipped[k]: window k was flipped left-right after the cut, which
+    makes it the window of the flipped frame at the mirrored origin W - x0 - w."""
+    (ch, cw), (H, W) = crop, frame
+    return torch.tensor([[(W - x0 - cw if f else x0) / W, y0 / H, cw / W, ch / H]
+                         for (x0, y0), f in zip(origins, flipped)], dtype=torch.float32)
+
+
+def to_frame_boxes(b: torch.Tensor, geom: torch.Tensor) -> torch.Tensor:
+    """Window-normalized cxcywh [B, N, 4] -> frame-normalized (geom as in frame_position_embedding)."""
+    o = torch.cat((geom[:, None, :2], torch.zeros_like(geom[:, None, :2])), -1)
+    s = torch.cat((geom[:, None, 2:], geom[:, None, 2:]), -1)
+    return o + s * b
 
 
 def normalize(x1: torch.Tensor, cfg: Config) -> torch.Tensor:
@@ -304,9 +351,10 @@ class Static:
         (0.05 * 2^l of the frame, as at inference). Without it a proposal in a 256x320 window is half
         as many pixels wide as on the whole frame, and the same encoder output (the features of a
         target do not know whether they are in a window) would mean a box of half the size: a model
-        trained mostly on windows then draws its boxes too large on whole frames. What stays different
-        in a window: the sine position embedding is normalized to the input (DINO's), so it spans the
-        window, not the frame."""
+        trained mostly on windows then draws its boxes too large on whole frames. The embeddings of
+        absolute position (the encoder's sine position embedding, the decoder's embedding of its
+        reference boxes) are normalized to the input, so they span the window, not the frame, unless
+        forward_train is given the window's geometry (--crop-geometry frame)."""
         cfg = model.cfg
         d = cfg.d_model
         self.shapes = shapes
@@ -430,9 +478,13 @@ def dn_attn_mask(dn, nq: int):
     return m
 
 
-def forward_train(model: GazeDETR, st: Static, x, paqi_on: bool, dn=None, prior_scale=(1.0, 1.0)):
+def forward_train(model: GazeDETR, st: Static, x, paqi_on: bool, dn=None, prior_scale=(1.0, 1.0), geom=None):
     """prior_scale: (sx, sy) the PAQI size priors (normalized to the whole frame) are multiplied by, for an
-    input that is a window of the frame (frame width / window width, height alike)."""
+    input that is a window of the frame (frame width / window width, height alike). geom [B, 4] (None:
+    the input is the frame): where each window lies in its frame (frame_position_embedding); the two
+    embeddings of absolute position, the encoder's sine position embedding and the decoder queries'
+    sine embedding of their reference boxes, are then computed in frame coordinates, as at inference.
+    Sampling locations and boxes stay window-normalized (they address the window's feature maps)."""
     cfg = model.cfg
     d = cfg.d_model
     B = x.shape[0]
@@ -452,7 +504,11 @@ def forward_train(model: GazeDETR, st: Static, x, paqi_on: bool, dn=None, prior_
                                                           antialias=False) * s) for l, s in enumerate(srcs)]
     shapes = st.shapes
     src_flat = torch.cat([s.flatten(2).transpose(1, 2) for s in srcs], 1)  # B, S, C
-    pos = torch.cat([st.pos[l] + model.transformer.level_embed[l] for l in range(len(shapes))], 0)[None]
+    if geom is None:
+        pos = torch.cat([st.pos[l] + model.transformer.level_embed[l] for l in range(len(shapes))], 0)[None]
+    else:
+        lvl = torch.cat([model.transformer.level_embed[l].expand(h * w, -1) for l, (h, w) in enumerate(shapes)], 0)
+        pos = frame_position_embedding(shapes, geom, d // 2, cfg.pe_temperature) + lvl[None]
     enc_ref = st.enc_ref[None].expand(B, -1, -1)
     memory = src_flat
     for layer in model.transformer.encoder.layers:
@@ -505,7 +561,8 @@ def forward_train(model: GazeDETR, st: Static, x, paqi_on: bool, dn=None, prior_
     output = tgt
     nq = output.shape[1]
     for lid, layer in enumerate(dec.layers):
-        query_pos = dec.ref_point_head(sine_embed_4d(refb.reshape(-1, 4), d).view(B, nq, 2 * d))
+        refe = refb if geom is None else to_frame_boxes(refb, geom)
+        query_pos = dec.ref_point_head(sine_embed_4d(refe.reshape(-1, 4), d).view(B, nq, 2 * d))
         q = (output + query_pos).transpose(0, 1)
         sa = layer.self_attn(q, q, output.transpose(0, 1), key_padding_mask=kpm, attn_mask=attn_mask,
                              need_weights=False)[0].transpose(0, 1)
@@ -686,6 +743,10 @@ def main():
                     help="leave out training boxes whose annotation gives |contrast| < C (noise std units; "
                          "--variety data: a third of its boxes are below 4, many invisible in their frame); "
                          "a frame left without boxes trains as target-absent. Boxes without the field stay")
+    ap.add_argument("--crop-geometry", choices=["window", "frame"], default="window",
+                    help="with --crop: the encoder's position embedding and the decoder's reference-box "
+                         "embedding normalized to the window (window: the runs until 2026-12-25) or to the "
+                         "frame, as at inference (frame: forward_train)")
     ap.add_argument("--full-every", type=int, default=4,
                     help="with --crop: every N-th step (and every step after the LR drop) on whole frames")
     a = ap.parse_args()
@@ -738,6 +799,9 @@ def main():
                              "are whole-frame maps")
         if a.full_every < 1:
             raise SystemExit("--full-every: at least 1")
+        if a.crop_geometry == "frame" and (ch % 64 or cw % 64 or hin % 64 or win % 64):
+            # the last level has stride 64: only then is a window's feature row r the frame's row y0/64 + r
+            raise SystemExit(f"--crop-geometry frame: window and input sides multiples of 64 (--crop {a.crop})")
         crop = (ch, cw)
         with torch.no_grad():
             _, srcs_c = model._feature_levels(normalize(X[:1, :, :ch, :cw], cfg))
@@ -829,6 +893,7 @@ def main():
             pairs = [crop_sample(X[i], T[i], crop[0], crop[1], rng) for i in idx]
             xb = torch.stack([p[0] for p in pairs]).clone()
             tb = [p[1] for p in pairs]
+            origins = [p[2] for p in pairs]
             gb = torch.stack([gaussian_target(t, hp, wp) for t in tb]) if G is not None else None
         else:
             xb = X[idx].clone()
@@ -852,7 +917,8 @@ def main():
         paqi_on = paqi_started
         dn = prepare_dn(model, tb, a.dn_number, a.dn_label_noise, a.dn_box_noise, dn_gen) if a.dn_number > 0 else None
         if cropped:
-            out = forward_train(model, st_crop, x, paqi_on, dn, (win / crop[1], hin / crop[0]))
+            geom = window_geometry(origins, flip, crop, (hin, win)) if a.crop_geometry == "frame" else None
+            out = forward_train(model, st_crop, x, paqi_on, dn, (win / crop[1], hin / crop[0]), geom)
         else:
             out = forward_train(model, st, x, paqi_on, dn)
         num_boxes = max(float(sum(len(t) for t in tb)), 1.0)
