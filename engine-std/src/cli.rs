@@ -287,7 +287,7 @@ fn run_bench(rest: &[String]) -> Result<u8> {
 }
 
 fn run_dump(rest: &[String]) -> Result<u8> {
-    let p = parse(rest, &["--weights", "--out", "--window"], &[ALLOW_SPECIAL], "dump")?;
+    let p = parse(rest, &["--weights", "--out", "--window", "--kernels"], &[ALLOW_SPECIAL], "dump")?;
     let image = match p.positional.as_slice() {
         [one] => PathBuf::from(one),
         [] => return Err(Error::usage("`dump` needs an IMAGE (see `gaze-detr dump --help`)")),
@@ -298,6 +298,7 @@ fn run_dump(rest: &[String]) -> Result<u8> {
         image,
         out: require(&p, "--out", "dump")?,
         window: window(&p)?,
+        kernels: crate::bench::parse_kernels(p.value("--kernels"))?,
     };
     crate::dump::dump(&args)?;
     Ok(0)

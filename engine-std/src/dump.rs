@@ -5,7 +5,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use engine_core::{infer_with, InferOptions, StageSink, Workspace};
+use engine_core::{infer_with, InferOptions, KernelMode, StageSink, Workspace};
 use safetensors::tensor::{Dtype, TensorView};
 
 use crate::error::{Error, Result};
@@ -55,6 +55,9 @@ pub struct DumpArgs {
     pub image: PathBuf,
     pub out: PathBuf,
     pub window: Option<Window>,
+    /// Which kernels run (`--kernels`; default `Auto` on the host's CPU
+    /// features, the path `detect` takes).
+    pub kernels: KernelMode,
 }
 
 /// Serialize stages with `metadata`.
@@ -98,7 +101,13 @@ pub fn dump(args: &DumpArgs) -> Result<Vec<Stage>> {
     let mut ws = Workspace::new(model);
     let mut rec = StageRecorder::default();
     let frame = pixels.frame();
-    let ndet = infer_with(model, &mut ws, &frame, &InferOptions::default(), Some(&mut rec))
+    // The host's features, as `detect` runs: a discrete choice whose margin is
+    // below the f32 tolerance (spec section 7) may fall one way on the AVX2
+    // kernels and the other on the portable ones, so a dump meant to explain
+    // a `detect` result must take the same path (`--kernels` picks another).
+    // One thread: results do not depend on the thread count.
+    let iopts = InferOptions { kernels: args.kernels, ..crate::threads::host_options(None) };
+    let ndet = infer_with(model, &mut ws, &frame, &iopts, Some(&mut rec))
         .map_err(|e| Error::failed(format!("{}: inference failed: {e}", args.image.display())))?
         .detections
         .len();
@@ -113,17 +122,21 @@ pub fn dump(args: &DumpArgs) -> Result<Vec<Stage>> {
     }
     meta.insert("weights".to_string(), args.weights.path.display().to_string());
     meta.insert("module_set".to_string(), cfg.modules.module_set().to_string());
+    // Named from the options the engine ran with, so the file says what ran.
+    let kernels = crate::threads::kernels_name(iopts.kernels);
+    meta.insert("kernels".to_string(), kernels.to_string());
     meta.insert("spec".to_string(), engine_core::SPEC_VERSION.to_string());
     meta.insert("writer".to_string(), format!("gaze-detr dump {}", env!("CARGO_PKG_VERSION")));
     write_stages(&rec.stages, meta, &args.out)?;
     crate::outln!(
-        "gaze-detr dump: {} stages of {} ({}x{} {}, {} detections) -> {}",
+        "gaze-detr dump: {} stages of {} ({}x{} {}, {} detections, {} kernels) -> {}",
         rec.stages.len(),
         args.image.display(),
         pixels.width(),
         pixels.height(),
         pixels.kind(),
         ndet,
+        kernels,
         args.out.display()
     );
     for s in &rec.stages {
@@ -135,8 +148,13 @@ pub fn dump(args: &DumpArgs) -> Result<Vec<Stage>> {
 /// Usage of `dump`.
 pub const USAGE: &str = "\
 usage: gaze-detr dump --weights W IMAGE --out stages.safetensors [--window LO:HI]
+                      [--kernels auto|avx2|portable|reference]
 
 Runs one frame and writes every stage the engine reports (spec section 8
 names and shapes, f32 or i64, no batch dimension, post.* before any score
 threshold) to a safetensors file; its metadata holds frame.path,
-frame.width, frame.height, frame.format, weights and module_set.";
+frame.width, frame.height, frame.format, weights, module_set and kernels.
+--kernels: auto (default) runs the kernels `detect` runs on this CPU;
+portable / reference run the plain-Rust / naive paths. They agree within
+the spec's f32 tolerance, but a near-tie (for instance two tokens of the
+two-stage top-K within 1e-5) may rank differently on two paths.";

@@ -84,6 +84,48 @@ fn dump_writes_every_stage_with_the_fixture_shapes() {
 }
 
 #[test]
+fn dump_kernels_choose_the_path_and_agree_within_tolerance() {
+    // Default: the path `detect` takes on this CPU, named in the metadata;
+    // --kernels reference: the naive loops. Same stages, within the f32
+    // tolerance of the golden tests (spec section 7).
+    let d = tmp("dump_kernels");
+    let mut runs = Vec::new();
+    for k in [None, Some("reference"), Some("portable")] {
+        let out = d.join(format!("{}.safetensors", k.unwrap_or("default")));
+        let mut args = vec!["dump".to_string(), "--weights".into(), s(&weights("tiny_m4")), s(&frame(THERMAL16))];
+        args.extend(["--out".to_string(), s(&out)]);
+        if let Some(k) = k {
+            args.extend(["--kernels".to_string(), k.to_string()]);
+        }
+        gaze_detr(&args).ok();
+        runs.push(std::fs::read(&out).unwrap());
+    }
+    let meta = |b: &[u8]| SafeTensors::read_metadata(b).unwrap().1.metadata().clone().unwrap()["kernels"].clone();
+    assert_eq!(meta(&runs[1]), "reference");
+    assert_eq!(meta(&runs[2]), "portable");
+    let host = meta(&runs[0]);
+    assert!(["avx2+fma", "avx512f+avx2+fma", "neon", "portable"].contains(&host.as_str()), "{host}");
+    let [a, r, _] = [&runs[0], &runs[1], &runs[2]].map(|b| SafeTensors::deserialize(b).unwrap());
+    for (name, tol) in [("memory", 1e-3f32), ("pred_logits", 1e-3), ("post.scores", 1e-4)] {
+        let (x, y) = (f32s(&a, name), f32s(&r, name));
+        assert_eq!(x.len(), y.len(), "{name}");
+        let worst = x.iter().zip(&y).map(|(p, q)| (p - q).abs() / (1.0 + q.abs())).fold(0.0f32, f32::max);
+        assert!(worst <= tol, "{name}: {host} vs reference differ by {worst}");
+    }
+    gaze_detr(&[
+        "dump",
+        "--weights",
+        &s(&weights("tiny_m4")),
+        &s(&frame(THERMAL16)),
+        "--out",
+        &s(&d.join("x.st")),
+        "--kernels",
+        "fast",
+    ])
+    .fails(2, "is not auto");
+}
+
+#[test]
 fn dump_rejects_bad_arguments() {
     let w = weights("tiny_m4");
     gaze_detr(&["dump", "--weights", &s(&w), &s(&frame(THERMAL8))]).fails(2, "needs --out");
