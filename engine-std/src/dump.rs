@@ -102,9 +102,10 @@ pub fn dump(args: &DumpArgs) -> Result<Vec<Stage>> {
     let mut rec = StageRecorder::default();
     let frame = pixels.frame();
     // The host's features, as `detect` runs: a discrete choice whose margin is
-    // below the f32 tolerance (spec section 7) may fall one way on the AVX2
-    // kernels and the other on the portable ones, so a dump meant to explain
-    // a `detect` result must take the same path (`--kernels` picks another).
+    // below the f32 tolerance (spec section 7) may fall one way on one code
+    // path and the other way on another (AVX-512 against AVX2 and portable,
+    // seen on a trained model), so a dump meant to explain a `detect` result
+    // must take the same path (`--kernels` picks another).
     // One thread: results do not depend on the thread count.
     let iopts = InferOptions { kernels: args.kernels, ..crate::threads::host_options(None) };
     let ndet = infer_with(model, &mut ws, &frame, &iopts, Some(&mut rec))

@@ -243,13 +243,20 @@ def sine_position_embedding(h: int, w: int, num_pos_feats: int, temperature: flo
     x = torch.arange(1, w + 1, dtype=torch.float32).to(dtype)[None, :].expand(h, w)
     y = y / (h + eps) * scale
     x = x / (w + eps) * scale
-    dim_t = torch.arange(num_pos_feats, dtype=torch.float32).to(dtype)
+    return sine_grid_embedding(y, x, num_pos_feats, temperature).permute(2, 0, 1)
+
+
+def sine_grid_embedding(y: torch.Tensor, x: torch.Tensor, num_pos_feats: int, temperature: float) -> torch.Tensor:
+    """The sin / cos part of sine_position_embedding for positions y, x [..., h, w] already scaled
+    (normalized position * 2pi): channel 2k / 2k+1 = sin / cos of pos / T^(2k/num_pos_feats), in
+    y.dtype. Returns [..., h, w, 2 * num_pos_feats] ordered [pos_y, pos_x]."""
+    dim_t = torch.arange(num_pos_feats, dtype=torch.float32).to(y.dtype)
     dim_t = temperature ** (2 * torch.div(dim_t, 2, rounding_mode="floor") / num_pos_feats)
-    px = x[:, :, None] / dim_t
-    py = y[:, :, None] / dim_t
-    px = torch.stack((px[:, :, 0::2].sin(), px[:, :, 1::2].cos()), dim=3).flatten(2)
-    py = torch.stack((py[:, :, 0::2].sin(), py[:, :, 1::2].cos()), dim=3).flatten(2)
-    return torch.cat((py, px), dim=2).permute(2, 0, 1)
+    px = x[..., None] / dim_t
+    py = y[..., None] / dim_t
+    px = torch.stack((px[..., 0::2].sin(), px[..., 1::2].cos()), dim=-1).flatten(-2)
+    py = torch.stack((py[..., 0::2].sin(), py[..., 1::2].cos()), dim=-1).flatten(-2)
+    return torch.cat((py, px), dim=-1)
 
 
 # --------------------------------------------------------------------------

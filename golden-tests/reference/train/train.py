@@ -88,7 +88,8 @@ from scipy.optimize import linear_sum_assignment
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 import gaze_detr_ref as ref  # noqa: E402
-from gaze_detr_ref import Config, GazeDETR, inverse_sigmoid, sine_embed_4d, sine_position_embedding  # noqa: E402
+from gaze_detr_ref import (Config, GazeDETR, inverse_sigmoid, sine_embed_4d, sine_grid_embedding,  # noqa: E402
+                            sine_position_embedding)
 import msda_cpu  # noqa: E402
 
 U16_WINDOW = (20000.0, 34000.0)
@@ -188,8 +189,6 @@ def frame_position_embedding(shapes, geom: torch.Tensor, num_pos_feats: int, tem
     layout of Static.pos ([pos_y, pos_x], sin / cos interleaved)."""
     eps = 1e-6
     scale = 2 * math.pi
-    dim_t = torch.arange(num_pos_feats, dtype=torch.float32)
-    dim_t = temperature ** (2 * torch.div(dim_t, 2, rounding_mode="floor") / num_pos_feats)
     ox, oy, sx, sy = (geom[:, i][:, None, None] for i in range(4))
     out = []
     for h, w in shapes:
@@ -197,11 +196,7 @@ def frame_position_embedding(shapes, geom: torch.Tensor, num_pos_feats: int, tem
         xw = (torch.arange(1, w + 1, dtype=torch.float32) / (w + eps))[None, None, :]
         y = ((oy + sy * yw) * scale).expand(-1, h, w)
         x = ((ox + sx * xw) * scale).expand(-1, h, w)
-        py = y[..., None] / dim_t
-        px = x[..., None] / dim_t
-        py = torch.stack((py[..., 0::2].sin(), py[..., 1::2].cos()), dim=4).flatten(3)
-        px = torch.stack((px[..., 0::2].sin(), px[..., 1::2].cos()), dim=4).flatten(3)
-        out.append(torch.cat((py, px), dim=3).flatten(1, 2))
+        out.append(sine_grid_embedding(y, x, num_pos_feats, temperature).flatten(1, 2))
     return torch.cat(out, 1)
 
 
