@@ -38,7 +38,10 @@ ImageNet mean/std on the gray value replicated to 3 channels. Augmentation: hori
 with --invert P also a polarity switch (white-hot <-> black-hot: the unit frame x becomes 1 - x,
 exactly the frame the camera's other display polarity gives through the same 8-bit scale or
 16-bit window) with probability P per frame, from a random stream of its own (seed + 2), so
-P = 0 leaves every other draw, and so the run, as it was.
+P = 0 leaves every other draw, and so the run, as it was. With --photometric P a random display /
+sensor chain (photometric(): sharpening, a smooth non-uniformity, a tone map with partial histogram
+equalization, gamma and span, 8-bit levels, defect pixels away from the boxes) is re-applied to a
+frame with probability P, from a stream of its own (seed + 3); check_photometric.py checks it.
 
 Crop training (--crop HxW, issue 20: the compute here is two CPU cores): most steps train on HxW
 windows cut from the model-input frames at their native pixel scale (no resize, so a 3 px target
@@ -177,6 +180,94 @@ def crop_sample(x: torch.Tensor, t: torch.Tensor, ch: int, cw: int, rng, tries: 
     boxes = torch.stack([((c[:, 0] + c[:, 2]) / 2 - x0) / cw, ((c[:, 1] + c[:, 3]) / 2 - y0) / ch,
                          (c[:, 2] - c[:, 0]) / cw, (c[:, 3] - c[:, 1]) / ch], 1)
     return x[:, y0:y0 + ch, x0:x0 + cw], boxes, (x0, y0)
+
+
+def photometric(x: torch.Tensor, boxes, rng, p: float) -> torch.Tensor:
+    """--photometric P (issue 20, for scene models training never saw): with probability P per frame a
+    random display / sensor chain is re-applied to the unit frame x [1, H, W], from rng (a stream of its
+    own). The boxes (normalized cxcywh of x) stay exact: no step moves a target or widens its blur (no
+    resampling, no blur; the sharpening is a 3x3 unsharp mask, which narrows a profile, at most by a
+    pixel's fraction), and the defect pixels avoid every box by 3 px. In this order, each with its own
+    probability:
+      * unsharp mask (0.25): x + a * (x - box3(x)), a in [0.2, 0.8] (the halos of a sharpening camera);
+      * a smooth non-uniformity (0.5): a bilinear 3x4 random field, peak-to-peak up to 15 % of the frame's
+        range, plus a radial vignette or its inverse (narcissus) up to 10 %;
+      * tone (always): the frame's range [min, max] to [0, 1] (nothing clipped), blended with its own
+        histogram equalization (0.5 of frames, weight in [0.1, 0.7]: plateau-equalization AGC), a gamma in
+        [0.7, 1.4], then put on a random span [o, o + s] of the unit scale, s log-uniform in [0.08, 1] (a
+        16-bit window the scene fills a part of, or an 8-bit AGC's output range);
+      * 8-bit quantization (0.6 of the frames whose span s is at least 0.3): round(255 x) / 255;
+      * defect pixels (0.4): 5 to 40 single pixels stuck at 0 or 1.
+    What it cannot do honestly is left out: more noise (it would push the faint labelled targets under
+    the noise floor) and blur (it widens the spec's 10 %-of-peak box)."""
+    if p <= 0 or rng.random() >= p:
+        return x
+    v = x[0].double()
+    H, W = v.shape
+    if rng.random() < 0.25:
+        v = unsharp3(v, rng.uniform(0.2, 0.8))
+    lo, hi = float(v.min()), float(v.max())
+    rngv = max(hi - lo, 1e-6)
+    if rng.random() < 0.5:
+        grid = rng.uniform(-1, 1, (3, 4))
+        v = v + smooth_field(H, W, grid, rng.uniform(0, 0.075) * rngv, rng.uniform(-0.1, 0.1) * rngv)
+    eq_mix = rng.uniform(0.1, 0.7) if rng.random() < 0.5 else None
+    gamma = rng.uniform(0.7, 1.4)
+    span = math.exp(rng.uniform(math.log(0.08), 0.0))
+    offset = rng.uniform(0, 1 - span)
+    quantize = span >= 0.3 and rng.random() < 0.6
+    u = tone_map(v, eq_mix, gamma, offset, span, quantize)
+    if rng.random() < 0.4:
+        n = int(rng.integers(5, 41))
+        ys, xs = rng.integers(0, H, n), rng.integers(0, W, n)
+        ok = outside_boxes(ys, xs, boxes, H, W, 3)
+        u[torch.from_numpy(ys[ok]), torch.from_numpy(xs[ok])] = torch.from_numpy(
+            rng.integers(0, 2, int(ok.sum())).astype(np.float64))
+    return u.to(x.dtype)[None]
+
+
+def unsharp3(v: torch.Tensor, amount: float) -> torch.Tensor:
+    """v + amount * (v - the 3x3 box mean of v, edges replicated) for a [H, W] frame."""
+    box3 = F.avg_pool2d(F.pad(v[None, None], (1, 1, 1, 1), mode="replicate"), 3, 1)[0, 0]
+    return v + amount * (v - box3)
+
+
+def smooth_field(H: int, W: int, grid: np.ndarray, amp: float, vignette: float) -> torch.Tensor:
+    """amp * (the grid in [-1, 1], bilinear over the frame, corners on the corners) + vignette * (1 - r^2 / 2),
+    r the distance from the centre in half-sides (1 at the side centres): a vignette > 0 is brightest in the
+    middle, < 0 is its inverse (narcissus)."""
+    f = F.interpolate(torch.from_numpy(grid)[None, None], size=(H, W), mode="bilinear", align_corners=True)[0, 0]
+    yy, xx = torch.meshgrid(torch.linspace(-1, 1, H, dtype=f.dtype), torch.linspace(-1, 1, W, dtype=f.dtype),
+                            indexing="ij")
+    return amp * f + vignette * (1 - 0.5 * (xx * xx + yy * yy))
+
+
+def tone_map(v: torch.Tensor, eq_mix, gamma: float, offset: float, span: float, quantize: bool) -> torch.Tensor:
+    """The frame's [min, max] onto [0, 1], blended with its histogram equalization (weight eq_mix; None:
+    none), raised to gamma, put on [offset, offset + span], then rounded to 8-bit levels if quantize. Every
+    step is non-decreasing in the input value, so no pixel changes rank (a target stays above or below its
+    background)."""
+    lo, hi = float(v.min()), float(v.max())
+    u = (v - lo) / max(hi - lo, 1e-6)
+    if eq_mix is not None:
+        hist = torch.histc(u.float(), bins=256, min=0.0, max=1.0).double()
+        cdf = torch.cumsum(hist, 0) / hist.sum()
+        u = (1 - eq_mix) * u + eq_mix * cdf[(u * 255).round().long().clamp(0, 255)]
+    u = offset + span * u.clamp(0, 1) ** gamma
+    return (u * 255).round() / 255 if quantize else u
+
+
+def outside_boxes(ys: np.ndarray, xs: np.ndarray, boxes: torch.Tensor, H: int, W: int, margin: float) -> np.ndarray:
+    """Which pixels (ys[i], xs[i]) lie outside every box (normalized cxcywh of an H x W frame) grown by
+    margin pixels on each side: pixel (y, x) is the square [x, x + 1) x [y, y + 1); the box edges are
+    rounded to 1e-3 px first (the data's edges are whole pixels; their normalized float32 form is off by up to
+    about 1e-4 px)."""
+    ok = np.ones(len(ys), bool)
+    for b in boxes.tolist():
+        x0, x1 = round((b[0] - b[2] / 2) * W, 3) - margin, round((b[0] + b[2] / 2) * W, 3) + margin
+        y0, y1 = round((b[1] - b[3] / 2) * H, 3) - margin, round((b[1] + b[3] / 2) * H, 3) + margin
+        ok &= ~((xs + 1 > x0) & (xs < x1) & (ys + 1 > y0) & (ys < y1))
+    return ok
 
 
 def frame_position_embedding(shapes, geom: torch.Tensor, num_pos_feats: int, temperature: float) -> torch.Tensor:
@@ -733,6 +824,8 @@ def main():
                     help="train most steps on HxW windows of the frames at native scale (module docstring)")
     ap.add_argument("--invert", type=float, default=0.0, metavar="P",
                     help="polarity augmentation: each frame x -> 1 - x with probability P (module docstring)")
+    ap.add_argument("--photometric", type=float, default=0.0, metavar="P",
+                    help="re-apply a random display / sensor chain to a frame with probability P (photometric())")
     ap.add_argument("--crop-batch", type=int, default=None, help="frames per crop step (default --batch)")
     ap.add_argument("--min-contrast", type=float, default=0.0, metavar="C",
                     help="leave out training boxes whose annotation gives |contrast| < C (noise std units; "
@@ -824,6 +917,9 @@ def main():
     if not 0.0 <= a.invert <= 1.0:
         raise SystemExit(f"--invert {a.invert}: a probability in [0, 1]")
     inv_rng = np.random.default_rng(a.seed + 2)
+    if not 0.0 <= a.photometric <= 1.0:
+        raise SystemExit(f"--photometric {a.photometric}: a probability in [0, 1]")
+    pho_rng = np.random.default_rng(a.seed + 3)
     start, done_s = 0, 0.0
     if a.resume:
         rs = torch.load(a.resume, weights_only=False, map_location="cpu")
@@ -838,6 +934,8 @@ def main():
         dn_gen.set_state(rs["dn_rng"])
         if "inv_rng" in rs:  # states written before --invert existed start its stream fresh
             inv_rng.bit_generator.state = rs["inv_rng"]
+        if "pho_rng" in rs:  # likewise for --photometric
+            pho_rng.bit_generator.state = rs["pho_rng"]
         start, order, hist, done_s = rs["step"], rs["order"], rs["hist"], rs["train_seconds"]
         warm, drop, dropped, paqi_started = rs["paqi_from_step"], rs["lr_drop_step"], rs["dropped"], rs["paqi_started"]
         if rs.get("n_frames", len(X)) != len(X):
@@ -855,7 +953,8 @@ def main():
             osd = dict(osd, state={i: {k: (v.bfloat16() if k in ("exp_avg", "exp_avg_sq") else v) for k, v in st_.items()}
                                    for i, st_ in osd["state"].items()})
         torch.save(dict(model=on_cpu(model.state_dict()), opt=on_cpu(osd), np_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
-                        dn_rng=dn_gen.get_state(), inv_rng=inv_rng.bit_generator.state, step=next_step, order=list(order), hist=hist,
+                        dn_rng=dn_gen.get_state(), inv_rng=inv_rng.bit_generator.state,
+                        pho_rng=pho_rng.bit_generator.state, step=next_step, order=list(order), hist=hist,
                         train_seconds=done_s + time.time() - t_start, paqi_from_step=warm, lr_drop_step=drop,
                         dropped=dropped, paqi_started=paqi_started, args=vars(a), n_frames=len(X)), path + ".tmp")
         os.replace(path + ".tmp", path)
@@ -904,6 +1003,10 @@ def main():
                     # A loaded map is flipped along its columns: exactly the map of the flipped frame (the
                     # grid's cell centres are symmetric, x -> W - x is v -> Wp - 1 - v).
                     gb[k] = gb[k].flip(-1) if a.priority_targets else gaussian_target(tb[k], hp, wp)
+        if a.photometric > 0:
+            # after the flip (its boxes), before the polarity switch
+            for k in range(bs):
+                xb[k] = photometric(xb[k], tb[k], pho_rng, a.photometric)
         if a.invert > 0:
             # boxes and priority maps are those of the un-inverted frame: polarity moves no target
             inv = torch.from_numpy(inv_rng.random(bs) < a.invert).to(xb.device)
