@@ -117,11 +117,13 @@ def make_config(modules: str, input_size=(256, 320), width=16, dn=False) -> Conf
 # --------------------------------------------------------------------------
 
 
-def load_split(data_dir: str, split: str, cfg: Config, min_contrast: float = 0.0):
+def load_split(data_dir: str, split: str, cfg: Config, min_contrast: float = 0.0, max_sat_frac: float = 1.0):
     """Frames as [N, 1, H, W] float32 in [0, 1] at the model input size (the engine's resize),
     boxes normalized cxcywh per frame. Cached next to the data. min_contrast > 0: boxes whose
-    annotation states a `contrast` (gen_sequences.py --variety: in units of the temporal noise std)
-    below it in magnitude are left out (see --min-contrast)."""
+    annotation states a `contrast` (gen_sequences.py --variety, gen_train4.py: in units of the temporal
+    noise std) below it in magnitude are left out (see --min-contrast); likewise boxes whose `sat_frac`
+    (gen_train4.py: the fraction of the box's pixels at the display's floor or ceiling) is above
+    max_sat_frac (see --max-sat-frac)."""
     coco = json.load(open(os.path.join(data_dir, f"{split}.json")))
     h, w = cfg.input_size
     cache = os.path.join(data_dir, f"{split}_cache_{h}x{w}.npy")
@@ -139,6 +141,8 @@ def load_split(data_dir: str, split: str, cfg: Config, min_contrast: float = 0.0
     boxes = {im["id"]: [] for im in coco["images"]}
     for a in coco["annotations"]:
         if min_contrast > 0 and abs(a.get("contrast", math.inf)) < min_contrast:
+            continue
+        if a.get("sat_frac", 0.0) > max_sat_frac:
             continue
         boxes[a["image_id"]].append(a["bbox"])
     targets = []
@@ -831,6 +835,9 @@ def main():
                     help="leave out training boxes whose annotation gives |contrast| < C (noise std units; "
                          "--variety data: a third of its boxes are below 4, many invisible in their frame); "
                          "a frame left without boxes trains as target-absent. Boxes without the field stay")
+    ap.add_argument("--max-sat-frac", type=float, default=1.0, metavar="F",
+                    help="leave out of training the boxes whose annotation's sat_frac (gen_train4.py: clipped by the "
+                         "display, often invisible) is above F")
     ap.add_argument("--crop-geometry", choices=["window", "frame"], default="window",
                     help="with --crop: the encoder's position embedding and the decoder's reference-box "
                          "embedding normalized to the window (window: the runs until 2026-12-25) or to the "
@@ -862,7 +869,7 @@ def main():
     t0 = time.time()
     if a.priority_targets and len(a.data) > 1:
         raise SystemExit("--priority-targets: the maps of one --data directory's train.json (give only that one)")
-    parts = [load_split(d_, "train", cfg, a.min_contrast) for d_ in a.data]
+    parts = [load_split(d_, "train", cfg, a.min_contrast, a.max_sat_frac) for d_ in a.data]
     X = torch.cat([p_[0] for p_ in parts]) if len(parts) > 1 else parts[0][0]
     T = [t for p_ in parts for t in p_[1]]
     coco_train = parts[0][2]
