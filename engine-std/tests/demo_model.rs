@@ -139,9 +139,9 @@ fn demo_model_f16_matches_f32_on_the_example_frames() {
 /// passes, and a model that does not detect fails (the first demo model,
 /// issue 9's, finds 1 of these 11 targets with 8 false detections).
 /// Bounds of `demo_model_finds_the_annotated_targets`: the shipped model
-/// finds 6 of the 11 targets with 2 false detections, none on a
-/// target-absent frame (the two models shipped before it: 6, 2 and one;
-/// 5, 3 and none).
+/// finds 7 of the 11 targets with 2 false detections, none on a
+/// target-absent frame (the three models shipped before it: 6, 2 and none;
+/// 6, 2 and one; 5, 3 and none).
 const MIN_RECALL_PERCENT: usize = 40;
 const MAX_FALSE: usize = 5;
 const MAX_FALSE_ON_ABSENT: usize = 1;
