@@ -161,11 +161,7 @@ def crop_sample(x: torch.Tensor, t: torch.Tensor, ch: int, cw: int, rng, tries: 
     to `tries` times; boxes still cut are clipped to the window and kept when at least half of their area
     is inside (a sliver of a target is neither a target nor background: dropped with the rest)."""
     H, W = x.shape[-2:]
-    if len(t):
-        px = torch.stack([(t[:, 0] - t[:, 2] / 2) * W, (t[:, 1] - t[:, 3] / 2) * H,
-                          (t[:, 0] + t[:, 2] / 2) * W, (t[:, 1] + t[:, 3] / 2) * H], 1)
-    else:
-        px = torch.zeros(0, 4)
+    px = pixel_edges(t, H, W)
     area = ((px[:, 2] - px[:, 0]) * (px[:, 3] - px[:, 1])).clamp(min=1e-6)
     for _ in range(tries):
         if len(t) and rng.random() < 0.85:
@@ -267,11 +263,18 @@ def outside_boxes(ys: np.ndarray, xs: np.ndarray, boxes: torch.Tensor, H: int, W
     rounded to 1e-3 px first (the data's edges are whole pixels; their normalized float32 form is off by up to
     about 1e-4 px)."""
     ok = np.ones(len(ys), bool)
-    for b in boxes.tolist():
-        x0, x1 = round((b[0] - b[2] / 2) * W, 3) - margin, round((b[0] + b[2] / 2) * W, 3) + margin
-        y0, y1 = round((b[1] - b[3] / 2) * H, 3) - margin, round((b[1] + b[3] / 2) * H, 3) + margin
+    for x0, y0, x1, y1 in pixel_edges(boxes, H, W).tolist():
+        x0, y0, x1, y1 = round(x0, 3) - margin, round(y0, 3) - margin, round(x1, 3) + margin, round(y1, 3) + margin
         ok &= ~((xs + 1 > x0) & (xs < x1) & (ys + 1 > y0) & (ys < y1))
     return ok
+
+
+def pixel_edges(t: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """Normalized cxcywh boxes [N, 4] of an H x W frame as pixel-edge x0, y0, x1, y1 [N, 4]."""
+    if not len(t):
+        return torch.zeros(0, 4)
+    return torch.stack([(t[:, 0] - t[:, 2] / 2) * W, (t[:, 1] - t[:, 3] / 2) * H,
+                        (t[:, 0] + t[:, 2] / 2) * W, (t[:, 1] + t[:, 3] / 2) * H], 1)
 
 
 def frame_position_embedding(shapes, geom: torch.Tensor, num_pos_feats: int, temperature: float) -> torch.Tensor:
